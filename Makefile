@@ -1,0 +1,44 @@
+# Blender SSSR: the two commands the README promises.
+#   make demo   render demo.blend's passes, run the SSSR chain, write out/demo/
+#   make test   run the whole test suite
+# Both create (once) and reuse the project venv in .venv with pinned versions.
+SHELL := /bin/bash
+PYTHON ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt | cksum | cut -d' ' -f1)
+# Numba's JIT cache lives outside the repo so it survives clean clones.
+export NUMBA_CACHE_DIR ?= $(HOME)/.cache/blender-sssr/numba
+export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
+
+.PHONY: demo test venv bench extension clean help
+help:
+	@echo "make demo   - render demo.blend and run SSSR on it (output in out/demo/)"
+	@echo "make test   - run the test suite"
+	@echo "make bench  - per-stage timing benchmark (1920x1080 analytic frame)"
+	@echo "make extension - build the installable Blender extension zip in dist/"
+
+venv: $(STAMP)
+$(STAMP): requirements.txt requirements.lock
+	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "Python 3.11 not found: install it (Debian: apt-get install python3.11 python3.11-venv) or run make PYTHON=/path/to/python3.11"; exit 1; }
+	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2]==(3,11) else 1)' || { echo "$(PYTHON) is not Python 3.11 (bpy 5.0.1 wheels exist only for 3.11): install python3.11 or pass PYTHON=..."; exit 1; }
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	@echo "Installing pinned packages into $(VENV) (bpy is a ~370 MB download the first time; cached in $(PIP_CACHE_DIR))"
+	@$(PY) -m pip install -q --upgrade pip==26.3
+	@$(PY) -m pip install -q -r requirements.lock
+	@rm -f $(VENV)/.installed-*; touch $@
+
+demo: venv
+	$(PY) -m sssr_addon.batch demo.blend --out out/demo --demo
+
+test: venv
+	$(PY) -m pytest -q tests
+
+bench: venv
+	$(PY) -m core bench
+
+extension: venv
+	$(PY) tools/build_extension.py
+
+clean:
+	rm -rf out dist build .pytest_cache

@@ -1,0 +1,187 @@
+"""Every SSSR and denoiser setting in one place (the NRD "settings header" / FFX host struct).
+
+`SSSRConfig` is frozen: a run is described completely by one value of it. Each field carries its
+default, its valid range and what it does in `field.metadata`; `describe()` prints them and `--set
+key=value` on the command line goes through `with_overrides`, which checks types and ranges.
+
+Defaults are FidelityFX's (reference: ../shared/reference/ffx_sssr.md section 8) unless the field's
+doc says why another value is better here.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from .errors import SSSRConfigError
+
+# GGX alpha below which a surface is a mirror (FFX: roughness < 0.0001 on alpha).
+MIRROR_ALPHA = 1e-4
+# Blender's Depth pass reads 1e10 for the background; anything this far or farther is sky.
+SKY_DEPTH = 1e10
+SKY_DEPTH_TEST = 1e9
+
+
+def _f(default, lo, hi, doc, choices=None):
+    meta = {"range": (lo, hi), "doc": doc}
+    if choices is not None:
+        meta["choices"] = tuple(choices)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class SSSRConfig:
+    # ---- tile classification -------------------------------------------------------------
+    roughness_threshold: float = _f(
+        0.45, 0.0, 1.0,
+        "Perceptual (Blender slider) roughness below which a pixel gets SSSR rays; rougher "
+        "surfaces keep Cycles' own glossy light. FFX's 0.2 applies to GGX alpha = r^2, so its "
+        "equivalent here is sqrt(0.2) = 0.447. Test is strict (r < threshold), as in FFX.")
+    samples_per_quad: int = _f(
+        1, 1, 4, "Rays per 2x2 quad for glossy (non-mirror) pixels: 1, 2 or 4. Mirrors always "
+        "trace one ray per pixel.", choices=(1, 2, 4))
+    variance_guided_tracing: bool = _f(
+        True, False, True, "Give a pixel its own ray when last frame's temporal variance "
+        "exceeds temporal_variance_threshold (FFX 'temporal variance guided tracing').")
+    temporal_variance_threshold: float = _f(
+        0.002, 0.0, 1.0, "Variance above which variance-guided tracing adds a ray "
+        "(DN1.0's relative-luminance threshold 0.002).")
+    # ---- Hi-Z traversal --------------------------------------------------------------------
+    max_traversal_iterations: int = _f(
+        128, 1, 1024, "Cap on Hi-Z steps per ray (FFX 128; most rays stop after ~20).")
+    most_detailed_mip: int = _f(
+        0, 0, 6, "Finest depth mip a glossy ray descends to (SDK 0; SSSR1.0 used 1). Mirrors "
+        "always use mip 0.")
+    depth_thickness: float = _f(
+        0.05, 0.0, 100.0,
+        "Assumed thickness of the depth buffer in metres (view-space units) for the hit "
+        "confidence (1 - smoothstep(0, thickness, distance))^2. FFX's 0.015 is for its sample's "
+        "scene scale; Blender scenes are in metres, where 5 cm keeps grazing hits.")
+    environment_intensity: float = _f(
+        1.0, 0.0, 1000.0, "Multiplier on the environment (world colour) used where a ray misses "
+        "or has low confidence (SDK iblFactor).")
+    seed: int = _f(0, 0, 2**31 - 1, "Added to the frame number before the golden-ratio "
+                   "blue-noise shift; same seed and frame give the same rays.")
+    radiance_clamp: float = _f(
+        65504.0, 1.0, 3.0e38,
+        "Input radiance is clamped to [0, radiance_clamp] after NaN/Inf replacement. FFX keeps "
+        "radiance in RGBA16F (max 65504); SDK issue #186 shows fp16 overflow turning into NaN, so "
+        "results stay writable as half float.")
+    # ---- denoiser: which stages run -------------------------------------------------------
+    spatial_enabled: bool = _f(True, False, True, "Run the spatial resolve (16 Halton taps in 7x7).")
+    temporal_enabled: bool = _f(True, False, True, "Run temporal reprojection and accumulation.")
+    blur_enabled: bool = _f(True, False, True, "Run the 5x5 edge-aware blur.")
+    # ---- denoiser: spatial ----------------------------------------------------------------
+    spatial_normal_sigma: float = _f(
+        64.0, 1.0, 4096.0, "Exponent of the spatial normal edge stop pow(max(n.n', 0), sigma) "
+        "(DN1.0: 64).")
+    spatial_depth_sigma: float = _f(
+        0.02, 1e-6, 10.0, "Sigma of the spatial Gaussian on relative view-depth difference "
+        "|d_c - d_q| / d_c. DN1.0 uses 0.02 on raw device depth, which depends on the clip range; "
+        "relative depth is scale-free.")
+    # ---- denoiser: temporal ---------------------------------------------------------------
+    temporal_stability: float = _f(
+        0.95, 0.0, 0.999, "History weight of the temporal blend for a fully converged pixel "
+        "(DN1.0 default 0.99, UI 0.8-0.99); the effective weight also ramps with sample count.")
+    max_history_samples: int = _f(
+        32, 1, 256, "Cap on accumulated samples per pixel (DN1.2: 32).")
+    clip_box_scale: float = _f(
+        2.2, 0.0, 16.0, "Neighbourhood clip box half-size in standard deviations of the 3x3 "
+        "neighbourhood (DN1.0: 2.2).")
+    hit_reprojection_roughness: float = _f(
+        0.2, 0.0, 1.0, "Perceptual roughness below which hit (parallax) reprojection is preferred "
+        "over surface reprojection (DN1.0 used alpha < 0.05, i.e. perceptual 0.22).")
+    # ---- denoiser: blur -------------------------------------------------------------------
+    blur_roughness_sigma_min: float = _f(
+        0.001, 0.0, 1.0, "Blur roughness edge stop: full weight below this |r_c - r_q|.")
+    blur_roughness_sigma_max: float = _f(
+        0.01, 0.0, 1.0, "Blur roughness edge stop: zero weight above this |r_c - r_q|.")
+
+    # ------------------------------------------------------------------------------------------
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            _check(f, getattr(self, f.name))
+        if self.blur_roughness_sigma_max < self.blur_roughness_sigma_min:
+            raise SSSRConfigError("blur_roughness_sigma_max must be >= blur_roughness_sigma_min.")
+
+    def with_overrides(self, **values: Any) -> "SSSRConfig":
+        """Copy with fields replaced; string values (from --set) are parsed by the field's type."""
+        names = {f.name: f for f in dataclasses.fields(self)}
+        parsed = {}
+        for key, value in values.items():
+            if key not in names:
+                raise SSSRConfigError(
+                    f"Unknown setting '{key}'; run 'python -m core settings' for the list.")
+            parsed[key] = _parse(names[key], value) if isinstance(value, str) else value
+        return dataclasses.replace(self, **parsed)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @property
+    def roughness_threshold_alpha(self) -> float:
+        return self.roughness_threshold ** 2
+
+
+def _type_of(f) -> type:
+    return {"float": float, "int": int, "bool": bool}.get(f.type, f.type) if isinstance(f.type, str) else f.type
+
+
+def _parse(f, text: str):
+    t = _type_of(f)
+    s = text.strip().lower()
+    try:
+        if t is bool:
+            if s in ("1", "true", "yes", "on"):
+                return True
+            if s in ("0", "false", "no", "off"):
+                return False
+            raise ValueError
+        return t(float(s)) if t is int and float(s).is_integer() else t(s)
+    except ValueError:
+        raise SSSRConfigError(f"Setting '{f.name}' needs a {t.__name__}, got '{text}'.") from None
+
+
+def _check(f, value):
+    t = _type_of(f)
+    if t is bool:
+        if not isinstance(value, (bool,)):
+            raise SSSRConfigError(f"Setting '{f.name}' must be true or false, got {value!r}.")
+        return
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise SSSRConfigError(f"Setting '{f.name}' must be a number, got {value!r}.")
+    if t is int and not float(value).is_integer():
+        raise SSSRConfigError(f"Setting '{f.name}' must be an integer, got {value!r}.")
+    lo, hi = f.metadata["range"]
+    if not (lo <= value <= hi):  # also rejects NaN
+        raise SSSRConfigError(f"Setting '{f.name}' = {value} is outside its range [{lo}, {hi}].")
+    choices = f.metadata.get("choices")
+    if choices and value not in choices:
+        raise SSSRConfigError(f"Setting '{f.name}' must be one of {list(choices)}, got {value}.")
+
+
+def describe() -> list[dict]:
+    """Name, default, range and doc of every setting (for --help, the add-on and the docs)."""
+    out = []
+    for f in dataclasses.fields(SSSRConfig):
+        out.append({"name": f.name, "type": _type_of(f).__name__, "default": f.default,
+                    "range": list(f.metadata["range"]), "choices": list(f.metadata.get("choices", ())),
+                    "doc": f.metadata["doc"]})
+    return out
+
+
+# Named presets. PLACEHOLDERS until the accuracy study (issue 6) picks points on its Pareto front.
+PRESETS: dict[str, dict[str, Any]] = {
+    "fast": {"samples_per_quad": 1, "max_traversal_iterations": 48, "most_detailed_mip": 1,
+             "variance_guided_tracing": False},
+    "balanced": {},
+    "high": {"samples_per_quad": 2, "max_traversal_iterations": 192},
+    "reference": {"samples_per_quad": 4, "max_traversal_iterations": 512,
+                  "variance_guided_tracing": False},
+}
+
+
+def preset(name: str, **overrides: Any) -> SSSRConfig:
+    if name not in PRESETS:
+        raise SSSRConfigError(f"Unknown preset '{name}'; choose one of {', '.join(PRESETS)}.")
+    return SSSRConfig(**PRESETS[name]).with_overrides(**overrides)

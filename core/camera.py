@@ -69,8 +69,9 @@ class Camera:
 
     def to_header(self) -> dict:
         return {
-            "worldToCamera": self.world_to_camera.T.astype(np.float32),
-            "worldToNDC": self.world_to_ndc.T.astype(np.float32),
+            # The binding ignores strides: a transposed view would be written untransposed.
+            "worldToCamera": np.ascontiguousarray(self.world_to_camera.T, dtype=np.float32),
+            "worldToNDC": np.ascontiguousarray(self.world_to_ndc.T, dtype=np.float32),
             "sssrResolution": (int(self.width), int(self.height)),
             "sssrClipRange": (float(self.clip_start), float(self.clip_end)),
         }

@@ -6,7 +6,10 @@ SSSRInputError sentence naming the file.
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -33,8 +36,20 @@ def read_channels(path) -> tuple[dict[str, np.ndarray], dict]:
     header: dict = {}
     window = None
     try:
-        with OpenEXR.File(path, separate_channels=True) as f:
+        with _quiet_fds(), OpenEXR.File(path, header_only=True) as f:
+            n_parts = len(f.parts)
+        with _quiet_fds(), OpenEXR.File(path, separate_channels=True) as f:
+            if len(f.parts) != n_parts:  # the binding silently drops parts it cannot decode
+                raise SSSRInputError(
+                    f"{path} is truncated or corrupt: {n_parts - len(f.parts)} of its {n_parts} parts cannot be "
+                    "decoded; render it again.")
             for part in f.parts:
+                # The binding drops a part it cannot decode (truncated file) and only prints a
+                # warning: compare the channels the header promises with those that arrived.
+                promised = {c.name for c in part.header.get("channels", [])}
+                if promised - set(part.channels):
+                    raise SSSRInputError(
+                        f"{path} is truncated or corrupt: part '{part.name()}' cannot be decoded; render it again.")
                 ph = part.header
                 w = ph.get("dataWindow")
                 wkey = None if w is None else (tuple(int(v) for v in w[0]), tuple(int(v) for v in w[1]))
@@ -58,6 +73,28 @@ def read_channels(path) -> tuple[dict[str, np.ndarray], dict]:
     if len(shapes) != 1:
         raise SSSRInputError(f"{path}: its channels have different sizes {sorted(shapes)}; every pass must have one resolution.")
     return channels, header
+
+
+@contextlib.contextmanager
+def _quiet_fds():
+    """Silence the C++ library's own stdout/stderr warnings while it reads (we report instead)."""
+    saved = []
+    py_streams = (sys.stdout, sys.stderr)
+    try:
+        sys.stdout, sys.stderr = io.StringIO(), io.StringIO()  # the binding warns via Python print
+        with open(os.devnull, "w") as null:
+            for fd in (1, 2):
+                try:
+                    saved.append((fd, os.dup(fd)))
+                    os.dup2(null.fileno(), fd)
+                except OSError:
+                    pass
+            yield
+    finally:
+        sys.stdout, sys.stderr = py_streams
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
 
 
 def _short(e: Exception) -> str:

@@ -28,7 +28,7 @@ PASSES = {
     "combined": (("Combined", "Image", "RenderLayer"), ("R", "G", "B"), "it is always rendered; the file may be from another tool"),
     "depth": (("Depth", "Z"), ("Z",), "enable View Layer > Passes > Data > Z"),
     "normal": (("Normal",), ("X", "Y", "Z"), "enable View Layer > Passes > Data > Normal"),
-    "roughness": (("Roughness",), ("X",), "render with the SSSR add-on, which adds the 'Roughness' value AOV to every material"),
+    "roughness": (("Roughness",), ("X",), "render with the SSSR add-on, which adds the Roughness AOV (a value AOV named 'Roughness') to every material"),
     "vector": (("Vector",), ("X", "Y", "Z", "W"), "enable View Layer > Passes > Data > Vector (with motion blur off)"),
     "glossy_color": (("Glossy Color", "GlossCol"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Color"),
     "glossy_direct": (("Glossy Direct", "GlossDir"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Direct"),

@@ -1,0 +1,133 @@
+"""Command line of the SSSR core: `python -m core {info,run,settings,bench} ...`.
+
+Every user-facing error is one sentence on stderr and exit status 2; no tracebacks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from .errors import SSSRError
+
+EPILOG = """\
+examples:
+  python -m core info render/frame_0001.exr
+  python -m core run render/frame_*.exr --out out/sssr --preset balanced
+  python -m core run f1.exr f2.exr --out out --set samples_per_quad=4 --set blur_enabled=false
+  python -m core settings            # every setting with default, range and meaning
+  python -m core bench               # per-stage timings on a 1920x1080 analytic frame
+
+input: multilayer EXRs rendered by the SSSR add-on (Render SSSR, or the batch command
+  `python -m sssr_addon.batch scene.blend --out DIR`); each holds Combined, Depth, Normal,
+  the Roughness AOV, Glossy Color/Direct/Indirect, Vector when something moves, and the camera.
+output per frame: DIR/<stem>.sssr.exr with layers Reflection, Composite, TileClass,
+  RaysPerPixel, Confidence, HitDistance (and Variance with the temporal denoiser), plus
+  DIR/<stem>.sssr.json, the report (stage times, what ran or was skipped and why, rays).
+Numba compiles its kernels on first use (tens of seconds); the cache lives in
+  $NUMBA_CACHE_DIR (default ~/.cache/blender-sssr/numba), so later runs start in about a second.
+"""
+
+
+def _cache_dir():
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
+
+
+def main(argv=None) -> int:
+    _cache_dir()
+    ap = argparse.ArgumentParser(prog="python -m core", description="FidelityFX-style stochastic screen-space "
+                                 "reflections and reflection denoiser for Blender renders.",
+                                 epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("info", help="print size, passes, camera and non-finite counts of an EXR as JSON")
+    p.add_argument("exr", nargs="+")
+
+    p = sub.add_parser("run", help="run SSSR + denoiser on frames (in order) and write results",
+                       epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("frames", nargs="+", help="input EXRs, in increasing frame order (history carries across them)")
+    p.add_argument("--out", required=True, help="output folder (created)")
+    p.add_argument("--preset", default="balanced", help="fast, balanced, high or reference (default balanced)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one setting (repeatable); see `python -m core settings`")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+    p = sub.add_parser("settings", help="list every setting with its default, range and meaning")
+    p.add_argument("--json", action="store_true")
+
+    p = sub.add_parser("bench", help="median per-stage timings on analytic frames")
+    p.add_argument("--width", type=int, default=1920)
+    p.add_argument("--height", type=int, default=1080)
+    p.add_argument("--repeats", type=int, default=5)
+
+    args = ap.parse_args(argv)
+    try:
+        return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings, "bench": cmd_bench}[args.cmd](args)
+    except SSSRError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished frames are complete, no partial file was left", file=sys.stderr)
+        return 130
+
+
+def cmd_info(args) -> int:
+    from .frame import info
+    out = [info(p) for p in args.exr]
+    print(json.dumps(out[0] if len(out) == 1 else out, indent=2))
+    return 0
+
+
+def parse_sets(items) -> dict:
+    from .errors import SSSRConfigError
+    kv = {}
+    for item in items:
+        if "=" not in item:
+            raise SSSRConfigError(f"--set needs KEY=VALUE, got '{item}'.")
+        k, v = item.split("=", 1)
+        kv[k.strip()] = v
+    return kv
+
+
+def cmd_run(args) -> int:
+    from .config import preset
+    from .runner import run_files
+    cfg = preset(args.preset, **parse_sets(args.set))
+    t0 = time.perf_counter()
+
+    def progress(i, n, report):
+        if not args.quiet:
+            st = report["stages"]
+            ran = ", ".join(f"{k} {v['ms']:.0f}ms" for k, v in st.items() if v["ran"])
+            print(f"[{i + 1}/{n}] frame {report['frame']}: {report['rays_traced']} rays, "
+                  f"{report['total_ms']:.0f} ms ({ran})", flush=True)
+
+    outs = run_files(args.frames, args.out, cfg, preset_name=args.preset, progress=progress)
+    if not args.quiet:
+        print(f"wrote {len(outs)} frame(s) to {args.out} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def cmd_settings(args) -> int:
+    from .config import PRESETS, describe
+    rows = describe()
+    if args.json:
+        print(json.dumps({"settings": rows, "presets": PRESETS}, indent=2))
+        return 0
+    for r in rows:
+        rng = f"one of {r['choices']}" if r["choices"] else f"[{r['range'][0]}, {r['range'][1]}]"
+        print(f"{r['name']} = {r['default']}  ({r['type']}, {rng})\n    {r['doc']}")
+    print("\npresets: " + "; ".join(f"{k}: {v or 'defaults'}" for k, v in PRESETS.items()))
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from .bench import main as bench_main
+    return bench_main(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,214 @@
+"""The SSSR chain for one frame and for a sequence: plan, trace, denoise, composite, report.
+
+`run_frame(frame, cfg, state)` is the single core entry point (the add-on and the CLI call it);
+`state` carries the temporal history explicitly from frame to frame and is never mutated.
+
+The plan decides per frame which stages the content calls for (issue 8): a frame with no glossy
+pixel traces nothing; mirrors only means no denoiser; the first frame, a camera cut or a disabled
+stage skip temporal work. Each stage appears in the report as ran / skipped with the reason.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+
+from . import composite as compositing
+from .buffers import Classification
+from .config import SSSRConfig
+from .errors import SSSRInputError
+from .frame import Frame
+
+STAGES = ("depth_pyramid", "classify", "intersect", "spatial", "temporal", "blur", "composite")
+
+# Camera cut heuristic: history is dropped when the view turns more than this between frames...
+CUT_ANGLE_DEG = 30.0
+# ... or the camera moves by more than this fraction of the median scene depth.
+CUT_MOVE_FRACTION = 0.25
+
+
+@dataclass(frozen=True)
+class SequenceState:
+    """What one frame hands to the next: the denoiser history and last frame's variance."""
+    history: object = None                 # core.temporal.TemporalHistory or None
+    variance: Optional[np.ndarray] = None  # (H, W) final temporal variance (feeds classification)
+    frame_number: Optional[int] = None
+    camera: object = None
+    frames_done: int = 0
+
+
+@dataclass
+class FrameResult:
+    layers: dict                 # layer name -> array, written to the .sssr.exr
+    report: dict
+    state: SequenceState
+    classification: Optional[Classification] = None
+    trace: object = None
+
+
+@dataclass
+class _Timer:
+    stages: dict = field(default_factory=dict)
+
+    def skip(self, name, reason):
+        self.stages[name] = {"ran": False, "reason": reason, "ms": 0.0}
+
+    def run(self, name, fn, *args, pixels=None, **kw):
+        t0 = time.perf_counter()
+        out = fn(*args, **kw)
+        self.stages[name] = {"ran": True, "reason": "ran", "ms": round((time.perf_counter() - t0) * 1e3, 3)}
+        if pixels is not None:
+            self.stages[name]["pixels"] = int(pixels)
+        return out
+
+
+def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
+    """Reason string when the history cannot belong to this shot, else None."""
+    if state.camera is None:
+        return None
+    prev, cam = state.camera, frame.camera
+    if (prev.width, prev.height) != (cam.width, cam.height):
+        return f"camera cut: history is {prev.width}x{prev.height}, frame is {cam.width}x{cam.height}"
+    f0 = -prev.camera_to_world[:3, 2]
+    f1 = -cam.camera_to_world[:3, 2]
+    cosang = float(np.clip(np.dot(f0, f1) / max(np.linalg.norm(f0) * np.linalg.norm(f1), 1e-20), -1, 1))
+    if np.degrees(np.arccos(cosang)) > CUT_ANGLE_DEG:
+        return f"camera cut: the view turned {np.degrees(np.arccos(cosang)):.0f} degrees"
+    surf = frame.depth[~frame.sky]
+    if surf.size:
+        scale = float(np.median(surf))
+        move = float(np.linalg.norm(cam.position - prev.position))
+        if move > CUT_MOVE_FRACTION * scale:
+            return f"camera cut: the camera moved {move:.2f} m, more than {CUT_MOVE_FRACTION:.0%} of the median depth"
+    return None
+
+
+def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceState()) -> FrameResult:
+    from . import classify, depth_pyramid, intersect
+    t_start = time.perf_counter()
+    timer = _Timer()
+    h, w = frame.depth.shape
+    env = (frame.environment * cfg.environment_intensity).astype(np.float32)
+
+    cut = camera_cut(frame, state)
+    history = None if cut else state.history
+    variance_history = None
+    if not cut and state.variance is not None and state.variance.shape == (h, w) and cfg.variance_guided_tracing:
+        variance_history = state.variance
+
+    cls = timer.run("classify", classify.classify_tiles, frame, cfg, variance_history)
+    n_glossy = int(np.count_nonzero(cls.glossy))
+    n_denoise = int(np.count_nonzero(cls.needs_denoiser))
+    trace = None
+    radiance = None
+    variance = None
+    new_history = None
+    if n_glossy == 0:
+        why = ("all sky: no surface to reflect" if frame.sky.all() else
+               "no glossy pixel: every surface is rougher than the roughness threshold or has no normal")
+        for s in ("depth_pyramid", "intersect", "spatial", "temporal", "blur"):
+            timer.skip(s, why)
+    else:
+        pyramid = timer.run("depth_pyramid", depth_pyramid.build_depth_pyramid, frame)
+        frame_index = frame.frame_number + cfg.seed
+        trace = timer.run("intersect", intersect.intersect, frame, pyramid, cls, cfg, frame_index,
+                          pixels=cls.ray_count)
+        radiance, ray_length = trace.radiance, trace.ray_length
+        if n_denoise == 0:
+            for s in ("spatial", "temporal", "blur"):
+                timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")
+        else:
+            from . import blur, spatial, temporal
+            if cfg.spatial_enabled:
+                radiance, ray_length, _ = timer.run("spatial", spatial.resolve_spatial, radiance, ray_length,
+                                                    frame, cls, cfg, pixels=n_denoise)
+            else:
+                timer.skip("spatial", "switched off (spatial_enabled=false)")
+            if not cfg.temporal_enabled:
+                timer.skip("temporal", "switched off (temporal_enabled=false)")
+            else:
+                reason = None
+                if history is None:
+                    reason = cut or "first frame: no history yet"
+                radiance, variance, new_history, _ = timer.run(
+                    "temporal", temporal.resolve_temporal, radiance, ray_length, frame, cls, history, cfg,
+                    pixels=n_denoise)
+                if reason:
+                    # The stage still runs to start the history, but reprojects nothing.
+                    timer.stages["temporal"]["reason"] = f"history started ({reason})"
+            if cfg.blur_enabled:
+                radiance, _ = timer.run("blur", blur.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise)
+            else:
+                timer.skip("blur", "switched off (blur_enabled=false)")
+
+    t0 = time.perf_counter()
+    reflection = compositing.reflection_layer(frame, radiance, cls, env)
+    comp, why = compositing.composite(frame, reflection)
+    timer.stages["composite"] = {"ran": comp is not None, "reason": why,
+                                 "ms": round((time.perf_counter() - t0) * 1e3, 3)}
+    layers = {"Reflection": reflection}
+    if comp is not None:
+        layers["Composite"] = comp
+    layers.update(debug_layers(frame, cls, trace, variance))
+
+    tiles = cls.tile_needs_denoiser
+    report = {
+        "file": frame.path, "frame": frame.frame_number, "width": w, "height": h,
+        "stages": {s: timer.stages.get(s, {"ran": False, "reason": "not reached", "ms": 0.0}) for s in STAGES},
+        "rays_traced": cls.ray_count, "variance_rays": int(cls.variance_rays),
+        "glossy_pixels": n_glossy, "denoised_pixels": n_denoise,
+        "mirror_pixels": int(np.count_nonzero(cls.mirror)),
+        "tiles_total": int(tiles.size), "tiles_needing_denoiser": int(np.count_nonzero(tiles)),
+        "sanitized_inputs": frame.sanitized,
+        "camera_cut": cut,
+        "total_ms": round((time.perf_counter() - t_start) * 1e3, 3),
+    }
+    if trace is not None and trace.stats:
+        report["trace"] = trace.stats
+    keep_history = new_history if new_history is not None else (None if cut else state.history)
+    new_state = SequenceState(history=keep_history, variance=variance, frame_number=frame.frame_number,
+                              camera=frame.camera, frames_done=state.frames_done + 1)
+    return FrameResult(layers, report, new_state, cls, trace)
+
+
+def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
+    h, w = frame.depth.shape
+    tile_class = np.zeros((h, w), np.float32)  # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror
+    tile_class[frame.reflective] = 1
+    tile_class[cls.needs_denoiser] = 2
+    tile_class[cls.mirror] = 3
+    out = {"TileClass": tile_class, "RaysPerPixel": cls.needs_ray.astype(np.float32)}
+    if trace is not None:
+        out["Confidence"] = trace.confidence.astype(np.float32)
+        out["HitDistance"] = trace.ray_length.astype(np.float32)
+    else:
+        out["Confidence"] = np.zeros((h, w), np.float32)
+        out["HitDistance"] = np.zeros((h, w), np.float32)
+    if variance is not None:
+        out["Variance"] = variance.astype(np.float32)
+    return out
+
+
+def check_sequence(frames_meta: list[tuple[str, int, int, int]]) -> None:
+    """Frames must be in increasing frame order and of one size: [(path, frame, w, h), ...]."""
+    for (p0, f0, w0, h0), (p1, f1, w1, h1) in zip(frames_meta, frames_meta[1:]):
+        if (w0, h0) != (w1, h1):
+            raise SSSRInputError(f"{p1} is {w1}x{h1} but {p0} is {w0}x{h0}; all frames of one run must have one size.")
+        if f1 <= f0:
+            raise SSSRInputError(
+                f"{p1} is frame {f1} but follows frame {f0} ({p0}); give the frames in increasing order.")
+
+
+def run_sequence(frames: list, cfg: SSSRConfig, on_frame: Callable[[FrameResult, int, int], None] = None,
+                 state: SequenceState = SequenceState()) -> SequenceState:
+    """Run frames in order (Frame objects, or callables returning one, so only one is in memory)."""
+    n = len(frames)
+    for i, item in enumerate(frames):
+        frame = item() if callable(item) else item
+        res = run_frame(frame, cfg, state)
+        state = res.state
+        if on_frame is not None:
+            on_frame(res, i, n)
+    return state

@@ -1,0 +1,91 @@
+"""Run the chain over EXR files on disk: check the sequence, read, run, write results atomically."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Callable, Optional
+
+import OpenEXR
+
+from .config import SSSRConfig
+from .errors import SSSRInputError
+from .exr import EXR_MAGIC, write_layers
+from .frame import read_frame
+from .pipeline import SequenceState, check_sequence, run_frame
+
+DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
+
+
+def output_paths(out_dir, src) -> tuple[Path, Path]:
+    stem = Path(src).name
+    if stem.lower().endswith(".exr"):
+        stem = stem[:-4]
+    return Path(out_dir) / f"{stem}.sssr.exr", Path(out_dir) / f"{stem}.sssr.json"
+
+
+def header_meta(path) -> tuple[str, int, int, int]:
+    """(path, frame, width, height) from the header only (cheap), for the sequence check."""
+    path = str(path)
+    try:
+        with open(path, "rb") as fh:
+            if fh.read(4) != EXR_MAGIC:
+                raise SSSRInputError(f"{path} is not an OpenEXR file; give the multilayer EXR the SSSR add-on renders.")
+        with OpenEXR.File(path, header_only=True) as f:
+            h = f.parts[0].header
+    except SSSRInputError:
+        raise
+    except OSError as e:
+        raise SSSRInputError(f"{path}: cannot be opened ({e.strerror}).") from None
+    except Exception:
+        raise SSSRInputError(f"{path} is truncated or corrupt and cannot be read; render it again.") from None
+    dw = h["dataWindow"]
+    w, hh = int(dw[1][0] - dw[0][0] + 1), int(dw[1][1] - dw[0][1] + 1)
+    return path, int(h.get("sssrFrame", h.get("Frame", 0)) or 0), w, hh
+
+
+def write_json_atomic(path: Path, data: dict) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(data, fh, indent=2, default=_json_default)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def _json_default(o):
+    if hasattr(o, "tolist"):
+        return o.tolist()
+    return str(o)
+
+
+def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
+              progress: Optional[Callable[[int, int, dict], None]] = None,
+              state: SequenceState = SequenceState()) -> list[Path]:
+    metas = [header_meta(p) for p in paths]
+    check_sequence(metas)
+    outs = []
+    for i, p in enumerate(paths):
+        frame = read_frame(p, radiance_clamp=cfg.radiance_clamp)
+        res = run_frame(frame, cfg, state)
+        state = res.state
+        exr_path, json_path = output_paths(out_dir, p)
+        header = frame.camera.to_header()
+        header["sssrFrame"] = int(frame.frame_number)
+        write_layers(exr_path, res.layers, header)
+        report = dict(res.report)
+        report["preset"] = preset_name
+        report["config"] = cfg.to_dict()
+        report["output"] = str(exr_path)
+        write_json_atomic(json_path, report)
+        outs.append(exr_path)
+        if progress is not None:
+            progress(i, len(paths), report)
+    return outs

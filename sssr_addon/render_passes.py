@@ -35,7 +35,7 @@ samples=None, progress=None, cancelled=None) -> list[Path]``
 Decisions (documented here because the operator/batch report them)
 ------------------------------------------------------------------
 * A material "may reflect" when a Principled, Glossy (ShaderNodeBsdfAnisotropic), Metallic or Glass
-  BSDF reachable from its active output has roughness <= threshold, or a *linked* roughness
+  BSDF reachable from its active output has roughness < threshold (strict, as the core), or a *linked* roughness
   (a texture may reach 0). A Principled BSDF only reflects when Specular IOR Level, Metallic or Coat
   is non-zero or linked (IOR level 0 and metallic 0 is pure diffuse).
 * Roughness AOV: fed from the socket that drives the glossiest reflective BSDF's Roughness input
@@ -64,7 +64,9 @@ from typing import Callable, Iterable
 
 import bpy
 
-DEFAULT_ROUGHNESS_THRESHOLD = 0.6
+# Same default and strict test (r < threshold) as core.config.SSSRConfig.roughness_threshold;
+# the batch passes the core's value, this only serves callers that give none.
+DEFAULT_ROUGHNESS_THRESHOLD = 0.45
 GLOSSY_SPLIT = "emitters-world-glossy-invisible"
 ROUGHNESS_AOV = "Roughness"
 NOT_REFLECTIVE_ROUGHNESS = 1.0
@@ -316,8 +318,8 @@ def analyse_material(material, roughness_threshold) -> MaterialInfo:
             if not lobes and not (co_linked or coat > 0):
                 reasons.append(f"{label}: Specular IOR Level and Metallic are 0, diffuse only")
                 continue
-            if (co_linked or coat > 0) and (cr_linked or coat_rough <= roughness_threshold) \
-                    and not (r_linked or roughness <= roughness_threshold):
+            if (co_linked or coat > 0) and (cr_linked or coat_rough < roughness_threshold) \
+                    and not (r_linked or roughness < roughness_threshold):
                 # The clear coat reflects even where the base is rough; the AOV still carries the
                 # base roughness (the core sees one lobe), so rank it with the coat's.
                 reasons.append(f"{label}: coat may reflect (coat roughness "
@@ -330,12 +332,12 @@ def analyse_material(material, roughness_threshold) -> MaterialInfo:
         if r_linked:
             reasons.append(f"{label}: textured roughness may reach 0 ({lobe_text})")
             candidates.append(((0, 0.0), order, node, in_group))
-        elif roughness <= roughness_threshold:
-            reasons.append(f"{label}: roughness {roughness:.2f} <= threshold "
+        elif roughness < roughness_threshold:
+            reasons.append(f"{label}: roughness {roughness:.2f} < threshold "
                            f"{roughness_threshold:.2f} ({lobe_text})")
             candidates.append(((1, roughness), order, node, in_group))
         else:
-            reasons.append(f"{label}: roughness {roughness:.2f} > threshold {roughness_threshold:.2f}")
+            reasons.append(f"{label}: roughness {roughness:.2f} >= threshold {roughness_threshold:.2f}")
     if not shaders:
         reasons.append("nothing connected to the Surface output")
     elif not candidates and not any(n.bl_idname in GLOSSY_BSDFS for n, _ in shaders):

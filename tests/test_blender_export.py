@@ -194,10 +194,36 @@ def test_core_reader_sees_the_same_motion_and_camera(out_dir):
     assert np.allclose(frame.motion[..., 0], 64 / 7.2, atol=1e-3)
     assert np.allclose(frame.motion[..., 1], -0.5 * 64 / 7.2, atol=1e-3)
     assert np.allclose(frame.depth, 10.0, atol=1e-4)
-    expected = np.array(scene.camera.matrix_world.inverted(), dtype=np.float64)
     scene.frame_set(2)
     expected = np.array(scene.camera.matrix_world.inverted(), dtype=np.float64)
     assert np.allclose(frame.camera.world_to_camera, expected, atol=1e-5)
+
+
+def test_glossy_split_leaves_only_lamp_highlights_in_cycles_glossy(out_dir):
+    """Mirror floor reflecting an emissive wall and a bright sky: during the SSSR render neither
+    reaches Cycles' glossy passes (SSSR supplies them); the lamp's highlight stays in Glossy Direct."""
+    scene = bs.reset_scene(64, 36)
+    world = bs.set_world(scene, (0.5, 0.7, 1.0), 2.0)
+    bs.add_camera(scene, (0.0, -6.0, 2.0), (85.0, 0.0, 0.0))
+    bs.add_plane(scene, "Mirror", 40, material=bs.principled("Mirror", roughness=0.0, metallic=1.0))
+    wall = bs.add_plane(scene, "Wall", 3, (0.0, 4.0, 3.0), (90.0, 0.0, 0.0), bs.emission("Wall", strength=5.0))
+    plan = rp.inspect_scene(scene)
+    assert plan.emissive_objects == ["Wall"] and plan.world_used
+    assert plan.world_visible_fraction > 0  # the camera sees sky above the wall
+    [path] = rp.render_frames(scene, [1], out_dir)
+    passes, _, _ = read_exr(path)
+    floor = np.isclose(passes["Normal"][..., 2], 1.0, atol=1e-3)
+    assert floor.sum() > 100
+    assert np.abs(passes["Glossy Direct"][floor]).max() < 1e-4     # no lamp: nothing direct
+    assert np.abs(passes["Glossy Indirect"][floor]).max() < 1e-4   # wall and sky invisible to glossy
+    assert passes["Glossy Color"][floor].mean() > 0.5              # but the floor is a mirror
+    assert wall.visible_glossy and world.cycles_visibility.glossy  # restored afterwards
+
+    lamp = bs.add_point_light(scene, (0.0, 6.0, 1.0), power=500.0)
+    lamp.data.shadow_soft_size = 0.5  # big enough to cover pixels in the mirror
+    [path] = rp.render_frames(scene, [1], out_dir / "lamp")
+    passes, _, _ = read_exr(path)
+    assert passes["Glossy Direct"][floor].max() > 0.01  # the lamp's highlight stays Cycles'
 
 
 def test_moving_object_alone_requests_vector():
@@ -226,7 +252,7 @@ def test_diffuse_only_scene_requests_no_sssr_passes_and_renders_nothing(out_dir)
     assert "no material can reflect" in report["pass_reasons"]["(none)"]
     assert report["glossy_materials"] == {}
     assert "diffuse only" in " ".join(report["non_glossy_materials"]["NoSpecular"])
-    assert "> threshold" in " ".join(report["non_glossy_materials"]["VeryRough"])
+    assert ">= threshold" in " ".join(report["non_glossy_materials"]["VeryRough"])
     assert report["world"]["used"] is False
     with pytest.raises(rp.NothingToReflect, match="nothing to render"):
         rp.render_frames(scene, [1], out_dir, plan=plan)

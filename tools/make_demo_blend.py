@@ -212,6 +212,7 @@ def build_scene():
 def main(argv):
     out = Path(argv[0]) if argv else ROOT / "demo.blend"
     build_scene()
+    out.unlink(missing_ok=True)  # else Blender keeps the old file as OUTPUT.blend1
     # compress: a small file to commit; relative paths: nothing machine-specific inside.
     bpy.ops.wm.save_as_mainfile(filepath=str(out), compress=True, relative_remap=True, copy=True)
     print(f"wrote {out} ({out.stat().st_size // 1024} KiB)")

@@ -42,7 +42,8 @@ Decisions (documented here because the operator/batch report them)
   (linked roughness ranks first, then the lowest value), else that input's value. Materials with no
   reflective BSDF, and objects with no material (Blender's default surface), write 1.0 = "not
   reflective". A BSDF inside a node group cannot be linked from outside: its inner default value is
-  used and a warning is added to the plan.
+  used and a warning is added to the plan. A Principled BSDF that only reflects through its clear
+  coat (base rougher than the threshold) feeds the AOV from Coat Roughness instead.
 * Glossy split (conventions "Who supplies which reflected light"): objects with an emissive material
   and the world are invisible to glossy rays during the render; lamps stay visible.
 * Cycles' own denoiser is off during the SSSR render: a denoised Combined would not match the noisy
@@ -113,8 +114,9 @@ class MaterialInfo:
     reflective: bool
     reasons: list[str]
     emissive: bool
-    # (node, socket name) whose Roughness drives the AOV, or None for the 1.0 fallback.
+    # Node and input whose value drives the AOV; node None = the 1.0 fallback.
     roughness_node_name: str | None = None
+    roughness_socket: str = "Roughness"
     roughness_in_group: bool = False
 
 
@@ -288,7 +290,7 @@ def analyse_material(material, roughness_threshold) -> MaterialInfo:
     shaders = _shader_nodes(tree, output.inputs["Surface"])
 
     reasons: list[str] = []
-    candidates = []  # (rank, order, node, in_group)
+    candidates = []  # (rank, order, node, in_group, roughness input)
     emissive = False
     for order, (node, in_group) in enumerate(shaders):
         kind = node.bl_idname
@@ -320,22 +322,23 @@ def analyse_material(material, roughness_threshold) -> MaterialInfo:
                 continue
             if (co_linked or coat > 0) and (cr_linked or coat_rough < roughness_threshold) \
                     and not (r_linked or roughness < roughness_threshold):
-                # The clear coat reflects even where the base is rough; the AOV still carries the
-                # base roughness (the core sees one lobe), so rank it with the coat's.
+                # The clear coat reflects even where the base is rough: the AOV carries the coat's
+                # roughness, the sharp lobe SSSR can trace.
                 reasons.append(f"{label}: coat may reflect (coat roughness "
                                f"{'textured' if cr_linked else f'{coat_rough:.2f}'})")
-                candidates.append(((0 if cr_linked else 1, coat_rough), order, node, in_group))
+                candidates.append(((0 if cr_linked else 1, coat_rough), order, node, in_group,
+                                   "Coat Roughness"))
                 continue
             lobe_text = ", ".join(lobes) if lobes else "coat"
         else:
             lobe_text = "glossy lobe"
         if r_linked:
             reasons.append(f"{label}: textured roughness may reach 0 ({lobe_text})")
-            candidates.append(((0, 0.0), order, node, in_group))
+            candidates.append(((0, 0.0), order, node, in_group, "Roughness"))
         elif roughness < roughness_threshold:
             reasons.append(f"{label}: roughness {roughness:.2f} < threshold "
                            f"{roughness_threshold:.2f} ({lobe_text})")
-            candidates.append(((1, roughness), order, node, in_group))
+            candidates.append(((1, roughness), order, node, in_group, "Roughness"))
         else:
             reasons.append(f"{label}: roughness {roughness:.2f} >= threshold {roughness_threshold:.2f}")
     if not shaders:
@@ -344,9 +347,10 @@ def analyse_material(material, roughness_threshold) -> MaterialInfo:
         reasons.append("no Principled/Glossy/Metallic/Glass BSDF: diffuse or emission only")
     info = MaterialInfo(material.name, bool(candidates), reasons, emissive)
     if candidates:
-        _, _, node, in_group = min(candidates, key=lambda c: (c[0], c[1]))
+        _, _, node, in_group, socket = min(candidates, key=lambda c: (c[0], c[1]))
         info.roughness_node_name = node.name
         info.roughness_in_group = in_group
+        info.roughness_socket = socket
     if emissive:
         info.reasons.append("emissive: made invisible to glossy rays (SSSR reflects it from screen)")
     return info
@@ -611,8 +615,8 @@ def open_blend(path) -> "bpy.types.Scene":
     try:
         result = bpy.ops.wm.open_mainfile(filepath=str(path), load_ui=False)
     except RuntimeError as exc:
-        raise RenderSetupError(f"{path} could not be opened by Blender: "
-                               f"{str(exc).strip().splitlines()[-1]}") from None
+        reason = str(exc).strip().splitlines()[-1].split("failed: ", 1)[-1]
+        raise RenderSetupError(f"{path} could not be opened by Blender ({reason}).") from None
     if "FINISHED" not in result:
         raise RenderSetupError(f"{path} could not be opened by Blender.")
     return bpy.context.scene
@@ -733,6 +737,10 @@ def _add_roughness_aov(stash, material, info: MaterialInfo):
     tree = material.node_tree
     if tree is None:
         return
+    if not material.is_editable:
+        # Linked from a library: its nodes cannot take the AOV, and its pixels would read 0 (mirror).
+        raise RenderSetupError(f"Material '{material.name}' is linked from a library and cannot get "
+                               "the Roughness AOV: make it local (Object > Relations > Make Local).")
     node = tree.nodes.new("ShaderNodeOutputAOV")
     node.name = node.label = "SSSR Roughness AOV"
     node.aov_name = ROUGHNESS_AOV
@@ -745,11 +753,11 @@ def _add_roughness_aov(stash, material, info: MaterialInfo):
     if bsdf is None:  # inside a node group: read its value there
         for group in (n for n in tree.nodes if n.bl_idname == "ShaderNodeGroup" and n.node_tree):
             inner = group.node_tree.nodes.get(info.roughness_node_name)
-            if inner is not None and inner.inputs.get("Roughness") is not None:
-                value.default_value = float(inner.inputs["Roughness"].default_value)
+            if inner is not None and inner.inputs.get(info.roughness_socket) is not None:
+                value.default_value = float(inner.inputs[info.roughness_socket].default_value)
                 return
         return
-    roughness = bsdf.inputs["Roughness"]
+    roughness = bsdf.inputs[info.roughness_socket]
     feed = _linked_from(roughness)
     if feed is None:
         value.default_value = float(roughness.default_value)

@@ -129,16 +129,21 @@ def test_header_matches_camera_and_scene(out_dir):
     assert np.allclose(header["worldToCamera"], expected_view.T, atol=1e-5)  # Imath = transpose
 
 
-def test_world_to_ndc_projects_a_known_point_onto_its_pixel(out_dir):
+@pytest.mark.parametrize("camera_type", ["PERSP", "ORTHO"])
+def test_world_to_ndc_projects_a_known_point_onto_its_pixel(out_dir, camera_type):
     """A small emissive sphere's image centroid is where worldToNDC puts its centre (< 0.5 px)."""
     width, height = 160, 90
     scene = bs.reset_scene(width, height, samples=4)
-    bs.add_camera(scene, (1.0, -7.0, 2.5), (75.0, 0.0, 8.0))
+    camera = bs.add_camera(scene, (1.0, -7.0, 2.5), (75.0, 0.0, 8.0))
+    camera.data.type = camera_type
+    camera.data.ortho_scale = 5.0
+    camera.data.shift_x = 0.05  # off-centre projection must be in the matrix too
     centre = (0.7, 0.4, 1.1)
     bs.add_sphere(scene, "Dot", 0.12, centre, bs.emission("Dot", strength=1.0))
     bs.add_plane(scene, "Mirror", 0.5, (-3.0, 5.0, -4.0), material=bs.principled("Shiny", roughness=0.0))
     [path] = rp.render_frames(scene, [1], out_dir)
     passes, header, _ = read_exr(path)
+    assert header["sssrCameraType"] == camera_type
     weight = passes["Combined"][..., 0].astype(np.float64)
     assert weight.sum() > 10  # the dot is in the frame
     rows, cols = np.mgrid[0:height, 0:width]
@@ -279,6 +284,50 @@ def test_metallic_glossy_and_textured_inputs_count_as_glossy():
     assert "metallic (textured)" in " ".join(plan.materials["TexturedMetallic"].reasons)
 
 
+def test_roughness_aov_follows_mix_group_and_coat_lobes(out_dir):
+    """The AOV takes the glossiest lobe: a 0.1 Glossy mixed with a 0.9 Principled reads 0.1; a Glossy
+    inside a node group reads its value; a rough base under a 0.03 clear coat reads the coat's."""
+    scene = bs.reset_scene()
+    bs.add_camera(scene, (0.0, 0.0, 10.0))
+    group = bpy.data.node_groups.new("Lobe", "ShaderNodeTree")
+    group.interface.new_socket("Shader", in_out="OUTPUT", socket_type="NodeSocketShader")
+    inner = group.nodes.new("ShaderNodeBsdfAnisotropic")
+    inner.inputs["Roughness"].default_value = 0.2
+    group.links.new(inner.outputs[0], group.nodes.new("NodeGroupOutput").inputs[0])
+    grouped = bpy.data.materials.new("Grouped")
+    tree = grouped.node_tree
+    tree.nodes.remove(tree.nodes["Principled BSDF"])
+    node = tree.nodes.new("ShaderNodeGroup")
+    node.node_tree = group
+    tree.links.new(node.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+
+    mixed = bs.principled("Mixed", roughness=0.9)
+    tree = mixed.node_tree
+    glossy = tree.nodes.new("ShaderNodeBsdfAnisotropic")
+    glossy.inputs["Roughness"].default_value = 0.1
+    mix = tree.nodes.new("ShaderNodeMixShader")
+    tree.links.new(tree.nodes["Principled BSDF"].outputs[0], mix.inputs[1])
+    tree.links.new(glossy.outputs[0], mix.inputs[2])
+    tree.links.new(mix.outputs[0], tree.nodes["Material Output"].inputs["Surface"])
+
+    coated = bs.principled("Coated", roughness=0.8)
+    coated.node_tree.nodes["Principled BSDF"].inputs["Coat Weight"].default_value = 1.0
+    coated.node_tree.nodes["Principled BSDF"].inputs["Coat Roughness"].default_value = 0.03
+    expected = {"Grouped": 0.2, "Mixed": 0.1, "Coated": 0.03}
+    for x, mat in zip((-2.0, 0.0, 2.0), (grouped, mixed, coated)):
+        bs.add_plane(scene, mat.name, 1.5, (x, 0.0, 0.0), material=mat)
+    plan = rp.inspect_scene(scene)
+    assert plan.glossy_materials == sorted(expected)
+    assert any("node group" in w for w in plan.warnings)
+    [path] = rp.render_frames(scene, [1], out_dir, plan=plan)
+    passes, header, _ = read_exr(path)
+    rough = passes["Roughness"][..., 0]
+    for x, name in zip((-2.0, 0.0, 2.0), ("Grouped", "Mixed", "Coated")):
+        col, row = pixel_of(header["worldToNDC"], (x, 0.0, 0.0), 64, 36)
+        assert rough[int(round(row)), int(round(col))] == pytest.approx(expected[name], abs=1e-5), name
+    assert len(mixed.node_tree.nodes) == 4 and len(grouped.node_tree.nodes) == 2  # AOV nodes removed
+
+
 def snapshot(scene):
     """Every setting render_frames may touch, as plain values."""
     r, im, vl = scene.render, scene.render.image_settings, scene.view_layers[0]
@@ -358,6 +407,10 @@ def test_bad_inputs_get_one_sentence_errors(tmp_path):
     not_blend.write_text("hello")
     with pytest.raises(rp.RenderSetupError, match="is not a .blend file"):
         rp.open_blend(not_blend)
+    truncated = tmp_path / "cut.blend"
+    truncated.write_bytes((Path(__file__).resolve().parents[1] / "demo.blend").read_bytes()[:5000])
+    with pytest.raises(rp.RenderSetupError, match="could not be opened by Blender"):
+        rp.open_blend(truncated)
     with pytest.raises(rp.RenderSetupError, match="no such .blend"):
         rp.open_blend(tmp_path / "missing.blend")
     scene = bs.reset_scene()

@@ -32,11 +32,17 @@ samples=None, progress=None, cancelled=None) -> list[Path]``
 ``world_color(world) -> (r, g, b)``
     Background colour x strength of the active world output (the environment fallback).
 
+``expected_resolution(scene, resolution=None) -> (width, height)``
+    The pixel size render_frames will produce for the same ``resolution`` argument.
+
+Also: ``analyse_material(material, threshold) -> MaterialInfo``, ``rendered_objects(scene, layer)``,
+``render_view_layer(scene)``; exceptions ``RenderSetupError`` and its subclass ``NothingToReflect``.
+
 Decisions (documented here because the operator/batch report them)
 ------------------------------------------------------------------
 * A material "may reflect" when a Principled, Glossy (ShaderNodeBsdfAnisotropic), Metallic or Glass
-  BSDF reachable from its active output has roughness < threshold (strict, as the core), or a *linked* roughness
-  (a texture may reach 0). A Principled BSDF only reflects when Specular IOR Level, Metallic or Coat
+  BSDF reachable from its active output has roughness < threshold (strict, as the core), or a
+  *linked* roughness (a texture may reach 0). A Principled BSDF only reflects when Specular IOR Level, Metallic or Coat
   is non-zero or linked (IOR level 0 and metallic 0 is pure diffuse).
 * Roughness AOV: fed from the socket that drives the glossiest reflective BSDF's Roughness input
   (linked roughness ranks first, then the lowest value), else that input's value. Materials with no
@@ -44,6 +50,12 @@ Decisions (documented here because the operator/batch report them)
   reflective". A BSDF inside a node group cannot be linked from outside: its inner default value is
   used and a warning is added to the plan. A Principled BSDF that only reflects through its clear
   coat (base rougher than the threshold) feeds the AOV from Coat Roughness instead.
+* Motion: the camera (world matrix and projection) and every rendered object's evaluated world
+  matrix are compared on every frame of the range against the first (scene.frame_set, frame
+  restored). Deforming modifiers, animated shape keys or object data count as moving (conservative).
+* World visibility: 16 x 9 camera rays are ray-cast at the first, middle and last frame; the plan
+  reports the largest share that misses all geometry (0 with film_transparent or a camera-invisible
+  world). The world colour is the environment fallback whenever any material can reflect.
 * Glossy split (conventions "Who supplies which reflected light"): objects with an emissive material
   and the world are invisible to glossy rays during the render; lamps stay visible.
 * Cycles' own denoiser is off during the SSSR render: a denoised Combined would not match the noisy

@@ -6,6 +6,7 @@ Shapes are (H, W) or (H, W, C), float32 unless noted; TILE = 8.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Optional
 
 import numpy as np
 
@@ -42,3 +43,6 @@ class TraceResult:
     hit_pixel: np.ndarray         # (H, W, 2) float32 (col, row) continuous hit position, NaN where none
     iterations: np.ndarray        # (N,) int32 Hi-Z steps of each ray in ray_list order
     stats: dict = field(default_factory=dict)
+    # (N, 3) float32 raw traversal end (px, py, zm) per ray in ray_list order, before validation;
+    # zm is core/depth_pyramid.py's march depth (1/d for perspective)
+    ray_hit: Optional[np.ndarray] = None

@@ -1,0 +1,110 @@
+"""Depth hierarchy (FFX DepthDownsample / SPD): the closest surface of every 2^m x 2^m cell.
+
+Marched quantity ("march depth", zm). FFX marches uv-z with z = device depth because x/w, y/w, z/w
+are affine along a projected line. Blender's Depth pass is view depth d, so we derive an equivalent:
+- perspective: zm = 1 / d (reversed-Z with the far plane at infinity: larger zm = closer),
+- orthographic: zm = -d (also larger = closer; affine in view space since w = 1).
+Both are affine along projected lines, so a straight march in (px, py, zm) is exact, and both
+use FFX's *inverted-depth* comparisons: the hierarchy keeps the MAX zm (= min depth), a ray is above
+the surface when surface_zm < ray_zm, and the z-plane only counts when the ray moves away (dzm < 0).
+1/d keeps float32 relative precision at every distance, unlike OpenGL NDC depth near the far plane.
+Sky is the far plane: zm = 0 (perspective) or -SKY_DEPTH (orthographic).
+
+Mip sizes are ceil(size / 2^m) and every texel is the max over the texels it covers (odd edges
+included: conservative, unlike SPD which drops them). A texel (x, y) of mip m covers pixels
+[x 2^m, (x+1) 2^m) x [y 2^m, (y+1) 2^m), so the traversal can use cell size 2^m in pixel units and
+FFX's res(m) = size 0.5^m mismatch for odd sizes does not arise. Levels go down to 1x1.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from .config import SKY_DEPTH, SKY_DEPTH_TEST
+
+# Traversal never climbs above this mip (SDK FFX_SSSR_DEPTH_HIERARCHY_MAX_MIP).
+MAX_TRAVERSAL_MIP = 6
+
+
+@dataclass
+class DepthPyramid:
+    data: np.ndarray      # flat float32, all mips concatenated (mip 0 first, row-major)
+    offsets: np.ndarray   # (levels,) int64 start of each mip in data
+    widths: np.ndarray    # (levels,) int64
+    heights: np.ndarray   # (levels,) int64
+    orthographic: bool    # zm = -d (True) or 1/d (False)
+    sky_zm: float         # zm stored for sky pixels (the far plane)
+    sky_test_zm: float    # zm <= this is sky
+
+    @property
+    def levels(self) -> int:
+        return int(self.offsets.shape[0])
+
+    def mip(self, m: int) -> np.ndarray:
+        """(h, w) view of mip m."""
+        o, h, w = int(self.offsets[m]), int(self.heights[m]), int(self.widths[m])
+        return self.data[o:o + h * w].reshape(h, w)
+
+    def depth_of(self, zm):
+        """View depth from march depth (sky -> SKY_DEPTH)."""
+        zm = np.asarray(zm, np.float64)
+        if self.orthographic:
+            return np.where(zm <= self.sky_test_zm, SKY_DEPTH, -zm)
+        return np.where(zm <= self.sky_test_zm, SKY_DEPTH, 1.0 / np.maximum(zm, 1e-30))
+
+
+def march_depth(depth: np.ndarray, orthographic: bool = False) -> np.ndarray:
+    """March depth zm (module doc) of a view-depth image; sky (>= SKY_DEPTH_TEST) -> far plane."""
+    d = np.asarray(depth, np.float64)
+    sky = ~(d < SKY_DEPTH_TEST) | ~(d > 0)
+    if orthographic:
+        zm = np.where(sky, -SKY_DEPTH, -d)
+    else:
+        zm = np.where(sky, 0.0, 1.0 / np.where(sky, 1.0, d))
+    return zm.astype(np.float32)
+
+
+def sky_levels(orthographic: bool) -> tuple[float, float]:
+    if orthographic:
+        return -SKY_DEPTH, -SKY_DEPTH_TEST
+    return 0.0, 1.0 / SKY_DEPTH_TEST
+
+
+@njit(cache=True, parallel=True)
+def _reduce_max(src, sh, sw, dst, dh, dw):
+    for y in prange(dh):
+        y0 = 2 * y
+        y1 = min(y0 + 1, sh - 1)
+        for x in range(dw):
+            x0 = 2 * x
+            x1 = min(x0 + 1, sw - 1)
+            a = max(src[y0 * sw + x0], src[y0 * sw + x1])
+            b = max(src[y1 * sw + x0], src[y1 * sw + x1])
+            dst[y * dw + x] = max(a, b)
+
+
+def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPyramid:
+    """Build the hierarchy from a core.frame.Frame (or a raw view-depth image + projection kind)."""
+    if frame is not None:
+        depth = frame.depth
+        orthographic = bool(frame.camera.is_orthographic)
+    orthographic = bool(orthographic)
+    zm0 = march_depth(depth, orthographic)
+    h, w = zm0.shape
+    widths, heights = [w], [h]
+    while widths[-1] > 1 or heights[-1] > 1:
+        widths.append((widths[-1] + 1) // 2)
+        heights.append((heights[-1] + 1) // 2)
+    sizes = np.array(widths, np.int64) * np.array(heights, np.int64)
+    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    data = np.empty(int(sizes.sum()), np.float32)
+    data[:h * w] = zm0.ravel()
+    for m in range(1, len(widths)):
+        o0, o1 = offsets[m - 1], offsets[m]
+        _reduce_max(data[o0:o0 + sizes[m - 1]], heights[m - 1], widths[m - 1],
+                    data[o1:o1 + sizes[m]], heights[m], widths[m])
+    sky, sky_test = sky_levels(orthographic)
+    return DepthPyramid(data, offsets, np.array(widths, np.int64), np.array(heights, np.int64),
+                        orthographic, float(sky), float(sky_test))

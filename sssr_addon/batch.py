@@ -1,0 +1,363 @@
+"""Command-line batch: render a .blend's SSSR passes and run the SSSR core on them.
+
+    python -m sssr_addon.batch scene.blend --frames 1-24 --out DIR --preset balanced
+    blender -b scene.blend -P sssr_addon/batch.py -- --frames 1-24 --out DIR --preset balanced
+
+Run ``--help`` for what it renders, where outputs go, resume semantics and exit codes.
+"""
+# Run as a script (blender -P sssr_addon/batch.py, python sssr_addon/batch.py): make the package
+# importable and hand over to the package module, so the relative imports below work.
+if __name__ == "__main__" and not __package__:
+    import sys as _sys
+    from pathlib import Path as _Path
+    _here = _Path(__file__).resolve().parent
+    _sys.path.insert(0, str(_here.parent))
+    import importlib as _importlib
+    _batch = _importlib.import_module(f"{_here.name}.batch")
+    _argv = _sys.argv[_sys.argv.index("--") + 1:] if "--" in _sys.argv else _sys.argv[1:]
+    _sys.exit(_batch.main(_argv))
+
+import argparse
+import json
+import os
+import re
+import signal
+import sys
+import time
+import traceback
+import types
+from pathlib import Path
+
+EXIT_OK = 0
+EXIT_FAILED = 1       # a user-fixable problem (one sentence on stderr)
+EXIT_USAGE = 2        # bad command line
+EXIT_INTERRUPTED = 130
+
+DEMO_RESOLUTION = (320, 180)
+DEMO_SAMPLES = 32
+
+DESCRIPTION = """\
+Render the SSSR passes of a .blend with Cycles and run FidelityFX-style stochastic screen-space
+reflections plus the reflection denoiser on them, frame by frame (the temporal history carries
+from frame to frame)."""
+
+EPILOG = """\
+what it renders
+  For each frame, one multilayer EXR with exactly the passes SSSR needs: Combined, Depth, Normal,
+  a Roughness AOV, Glossy Color/Direct/Indirect, and Vector when something moves. Emissive objects
+  and the world are made invisible to glossy rays for this render (SSSR reflects them), lamp
+  highlights stay Cycles'. The scene and the .blend on disk are left unchanged. If the scene's
+  engine is not Cycles it is switched to Cycles for the render and back.
+
+where outputs go (DIR = --out)
+  DIR/passes/frame_NNNN.exr     rendered passes (kept, so a resume does not render them again)
+  DIR/frame_NNNN.sssr.exr       result layers Reflection, Composite, TileClass, RaysPerPixel,
+                                Confidence, HitDistance (+ Variance)
+  DIR/frame_NNNN.sssr.json      per-frame report: stage times, what ran or was skipped, rays
+  DIR/sssr-run.json             the settings the folder was made with
+  DIR/batch-report.json         this run's summary (per-frame times, rays, rendered/ran/skipped)
+  with --demo also DIR/previews/*.png and DIR/REPORT.md
+
+resume
+  A frame whose DIR/frame_NNNN.sssr.exr and .sssr.json both exist is complete and is skipped
+  (not rendered, not rewritten) unless --force. Pass EXRs already in DIR/passes are reused.
+  Because the temporal denoiser carries history from frame to frame, the core is replayed from
+  the first frame up to the last incomplete one using the kept pass EXRs (cheap next to
+  rendering) and only the incomplete frames' outputs are written: a resumed run gives exactly
+  the files of an uninterrupted run. Every file appears by an atomic rename, so an interrupted
+  frame leaves no partial file; stale hidden temporaries are removed at the next start. If DIR
+  was made with other settings (preset, --set, resolution, samples, a changed .blend) the run
+  stops with a message; --force redoes everything.
+
+exit status
+  0 success; 1 the job failed (one sentence on stderr says why: no camera, nothing glossy,
+  unreadable file, missing dependency, ...); 2 bad command line; 130 interrupted (Ctrl-C or
+  SIGTERM; finished frames are complete, run again to resume).
+
+examples
+  python -m sssr_addon.batch demo.blend --out out/demo --demo
+  python -m sssr_addon.batch shot.blend --frames 1-24 --out out/shot --preset high --resolution 50%
+  python -m sssr_addon.batch shot.blend --frames 1,5,9-12 --out out/s --set samples_per_quad=4
+  blender -b shot.blend -P sssr_addon/batch.py -- --frames 1-24 --out out/shot
+  python -m core settings        # every --set key with its default, range and meaning
+"""
+
+
+class UsageError(Exception):
+    pass
+
+
+class Interrupted(BaseException):
+    pass
+
+
+def parse_frames(text: str) -> list[int]:
+    frames: set[int] = set()
+    for part in text.split(","):
+        part = part.strip()
+        m = re.fullmatch(r"(-?\d+)(?:\s*(?:-|\.\.)\s*(-?\d+))?", part)
+        if not m:
+            raise UsageError(f"--frames '{text}' is not a frame list like 1-24 or 1,3,5-8.")
+        a = int(m.group(1))
+        b = int(m.group(2)) if m.group(2) is not None else a
+        if b < a:
+            raise UsageError(f"--frames range '{part}' ends before it starts.")
+        frames.update(range(a, b + 1))
+    return sorted(frames)
+
+
+def parse_resolution(text: str):
+    t = text.strip().lower()
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*%", t)
+    if m:
+        pct = float(m.group(1))
+        if not 1 <= pct <= 10000:
+            raise UsageError(f"--resolution {text}: the percentage must be between 1% and 10000%.")
+        return int(round(pct))
+    m = re.fullmatch(r"(\d+)\s*x\s*(\d+)", t)
+    if m:
+        w, h = int(m.group(1)), int(m.group(2))
+        if w < 4 or h < 4:
+            raise UsageError(f"--resolution {text} is too small (at least 4x4).")
+        return (w, h)
+    raise UsageError(f"--resolution '{text}' must be a percentage like 50% or a size like 640x360.")
+
+
+def parse_sets(items) -> dict:
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise UsageError(f"--set '{item}' must be KEY=VALUE (see 'python -m core settings').")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m sssr_addon.batch", description=DESCRIPTION, epilog=EPILOG,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("blend", nargs="?", help="the .blend to render (omit inside 'blender -b file.blend -P ...': "
+                    "the open file's scene is used)")
+    ap.add_argument("--frames", help="frames to do, e.g. 1-24 or 1,3,5-8 (default: the scene's frame range)")
+    ap.add_argument("--out", help="output folder (default out/sssr; with --demo out/demo)")
+    ap.add_argument("--preset", default="balanced", help="fast, balanced, high or reference (default balanced)")
+    ap.add_argument("--resolution", help="render size: a percentage of the scene's (50%%) or WxH (640x360); "
+                    "default the scene's (with --demo 320x180)")
+    ap.add_argument("--samples", type=int, help="Cycles samples per pixel (default the scene's; --demo 32)")
+    ap.add_argument("--scene", help="scene name in the .blend (default the active scene)")
+    ap.add_argument("--force", action="store_true", help="redo every frame even if complete outputs exist")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="override one core setting (repeatable); 'python -m core settings' lists them")
+    ap.add_argument("--demo", action="store_true", help="small default resolution and samples, PNG previews of "
+                    "passes and results, and a REPORT.md in the output folder")
+    ap.add_argument("--quiet", action="store_true", help="no progress lines")
+    return ap
+
+
+def _say(quiet):
+    def log(msg):
+        if not quiet:
+            print(msg, flush=True)
+    return log
+
+
+def _get_scene(args):
+    import bpy
+    from . import render_passes
+    if args.blend:
+        scene = render_passes.open_blend(args.blend)
+        blend_path = str(Path(args.blend).resolve())
+    elif bpy.data.filepath:
+        scene = bpy.context.scene
+        blend_path = bpy.data.filepath
+    else:
+        raise UsageError("Give the .blend to render (python -m sssr_addon.batch scene.blend ...), or run "
+                         "inside Blender with a file open (blender -b scene.blend -P sssr_addon/batch.py -- ...).")
+    if args.scene:
+        found = bpy.data.scenes.get(args.scene)
+        if found is None:
+            raise render_passes.RenderSetupError(
+                f"No scene named '{args.scene}' in {blend_path}; it has {', '.join(s.name for s in bpy.data.scenes)}.")
+        scene = found
+        if bpy.context.window is not None:
+            bpy.context.window.scene = scene
+    return scene, blend_path
+
+
+def run(args) -> int:
+    from . import core_bridge, job as jobmod, render_passes
+
+    log = _say(args.quiet)
+    frames_text = args.frames
+    sets = parse_sets(args.set)
+    resolution = parse_resolution(args.resolution) if args.resolution else None
+    samples = args.samples
+    if samples is not None and samples < 1:
+        raise UsageError("--samples must be at least 1.")
+    if args.demo:
+        resolution = resolution if resolution is not None else DEMO_RESOLUTION
+        samples = samples if samples is not None else DEMO_SAMPLES
+    out = Path(args.out or ("out/demo" if args.demo else "out/sssr"))
+
+    core_bridge.check_dependencies()
+    scene, blend_path = _get_scene(args)
+    frames = parse_frames(frames_text) if frames_text else list(range(scene.frame_start, scene.frame_end + 1))
+
+    settings = jobmod.JobSettings(frames=frames, out_dir=out, preset=args.preset, overrides=sets,
+                                  resolution=resolution, samples=samples, force=args.force,
+                                  blend_path=blend_path)
+    job = jobmod.Job(scene, settings, log=log)
+    t_start = time.perf_counter()
+    job.prepare()
+    w, h = render_passes.expected_resolution(scene, resolution)
+    log(f"SSSR batch: scene '{scene.name}' frames {frames[0]}-{frames[-1]} ({len(frames)}), {w}x{h}, "
+        f"preset {args.preset}, output {out}")
+    for note in job.notes + list(job.plan.warnings):
+        log(f"note: {note}")
+    skipped = [f for f in frames if job.records[f].status == "skipped"]
+    if skipped:
+        log(f"resume: {len(skipped)} frame(s) complete, skipped: {_ranges(skipped)}")
+    if job.to_render:
+        log(f"rendering passes for {len(job.to_render)} frame(s) (Cycles, "
+            f"{samples or scene.cycles.samples} samples) into {job.passes}")
+    for i, frame in enumerate(job.to_render):
+        seconds = job.render_frame(frame)
+        log(f"  render frame {frame:4d}  [{i + 1}/{len(job.to_render)}]  {seconds:6.2f} s")
+    if job.core_frames:
+        replay = [f for f in job.core_frames if job.records[f].status == "skipped"]
+        extra = f" (replaying {len(replay)} complete frame(s) for the temporal history)" if replay else ""
+        log(f"running SSSR on {len(job.core_frames)} frame(s){extra}")
+
+    def on_core(rec, i, n):
+        if rec.status == "skipped":
+            log(f"  sssr   frame {rec.frame:4d}  [{i + 1}/{n}]  replayed (complete, not rewritten)")
+        else:
+            render = f"render {rec.render_s:.2f} s, " if rec.render_s is not None else ""
+            log(f"  sssr   frame {rec.frame:4d}  [{i + 1}/{n}]  {render}core {(rec.core_ms or 0) / 1000:.2f} s, "
+                f"{rec.rays:,} rays")
+
+    job.run_core(on_core)
+    summary = job.summary()
+    summary["command"] = "batch"
+    summary["wall_seconds"] = round(time.perf_counter() - t_start, 3)
+    summary["resolution"] = [w, h]
+    _write_json(out / "batch-report.json", summary)
+    if args.demo:
+        _demo_outputs(job, summary, log)
+    log(f"done in {summary['wall_seconds']:.1f} s: {len(summary['rendered'])} rendered, {len(summary['ran'])} "
+        f"run, {len(summary['skipped'])} skipped, {summary['rays_traced']:,} rays traced")
+    log(f"outputs: {out.resolve()}")
+    return EXIT_OK
+
+
+def _ranges(frames):
+    out, start, prev = [], None, None
+    for f in frames:
+        if start is None:
+            start = prev = f
+        elif f == prev + 1:
+            prev = f
+        else:
+            out.append(f"{start}-{prev}" if prev != start else f"{start}")
+            start = prev = f
+    if start is not None:
+        out.append(f"{start}-{prev}" if prev != start else f"{start}")
+    return ",".join(out)
+
+
+def _write_json(path: Path, data) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    os.replace(tmp, path)
+
+
+def _demo_outputs(job, summary, log) -> None:
+    from . import core_bridge, previews
+    core = types.SimpleNamespace(frame=core_bridge.core_module("frame"), exr=core_bridge.core_module("exr"))
+    pdir = job.out / "previews"
+    n_png = 0
+    for f in job.frames:
+        written = previews.frame_previews(job.pass_path(f), job.result_for(f), pdir, core)
+        n_png += len(written)
+    log(f"previews: {n_png} PNG files in {pdir}")
+    lines = ["# SSSR demo report", "",
+             f"- scene: `{job.scene.name}` ({job.s.blend_path})",
+             f"- resolution: {summary['resolution'][0]}x{summary['resolution'][1]}, Cycles samples: "
+             f"{job.s.samples or job.scene.cycles.samples}, preset: `{job.s.preset}`",
+             f"- wall time: {summary['wall_seconds']:.1f} s; rays traced (frames run): {summary['rays_traced']:,}",
+             f"- frames rendered: {_ranges(summary['rendered']) or 'none'}; run: {_ranges(summary['ran']) or 'none'}; "
+             f"skipped (complete): {_ranges(summary['skipped']) or 'none'}",
+             f"- passes: {', '.join(job.plan.passes)}",
+             "", "| frame | status | render s | core s | rays | stages run | skipped stages (reason) |",
+             "|---:|---|---:|---:|---:|---|---|"]
+    for f in job.frames:
+        rec = job.records[f]
+        ran, skipped = "", ""
+        js = job.result_paths(f)[1]
+        if js.is_file():
+            rep = json.loads(js.read_text())
+            st = rep.get("stages", {})
+            ran = ", ".join(k for k, v in st.items() if v.get("ran"))
+            skipped = "; ".join(f"{k} ({v.get('reason')})" for k, v in st.items() if not v.get("ran"))
+            rays = rep.get("rays_traced", "")
+            core_s = f"{rep.get('total_ms', 0) / 1000:.2f}"
+        else:
+            rays, core_s = "", ""
+        render = f"{rec.render_s:.2f}" if rec.render_s is not None else "reused"
+        lines.append(f"| {f} | {rec.status} | {render} | {core_s} | {rays} | {ran} | {skipped} |")
+    if summary["notes"]:
+        lines += ["", "Notes:"] + [f"- {n}" for n in summary["notes"]]
+    lines += ["", "Files: `passes/` (rendered EXRs), `frame_NNNN.sssr.exr/.json` (results, reports), "
+              "`previews/` (PNG: combined, depth, normal, roughness, glossy passes, SSSR reflection, composite, "
+              "tile classes, confidence; radiance shown with Blender's Standard view: clamp + sRGB), "
+              "`batch-report.json`."]
+    path = job.out / "REPORT.md"
+    tmp = path.with_name(".REPORT.md.tmp")
+    tmp.write_text("\n".join(lines) + "\n")
+    os.replace(tmp, path)
+    log(f"report: {path}")
+
+
+def _on_sigterm(signum, frame):
+    raise Interrupted()
+
+
+def main(argv=None) -> int:
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
+    ap = build_parser()
+    try:
+        args = ap.parse_args(argv)
+    except SystemExit as e:  # --help (0) or a usage error (2, message already printed)
+        return int(e.code or 0)
+    try:
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        pass
+    try:
+        from . import core_bridge, job as jobmod, render_passes
+        errors = (UsageError,) + jobmod.user_errors()
+    except ImportError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    try:
+        return run(args)
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_USAGE
+    except errors as e:
+        print(f"error: {e}", file=sys.stderr)
+        return EXIT_FAILED
+    except (KeyboardInterrupt, Interrupted):
+        print("interrupted: finished frames are complete and no partial file was left; run the same command "
+              "again to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as e:  # a bug, not the user's fault: still one sentence (traceback on request)
+        if os.environ.get("SSSR_DEBUG"):
+            traceback.print_exc()
+        print(f"error: internal error {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+              "(set SSSR_DEBUG=1 for the traceback)", file=sys.stderr)
+        return EXIT_FAILED
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""Find the SSSR core and its dependencies, with one clear message when something is missing.
+
+The built extension vendors the core as a subpackage (``<extension>/core``, imported relatively);
+in the repository the add-on uses the top-level ``core`` package next to ``sssr_addon/``.
+The core never imports bpy; this module does not either.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+import sys
+from pathlib import Path
+
+# Python packages the core needs beyond the standard library, with the reason shown to the user.
+DEPENDENCIES = (
+    ("numpy", "array maths (Blender bundles it)"),
+    ("numba", "the compiled ray-marching and denoiser loops"),
+    ("llvmlite", "numba's compiler back end"),
+    ("OpenEXR", "reading the passes and writing the result EXRs"),
+)
+
+
+class DependencyError(Exception):
+    """A package the core needs is missing; the message is one sentence for the user."""
+
+
+def _numba_cache_default():
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
+
+
+def check_dependencies() -> None:
+    for name, why in DEPENDENCIES:
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            raise DependencyError(
+                f"SSSR needs the Python package '{name}' ({why}), which cannot be imported "
+                f"({str(exc).splitlines()[0] if str(exc) else 'not installed'}): install the extension "
+                "zip built by 'make extension', which bundles numba, llvmlite and OpenEXR.") from None
+
+
+def _vendored_name() -> str | None:
+    package = __package__ or ""
+    if not package:
+        return None
+    name = f"{package}.core"
+    try:
+        return name if importlib.util.find_spec(name) is not None else None
+    except (ImportError, ValueError):
+        return None
+
+
+def core_package():
+    """The core package (vendored copy first, else the repository's), after checking dependencies."""
+    _numba_cache_default()
+    check_dependencies()
+    name = _vendored_name()
+    if name is None:
+        repo = Path(__file__).resolve().parents[1]
+        if (repo / "core" / "__init__.py").is_file() and str(repo) not in sys.path:
+            sys.path.insert(0, str(repo))
+        name = "core"
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        raise DependencyError(f"The SSSR core cannot be imported ({exc}); reinstall the extension.") from None
+
+
+def core_module(sub: str):
+    """A core submodule, e.g. core_module('runner'); import problems become DependencyError."""
+    pkg = core_package()
+    try:
+        return importlib.import_module(f"{pkg.__name__}.{sub}")
+    except ImportError as exc:
+        missing = getattr(exc, "name", None)
+        for dep, why in DEPENDENCIES:
+            if missing == dep:
+                raise DependencyError(f"SSSR needs the Python package '{dep}' ({why}), which is missing: "
+                                      "install the extension zip built by 'make extension'.") from None
+        raise DependencyError(f"Part of the SSSR core is missing ({exc}); reinstall the extension.") from None
+
+
+def presets() -> dict:
+    """Preset name -> overrides; importing core.config needs no third-party package."""
+    try:
+        name = _vendored_name() or "core"
+        if name == "core":
+            repo = Path(__file__).resolve().parents[1]
+            if (repo / "core" / "__init__.py").is_file() and str(repo) not in sys.path:
+                sys.path.insert(0, str(repo))
+        return dict(importlib.import_module(f"{name}.config").PRESETS)
+    except Exception:
+        return {"fast": {}, "balanced": {}, "high": {}, "reference": {}}
+
+
+def default_config() -> dict:
+    """Default value of every setting (for the add-on's property defaults)."""
+    try:
+        name = _vendored_name() or "core"
+        cfg = importlib.import_module(f"{name}.config")
+        return cfg.SSSRConfig().to_dict()
+    except Exception:
+        return {"samples_per_quad": 1, "roughness_threshold": 0.45, "temporal_enabled": True}

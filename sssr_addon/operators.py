@@ -1,0 +1,276 @@
+"""Operators: Render SSSR for the current frame or the frame range.
+
+Both render the passes (render_passes), run the core through its one entry point
+(``core.runner.run_files``, via ``job.Job``) and show the result: the chosen layer goes into the
+"SSSR Result" image (shown in any open Image Editor) and the result EXR into the "SSSR" compositor
+node group. ``execute`` runs synchronously (background mode, the bpy module, scripts); ``invoke``
+(a click in the UI) runs modally from a timer with progress in the status bar and can be cancelled
+with Esc between frames: every file is published by an atomic rename, so cancelling never leaves a
+half-written file. Errors are one-line reports, never a traceback.
+"""
+import os
+import tempfile
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from . import compositor, core_bridge, job as jobmod, previews
+
+RESULT_IMAGE = "SSSR Result"
+
+
+def _one_line(exc) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return " ".join(text.split())
+
+
+def output_dir(scene) -> Path:
+    raw = scene.sssr.output_dir or "//sssr/"
+    if raw.startswith("//") and not bpy.data.filepath:
+        return Path(tempfile.gettempdir()) / "blender-sssr" / (raw[2:].strip("/") or "sssr")
+    return Path(bpy.path.abspath(raw))
+
+
+def show_layer(context, result_exr, layer):
+    """Load `layer` of the result EXR into the "SSSR Result" float image; show it in Image Editors."""
+    exr = core_bridge.core_module("exr")
+    channels, _ = exr.read_channels(str(result_exr))
+    rgb = previews.layer_rgb(channels, layer)
+    if rgb is None:
+        layer = "Composite" if previews.layer_rgb(channels, "Composite") is not None else "Reflection"
+        rgb = previews.layer_rgb(channels, layer)
+    if layer == "TileClass":
+        idx = np.clip(np.rint(rgb[..., 0]).astype(int), 0, len(previews.TILE_PALETTE) - 1)
+        rgb = previews.TILE_PALETTE[idx]
+    h, w = rgb.shape[:2]
+    rgba = np.ones((h, w, 4), np.float32)
+    rgba[..., :3] = np.nan_to_num(rgb, nan=0.0, posinf=0.0, neginf=0.0)
+    img = bpy.data.images.get(RESULT_IMAGE)
+    if img is None or tuple(img.size) != (w, h) or not img.is_float:
+        if img is not None:
+            bpy.data.images.remove(img)
+        img = bpy.data.images.new(RESULT_IMAGE, w, h, alpha=True, float_buffer=True)
+    img.pixels.foreach_set(rgba[::-1].ravel())  # Blender's rows run bottom-up
+    img.update()
+    wm = context.window_manager
+    for window in getattr(wm, "windows", ()):
+        for area in window.screen.areas:
+            if area.type == "IMAGE_EDITOR":
+                area.spaces.active.image = img
+    return img, layer
+
+
+class _RenderSSSR:
+    bl_options = {"REGISTER"}
+    frames_mode = "CURRENT"
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    # -- job --------------------------------------------------------------------------------
+    def _frames(self, scene):
+        if self.frames_mode == "RANGE":
+            return list(range(scene.frame_start, scene.frame_end + 1))
+        return [scene.frame_current]
+
+    def _make_job(self, context):
+        scene = context.scene
+        props = scene.sssr
+        settings = jobmod.JobSettings(frames=self._frames(scene), out_dir=output_dir(scene),
+                                      preset=props.preset, overrides=props.core_overrides(),
+                                      force=True, blend_path=bpy.data.filepath)
+        return jobmod.Job(scene, settings, log=lambda m: None)
+
+    def _fail(self, context, exc):
+        props = context.scene.sssr
+        if isinstance(exc, jobmod.Cancelled):
+            msg = "SSSR cancelled: finished frames are complete, no partial file was left"
+            self.report({"WARNING"}, msg)
+        elif isinstance(exc, self._user_errors()):
+            msg = _one_line(exc)
+            self.report({"ERROR"}, msg)
+        else:
+            traceback.print_exception(exc)  # to the system console, for a bug report
+            msg = f"SSSR failed: internal error {type(exc).__name__}: {_one_line(exc)} (details in the console)"
+            self.report({"ERROR"}, msg)
+        props.last_message = msg
+        return {"CANCELLED"}
+
+    @staticmethod
+    def _user_errors():
+        return jobmod.user_errors()
+
+    def _finish(self, context, job):
+        scene = context.scene
+        props = scene.sssr
+        summary = job.summary()
+        shown = scene.frame_current if scene.frame_current in job.frames else job.frames[-1]
+        path = job.result_for(shown)
+        props.last_seconds = summary["seconds"]
+        props.last_rays = int(summary["rays_traced"])
+        props.last_frames = (f"{job.frames[0]}" if len(job.frames) == 1 else f"{job.frames[0]}-{job.frames[-1]}")
+        props.last_output = str(path or "")
+        if path is not None:
+            show_layer(context, path, props.debug_view)
+            compositor.update(scene, path)
+        notes = "; ".join(job.notes)
+        msg = (f"SSSR: {len(summary['ran'])} frame(s) in {summary['seconds']:.1f} s, "
+               f"{summary['rays_traced']:,} rays traced" + (f" ({notes})" if notes else ""))
+        props.last_message = msg
+        self.report({"WARNING"} if job.notes else {"INFO"}, msg)
+        return {"FINISHED"}
+
+    # -- synchronous ------------------------------------------------------------------------
+    def execute(self, context):
+        wm = context.window_manager
+        began = False
+        try:
+            job = self._make_job(context)
+            job.prepare()
+            total = max(1, len(job.to_render) + len(job.core_frames))
+            wm.progress_begin(0, total)
+            began = True
+            for i, frame in enumerate(job.to_render):
+                job.render_frame(frame)
+                wm.progress_update(i + 1)
+            job.run_core(lambda rec, i, n: wm.progress_update(len(job.to_render) + i + 1))
+            return self._finish(context, job)
+        except Exception as exc:
+            return self._fail(context, exc)
+        finally:
+            if began:
+                wm.progress_end()
+
+    # -- modal ------------------------------------------------------------------------------
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._job = self._make_job(context)
+            self._job.prepare()
+        except Exception as exc:
+            return self._fail(context, exc)
+        self._queue = list(self._job.to_render)
+        self._cancel = False
+        self._thread = None
+        self._error = None
+        self._core_done = 0
+        self._total = max(1, len(self._queue) + len(self._job.core_frames))
+        wm = context.window_manager
+        wm.progress_begin(0, self._total)
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        self._status(context, "rendering passes")
+        return {"RUNNING_MODAL"}
+
+    def _status(self, context, what):
+        if context.workspace is not None:
+            context.workspace.status_text_set(f"SSSR: {what} (Esc to cancel)")
+
+    def _cleanup(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        if context.workspace is not None:
+            context.workspace.status_text_set(None)
+
+    def _core_worker(self):
+        def progress(rec, i, n):
+            self._core_done = i + 1
+
+        try:
+            self._job.run_core(progress, lambda: self._cancel)
+        except BaseException as exc:  # handed to the main thread
+            self._error = exc
+
+    def modal(self, context, event):
+        if event.type == "ESC" and event.value == "PRESS":
+            self._cancel = True
+            self._status(context, "cancelling after the current frame")
+            return {"RUNNING_MODAL"}
+        if event.type != "TIMER":
+            return {"PASS_THROUGH"}
+        wm = context.window_manager
+        done_render = len(self._job.to_render) - len(self._queue)
+        if self._thread is None:
+            if self._cancel:
+                self._cleanup(context)
+                return self._fail(context, jobmod.Cancelled())
+            if self._queue:
+                frame = self._queue.pop(0)
+                try:
+                    self._job.render_frame(frame)
+                except Exception as exc:
+                    self._cleanup(context)
+                    return self._fail(context, exc)
+                wm.progress_update(done_render + 1)
+                self._status(context, f"rendered frame {frame} ({done_render + 1}/{len(self._job.to_render)})")
+                return {"RUNNING_MODAL"}
+            self._thread = threading.Thread(target=self._core_worker, name="sssr-core", daemon=True)
+            self._thread.start()
+            self._status(context, "running SSSR")
+            return {"RUNNING_MODAL"}
+        if self._thread.is_alive():
+            wm.progress_update(done_render + self._core_done)
+            self._status(context, f"SSSR frame {self._core_done}/{len(self._job.core_frames)}")
+            return {"RUNNING_MODAL"}
+        self._thread.join()
+        self._cleanup(context)
+        if self._error is not None:
+            return self._fail(context, self._error)
+        try:
+            return self._finish(context, self._job)
+        except Exception as exc:
+            return self._fail(context, exc)
+
+
+class SSSR_OT_render_frame(_RenderSSSR, bpy.types.Operator):
+    """Render the SSSR passes of the current frame, run SSSR and show the result"""
+    bl_idname = "sssr.render_frame"
+    bl_label = "Render SSSR Frame"
+    frames_mode = "CURRENT"
+
+
+class SSSR_OT_render_range(_RenderSSSR, bpy.types.Operator):
+    """Render the SSSR passes of the scene's frame range, run SSSR with the temporal history and show the result"""
+    bl_idname = "sssr.render_range"
+    bl_label = "Render SSSR Animation"
+    frames_mode = "RANGE"
+
+
+class SSSR_OT_show_layer(bpy.types.Operator):
+    """Show the chosen result layer of the last SSSR run in the SSSR Result image"""
+    bl_idname = "sssr.show_layer"
+    bl_label = "Show Layer"
+    bl_options = {"REGISTER"}
+
+    def execute(self, context):
+        path = context.scene.sssr.last_output
+        if not path or not os.path.isfile(path):
+            self.report({"ERROR"}, "No SSSR result yet: run Render SSSR first.")
+            return {"CANCELLED"}
+        try:
+            _, layer = show_layer(context, path, context.scene.sssr.debug_view)
+        except Exception as exc:
+            self.report({"ERROR"}, _one_line(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"SSSR Result shows {layer}")
+        return {"FINISHED"}
+
+
+classes = (SSSR_OT_render_frame, SSSR_OT_render_range, SSSR_OT_show_layer)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -1,0 +1,62 @@
+"""The SSSR panel in Render properties (shown when the render engine is Cycles)."""
+import bpy
+
+
+class RENDER_PT_sssr(bpy.types.Panel):
+    bl_label = "Screen Space Reflections (SSSR)"
+    bl_idname = "RENDER_PT_sssr"
+    bl_space_type = "PROPERTIES"
+    bl_region_type = "WINDOW"
+    bl_context = "render"
+    bl_options = {"DEFAULT_CLOSED"}
+    COMPAT_ENGINES = {"CYCLES"}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None and context.scene.render.engine in cls.COMPAT_ENGINES
+
+    def draw(self, context):
+        layout = self.layout
+        layout.use_property_split = True
+        layout.use_property_decorate = False
+        props = context.scene.sssr
+
+        col = layout.column()
+        col.prop(props, "preset")
+        col.prop(props, "samples_per_quad")
+        col.prop(props, "roughness_threshold")
+        col.prop(props, "temporal")
+        col.separator()
+        col.prop(props, "frames")
+        col.prop(props, "output_dir")
+
+        row = layout.row()
+        row.scale_y = 1.4
+        if props.frames == "RANGE":
+            row.operator("sssr.render_range", text="Render SSSR Animation", icon="RENDER_ANIMATION")
+        else:
+            row.operator("sssr.render_frame", text="Render SSSR", icon="RENDER_STILL")
+
+        row = layout.row(align=True)
+        row.prop(props, "debug_view")
+        row.operator("sssr.show_layer", text="", icon="IMAGE_DATA")
+
+        if props.last_message:
+            box = layout.box()
+            box.label(text=f"Last run: frames {props.last_frames}" if props.last_frames else "Last run")
+            if props.last_frames:
+                box.label(text=f"{props.last_seconds:.1f} s, {props.last_rays:,} rays traced")
+            box.label(text=props.last_message)
+
+
+classes = (RENDER_PT_sssr,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+
+
+def unregister():
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

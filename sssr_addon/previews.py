@@ -1,0 +1,123 @@
+"""PNG previews of passes and results (NumPy + zlib only; no bpy, no new dependency).
+
+Tone mapping: radiance is shown like Blender's "Standard" view: exposure (default 0 EV), clamp to
+[0, 1], then the sRGB transfer curve. Data passes get fixed mappings: depth as 1 / (1 + d / median)
+(near = bright, sky = black), normals as n * 0.5 + 0.5, roughness/confidence as grey, tile classes
+as a palette. Files are written to a temporary name and renamed.
+"""
+from __future__ import annotations
+
+import os
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+TILE_PALETTE = np.array([[0.0, 0.0, 0.0],      # 0 sky / not reflective
+                         [0.35, 0.35, 0.35],   # 1 rough: Cycles' glossy kept
+                         [0.1, 0.55, 1.0],     # 2 glossy: traced + denoised
+                         [1.0, 0.75, 0.1]],    # 3 mirror: one exact ray
+                        np.float32)
+
+
+def write_png(path, rgb8: np.ndarray) -> Path:
+    """Write an (H, W, 3) or (H, W) uint8 array as an 8-bit PNG (atomic rename)."""
+    a = np.asarray(rgb8, dtype=np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    h, w, c = a.shape
+    color_type = {3: 2, 4: 6}[c]
+    raw = b"".join(b"\x00" + a[y].tobytes() for y in range(h))
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_bytes(png)
+    os.replace(tmp, path)
+    return path
+
+
+def srgb_encode(linear: np.ndarray) -> np.ndarray:
+    x = np.clip(np.nan_to_num(linear, nan=0.0, posinf=1.0, neginf=0.0), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def to8(x: np.ndarray) -> np.ndarray:
+    return (np.clip(x, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def tonemap(rgb: np.ndarray, exposure_ev: float = 0.0) -> np.ndarray:
+    return to8(srgb_encode(np.asarray(rgb, np.float32)[..., :3] * (2.0 ** exposure_ev)))
+
+
+def depth_preview(depth: np.ndarray, sky_test: float = 1e9) -> np.ndarray:
+    d = np.asarray(depth, np.float32)
+    surf = d < sky_test
+    scale = float(np.median(d[surf])) if surf.any() else 1.0
+    v = np.where(surf, 1.0 / (1.0 + d / max(scale, 1e-6)), 0.0)
+    return to8(v)
+
+
+def normal_preview(n: np.ndarray) -> np.ndarray:
+    return to8(np.asarray(n, np.float32)[..., :3] * 0.5 + 0.5)
+
+
+def grey_preview(x: np.ndarray, lo=0.0, hi=1.0) -> np.ndarray:
+    x = np.nan_to_num(np.asarray(x, np.float32))
+    return to8((x - lo) / max(hi - lo, 1e-12))
+
+
+def tile_preview(tile_class: np.ndarray) -> np.ndarray:
+    idx = np.clip(np.rint(np.asarray(tile_class)).astype(int), 0, len(TILE_PALETTE) - 1)
+    return to8(srgb_encode(TILE_PALETTE[idx]))
+
+
+def layer_rgb(channels: dict, layer: str) -> np.ndarray | None:
+    """(H, W, 3) float array of layer '<layer>.R/G/B' (or a single channel repeated)."""
+    rgb = [channels.get(f"{layer}.{c}") for c in "RGB"]
+    if all(c is not None for c in rgb):
+        return np.stack(rgb, axis=-1).astype(np.float32)
+    for key in (f"{layer}.Y", f"{layer}.V", f"{layer}.X", f"{layer}.0", layer):
+        if key in channels:
+            c = channels[key].astype(np.float32)
+            return np.repeat(c[..., None], 3, axis=2)
+    return None
+
+
+def frame_previews(pass_exr, result_exr, out_dir, core) -> list[Path]:
+    """PNG previews of one frame's inputs and results; returns the files written."""
+    out_dir = Path(out_dir)
+    stem = Path(pass_exr).stem
+    written = []
+    frame = core.frame.read_frame(str(pass_exr))
+    items = {
+        "combined": tonemap(frame.radiance),
+        "depth": depth_preview(frame.depth),
+        "normal": normal_preview(frame.normal),
+        "roughness": grey_preview(frame.roughness),
+    }
+    if frame.glossy_color is not None:
+        items["glossy_color"] = tonemap(frame.glossy_color)
+    if frame.glossy_indirect is not None:
+        items["glossy_indirect"] = tonemap(frame.glossy_indirect)
+    if result_exr is not None and Path(result_exr).is_file():
+        channels, _ = core.exr.read_channels(str(result_exr))
+        for layer, key in (("Reflection", "sssr_reflection"), ("Composite", "sssr_composite")):
+            rgb = layer_rgb(channels, layer)
+            if rgb is not None:
+                items[key] = tonemap(rgb)
+        tc = layer_rgb(channels, "TileClass")
+        if tc is not None:
+            items["sssr_tileclass"] = tile_preview(tc[..., 0])
+        conf = layer_rgb(channels, "Confidence")
+        if conf is not None:
+            items["sssr_confidence"] = grey_preview(conf[..., 0])
+    for key, img in items.items():
+        written.append(write_png(out_dir / f"{stem}_{key}.png", img))
+    return written

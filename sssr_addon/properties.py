@@ -1,0 +1,76 @@
+"""SSSR settings stored on the scene (``scene.sssr``) and the last run's results shown in the panel."""
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from . import core_bridge
+
+_DEFAULTS = core_bridge.default_config()
+_PRESET_ITEMS = [
+    ("fast", "Fast", "Fewest rays and traversal steps"),
+    ("balanced", "Balanced", "FidelityFX defaults"),
+    ("high", "High", "More rays per quad and traversal steps"),
+    ("reference", "Reference", "Most rays: for comparisons, slow"),
+]
+DEBUG_LAYERS = [
+    ("Composite", "Composite", "Cycles' render with SSSR's reflections in place of its glossy indirect light"),
+    ("Reflection", "Reflection", "The SSSR reflection alone (denoised)"),
+    ("TileClass", "Tile Class", "Black: sky/none, grey: rough (Cycles kept), blue: glossy (traced and "
+     "denoised), orange: mirror"),
+    ("RaysPerPixel", "Rays per Pixel", "Where rays were traced"),
+    ("Confidence", "Confidence", "Hit confidence of the traced rays (0 = fell back to the world colour)"),
+    ("HitDistance", "Hit Distance", "Ray length to the hit, in metres"),
+    ("Variance", "Variance", "Temporal variance (with the temporal denoiser)"),
+]
+
+
+def _apply_preset(self, context):
+    values = core_bridge.presets().get(self.preset, {})
+    self.samples_per_quad = str(values.get("samples_per_quad", _DEFAULTS.get("samples_per_quad", 1)))
+
+
+class SSSRSceneSettings(bpy.types.PropertyGroup):
+    preset: EnumProperty(name="Preset", items=_PRESET_ITEMS, default="balanced", update=_apply_preset,
+                         description="Named set of SSSR and denoiser settings (the fields below override it)")
+    samples_per_quad: EnumProperty(
+        name="Samples per Quad", default=str(_DEFAULTS.get("samples_per_quad", 1)),
+        items=[("1", "1", "One ray per 2x2 quad"), ("2", "2", "Two rays per quad"), ("4", "4", "A ray per pixel")],
+        description="Rays per 2x2 pixel quad on glossy surfaces (mirrors always get one per pixel)")
+    roughness_threshold: FloatProperty(
+        name="Roughness Threshold", default=float(_DEFAULTS.get("roughness_threshold", 0.45)), min=0.0, max=1.0,
+        description="Surfaces rougher than this keep Cycles' own glossy light; smoother ones get SSSR rays")
+    temporal: BoolProperty(name="Temporal Denoiser", default=bool(_DEFAULTS.get("temporal_enabled", True)),
+                           description="Accumulate reflections over frames (reprojected with the Vector pass)")
+    frames: EnumProperty(name="Frames", default="CURRENT",
+                         items=[("CURRENT", "Current Frame", "Render SSSR for the current frame"),
+                                ("RANGE", "Frame Range", "Render SSSR for the scene's frame range")])
+    output_dir: StringProperty(name="Output Folder", subtype="DIR_PATH", default="//sssr/",
+                               description="Where the passes and results are written ('//' = next to the "
+                                           ".blend; an unsaved file uses the temporary folder)")
+    debug_view: EnumProperty(name="Show", items=DEBUG_LAYERS, default="Composite",
+                             description="Which result layer the SSSR Result image shows")
+    # last run (read-only in the UI)
+    last_seconds: FloatProperty(name="Time", default=0.0, options={"SKIP_SAVE"})
+    last_rays: IntProperty(name="Rays", default=0, options={"SKIP_SAVE"})
+    last_frames: StringProperty(name="Frames", default="", options={"SKIP_SAVE"})
+    last_output: StringProperty(name="Result", default="", subtype="FILE_PATH", options={"SKIP_SAVE"})
+    last_message: StringProperty(name="Message", default="", options={"SKIP_SAVE"})
+
+    def core_overrides(self) -> dict:
+        return {"samples_per_quad": int(self.samples_per_quad),
+                "roughness_threshold": float(self.roughness_threshold),
+                "temporal_enabled": bool(self.temporal)}
+
+
+classes = (SSSRSceneSettings,)
+
+
+def register():
+    for cls in classes:
+        bpy.utils.register_class(cls)
+    bpy.types.Scene.sssr = bpy.props.PointerProperty(type=SSSRSceneSettings)
+
+
+def unregister():
+    del bpy.types.Scene.sssr
+    for cls in reversed(classes):
+        bpy.utils.unregister_class(cls)

@@ -91,6 +91,9 @@ class SSSRConfig:
     hit_reprojection_roughness: float = _f(
         0.2, 0.0, 1.0, "Perceptual roughness below which hit (parallax) reprojection is preferred "
         "over surface reprojection (DN1.0 used alpha < 0.05, i.e. perceptual 0.22).")
+    temporal_variance_luminance_floor: float = _f(
+        0.5, 1e-6, 1e6, "Luminance floor of the temporal variance (|L_new - L_hist| / max(L_new, "
+        "L_hist, floor))^2 (DN1.2: 0.5), so noise in near-black reflections does not read as change.")
     # ---- denoiser: blur -------------------------------------------------------------------
     blur_roughness_sigma_min: float = _f(
         0.001, 0.0, 1.0, "Blur roughness edge stop: full weight below this |r_c - r_q|.")

@@ -1,0 +1,115 @@
+"""Benchmark of the reflection denoiser stages (spatial, temporal, blur) on a synthetic frame.
+
+`bench_denoise()` times each stage with the JIT warm (median of `repeats`) on a 1920x1080 frame of
+a floor and a back wall seen by a slowly moving camera: roughness in bands over [0, 0.6] so most
+pixels are denoised (about 3/4), some are mirrors and some too rough. Memory is what the denoiser
+allocates per frame beyond its inputs: the new history plus the spatial and blur outputs.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .buffers import TILE, Classification
+from .camera import look_at_camera
+from .config import MIRROR_ALPHA, SSSRConfig
+from .frame import Frame
+
+
+def _planes_frame(width, height, eye, frame_number, rng):
+    cam = look_at_camera(eye, (0.0, 8.0, 1.0), width=width, height=height, fov_x_deg=70.0)
+    px, py = cam.pixel_centres()
+    pv = cam.unproject(px, py, np.ones((height, width)))          # view point at depth 1
+    dirs = cam.view_to_world(pv) - cam.position
+    o = cam.position
+    # floor z = 0 and wall y = 12
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_floor = np.where(dirs[..., 2] < -1e-9, -o[2] / dirs[..., 2], np.inf)
+        t_wall = np.where(dirs[..., 1] > 1e-9, (12.0 - o[1]) / dirs[..., 1], np.inf)
+    t = np.minimum(t_floor, t_wall)
+    on_floor = t_floor <= t_wall
+    normal = np.where(on_floor[..., None], np.array([0, 0, 1.0]), np.array([0, -1.0, 0]))
+    hit = o + dirs * np.where(np.isfinite(t), t, 0)[..., None]
+    depth = np.where(np.isfinite(t), t, 1e10)                     # depth 1 along dirs -> t is depth
+    rough = np.clip((np.floor(hit[..., 0] * 0.7) % 8) * 0.08, 0, 1)
+    truth = 0.5 + 0.4 * np.sin(hit[..., :1] * 0.9) * np.cos(hit[..., 1:2] * 0.6) * np.array([1.0, 0.8, 0.6])
+    radiance = truth + rng.normal(0, 0.2, truth.shape)
+    f = Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.clip(radiance, 0, None),
+                          camera=cam, frame_number=frame_number)
+    return f
+
+
+def classification_from_frame(frame: Frame, cfg: SSSRConfig) -> Classification:
+    """Minimal ClassifyTiles (1 ray per quad, no variance rays) for benchmarks and tests."""
+    h, w = frame.depth.shape
+    alpha = (frame.roughness.astype(np.float32) ** 2)
+    glossy = frame.reflective & (frame.roughness < cfg.roughness_threshold)
+    mirror = glossy & (alpha < MIRROR_ALPHA)
+    needs_dn = glossy & ~mirror
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = ((xx & 1) == 0) & ((yy & 1) == 0)
+    needs_ray = glossy & (~needs_dn | base)
+    th, tw = (h + TILE - 1) // TILE, (w + TILE - 1) // TILE
+    pad = np.zeros((th * TILE, tw * TILE), bool)
+    pad[:h, :w] = needs_dn
+    tiles = pad.reshape(th, TILE, tw, TILE).any(axis=(1, 3))
+    z = np.zeros((h, w), bool)
+    rows, cols = np.nonzero(needs_ray)
+    return Classification(glossy=glossy, mirror=mirror, needs_ray=needs_ray, needs_denoiser=needs_dn,
+                          copy_h=z, copy_v=z, copy_d=z,
+                          ray_list=np.stack([rows, cols], axis=1).astype(np.int32),
+                          tile_needs_denoiser=tiles, alpha=alpha)
+
+
+def bench_denoise(width: int = 1920, height: int = 1080, repeats: int = 5) -> dict:
+    from .blur import resolve_blur
+    from .spatial import resolve_spatial
+    from .temporal import resolve_temporal
+
+    cfg = SSSRConfig()
+    rng = np.random.default_rng(1)
+    f0 = _planes_frame(width, height, (0.0, 0.0, 1.6), 0, rng)
+    f1 = _planes_frame(width, height, (0.02, 0.03, 1.6), 1, rng)
+    # motion vectors of the (static) planes under the camera move: project into the previous camera
+    p_world = f1.camera.view_to_world(f1.camera.view_positions(f1.depth))
+    ppx, ppy, _ = f0.camera.world_to_pixel(p_world)
+    px, py = f1.camera.pixel_centres()
+    f1.motion = np.nan_to_num(np.stack([ppx - px, ppy - py], -1), nan=1e9).astype(np.float32)
+    c0 = classification_from_frame(f0, cfg)
+    c1 = classification_from_frame(f1, cfg)
+    ray_len = np.where(c1.glossy, 3.0, 0.0).astype(np.float32)
+    _, _, hist, _ = resolve_temporal(f0.radiance, ray_len, f0, c0, None, cfg)
+
+    times = {"spatial": [], "temporal": [], "blur": []}
+    stats = {}
+    for _ in range(repeats + 1):  # the first round warms the JIT (and loads the cache)
+        t = time.perf_counter()
+        s_rad, s_len, stats["spatial"] = resolve_spatial(f1.radiance, ray_len, f1, c1, cfg)
+        times["spatial"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        t_rad, var, new_hist, stats["temporal"] = resolve_temporal(s_rad, s_len, f1, c1, hist, cfg)
+        times["temporal"].append(time.perf_counter() - t)
+        t = time.perf_counter()
+        b_rad, stats["blur"] = resolve_blur(t_rad, f1, c1, cfg)
+        times["blur"].append(time.perf_counter() - t)
+    med = {k: float(np.median(v[1:]) * 1e3) for k, v in times.items()}
+    npx = width * height
+    alloc = new_hist.nbytes + s_rad.nbytes + b_rad.nbytes
+    return {
+        "width": width, "height": height, "repeats": repeats,
+        "ms": {**{k: round(v, 2) for k, v in med.items()}, "total": round(sum(med.values()), 2)},
+        "pixels": {k: int(stats[k]["pixels"]) for k in stats},
+        "temporal_stats": {k: v for k, v in stats["temporal"].items() if k not in ("ms",)},
+        "bytes_per_pixel": {
+            "history": new_hist.nbytes / npx,
+            "per_frame_allocated": alloc / npx,     # new history + spatial out + blur out
+            "per_frame_with_blur_reusing_spatial": (alloc - b_rad.nbytes) / npx,
+            "peak_with_previous_history": (alloc + hist.nbytes) / npx,
+        },
+    }
+
+
+if __name__ == "__main__":
+    import json
+    print(json.dumps(bench_denoise(), indent=1))

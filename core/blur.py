@@ -1,0 +1,106 @@
+"""Edge-aware 5x5 blur of the reflection denoiser (DN1.0 Blur; last stage of the 2020 chain).
+
+Separable binomial weights (1, 4, 6, 4, 1)/16 per axis times a roughness-only edge stop
+    1 - smoothstep(blur_roughness_sigma_min, blur_roughness_sigma_max, |r_c - r_q|)
+on perceptual roughness (frame.roughness, the unit every roughness setting in core/config.py uses;
+DN1.0 applies the same sigmas to GGX alpha, which is a looser stop for r > 0.5 and a stricter one
+below). Only needs_denoiser pixels of flagged tiles are written; neighbours must be glossy and not
+mirrors (needs_denoiser). The centre has weight 36/256, so the weight sum never vanishes; float64
+accumulation rounded once to float32 keeps the result within [min, max] of the contributing taps.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from numba import njit, prange
+
+from .buffers import TILE, Classification
+from .config import SSSRConfig
+from .denoise_common import check_tiles, f32c, smoothstep
+
+BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+
+
+@njit(cache=True, parallel=True)
+def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, out):
+    h, w = rough.shape
+    th, tw = tiles.shape
+    touched = np.zeros(th, np.int64)
+    for ty in prange(th):
+        y0 = ty * TILE
+        y1 = min(y0 + TILE, h)
+        for y in range(y0, y1):
+            for x in range(w):
+                out[y, x, 0] = rad[y, x, 0]
+                out[y, x, 1] = rad[y, x, 1]
+                out[y, x, 2] = rad[y, x, 2]
+        cnt = 0
+        for tx in range(tw):
+            if not tiles[ty, tx]:
+                continue
+            x0 = tx * TILE
+            x1 = min(x0 + TILE, w)
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    if not needs[y, x]:
+                        continue
+                    cnt += 1
+                    rc = float(rough[y, x])
+                    ar = 0.0
+                    ag = 0.0
+                    ab = 0.0
+                    ws = 0.0
+                    for j in range(-2, 3):
+                        qy = y + j
+                        if qy < 0 or qy >= h:
+                            continue
+                        ky = kern[j + 2]
+                        for i in range(-2, 3):
+                            qx = x + i
+                            if qx < 0 or qx >= w or not needs[qy, qx]:
+                                continue
+                            if i == 0 and j == 0:
+                                wq = ky * kern[2]  # the centre always counts fully
+                            else:
+                                dr = abs(float(rough[qy, qx]) - rc)
+                                if dr >= s_max and s_max > s_min:
+                                    continue
+                                wq = ky * kern[i + 2]
+                                if dr > s_min:
+                                    wq *= 1.0 - smoothstep(s_min, s_max, dr)
+                            if wq <= 0.0:
+                                continue
+                            ar += wq * rad[qy, qx, 0]
+                            ag += wq * rad[qy, qx, 1]
+                            ab += wq * rad[qy, qx, 2]
+                            ws += wq
+                    if ws > 1e-9:
+                        inv = 1.0 / ws
+                        out[y, x, 0] = np.float32(ar * inv)
+                        out[y, x, 1] = np.float32(ag * inv)
+                        out[y, x, 2] = np.float32(ab * inv)
+        touched[ty] = cnt
+    return touched.sum()
+
+
+def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cfg: SSSRConfig,
+                 out: np.ndarray | None = None):
+    """Edge-aware blur. Returns (radiance (H, W, 3) float32, stats). `out` may be a spare buffer
+    (e.g. the spatial result, no longer needed once temporal has run) to avoid an allocation; it
+    must not be `radiance` itself."""
+    t0 = time.perf_counter()
+    h, w = frame.depth.shape
+    rad = f32c(radiance)
+    if rad.shape != (h, w, 3):
+        raise ValueError(f"radiance has shape {rad.shape}, expected {(h, w, 3)}.")
+    if out is None:
+        out = np.empty((h, w, 3), np.float32)
+    elif out is rad or np.shares_memory(out, rad):
+        raise ValueError("resolve_blur: out must not alias the input radiance.")
+    tiles = check_tiles(classification.tile_needs_denoiser, h, w)
+    touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
+                           tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
+                           float(cfg.blur_roughness_sigma_max), out)
+    return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
+                 "ms": (time.perf_counter() - t0) * 1e3}

@@ -1,0 +1,105 @@
+"""Pieces shared by the reflection denoiser stages (core/spatial.py, temporal.py, blur.py).
+
+Numba has no float16 on the CPU, so compact history channels are stored as integers here:
+normals as snorm16 xyz, roughness as unorm16, sample counts as fixed point (SAMPLE_SCALE).
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from .buffers import TILE
+
+# The 15 Halton(2,3) points stretched to [-3, 3] (DN1.0/DN1.2 resolve_spatial / prefilter), as
+# (dx, dy); the centre tap is added separately: 16 taps inside a 7x7 region.
+HALTON_OFFSETS = np.array(
+    [(0, 1), (-2, 1), (2, -3), (-3, 0), (1, 2), (-1, -2), (3, 0), (-3, 3), (0, -3), (-1, -1),
+     (2, 1), (-2, -2), (1, 0), (0, 2), (3, -1)], dtype=np.int32)
+
+# Rec.601 luma as FidelityFX uses it.
+LUMA = (0.299, 0.587, 0.114)
+
+SNORM16 = 32767.0
+UNORM16 = 65535.0
+SAMPLE_SCALE = 64.0  # sample count fixed point: n * 64 in uint16 (max 1023 samples > cfg cap 256)
+
+
+@njit(cache=True, inline="always")
+def smoothstep(e0, e1, x):
+    if e1 <= e0:
+        return 1.0 if x >= e1 else 0.0
+    t = (x - e0) / (e1 - e0)
+    t = min(max(t, 0.0), 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@njit(cache=True, inline="always")
+def luminance(r, g, b):
+    return 0.299 * r + 0.587 * g + 0.114 * b
+
+
+@njit(cache=True, inline="always")
+def int_pow(x, n):
+    """x**n for a non-negative integer n by squaring: much cheaper than pow() per tap."""
+    result = 1.0
+    base = x
+    while n > 0:
+        if n & 1:
+            result *= base
+        base *= base
+        n >>= 1
+    return result
+
+
+@njit(cache=True, inline="always")
+def normal_pow(x, sigma, sigma_int):
+    """pow(max(x, 0), sigma); sigma_int >= 0 selects the integer fast path."""
+    if x <= 0.0:
+        return 0.0
+    if x >= 1.0:
+        return 1.0
+    if sigma_int >= 0:
+        return int_pow(x, sigma_int)
+    return x ** sigma
+
+
+# exp(-e) for e in [0, EXP_RANGE) by linear interpolation of a table: about 4x cheaper than exp()
+# per tap, relative error < 2e-5 (weights only; every result is still normalised by the weight sum).
+EXP_RANGE = 40.0
+EXP_STEPS = 4096
+EXP_SCALE = EXP_STEPS / EXP_RANGE
+EXP_LUT = np.exp(-np.arange(EXP_STEPS + 2, dtype=np.float64) / EXP_SCALE)
+EXP_LUT[-1] = 0.0
+
+
+@njit(cache=True, inline="always")
+def exp_neg(e):
+    """exp(-e) for e >= 0 (table); 0 beyond EXP_RANGE; exact 1 at 0."""
+    if e <= 0.0:
+        return 1.0
+    t = e * EXP_SCALE
+    if not (t < EXP_STEPS):
+        return 0.0
+    i = int(t)
+    f = t - i
+    return EXP_LUT[i] + f * (EXP_LUT[i + 1] - EXP_LUT[i])
+
+
+def sigma_as_int(sigma: float) -> int:
+    return int(sigma) if float(sigma).is_integer() and sigma <= 1 << 20 else -1
+
+
+def tiles_shape(h: int, w: int) -> tuple[int, int]:
+    return (h + TILE - 1) // TILE, (w + TILE - 1) // TILE
+
+
+def check_tiles(tile_flags: np.ndarray, h: int, w: int) -> np.ndarray:
+    want = tiles_shape(h, w)
+    if tile_flags.shape != want:
+        raise ValueError(f"tile_needs_denoiser has shape {tile_flags.shape}, expected {want} for {w}x{h}.")
+    return np.ascontiguousarray(tile_flags, dtype=np.bool_)
+
+
+def f32c(a) -> np.ndarray:
+    """Contiguous float32 view/copy (no copy when it already is one)."""
+    return np.ascontiguousarray(a, dtype=np.float32)

@@ -18,6 +18,7 @@ tile_needs_denoiser: any pixel of the tile glossy (mirrors included), as the SDK
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import MIRROR_ALPHA, SSSRConfig
@@ -78,7 +79,8 @@ def tile_raster_ray_list(mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classification:
+def classify_tiles_numpy(frame, cfg: SSSRConfig, variance_history=None) -> Classification:
+    """Readable vectorised NumPy form (the spec the Numba kernel is tested against)."""
     h, w = frame.height, frame.width
     rough = frame.roughness.astype(np.float32)
     alpha = (rough * rough).astype(np.float32)
@@ -134,4 +136,145 @@ def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classificat
     return Classification(glossy=glossy, mirror=mirror, needs_ray=needs_ray, needs_denoiser=needs_denoiser,
                           copy_h=copy_h, copy_v=copy_v, copy_d=copy_d, ray_list=ray_list,
                           tile_needs_denoiser=tile_needs_denoiser, alpha=alpha, variance_rays=variance_rays,
+                          stats=stats)
+
+
+# ---- Numba form (what the pipeline runs: one pass over the frame, ~10x faster) -------------------
+@njit(cache=True, parallel=True)
+def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, use_var, var_threshold,
+                     glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha,
+                     tile_den, tile_count, var_count):
+    h, w = roughness.shape
+    th, tw = tile_den.shape
+    for ty in prange(th):
+        # per-thread scratch for one quad (k = 2 * (y & 1) + (x & 1))
+        g = np.zeros(4, np.bool_)
+        nd = np.zeros(4, np.bool_)
+        ins = np.zeros(4, np.bool_)
+        base = np.zeros(4, np.bool_)
+        ray = np.zeros(4, np.bool_)
+        for qy in range(4 * ty, min(4 * ty + 4, (h + 1) // 2)):
+            for qx in range((w + 1) // 2):
+                for k in range(4):
+                    g[k] = False
+                    nd[k] = False
+                    ins[k] = False
+                    base[k] = False
+                for k in range(4):
+                    y = 2 * qy + (k >> 1)
+                    x = 2 * qx + (k & 1)
+                    if y < h and x < w:
+                        ins[k] = True
+                        r = roughness[y, x]
+                        a = r * r
+                        alpha[y, x] = a
+                        refl = (not sky[y, x]) and (normal[y, x, 0] != 0.0 or normal[y, x, 1] != 0.0
+                                                    or normal[y, x, 2] != 0.0)
+                        g[k] = refl and r < threshold
+                        nd[k] = g[k] and not (a < mirror_alpha)
+                # base pixels (with the fallback described in the module doc)
+                if spq == 4:
+                    base[:] = True
+                elif spq == 2:
+                    base[0] = g[0]
+                    base[1] = (not g[0]) and nd[1]
+                    base[3] = g[3]
+                    base[2] = (not g[3]) and nd[2]
+                else:
+                    if g[0]:
+                        base[0] = True
+                    elif nd[1]:
+                        base[1] = True
+                    elif nd[2]:
+                        base[2] = True
+                    elif nd[3]:
+                        base[3] = True
+                for k in range(4):
+                    ray[k] = g[k] and ((not nd[k]) or base[k])
+                    if use_var and nd[k] and not ray[k]:
+                        y = 2 * qy + (k >> 1)
+                        x = 2 * qx + (k & 1)
+                        if var[y, x] > var_threshold:
+                            ray[k] = True
+                            var_count[ty] += 1
+                for k in range(4):
+                    if not ins[k]:
+                        continue
+                    y = 2 * qy + (k >> 1)
+                    x = 2 * qx + (k & 1)
+                    glossy[y, x] = g[k]
+                    mirror[y, x] = g[k] and not nd[k]
+                    needs_den[y, x] = nd[k]
+                    needs_ray[y, x] = ray[k]
+                    b = base[k] and ray[k]
+                    copy_h[y, x] = b and spq != 4 and nd[k ^ 1] and not ray[k ^ 1]
+                    copy_v[y, x] = b and spq == 1 and nd[k ^ 2] and not ray[k ^ 2]
+                    copy_d[y, x] = b and spq == 1 and nd[k ^ 3] and not ray[k ^ 3]
+                    t = x >> 3
+                    if g[k]:
+                        tile_den[ty, t] = True
+                    if ray[k]:
+                        tile_count[ty, t] += 1
+
+
+@njit(cache=True, parallel=True)
+def _fill_ray_list(needs_ray, tile_start, rays):
+    h, w = needs_ray.shape
+    th, tw = tile_start.shape
+    for ty in prange(th):
+        for tx in range(tw):
+            n = tile_start[ty, tx]
+            for y in range(8 * ty, min(8 * ty + 8, h)):
+                for x in range(8 * tx, min(8 * tx + 8, w)):
+                    if needs_ray[y, x]:
+                        rays[n, 0] = y
+                        rays[n, 1] = x
+                        n += 1
+
+
+def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classification:
+    """ClassifyTiles: per-pixel flags, copy flags, the tile-ordered ray list and tile metadata."""
+    h, w = frame.height, frame.width
+    th, tw = -(-h // TILE), -(-w // TILE)
+    use_var = bool(cfg.variance_guided_tracing and variance_history is not None)
+    if use_var:
+        var = np.asarray(variance_history, np.float32)
+        if var.shape != (h, w):
+            raise ValueError(f"variance_history has shape {var.shape}, expected {(h, w)}")
+        var = np.nan_to_num(var, nan=0.0)
+    else:
+        var = np.zeros((1, 1), np.float32)
+    glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d = (np.empty((h, w), np.bool_) for _ in range(7))
+    alpha = np.empty((h, w), np.float32)
+    tile_den = np.zeros((th, tw), np.bool_)
+    tile_count = np.zeros((th, tw), np.int64)
+    var_count = np.zeros(th, np.int64)
+    rough = np.ascontiguousarray(frame.roughness, np.float32)
+    _classify_kernel(np.ascontiguousarray(frame.sky), np.ascontiguousarray(frame.normal, np.float32), rough,
+                     np.float32(cfg.roughness_threshold), np.float32(MIRROR_ALPHA), int(cfg.samples_per_quad),
+                     var, use_var, np.float32(cfg.temporal_variance_threshold),
+                     glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha, tile_den, tile_count, var_count)
+    flat = tile_count.ravel()
+    start = np.zeros_like(flat)
+    np.cumsum(flat[:-1], out=start[1:])
+    n_rays = int(flat.sum())
+    rays = np.empty((n_rays, 2), np.int32)
+    _fill_ray_list(needs_ray, start.reshape(th, tw), rays)
+    spq = int(cfg.samples_per_quad)
+    variance_rays = int(var_count.sum())
+    stats = {
+        "pixels": h * w,
+        "glossy_pixels": int(np.count_nonzero(glossy)),
+        "mirror_pixels": int(np.count_nonzero(mirror)),
+        "denoised_pixels": int(np.count_nonzero(needs_den)),
+        "rays": n_rays,
+        "variance_rays": int(variance_rays),
+        "copies": int(np.count_nonzero(copy_h) + np.count_nonzero(copy_v) + np.count_nonzero(copy_d)),
+        "samples_per_quad": spq,
+        "tiles_total": int(th * tw),
+        "tiles_need_denoiser": int(np.count_nonzero(tile_den)),
+    }
+    return Classification(glossy=glossy, mirror=mirror, needs_ray=needs_ray, needs_denoiser=needs_den,
+                          copy_h=copy_h, copy_v=copy_v, copy_d=copy_d, ray_list=rays,
+                          tile_needs_denoiser=tile_den, alpha=alpha, variance_rays=int(variance_rays),
                           stats=stats)

@@ -73,6 +73,20 @@ def sky_levels(orthographic: bool) -> tuple[float, float]:
 
 
 @njit(cache=True, parallel=True)
+def _march_depth_into(depth, out, orthographic, sky_zm, sky_depth_test):
+    h, w = depth.shape
+    for y in prange(h):
+        for x in range(w):
+            d = depth[y, x]
+            if not (d < sky_depth_test and d > 0.0):
+                out[y * w + x] = sky_zm
+            elif orthographic:
+                out[y * w + x] = -d
+            else:
+                out[y * w + x] = 1.0 / d
+
+
+@njit(cache=True, parallel=True)
 def _reduce_max(src, sh, sw, dst, dh, dw):
     for y in prange(dh):
         y0 = 2 * y
@@ -91,8 +105,11 @@ def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPy
         depth = frame.depth
         orthographic = bool(frame.camera.is_orthographic)
     orthographic = bool(orthographic)
-    zm0 = march_depth(depth, orthographic)
-    h, w = zm0.shape
+    depth = np.asarray(depth)
+    if depth.dtype != np.float32:
+        depth = depth.astype(np.float32)
+    h, w = depth.shape
+    sky, sky_test = sky_levels(orthographic)
     widths, heights = [w], [h]
     while widths[-1] > 1 or heights[-1] > 1:
         widths.append((widths[-1] + 1) // 2)
@@ -100,11 +117,10 @@ def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPy
     sizes = np.array(widths, np.int64) * np.array(heights, np.int64)
     offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     data = np.empty(int(sizes.sum()), np.float32)
-    data[:h * w] = zm0.ravel()
+    _march_depth_into(depth, data[:h * w], orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST))
     for m in range(1, len(widths)):
         o0, o1 = offsets[m - 1], offsets[m]
         _reduce_max(data[o0:o0 + sizes[m - 1]], heights[m - 1], widths[m - 1],
                     data[o1:o1 + sizes[m]], heights[m], widths[m])
-    sky, sky_test = sky_levels(orthographic)
     return DepthPyramid(data, offsets, np.array(widths, np.int64), np.array(heights, np.int64),
                         orthographic, float(sky), float(sky_test))

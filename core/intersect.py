@@ -41,14 +41,14 @@ _VIGNETTE = 0.05
 _UV_OFFSET = 0.005
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def environment_radiance(env, dx, dy, dz):
     """World light along world direction d. Constant world colour for now (the one place an
     equirectangular lookup slots in)."""
     return env[0], env[1], env[2]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _smoothstep(e0, e1, x):
     if e1 <= e0:
         return 1.0 if x >= e1 else 0.0
@@ -56,7 +56,7 @@ def _smoothstep(e0, e1, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _project(proj, ortho, x, y, z, width, height):
     """View point -> (px, py, zm). Caller guarantees clip w > 0."""
     cx = proj[0, 0] * x + proj[0, 1] * y + proj[0, 2] * z + proj[0, 3]
@@ -72,7 +72,7 @@ def _project(proj, ortho, x, y, z, width, height):
     return px, py, zm
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _unproject(proj, ortho, px, py, zm, width, height):
     """(px, py, zm) -> view point (same 2x2 solve as Camera.unproject)."""
     if ortho:
@@ -93,7 +93,7 @@ def _unproject(proj, ortho, px, py, zm, width, height):
     return (b0 * a11 - a01 * b1) / det, (a00 * b1 - b0 * a10) / det, z
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter,
                  width, height):
     """FFX Hi-Z march from o along d (px, py, zm). Returns (x, y, z, iterations, on_screen)."""
@@ -117,13 +117,12 @@ def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip
     while mip >= md and i < max_iter:
         if not (px >= 0.0 and px < width and py >= 0.0 and py < height):
             return px, py, pz, i, False
+        icx = int(px) >> mip  # px >= 0: truncation == floor
+        icy = int(py) >> mip
+        s = pyr[offs[mip] + icy * widths[mip] + icx]
         cell = float(1 << mip)
-        cx = math.floor(px / cell)
-        cy = math.floor(py / cell)
-        w = widths[mip]
-        s = pyr[offs[mip] + int(cy) * w + int(cx)]
-        tx = ((cx + fox) * cell + offx - ox) * ix
-        ty = ((cy + foy) * cell + offy - oy) * iy
+        tx = ((icx + fox) * cell + offx - ox) * ix
+        ty = ((icy + foy) * cell + offy - oy) * iy
         tz = (s - oz) * iz if dz < 0.0 else _BIG
         tmin = min(tx, ty, tz)
         above = s < pz
@@ -143,7 +142,7 @@ def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip
     return px, py, pz, i, on
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radiance, normal, alpha, noise,
                       proj, n_to_view, c2w, ortho, sky_test, clip_end, copy_h, copy_v, copy_d, env,
                       max_iter, most_detailed, max_mip, thickness, width, height, mirror_alpha,

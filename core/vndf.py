@@ -102,7 +102,7 @@ def sample_reflection_np(view_dir, normal, alpha, u1, u2):
 
 
 # ---- scalar @njit form (used in the trace kernel) -------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sample_reflection(vx, vy, vz, nx, ny, nz, alpha, u1, u2):
     """Reflected view-space direction (lx, ly, lz), unit. v = camera->point (any length), n normal."""
     vl = math.sqrt(vx * vx + vy * vy + vz * vz)
@@ -182,7 +182,7 @@ def sample_reflection(vx, vy, vz, nx, ny, nz, alpha, u1, u2):
     return lx / ll, ly / ll, lz / ll
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sample_reflection_batch(v, n, alpha, u):
     """Vectorised wrapper of sample_reflection over (N, 3) arrays (for tests)."""
     out = np.empty_like(v)

@@ -188,7 +188,7 @@ def run(args) -> int:
     from . import core_bridge, job as jobmod, render_passes
 
     log = _say(args.quiet)
-    frames_text = args.frames
+    frames_given = parse_frames(args.frames) if args.frames else None  # checked before Blender loads
     sets = parse_sets(args.set)
     resolution = parse_resolution(args.resolution) if args.resolution else None
     samples = args.samples
@@ -201,7 +201,7 @@ def run(args) -> int:
 
     core_bridge.check_dependencies()
     scene, blend_path = _get_scene(args)
-    frames = parse_frames(frames_text) if frames_text else list(range(scene.frame_start, scene.frame_end + 1))
+    frames = frames_given or list(range(scene.frame_start, scene.frame_end + 1))
 
     settings = jobmod.JobSettings(frames=frames, out_dir=out, preset=args.preset, overrides=sets,
                                   resolution=resolution, samples=samples, force=args.force,

@@ -36,6 +36,9 @@ RUN_FILE = "sssr-run.json"
 WORK_DIR = ".sssr-work"
 PASSES_DIR = "passes"
 SIGNATURE_VERSION = 1
+# Tests only: seconds to wait after each frame's outputs are published (so a test can kill a run
+# between frames deterministically). Unset in normal use.
+TEST_FRAME_DELAY = float(os.environ.get("SSSR_TEST_FRAME_DELAY", "0") or 0)
 
 
 class JobError(Exception):
@@ -230,6 +233,8 @@ class Job:
                 self.outputs.append(dst_exr)
             rec.core_ms = report.get("total_ms")
             rec.rays = int(report.get("rays_traced", 0))
+            if TEST_FRAME_DELAY and rec.status != "skipped":
+                time.sleep(TEST_FRAME_DELAY)  # tests only: widen the window for a kill between frames
             if progress is not None:
                 progress(rec, i, n)
             if cancelled is not None and cancelled() and i + 1 < n:

@@ -1,0 +1,145 @@
+"""Build the installable Blender extension zip (``make extension``).
+
+Stages build/extension/ with:
+  blender_manifest.toml          from the repository root
+  __init__.py, operators.py, ... the add-on (sssr_addon/*.py) at the extension root
+  core/                          a vendored copy of the core (imported relatively by core_bridge)
+  wheels/*.whl                   numba, llvmlite, OpenEXR for Blender's Python 3.11 (linux x86_64)
+then runs Blender's own ``blender_ext.py validate`` and ``build`` (found inside the bpy wheel) to
+write dist/sssr-<version>.zip.
+
+Wheels are downloaded once into ~/.cache/blender-sssr/wheels (outside the repo) with
+``pip download --only-binary=:all: --python-version 3.11 --platform manylinux_2_28_x86_64``;
+versions come from requirements.lock and must match the manifest's ``wheels`` list.
+Exit status 0 on success; 1 with one sentence on failure.
+"""
+from __future__ import annotations
+
+import argparse
+import re
+import shutil
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+WHEEL_PACKAGES = ("numba", "llvmlite", "OpenEXR")
+# Blender 4.2+ for Linux is built against glibc 2.28 (VFX platform 2024): manylinux_2_28 wheels fit,
+# and pip also accepts older manylinux tags for this platform.
+PLATFORM = "manylinux_2_28_x86_64"
+CACHE = Path.home() / ".cache" / "blender-sssr" / "wheels"
+
+
+class BuildError(Exception):
+    pass
+
+
+def blender_ext_script() -> Path:
+    """blender_ext.py inside the installed bpy wheel (located without importing bpy)."""
+    import importlib.util
+    spec = importlib.util.find_spec("bpy")
+    if spec is None or not spec.origin:
+        raise BuildError("bpy is not installed in this Python; run 'make extension' (it uses the project venv).")
+    base = Path(spec.origin).resolve().parent
+    hits = sorted(base.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
+    if not hits:
+        raise BuildError(f"blender_ext.py not found under {base}; is bpy==5.0.1 installed?")
+    return hits[-1]
+
+
+def locked_versions() -> dict[str, str]:
+    pins = {}
+    for line in (ROOT / "requirements.lock").read_text().splitlines():
+        m = re.match(r"\s*([A-Za-z0-9_.-]+)==([^\s#;]+)", line)
+        if m:
+            pins[m.group(1).lower()] = m.group(2)
+    return pins
+
+
+def fetch_wheels(manifest: dict) -> list[Path]:
+    pins = locked_versions()
+    specs = []
+    for pkg in WHEEL_PACKAGES:
+        if pkg.lower() not in pins:
+            raise BuildError(f"{pkg} is not pinned in requirements.lock.")
+        specs.append(f"{pkg}=={pins[pkg.lower()]}")
+    wanted = [Path(w).name for w in manifest.get("wheels", [])]
+    CACHE.mkdir(parents=True, exist_ok=True)
+    missing = [w for w in wanted if not (CACHE / w).is_file()]
+    if missing:
+        print(f"downloading wheels for Blender's Python 3.11 into {CACHE}: {', '.join(specs)}", flush=True)
+        cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
+               "--platform", PLATFORM, "--no-deps", "-q", "-d", str(CACHE), *specs]
+        r = subprocess.run(cmd, capture_output=True, text=True)
+        if r.returncode != 0:
+            last = (r.stderr.strip().splitlines() or ["pip failed"])[-1]
+            raise BuildError(f"pip could not download the wheels ({last}).")
+    for spec in specs:
+        name, version = spec.split("==")
+        if not any(w.lower().startswith(f"{name.lower()}-{version}-") for w in wanted):
+            raise BuildError(f"blender_manifest.toml 'wheels' has no {name} {version} wheel "
+                             "(requirements.lock and the manifest disagree).")
+    still = [w for w in wanted if not (CACHE / w).is_file()]
+    if still:
+        have = ", ".join(sorted(p.name for p in CACHE.glob("*.whl")))
+        raise BuildError(f"wheel {still[0]} listed in blender_manifest.toml was not downloaded (cache has: {have}).")
+    return [CACHE / w for w in wanted]
+
+
+def stage(staging: Path, manifest: dict) -> None:
+    if staging.exists():
+        shutil.rmtree(staging)
+    staging.mkdir(parents=True)
+    shutil.copy2(ROOT / "blender_manifest.toml", staging / "blender_manifest.toml")
+    addon = ROOT / "sssr_addon"
+    for src in sorted(addon.glob("*.py")):
+        shutil.copy2(src, staging / src.name)
+    if (addon / "core").exists():
+        raise BuildError("sssr_addon/core exists in the repository; remove it (the build vendors core/).")
+    (staging / "core").mkdir()
+    for src in sorted((ROOT / "core").glob("*.py")):
+        shutil.copy2(src, staging / "core" / src.name)
+    for extra in ("LICENSE", "README.md"):
+        if (ROOT / extra).is_file():
+            shutil.copy2(ROOT / extra, staging / extra)
+    (staging / "wheels").mkdir()
+    for whl in fetch_wheels(manifest):
+        shutil.copy2(whl, staging / "wheels" / whl.name)
+
+
+def run_tool(script: Path, *args) -> str:
+    r = subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True)
+    out = (r.stdout + r.stderr).strip()
+    if r.returncode != 0:
+        raise BuildError(f"blender_ext.py {args[0]} failed: {' / '.join(out.splitlines()[-3:])}")
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--staging", default=str(ROOT / "build" / "extension"))
+    ap.add_argument("--output-dir", default=str(ROOT / "dist"))
+    args = ap.parse_args(argv)
+    try:
+        manifest = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
+        staging, out_dir = Path(args.staging), Path(args.output_dir)
+        stage(staging, manifest)
+        script = blender_ext_script()
+        print(run_tool(script, "validate", str(staging)))
+        out_dir.mkdir(parents=True, exist_ok=True)
+        zip_path = out_dir / f"{manifest['id']}-{manifest['version']}.zip"
+        if zip_path.exists():
+            zip_path.unlink()
+        run_tool(script, "build", "--source-dir", str(staging), "--output-dir", str(out_dir))
+        if not zip_path.is_file():
+            raise BuildError(f"blender_ext.py build did not write {zip_path}.")
+        print(f"built {zip_path} ({zip_path.stat().st_size / 2**20:.1f} MiB)")
+        return 0
+    except BuildError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,212 @@
+"""Reflection denoiser stages one by one: kernels match the plain reference, every stage is a convex
+combination of its inputs, degenerate neighbourhoods, HDR/finite outputs, history handling."""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import analytic
+from core.camera import look_at_camera
+from core.classify import classify_tiles
+from core.config import SSSRConfig
+from core.blur import resolve_blur
+from core.spatial import resolve_spatial
+from core.temporal import TemporalHistory, resolve_temporal
+from denoise_reference import blur_reference, spatial_reference, temporal_reference
+
+W, H = 64, 36
+CFG = SSSRConfig()
+
+
+def _camera(dx=0.0):
+    cam = analytic.demo_camera(W, H)
+    eye = cam.position + np.array([dx, 0.0, 0.0])
+    return look_at_camera(eye, (0.0 + dx, 2.5, 0.9), width=W, height=H, fov_x_deg=55.0, clip_start=0.1, clip_end=100.0)
+
+
+@pytest.fixture(scope="module")
+def pair():
+    scene = analytic.demo_scene()
+    c0, c1 = _camera(0.0), _camera(0.06)
+    f0 = analytic.render(scene, c0, frame_number=0)
+    f1 = analytic.render(scene, c1, prev_camera=c0, frame_number=1)
+    return f0, f1, classify_tiles(f0, CFG), classify_tiles(f1, CFG)
+
+
+def _noisy(frame, cls, seed, scale=1.0):
+    rng = np.random.default_rng(seed)
+    rad = (frame.radiance * rng.uniform(0.3, 1.7, frame.radiance.shape) * scale).astype(np.float32)
+    return np.where(cls.glossy[..., None], rad, 0.0).astype(np.float32)
+
+
+def _ray_len(frame, cls, seed):
+    rng = np.random.default_rng(seed)
+    return np.where(cls.glossy, rng.uniform(0.5, 4.0, frame.depth.shape), 0.0).astype(np.float32)
+
+
+def _neighbourhood_bounds(img, mask, radius):
+    """Per-pixel, per-channel min/max over the (2r+1)^2 window restricted to mask (and the centre)."""
+    h, w = mask.shape
+    lo = img.astype(np.float64).copy()
+    hi = lo.copy()
+    for j in range(-radius, radius + 1):
+        for i in range(-radius, radius + 1):
+            ys, xs = slice(max(0, j), h + min(0, j)), slice(max(0, i), w + min(0, i))
+            yd, xd = slice(max(0, -j), h + min(0, -j)), slice(max(0, -i), w + min(0, -i))
+            src = img[ys, xs].astype(np.float64)
+            ok = mask[ys, xs][..., None]
+            lo[yd, xd] = np.where(ok, np.minimum(lo[yd, xd], src), lo[yd, xd])
+            hi[yd, xd] = np.where(ok, np.maximum(hi[yd, xd], src), hi[yd, xd])
+    return lo, hi
+
+
+def test_classification_has_denoised_and_mirror_pixels(pair):
+    _, f1, _, c1 = pair
+    assert c1.needs_denoiser.sum() > 300 and c1.mirror.sum() > 20
+
+
+def test_spatial_matches_reference(pair):
+    _, f1, _, c1 = pair
+    rad = _noisy(f1, c1, 1)
+    out, rl, stats = resolve_spatial(rad, _ray_len(f1, c1, 2), f1, c1, CFG)
+    ref = spatial_reference(rad, f1, c1, CFG)
+    np.testing.assert_allclose(out, ref, rtol=2e-4, atol=1e-5)
+    assert stats["pixels"] == int(c1.needs_denoiser.sum())
+    passthrough = ~c1.needs_denoiser
+    assert np.array_equal(out[passthrough], rad[passthrough])  # mirrors and the rest untouched
+
+
+def test_blur_matches_reference(pair):
+    _, f1, _, c1 = pair
+    rad = _noisy(f1, c1, 3)
+    out, stats = resolve_blur(rad, f1, c1, CFG)
+    np.testing.assert_allclose(out, blur_reference(rad, f1, c1, CFG), rtol=1e-5, atol=1e-6)
+    assert np.array_equal(out[~c1.needs_denoiser], rad[~c1.needs_denoiser])
+
+
+def test_temporal_matches_reference(pair):
+    f0, f1, c0, c1 = pair
+    _, _, hist, s0 = resolve_temporal(_noisy(f0, c0, 4), _ray_len(f0, c0, 5), f0, c0, None, CFG)
+    rad1, rl1 = _noisy(f1, c1, 6), _ray_len(f1, c1, 7)
+    out, var, new_hist, stats = resolve_temporal(rad1, rl1, f1, c1, hist, CFG)
+    ref, ref_var, ref_n, choice = temporal_reference(rad1, rl1, f1, c1, hist, CFG)
+    act = c1.needs_denoiser
+    # threshold decisions (F >= 0.9, texel cuts) may flip on a handful of pixels: the kernel uses a
+    # table for exp(); everything else must agree
+    close = np.all(np.abs(out - ref) <= 2e-4 * (1 + np.abs(ref)), axis=-1) & (np.abs(var - ref_var) <= 2e-4)
+    assert np.mean(close[act]) > 0.995, np.mean(close[act])
+    assert np.mean(np.abs(new_hist.samples() - ref_n)[act] <= 1 / 32) > 0.995
+    assert stats["hit_reprojected"] == int(np.sum(choice == 2)) or abs(stats["hit_reprojected"] - np.sum(choice == 2)) <= 3
+    assert stats["hit_reprojected"] > 0 and stats["surface_reprojected"] > 0
+
+
+def test_every_stage_is_a_convex_combination(pair):
+    f0, f1, c0, c1 = pair
+    rad0, rad1 = _noisy(f0, c0, 8), _noisy(f1, c1, 9)
+    rl1 = _ray_len(f1, c1, 10)
+    s, _, _ = resolve_spatial(rad1, rl1, f1, c1, CFG)
+    lo, hi = _neighbourhood_bounds(rad1, c1.glossy, 3)
+    assert np.all(s >= lo.astype(np.float32)) and np.all(s <= hi.astype(np.float32))
+    b, _ = resolve_blur(rad1, f1, c1, CFG)
+    lo, hi = _neighbourhood_bounds(rad1, c1.needs_denoiser, 2)
+    assert np.all(b >= lo.astype(np.float32)) and np.all(b <= hi.astype(np.float32))
+    # temporal: within [min, max] of the 3x3 current neighbourhood and the history values
+    _, _, hist, _ = resolve_temporal(rad0, rl1, f0, c0, None, CFG)
+    t, var, _, _ = resolve_temporal(rad1, rl1, f1, c1, hist, CFG)
+    lo, hi = _neighbourhood_bounds(rad1, c1.glossy, 1)
+    hmin = hist.radiance[c0.glossy].min(axis=0)
+    hmax = hist.radiance[c0.glossy].max(axis=0)
+    assert np.all(t >= np.minimum(lo, hmin).astype(np.float32)) and np.all(t <= np.maximum(hi, hmax).astype(np.float32))
+    assert np.all((var >= 0) & (var <= 1))
+
+
+def _single_pixel_case(h=9, w=11):
+    """One glossy pixel with no glossy neighbour: a zero-weight neighbourhood."""
+    cam = look_at_camera((0, -5, 0), (0, 0, 0), width=w, height=h)
+    normal = np.zeros((h, w, 3), np.float32)
+    normal[..., 1] = -1
+    depth = np.full((h, w), 5.0, np.float32)
+    rough = np.ones((h, w), np.float32)
+    rough[4, 5] = 0.3
+    f = analytic.Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.zeros((h, w, 3)), camera=cam)
+    return f, classify_tiles(f, CFG)
+
+
+def test_isolated_pixel_and_zero_weights():
+    f, cls = _single_pixel_case()
+    assert cls.needs_denoiser.sum() == 1
+    rad = np.zeros((9, 11, 3), np.float32)
+    rad[4, 5] = (2.0, 3.0, 4.0)
+    s, _, _ = resolve_spatial(rad, np.ones((9, 11), np.float32), f, cls, CFG)
+    b, _ = resolve_blur(s, f, cls, CFG)
+    _, _, hist, _ = resolve_temporal(s, np.ones((9, 11), np.float32), f, cls, None, CFG)
+    t, var, _, _ = resolve_temporal(s, np.ones((9, 11), np.float32), f, cls, hist, CFG)
+    for img in (s, b, t):
+        assert np.array_equal(img[4, 5], rad[4, 5])
+        assert np.count_nonzero(img) == 3
+    # neighbours whose normals face away / depth far off give zero weight: centre kept
+    f2 = dataclasses.replace(f, normal=f.normal.copy(), depth=f.depth.copy())
+    f2.roughness[:] = 0.3
+    f2.normal[:] = (0, 1, 0)
+    f2.normal[4, 5] = (0, -1, 0)
+    f2.depth[:] = 50.0
+    f2.depth[4, 5] = 5.0
+    cls2 = classify_tiles(f2, CFG)
+    rad2 = np.full((9, 11, 3), 7.0, np.float32)
+    rad2[4, 5] = 1.0
+    s2, _, _ = resolve_spatial(rad2, np.ones((9, 11), np.float32), f2, cls2, CFG)
+    assert np.array_equal(s2[4, 5], rad2[4, 5])
+
+
+@pytest.mark.parametrize("scale", [1.0, 65504.0, 3.0e38])
+def test_hdr_inputs_stay_finite_and_in_range(pair, scale):
+    f0, f1, c0, c1 = pair
+    rad0 = np.minimum(_noisy(f0, c0, 11).astype(np.float64) * scale, 3.0e38).astype(np.float32)
+    rad1 = np.minimum(_noisy(f1, c1, 12).astype(np.float64) * scale, 3.0e38).astype(np.float32)
+    rl1 = _ray_len(f1, c1, 13)
+    s, rl, _ = resolve_spatial(rad1, rl1, f1, c1, CFG)
+    _, _, hist, _ = resolve_temporal(rad0, rl1, f0, c0, None, CFG)
+    t, var, new_hist, _ = resolve_temporal(s, rl, f1, c1, hist, CFG)
+    b, _ = resolve_blur(t, f1, c1, CFG)
+    top = max(rad0.max(), rad1.max())
+    for img in (s, t, b, var, new_hist.radiance):
+        assert np.all(np.isfinite(img))
+    for img in (s, t, b):
+        assert img.min() >= 0 and img.max() <= top
+
+
+def test_first_frame_history_and_camera_cut(pair):
+    f0, f1, c0, c1 = pair
+    rad = _noisy(f0, c0, 14)
+    out, var, hist, stats = resolve_temporal(rad, _ray_len(f0, c0, 1), f0, c0, None, CFG)
+    assert np.array_equal(out, rad)
+    assert np.all(var[c0.needs_denoiser] == 1) and np.all(var[~c0.needs_denoiser] == 0)
+    assert np.all(hist.samples()[c0.glossy] == 1) and np.all(hist.samples()[~c0.glossy] == 0)
+    assert isinstance(hist, TemporalHistory) and hist.frame_number == 0
+    with pytest.raises(ValueError):
+        out[0, 0, 0] = 1.0  # the returned buffers are the history's and read-only
+    # history of another size: no crash, everything restarts
+    small = analytic.render(analytic.demo_scene(), analytic.demo_camera(32, 18))
+    _, _, h_small, _ = resolve_temporal(np.zeros((18, 32, 3), np.float32), None, small, classify_tiles(small, CFG), None, CFG)
+    o2, v2, _, st = resolve_temporal(_noisy(f1, c1, 15), _ray_len(f1, c1, 2), f1, c1, h_small, CFG)
+    assert "history is 32x18" in st["history"] and np.all(v2[c1.needs_denoiser] == 1)
+    # an unrelated camera: all history rejected, no crash
+    far = look_at_camera((30, 30, 30), (0, 0, 0), width=W, height=H)
+    fa = analytic.render(analytic.demo_scene(), far)
+    ca = classify_tiles(fa, CFG)
+    _, va, _, sa = resolve_temporal(_noisy(fa, ca, 16), _ray_len(fa, ca, 3), fa, ca, hist, CFG)
+    # (a few floor pixels may really see the same floor point with the same normal and depth)
+    assert sa["rejected"] >= 0.8 * sa["pixels"] and np.all(np.isfinite(va))
+    # the old history was not touched by any of this
+    assert np.array_equal(hist.radiance, rad)
+
+
+def test_mirrors_pass_through_and_are_stored(pair):
+    f0, f1, c0, c1 = pair
+    rad0, rad1 = _noisy(f0, c0, 17), _noisy(f1, c1, 18)
+    _, _, hist, _ = resolve_temporal(rad0, None, f0, c0, None, CFG)
+    t, var, h1, _ = resolve_temporal(rad1, _ray_len(f1, c1, 4), f1, c1, hist, CFG)
+    m = c1.mirror
+    assert np.array_equal(t[m], rad1[m]) and np.all(var[m] == 0) and np.all(h1.samples()[m] == 1)

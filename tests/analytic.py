@@ -227,7 +227,11 @@ def _material_arrays(scene, hit):
         alb = np.broadcast_to(np.asarray(mat.albedo, np.float64), (int(sel.sum()), 3)).copy()
         if mat.checker is not None:
             second, size = mat.checker
-            q = np.floor(pl[sel] / size).astype(np.int64)
+            # planes: in-plane coordinates only (local z is ~0 with rounding noise that would flip
+            # the parity); solids: offset so faces on cell boundaries do not flicker
+            q = np.floor(pl[sel] / size + 1e-7).astype(np.int64)
+            if isinstance(o.shape, Plane):
+                q = q[:, :2]
             odd = (q.sum(axis=1) & 1).astype(bool)
             alb[odd] = np.asarray(second, np.float64)
         albedo[sel] = alb
@@ -404,4 +408,4 @@ def mirror_wall_scene(wall_height=6.0) -> Scene:
 
 
 def mirror_wall_camera(width=320, height=180) -> Camera:
-    return look_at_camera((0.0, -3.0, 1.5), (0.0, 5.0, 0.6), width=width, height=height, fov_x_deg=60.0)
+    return look_at_camera((0.0, -3.0, 1.5), (0.0, 5.0, -0.5), width=width, height=height, fov_x_deg=60.0)

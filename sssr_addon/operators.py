@@ -150,6 +150,10 @@ class _RenderSSSR:
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        return self.start_modal(context)
+
+    def start_modal(self, context):
+        """Prepare the job and hand the steps to the timer-driven modal handler."""
         try:
             self._job = self._make_job(context)
             self._job.prepare()
@@ -220,6 +224,8 @@ class _RenderSSSR:
             self._status(context, f"SSSR frame {self._core_done}/{len(self._job.core_frames)}")
             return {"RUNNING_MODAL"}
         self._thread.join()
+        if self._error is None:
+            wm.progress_update(self._total)
         self._cleanup(context)
         if self._error is not None:
             return self._fail(context, self._error)

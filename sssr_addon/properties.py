@@ -28,6 +28,16 @@ def _apply_preset(self, context):
     self.samples_per_quad = str(values.get("samples_per_quad", _DEFAULTS.get("samples_per_quad", 1)))
 
 
+def _show_debug_view(self, context):
+    import os
+    if self.last_output and os.path.isfile(self.last_output):
+        from .operators import show_layer
+        try:
+            show_layer(context, self.last_output, self.debug_view)
+        except Exception:  # a stale or unreadable result: the Show Layer button reports why
+            pass
+
+
 class SSSRSceneSettings(bpy.types.PropertyGroup):
     preset: EnumProperty(name="Preset", items=_PRESET_ITEMS, default="balanced", update=_apply_preset,
                          description="Named set of SSSR and denoiser settings (the fields below override it)")
@@ -47,6 +57,7 @@ class SSSRSceneSettings(bpy.types.PropertyGroup):
                                description="Where the passes and results are written ('//' = next to the "
                                            ".blend; an unsaved file uses the temporary folder)")
     debug_view: EnumProperty(name="Show", items=DEBUG_LAYERS, default="Composite",
+                             update=_show_debug_view,
                              description="Which result layer the SSSR Result image shows")
     # last run (read-only in the UI)
     last_seconds: FloatProperty(name="Time", default=0.0, options={"SKIP_SAVE"})

@@ -361,3 +361,105 @@ def test_batch_as_blender_script(scene_blend, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert (out / "frame_0002.sssr.exr").is_file() and (out / "frame_0002.sssr.json").is_file()
     assert not (out / "frame_0001.sssr.exr").exists()
+
+
+MODAL_SCRIPT = r'''
+import json, sys, types
+from pathlib import Path
+sys.path.insert(0, sys.argv[1])
+import bpy
+import sssr_addon
+from sssr_addon import operators
+sssr_addon.register()
+blend, out_dir, result_path = sys.argv[2:5]
+
+class WM:
+    """Stands in for the window manager of a UI session (the bpy module has no window)."""
+    def __init__(self): self.calls = []
+    def progress_begin(self, a, b): self.calls.append(("begin", a, b))
+    def progress_update(self, v): self.calls.append(("update", v))
+    def progress_end(self): self.calls.append(("end",))
+    def event_timer_add(self, dt, window=None): return "timer"
+    def event_timer_remove(self, t): self.calls.append(("timer_removed",))
+    def modal_handler_add(self, op): self.calls.append(("modal",))
+    windows = ()
+
+class Workspace:
+    def __init__(self): self.texts = []
+    def status_text_set(self, t): self.texts.append(t)
+
+class Op(operators._RenderSSSR):  # the operator's logic, outside Blender's registration
+    frames_mode = "RANGE"
+    def __init__(self): self.reports = []
+    def report(self, kind, msg): self.reports.append([sorted(kind), msg])
+
+def context():
+    return types.SimpleNamespace(scene=bpy.context.scene, window=object(), window_manager=WM(),
+                                 workspace=Workspace())
+
+def event(kind, value="NOTHING"):
+    return types.SimpleNamespace(type=kind, value=value)
+
+def fresh():
+    bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
+    sc = bpy.context.scene
+    sc.render.resolution_x, sc.render.resolution_y, sc.render.resolution_percentage = 64, 36, 100
+    sc.cycles.samples = 4
+    sc.frame_start, sc.frame_end = 1, 3
+    sc.sssr.output_dir = out_dir
+    return sc
+
+res = {}
+# 1. run to completion through timer events
+sc = fresh(); ctx = context(); op = Op()
+state = op.start_modal(ctx)
+steps = 0
+while state == {"RUNNING_MODAL"} and steps < 100000:
+    state = op.modal(ctx, event("TIMER")); steps += 1
+    if state == {"RUNNING_MODAL"} and op._thread is not None:
+        op._thread.join(0.01)
+res["complete"] = {"state": sorted(state), "reports": op.reports, "wm": ctx.window_manager.calls,
+                   "status": ctx.workspace.texts[-1], "files": sorted(p.name for p in Path(out_dir).iterdir())}
+# 2. Esc after the second frame is rendered: cancelled, nothing half-written
+import shutil; shutil.rmtree(out_dir)
+sc = fresh(); ctx = context(); op = Op()
+state = op.start_modal(ctx)
+state = op.modal(ctx, event("TIMER"))
+state = op.modal(ctx, event("TIMER"))
+state = op.modal(ctx, event("ESC", "PRESS"))
+while state == {"RUNNING_MODAL"}:
+    state = op.modal(ctx, event("TIMER"))
+res["cancelled"] = {"state": sorted(state), "reports": op.reports, "wm": ctx.window_manager.calls,
+                    "files": sorted(str(p.relative_to(out_dir)) for p in Path(out_dir).rglob("*"))}
+json.dump(res, open(result_path, "w"), indent=1)
+'''
+
+
+def test_modal_operator_progress_and_esc(scene_blend, tmp_path):
+    """The timer-driven path a UI click takes: progress in the status bar, Esc cancels between
+    frames and leaves only complete files."""
+    script = tmp_path / "modal.py"
+    script.write_text(MODAL_SCRIPT)
+    out, result = tmp_path / "out", tmp_path / "result.json"
+    r = subprocess.run([PY, str(script), str(ROOT), str(scene_blend), str(out), str(result)], cwd=str(tmp_path),
+                       capture_output=True, text=True, env=_env(), timeout=600)
+    assert r.returncode == 0 and result.is_file(), (r.stdout + r.stderr)[-4000:]
+    res = json.loads(result.read_text())
+
+    done = res["complete"]
+    assert done["state"] == ["FINISHED"], done
+    assert done["wm"][0] == ["begin", 0, 6] and done["wm"][-1] == ["end"]
+    assert ["update", 6] in done["wm"]
+    assert done["status"] is None  # status bar text cleared
+    assert "3 frame(s)" in done["reports"][-1][1] and "rays traced" in done["reports"][-1][1]
+    for f in (1, 2, 3):
+        assert f"frame_{f:04d}.sssr.exr" in done["files"] and f"frame_{f:04d}.sssr.json" in done["files"]
+
+    cancelled = res["cancelled"]
+    assert cancelled["state"] == ["CANCELLED"]
+    assert cancelled["reports"][-1][0] == ["WARNING"] and "cancelled" in cancelled["reports"][-1][1].lower()
+    assert cancelled["wm"][-1] == ["end"]
+    files = cancelled["files"]
+    assert not [f for f in files if Path(f).name.startswith(".")], files  # no temporaries
+    assert "passes/frame_0001.exr" in files and "passes/frame_0002.exr" in files
+    assert "passes/frame_0003.exr" not in files and not [f for f in files if f.endswith(".sssr.exr")]

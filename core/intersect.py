@@ -33,7 +33,7 @@ from .blue_noise import blue_noise_for_frame
 from .buffers import TraceResult
 from .config import SSSRConfig
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
-from .vndf import sample_reflection
+from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
 _SELF_HIT_PX = 2.0
@@ -126,17 +126,13 @@ def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip
         tz = (s - oz) * iz if dz < 0.0 else _BIG
         tmin = min(tx, ty, tz)
         above = s < pz
+        # branch-free form of FFX's update (selects instead of unpredictable branches)
+        t = tmin if above else t
+        px = ox + t * dx
+        py = oy + t * dy
+        pz = oz + t * dz
         skipped = above and tmin != tz
-        if above:
-            t = tmin
-            px = ox + t * dx
-            py = oy + t * dy
-            pz = oz + t * dz
-        if skipped:
-            if mip < max_mip:
-                mip += 1
-        else:
-            mip -= 1
+        mip = min(mip + 1, max_mip) if skipped else mip - 1
         i += 1
     on = px >= 0.0 and px < width and py >= 0.0 and py < height
     return px, py, pz, i, on
@@ -166,13 +162,13 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
         nx = n_to_view[0, 0] * wx + n_to_view[0, 1] * wy + n_to_view[0, 2] * wz
         ny = n_to_view[1, 0] * wx + n_to_view[1, 1] * wy + n_to_view[1, 2] * wz
         nz = n_to_view[2, 0] * wx + n_to_view[2, 1] * wy + n_to_view[2, 2] * wz
+        p1 = noise[row & 127, col & 127, 0]
+        p2 = noise[row & 127, col & 127, 1]
         if ortho:
             # orthographic view rays are parallel to -Z
-            lx, ly, lz = sample_reflection(0.0, 0.0, -1.0, nx, ny, nz, a,
-                                           noise[row & 127, col & 127, 0], noise[row & 127, col & 127, 1])
+            lx, ly, lz = sample_reflection_disk(0.0, 0.0, -1.0, nx, ny, nz, a, p1, p2)
         else:
-            lx, ly, lz = sample_reflection(vx, vy, vz, nx, ny, nz, a,
-                                           noise[row & 127, col & 127, 0], noise[row & 127, col & 127, 1])
+            lx, ly, lz = sample_reflection_disk(vx, vy, vz, nx, ny, nz, a, p1, p2)
         # screen-space direction, with the end point kept in front of the camera
         w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
         wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
@@ -283,6 +279,20 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
             out_hit[tr, tc, 1] = hpy
 
 
+@njit(cache=True, parallel=True)
+def _clear(rad, length, conf, hit):
+    h, w = length.shape
+    for y in prange(h):
+        for x in range(w):
+            rad[y, x, 0] = 0.0
+            rad[y, x, 1] = 0.0
+            rad[y, x, 2] = 0.0
+            length[y, x] = 0.0
+            conf[y, x] = 0.0
+            hit[y, x, 0] = np.nan
+            hit[y, x, 1] = np.nan
+
+
 def _matrices(camera):
     proj = np.ascontiguousarray(camera.projection, np.float64)
     w2c3 = camera.world_to_camera[:3, :3]
@@ -303,13 +313,14 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     h, w = frame.height, frame.width
     cam = frame.camera
     proj, n_to_view, c2w3 = _matrices(cam)
-    noise = blue_noise_for_frame(int(frame_index) + int(cfg.seed))
+    noise = disk_table(blue_noise_for_frame(int(frame_index) + int(cfg.seed)))
     rays = np.ascontiguousarray(classification.ray_list, np.int32)
     n = rays.shape[0]
-    out_rad = np.zeros((h, w, 3), np.float32)
-    out_len = np.zeros((h, w), np.float32)
-    out_conf = np.zeros((h, w), np.float32)
-    out_hit = np.full((h, w, 2), np.nan, np.float32)
+    out_rad = np.empty((h, w, 3), np.float32)
+    out_len = np.empty((h, w), np.float32)
+    out_conf = np.empty((h, w), np.float32)
+    out_hit = np.empty((h, w, 2), np.float32)
+    _clear(out_rad, out_len, out_conf, out_hit)  # parallel first touch
     out_iter = np.zeros(n, np.int32)
     out_rayhit = np.zeros((n, 3), np.float32)
     dbg_o = np.zeros((n if debug else 0, 3), np.float64)

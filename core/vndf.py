@@ -105,6 +105,23 @@ def sample_reflection_np(view_dir, normal, alpha, u1, u2):
 @njit(cache=True, error_model="numpy")
 def sample_reflection(vx, vy, vz, nx, ny, nz, alpha, u1, u2):
     """Reflected view-space direction (lx, ly, lz), unit. v = camera->point (any length), n normal."""
+    r = math.sqrt(u1)
+    phi = 2.0 * math.pi * u2
+    return sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, r * math.cos(phi), r * math.sin(phi))
+
+
+def disk_table(noise):
+    """Heitz step 3 (concentric-free polar map r = sqrt(u1), phi = 2 pi u2) of a noise tile, done once
+    per frame so the trace kernel skips sqrt/sin/cos per ray: (..., 2) float64 (t1, t2)."""
+    u = np.asarray(noise, np.float64)
+    r = np.sqrt(u[..., 0])
+    phi = 2.0 * np.pi * u[..., 1]
+    return np.ascontiguousarray(np.stack([r * np.cos(phi), r * np.sin(phi)], -1))
+
+
+@njit(cache=True, error_model="numpy")
+def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
+    """sample_reflection with the unit-disk point (p1, p2) of Heitz step 3 given."""
     vl = math.sqrt(vx * vx + vy * vy + vz * vz)
     if vl < 1e-30:
         vx, vy, vz, vl = 0.0, 0.0, -1.0, 1.0
@@ -153,10 +170,6 @@ def sample_reflection(vx, vy, vz, nx, ny, nz, alpha, u1, u2):
         t2x = hy * t1z - hz * t1y
         t2y = hz * t1x - hx * t1z
         t2z = hx * t1y - hy * t1x
-        r = math.sqrt(u1)
-        phi = 2.0 * math.pi * u2
-        p1 = r * math.cos(phi)
-        p2 = r * math.sin(phi)
         sw = 0.5 * (1.0 + hz)
         p2 = (1.0 - sw) * math.sqrt(max(0.0, 1.0 - p1 * p1)) + sw * p2
         p3 = math.sqrt(max(0.0, 1.0 - p1 * p1 - p2 * p2))

@@ -11,11 +11,12 @@ STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt | cks
 export NUMBA_CACHE_DIR ?= $(HOME)/.cache/blender-sssr/numba
 export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
 
-.PHONY: demo test venv bench extension clean help
+.PHONY: demo test venv bench study extension clean help
 help:
 	@echo "make demo   - render demo.blend and run SSSR on it (output in out/demo/)"
 	@echo "make test   - run the test suite"
 	@echo "make bench  - per-stage timing benchmark (1920x1080 analytic frame)"
+	@echo "make study  - accuracy-versus-time study (docs/accuracy.md, docs/accuracy.png; ~15 min)"
 	@echo "make extension - build the installable Blender extension zip in dist/"
 
 venv: $(STAMP)
@@ -36,6 +37,9 @@ test: venv
 
 bench: venv
 	$(PY) -m core bench
+
+study: venv
+	$(PY) -m core study
 
 extension: venv
 	$(PY) tools/build_extension.py

@@ -63,9 +63,16 @@ def main(argv=None) -> int:
     p.add_argument("--height", type=int, default=1080)
     p.add_argument("--repeats", type=int, default=5)
 
+    p = sub.add_parser("study", help="accuracy-versus-time study: writes docs/accuracy.md, docs/accuracy.png "
+                       "and core/preset_expectations.json (about 15 minutes; --quick: under a minute)")
+    p.add_argument("--quick", action="store_true", help="reduced form (tiny resolution, two knobs) into out/study-quick/")
+    p.add_argument("--out", default=None, help="output folder (default docs/, or out/study-quick/ with --quick)")
+    p.add_argument("--no-cycles", action="store_true", help="analytic scenes only (no bpy renders)")
+
     args = ap.parse_args(argv)
     try:
-        return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings, "bench": cmd_bench}[args.cmd](args)
+        return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings, "bench": cmd_bench,
+                "study": cmd_study}[args.cmd](args)
     except SSSRError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -127,6 +134,12 @@ def cmd_settings(args) -> int:
 def cmd_bench(args) -> int:
     from .bench import main as bench_main
     return bench_main(args)
+
+
+def cmd_study(args) -> int:
+    from .study import run_study
+    run_study(quick=args.quick, out_dir=args.out, cycles=not args.no_cycles)
+    return 0
 
 
 if __name__ == "__main__":

@@ -5,7 +5,8 @@ Separable binomial weights (1, 4, 6, 4, 1)/16 per axis times a roughness-only ed
 on perceptual roughness (frame.roughness, the unit every roughness setting in core/config.py uses;
 DN1.0 applies the same sigmas to GGX alpha, which is a looser stop for r > 0.5 and a stricter one
 below). Only needs_denoiser pixels of flagged tiles are written; neighbours must be glossy and not
-mirrors (needs_denoiser). The centre has weight 36/256, so the weight sum never vanishes; float64
+mirrors (needs_denoiser). Neighbour weights are also scaled by min(1, (r / spatial_full_roughness)^2),
+as in core/spatial.py (not in DN1.0: its fixed 5x5 blurs shiny reflections). The centre has weight 36/256, so the weight sum never vanishes; float64
 accumulation rounded once to float32 keeps the result within [min, max] of the contributing taps.
 """
 from __future__ import annotations
@@ -17,13 +18,13 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import check_tiles, f32c, smoothstep
+from .denoise_common import check_tiles, f32c, lobe_scale, neighbour_scale, smoothstep
 
 BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 
 
 @njit(cache=True, parallel=True)
-def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, out):
+def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, use_nscale, out):
     h, w = rough.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -47,6 +48,9 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, out):
                         continue
                     cnt += 1
                     rc = float(rough[y, x])
+                    lobe = lobe_scale(rc, r_full)
+                    if use_nscale:
+                        lobe *= nscale[y, x]
                     ar = 0.0
                     ag = 0.0
                     ab = 0.0
@@ -66,7 +70,7 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, out):
                                 dr = abs(float(rough[qy, qx]) - rc)
                                 if dr >= s_max and s_max > s_min:
                                     continue
-                                wq = ky * kern[i + 2]
+                                wq = lobe * ky * kern[i + 2]
                                 if dr > s_min:
                                     wq *= 1.0 - smoothstep(s_min, s_max, dr)
                             if wq <= 0.0:
@@ -85,10 +89,11 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, out):
 
 
 def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cfg: SSSRConfig,
-                 out: np.ndarray | None = None):
+                 out: np.ndarray | None = None, history=None):
     """Edge-aware blur. Returns (radiance (H, W, 3) float32, stats). `out` may be a spare buffer
     (e.g. the spatial result, no longer needed once temporal has run) to avoid an allocation; it
-    must not be `radiance` itself."""
+    must not be `radiance` itself. With `history` (this frame's new TemporalHistory) neighbour
+    weights shrink to max(0.1, 1/n) of the sample count, as in resolve_spatial."""
     t0 = time.perf_counter()
     h, w = frame.depth.shape
     rad = f32c(radiance)
@@ -99,8 +104,10 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     elif out is rad or np.shares_memory(out, rad):
         raise ValueError("resolve_blur: out must not alias the input radiance.")
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
+    nscale, use_nscale = neighbour_scale(history, h, w)
     touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
                            tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
-                           float(cfg.blur_roughness_sigma_max), out)
+                           float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
+                           nscale, use_nscale, out)
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

@@ -79,6 +79,11 @@ class SSSRConfig:
         0.02, 1e-6, 10.0, "Sigma of the spatial Gaussian on relative view-depth difference "
         "|d_c - d_q| / d_c. DN1.0 uses 0.02 on raw device depth, which depends on the clip range; "
         "relative depth is scale-free.")
+    spatial_full_roughness: float = _f(
+        0.3, 0.0, 1.0, "Perceptual roughness from which the spatial resolve and the blur share "
+        "neighbours at full weight; below it neighbour weights scale with alpha / alpha_full "
+        "(a shinier lobe covers fewer pixels, so a fixed 7x7 / 5x5 kernel would blur mirror-like "
+        "reflections; the role of DN1.2's variance-scaled prefilter weight). 0 = always full.")
     # ---- denoiser: temporal ---------------------------------------------------------------
     temporal_stability: float = _f(
         0.95, 0.0, 0.999, "History weight of the temporal blend for a fully converged pixel "

@@ -85,6 +85,28 @@ def exp_neg(e):
     return EXP_LUT[i] + f * (EXP_LUT[i + 1] - EXP_LUT[i])
 
 
+@njit(cache=True, inline="always")
+def lobe_scale(r, r_full):
+    """Neighbour weight scale min(1, (r / r_full)^2) = alpha / alpha_full; 1 when r_full = 0."""
+    if r_full <= 0.0 or r >= r_full:
+        return 1.0
+    t = r / r_full
+    return t * t
+
+
+# DN1.2 shrinks its spatial filter as the history converges (prefilter neighbour weight
+# max(0.1, 1 - exp(-4.4 var))); here the same floor on the sample count: max(0.1, 1 / n).
+MIN_NEIGHBOUR_SCALE = 0.1
+
+
+def neighbour_scale(history, h, w):
+    """(scale (H, W) float32, used) from a TemporalHistory's sample counts, or a dummy."""
+    if history is None or tuple(history.depth.shape) != (h, w):
+        return np.ones((1, 1), np.float32), False
+    n = history.sample_count.astype(np.float32) * np.float32(1.0 / SAMPLE_SCALE)
+    return np.maximum(np.float32(MIN_NEIGHBOUR_SCALE), np.float32(1.0) / np.maximum(n, np.float32(1.0))), True
+
+
 def sigma_as_int(sigma: float) -> int:
     return int(sigma) if float(sigma).is_integer() and sigma <= 1 << 20 else -1
 

@@ -13,7 +13,9 @@ length is passed through, as in DN1.0 (hit reprojection wants the pixel's own hi
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
 for non-finite weights) falls back to the centre. Both edge stops share one exp (table, see
-denoise_common.exp_neg): w = exp(-(0.5 rel^2 - sigma ln(n.n'))).
+denoise_common.exp_neg): w = exp(-(0.5 rel^2 - sigma ln(n.n'))). Neighbour weights are scaled by
+min(1, (r / spatial_full_roughness)^2) (see the field): below that roughness the reflection lobe
+covers fewer pixels than the 7x7 footprint, and DN1.0's fixed kernel blurs shiny reflections.
 """
 from __future__ import annotations
 
@@ -24,11 +26,11 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import HALTON_OFFSETS, check_tiles, exp_neg, f32c
+from .denoise_common import HALTON_OFFSETS, check_tiles, exp_neg, f32c, lobe_scale, neighbour_scale
 
 
 @njit(cache=True, parallel=True)
-def _spatial_kernel(rad, depth, normal, glossy, needs, tiles, offsets, nsig, inv_dsig, out):
+def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, inv_dsig, r_full, nscale, use_nscale, out):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -64,6 +66,9 @@ def _spatial_kernel(rad, depth, normal, glossy, needs, tiles, offsets, nsig, inv
                     ab = float(rad[y, x, 2])
                     ws = 1.0
                     inv_dc = 1.0 / dc if dc > 1e-30 else 0.0
+                    lobe = lobe_scale(float(rough[y, x]), r_full)
+                    if use_nscale:
+                        lobe *= nscale[y, x]
                     for k in range(n_off):
                         qx = x + sx * offsets[k, 0]
                         qy = y + sy * offsets[k, 1]
@@ -76,7 +81,7 @@ def _spatial_kernel(rad, depth, normal, glossy, needs, tiles, offsets, nsig, inv
                         e = 0.5 * rel * rel
                         if nd < 0.9999995:  # pow(nd, sigma) = exp(sigma ln nd); 1 for equal normals
                             e -= nsig * np.log(float(nd))
-                        wq = exp_neg(e)
+                        wq = lobe * exp_neg(e)
                         if wq <= 0.0:
                             continue
                         ar += wq * rad[qy, qx, 0]
@@ -97,9 +102,11 @@ def _spatial_kernel(rad, depth, normal, glossy, needs, tiles, offsets, nsig, inv
 
 
 def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classification: Classification,
-                    cfg: SSSRConfig, out: np.ndarray | None = None):
+                    cfg: SSSRConfig, out: np.ndarray | None = None, history=None):
     """Spatial resolve. Returns (radiance (H, W, 3) float32 new array or `out`, ray_length (passed
-    through, the same array), stats)."""
+    through, the same array), stats). With `history` (last frame's TemporalHistory) neighbour
+    weights shrink to max(0.1, 1/n) of the pixel's sample count (DN1.2-style: once the history has
+    converged, the spatial filter's bias would dominate its noise reduction)."""
     t0 = time.perf_counter()
     h, w = frame.depth.shape
     rad = f32c(radiance)
@@ -108,11 +115,13 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
     if out is None:
         out = np.empty_like(rad)
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
-    touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal),
+    nscale, use_nscale = neighbour_scale(history, h, w)
+    touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness),
                               np.ascontiguousarray(classification.glossy, dtype=np.bool_),
                               np.ascontiguousarray(classification.needs_denoiser, dtype=np.bool_),
                               tiles, HALTON_OFFSETS, float(cfg.spatial_normal_sigma),
-                              1.0 / float(cfg.spatial_depth_sigma), out)
+                              1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
+                              nscale, use_nscale, out)
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
              "ms": (time.perf_counter() - t0) * 1e3}
     return out, ray_length, stats

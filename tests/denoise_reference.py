@@ -22,6 +22,11 @@ def _smoothstep(e0, e1, x):
     return t * t * (3 - 2 * t)
 
 
+def _lobe(r, cfg):
+    rf = cfg.spatial_full_roughness
+    return 1.0 if rf <= 0 or r >= rf else (r / rf) ** 2
+
+
 def _active(cls, y, x):
     return bool(cls.needs_denoiser[y, x]) and bool(cls.tile_needs_denoiser[y // 8, x // 8])
 
@@ -38,6 +43,7 @@ def spatial_reference(radiance, frame, cls, cfg):
             nc = frame.normal[y, x].astype(np.float64)
             acc = radiance[y, x].astype(np.float64).copy()
             ws = 1.0
+            lobe = _lobe(float(frame.roughness[y, x]), cfg)
             for ox, oy in HALTON_OFFSETS:
                 qx, qy = x + sx * ox, y + sy * oy
                 if not (0 <= qx < w and 0 <= qy < h) or not cls.glossy[qy, qx]:
@@ -46,7 +52,7 @@ def spatial_reference(radiance, frame, cls, cfg):
                 if nd <= 0:
                     continue
                 rel = abs(dc - float(frame.depth[qy, qx])) / dc / cfg.spatial_depth_sigma
-                wq = min(nd, 1.0) ** cfg.spatial_normal_sigma * math.exp(-0.5 * rel * rel)
+                wq = lobe * min(nd, 1.0) ** cfg.spatial_normal_sigma * math.exp(-0.5 * rel * rel)
                 acc += wq * radiance[qy, qx]
                 ws += wq
             out[y, x] = acc / ws
@@ -69,8 +75,8 @@ def blur_reference(radiance, frame, cls, cfg):
                     if not (0 <= qx < w and 0 <= qy < h) or not cls.needs_denoiser[qy, qx]:
                         continue
                     dr = abs(float(frame.roughness[qy, qx]) - float(frame.roughness[y, x]))
-                    stop = 1.0 if (i == 0 and j == 0) else 1.0 - _smoothstep(
-                        cfg.blur_roughness_sigma_min, cfg.blur_roughness_sigma_max, dr)
+                    stop = 1.0 if (i == 0 and j == 0) else _lobe(float(frame.roughness[y, x]), cfg) * (1.0 - _smoothstep(
+                        cfg.blur_roughness_sigma_min, cfg.blur_roughness_sigma_max, dr))
                     wq = k[i + 2] * k[j + 2] * stop
                     acc += wq * radiance[qy, qx]
                     ws += wq

@@ -21,6 +21,16 @@ from .errors import SSSRInputError
 EXR_MAGIC = b"\x76\x2f\x31\x01"
 
 
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+# mkstemp creates 0600 files; results get the mode an ordinary open() would give them.
+FILE_MODE = _umask_mode()
+
+
 def read_channels(path) -> tuple[dict[str, np.ndarray], dict]:
     """All channels of all parts as {full channel name: (H, W) array}, and the first part's header
     merged with the custom attributes of the others."""
@@ -133,6 +143,7 @@ def write_layers(path, layers: dict[str, np.ndarray], header: dict | None = None
     os.close(fd)
     try:
         OpenEXR.File(parts).write(tmp)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         try:

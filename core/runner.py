@@ -11,7 +11,7 @@ import OpenEXR
 
 from .config import SSSRConfig
 from .errors import SSSRInputError
-from .exr import EXR_MAGIC, write_layers
+from .exr import EXR_MAGIC, FILE_MODE, write_layers
 from .frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame
 
@@ -33,15 +33,15 @@ def header_meta(path) -> tuple[str, int, int, int]:
             if fh.read(4) != EXR_MAGIC:
                 raise SSSRInputError(f"{path} is not an OpenEXR file; give the multilayer EXR the SSSR add-on renders.")
         with OpenEXR.File(path, header_only=True) as f:
-            h = f.parts[0].header
+            h = dict(f.parts[0].header)  # the binding's header is gone once the file closes
+            dw = h["dataWindow"]
+            w, hh = int(dw[1][0] - dw[0][0] + 1), int(dw[1][1] - dw[0][1] + 1)
     except SSSRInputError:
         raise
     except OSError as e:
         raise SSSRInputError(f"{path}: cannot be opened ({e.strerror}).") from None
     except Exception:
         raise SSSRInputError(f"{path} is truncated or corrupt and cannot be read; render it again.") from None
-    dw = h["dataWindow"]
-    w, hh = int(dw[1][0] - dw[0][0] + 1), int(dw[1][1] - dw[0][1] + 1)
     return path, int(h.get("sssrFrame", h.get("Frame", 0)) or 0), w, hh
 
 
@@ -51,6 +51,7 @@ def write_json_atomic(path: Path, data: dict) -> None:
     try:
         with os.fdopen(fd, "w") as fh:
             json.dump(data, fh, indent=2, default=_json_default)
+        os.chmod(tmp, FILE_MODE)
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -214,7 +214,6 @@ class Job:
         if missing:
             raise JobError(f"Pass EXR {missing[0]} is missing; run again to render it.")
         self.work.mkdir(parents=True, exist_ok=True)
-        _work_around_header_meta(runner, paths[0])
         n = len(paths)
 
         def on_frame(i, total, report):
@@ -276,28 +275,6 @@ class Job:
     def result_for(self, frame: int) -> Optional[Path]:
         exr, js = self.result_paths(frame)
         return exr if exr.is_file() and js.is_file() else None
-
-
-def _work_around_header_meta(runner, probe) -> None:
-    """core.runner.header_meta (as of commit e2949b1) reads the header dict after its OpenEXR file
-    is closed, when the binding has already dropped 'dataWindow' (KeyError). Until the core fixes it,
-    use a copy that reads the size while the file is open. Does nothing once the core works."""
-    try:
-        runner.header_meta(str(probe))
-        return
-    except KeyError:
-        pass
-    import OpenEXR
-
-    def header_meta(path):
-        path = str(path)
-        with OpenEXR.File(path, header_only=True) as f:
-            h = f.parts[0].header
-            (x0, y0), (x1, y1) = h["dataWindow"]
-            frame = int(h.get("sssrFrame", h.get("Frame", 0)) or 0)
-        return path, frame, int(x1 - x0 + 1), int(y1 - y0 + 1)
-
-    runner.header_meta = header_meta
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:

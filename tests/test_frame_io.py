@@ -192,3 +192,23 @@ def test_cli_bad_input_is_one_sentence_no_traceback(tmp_path):
     assert not (tmp_path / "o").exists() or list((tmp_path / "o").iterdir()) == []
     r = _cli("run", str(p), "--out", str(tmp_path / "o"), "--set", "samples_per_quad=3")
     assert r.returncode == 2 and "samples_per_quad" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_cli_run_writes_results_and_reports(tmp_path):
+    cam = look_at_camera((0, -10, 2), (0, 0, 1), width=20, height=12)
+    paths = [write_blender_like_exr(tmp_path / f"frame_{i:04d}.exr", blender_like_passes(12, 20, seed=i), cam, frame=i)
+             for i in (1, 2)]
+    out = tmp_path / "out"
+    r = _cli("run", *map(str, paths), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    for i in (1, 2):
+        rep = json.loads((out / f"frame_{i:04d}.sssr.json").read_text())
+        assert rep["frame"] == i and set(rep["stages"]) >= {"classify", "intersect", "temporal", "composite"}
+        ch, hdr = exr.read_channels(out / f"frame_{i:04d}.sssr.exr")
+        assert {"Reflection.R", "Composite.R", "TileClass.V", "RaysPerPixel.V"} <= set(ch)
+        assert all(np.all(np.isfinite(c)) for c in ch.values())
+        assert "worldToNDC" in hdr
+    assert sorted(x.name for x in out.iterdir()) == ["frame_0001.sssr.exr", "frame_0001.sssr.json",
+                                                     "frame_0002.sssr.exr", "frame_0002.sssr.json"]
+    r = _cli("run", str(paths[1]), str(paths[0]), "--out", str(tmp_path / "o2"))
+    assert r.returncode == 2 and "increasing order" in r.stderr and "Traceback" not in r.stderr

@@ -5,6 +5,7 @@ reports median per-stage wall times over `repeats` runs.
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -26,7 +27,9 @@ def _analytic():
 
 
 def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=None, cfg=None) -> dict:
-    """Median ms per stage (pyramid, classify, intersect), rays, iterations/ray, rays/s."""
+    """Median ms per stage (pyramid, classify, intersect), rays, iterations/ray, rays/s.
+
+    Pass `frame` to time another frame (then width/height are ignored)."""
     t0 = time.perf_counter()
     if frame is None:
         frame = _analytic().demo_frame(width, height)
@@ -37,6 +40,7 @@ def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=No
     cls = classify_tiles(frame, cfg)
     intersect(frame, pyr, cls, cfg, 0)
     warm_s = time.perf_counter() - t0
+    load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     times = {"pyramid": [], "classify": [], "intersect": []}
     res = None
     for i in range(max(1, int(repeats))):
@@ -51,6 +55,7 @@ def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=No
         times["classify"].append(t2 - t1)
         times["intersect"].append(t3 - t2)
     med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
+    best = {k: float(np.min(v)) * 1e3 for k, v in times.items()}
     rays = cls.ray_count
     return {
         "width": frame.width, "height": frame.height, "samples_per_quad": int(samples_per_quad),
@@ -62,7 +67,9 @@ def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=No
         "rays_per_s": float(rays / (med["intersect"] / 1e3)) if med["intersect"] > 0 else 0.0,
         "iterations_per_s": float(res.iterations.sum() / (med["intersect"] / 1e3)) if med["intersect"] > 0 else 0.0,
         "confident_hits": int(res.stats["confident_hits"]),
+        "min_ms": best,  # least-disturbed run: the machine is shared, medians include others' load
         "frame_build_s": build_s, "warmup_s": warm_s,
+        "load_average_1min": load_before,  # > cores means the timings are inflated
     }
 
 

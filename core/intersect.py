@@ -199,8 +199,8 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
         conf = 0.0
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
         if on:
-            hix = int(math.floor(hx))
-            hiy = int(math.floor(hy))
+            hix = int(hx)  # on screen: hx >= 0
+            hiy = int(hy)
             if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
                 s1 = pyr[offs[mip1] + (hiy >> mip1) * widths[mip1] + (hix >> mip1)]
                 if s1 > sky_test:
@@ -222,8 +222,11 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                         v = hy / fh
                         fx = _VIGNETTE * fh / fw
                         fy = _VIGNETTE
-                        vig = (_smoothstep(0.0, fx, u) * (1.0 - _smoothstep(1.0 - fx, 1.0, u))
-                               * _smoothstep(0.0, fy, v) * (1.0 - _smoothstep(1.0 - fy, 1.0, v)))
+                        if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
+                            vig = 1.0  # inside the border: every smoothstep factor is 1
+                        else:
+                            vig = (_smoothstep(0.0, fx, u) * (1.0 - _smoothstep(1.0 - fx, 1.0, u))
+                                   * _smoothstep(0.0, fy, v) * (1.0 - _smoothstep(1.0 - fy, 1.0, v)))
                         conf = vig * c * c
                         if conf > 0.0:
                             hit_r = radiance[hiy, hix, 0]

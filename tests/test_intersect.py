@@ -205,3 +205,33 @@ def test_outputs_finite_for_hostile_frames(seed):
                 assert np.all((res.confidence >= 0) & (res.confidence <= 1))
                 assert np.all(res.ray_length >= 0)
                 assert np.all(res.iterations <= cfg.max_traversal_iterations)
+
+
+def test_orthographic_camera_mirror_floor():
+    """zm = -d path: an orthographic camera sees the wall in the mirror floor exactly as well."""
+    from core.camera import Camera
+    w, h = 320, 180
+    base = look_at_camera((0, -3, 2.5), (0, 5, 0.0), width=w, height=h)
+    vw, vh, n, f = 8.0, 8.0 * h / w, 0.1, 100.0
+    proj = np.array([[2 / vw, 0, 0, 0], [0, 2 / vh, 0, 0], [0, 0, -2 / (f - n), -(f + n) / (f - n)], [0, 0, 0, 1.0]])
+    cam = Camera(base.world_to_camera, proj @ base.world_to_camera, w, h, n, f)
+    assert cam.is_orthographic
+    scene = A.mirror_wall_scene()
+    frame = A.render(scene, cam)
+    gt = A.mirror_ground_truth(scene, cam)
+    pyr, _, res = trace(frame, SSSRConfig())
+    assert pyr.orthographic
+    hp = gt["hit_pixel"]
+    cx, cy = cam.pixel_centres()
+    fx = 0.05 * h / w
+    seen = ((frame.roughness == 0) & gt["on_screen"]
+            & (np.maximum(np.abs(hp[..., 0] - cx), np.abs(hp[..., 1] - cy)) >= 3)
+            & (hp[..., 0] / w > fx + 0.01) & (hp[..., 0] / w < 1 - fx - 0.01)
+            & (hp[..., 1] / h > 0.06) & (hp[..., 1] / h < 0.94))
+    assert seen.sum() > 15000
+    conf = res.confidence[..., None]
+    hit_col = np.where(conf > 0, (res.radiance - frame.environment * (1 - conf)) / np.maximum(conf, 1e-6), np.nan)
+    lo, hi = _neighbourhood_range(frame.radiance, hp)
+    ok = np.all((hit_col >= lo - 1e-3) & (hit_col <= hi + 1e-3), axis=-1)
+    assert ok[seen].mean() >= 0.995
+    assert np.mean(res.confidence[seen] > 0.8) >= 0.99

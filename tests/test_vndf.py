@@ -152,3 +152,26 @@ def test_degenerate_inputs_stay_finite():
             L = sample_reflection_batch(v, n, np.full(5, alpha), np.tile(u, (5, 1)))
             assert np.all(np.isfinite(L))
             np.testing.assert_allclose(np.linalg.norm(L, axis=1), 1.0, atol=1e-9)
+
+
+# ---- blue noise driving the samples --------------------------------------------------------------
+def test_blue_noise_tile_is_uniform_deterministic_and_blue():
+    from core.blue_noise import blue_noise_for_frame, blue_noise_tile, generate
+    tile = blue_noise_tile()
+    assert tile.shape == (128, 128, 2) and tile.dtype == np.float32
+    for ch in range(2):  # each channel is a permutation of the 16384 ranks: exactly uniform
+        np.testing.assert_allclose(np.sort(tile[..., ch].ravel()), (np.arange(16384) + 0.5) / 16384, atol=1e-7)
+        spec = np.abs(np.fft.fft2(tile[..., ch] - tile[..., ch].mean())) ** 2
+        fy, fx = np.meshgrid(np.fft.fftfreq(128), np.fft.fftfreq(128), indexing="ij")
+        radius = np.hypot(fx, fy)
+        low = spec[(radius > 0) & (radius < 0.08)].mean()
+        high = spec[radius > 0.35].mean()
+        assert low < 0.05 * high  # white noise would give ~1
+    assert not np.array_equal(tile[..., 0], tile[..., 1])
+    # regenerating from the committed generator gives the cached tile
+    np.testing.assert_array_equal(((generate(1) + 0.5) / 16384).astype(np.float32), tile[..., 0])
+    # golden-ratio per-frame shift, period 256
+    f3 = blue_noise_for_frame(3)
+    np.testing.assert_allclose(f3, np.mod(tile.astype(np.float64) + np.mod(3 * 1.61803398875, 1.0), 1.0), atol=1e-6)
+    np.testing.assert_array_equal(blue_noise_for_frame(3), blue_noise_for_frame(3 + 256))
+    assert np.all((f3 >= 0) & (f3 < 1))

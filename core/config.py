@@ -178,14 +178,14 @@ def describe() -> list[dict]:
     return out
 
 
-# Named presets. PLACEHOLDERS until the accuracy study (issue 6) picks points on its Pareto front.
+# Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 240x135)
+# chosen by the accuracy study run 20261213-0841 (docs/accuracy.md; `python -m core study` re-derives
+# them and writes their error band and time to core/preset_expectations.json).
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {"samples_per_quad": 1, "max_traversal_iterations": 48, "most_detailed_mip": 1,
-             "variance_guided_tracing": False},
+    "fast": {"variance_guided_tracing": False},
     "balanced": {},
-    "high": {"samples_per_quad": 2, "max_traversal_iterations": 192},
-    "reference": {"samples_per_quad": 4, "max_traversal_iterations": 512,
-                  "variance_guided_tracing": False},
+    "high": {"samples_per_quad": 4, "blur_enabled": False},
+    "reference": {"samples_per_quad": 4, "spatial_enabled": False},
 }
 
 

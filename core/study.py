@@ -381,7 +381,7 @@ def run_analytic(quick: bool = False, log=print) -> dict:
         res, repeats, ref_samples = (96, 54), 5, 64
         resolutions, scenes = [], ["demo"]
     else:
-        res, repeats, ref_samples = (240, 135), 5, 1024
+        res, repeats, ref_samples = (240, 135), 3, 1024
         resolutions, scenes = [(120, 68), (240, 135), (480, 270)], ["demo", "mirror_wall"]
     w, h = res
 
@@ -692,7 +692,11 @@ def write_markdown(result: dict, path: Path, png_name: str) -> None:
          "(its x on the plot is frames x ms per frame, the time to that still).",
          f"- **Time**: median over {an['repeats']} rounds x frames of each stage's wall time, with the JIT "
          "warm; rounds sweep all points in turn so load from other processes hits every point alike. "
-         "`total` is the pipeline's whole frame (stages + layers); ms are per frame at the resolution shown.",
+         "`total` is the pipeline's whole frame (stages + layers); ms are per frame at the resolution shown. "
+         "`total ms (min)` is the fastest run. Caveat: on a 2-core machine shared with other jobs, "
+         "identical settings (`defaults`, `samples_per_quad 1`, `frames accumulated 4`) can differ several-fold "
+         "in median time at this small size; errors are deterministic, times are not: compare times "
+         "only where they differ by more than that spread.",
          "- **Cycles ground truth** (demo.blend): Glossy Direct + Glossy Indirect of a high-sample render "
          "with lamps invisible to glossy rays (emitters and the world visible), Filter Glossy 0, no "
          "clamping; Cycles' own curve is the same render at N spp with its wall-clock time. SSSR points run "
@@ -776,7 +780,7 @@ def run_study(quick: bool = False, out_dir: Path | None = None, expectations: Pa
         if man is not None:
             log("cycles: SSSR sweep on the rendered frames")
             result["cycles"] = evaluate_blend(man, result["analytic"]["presets"], quick,
-                                              repeats=3 if quick else 5)
+                                              repeats=3)
     result["seconds"] = time.perf_counter() - t0
     result["expectations"] = write_expectations(result, expectations)
     plot(result, out_dir / "accuracy.png")

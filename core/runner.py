@@ -67,6 +67,20 @@ def _json_default(o):
     return str(o)
 
 
+def expected_summary(preset_name: str, width: int, height: int) -> dict | None:
+    """What the accuracy study measured for this preset (docs/accuracy.md), scaled to this size."""
+    from .study import expected_for_preset
+    e = expected_for_preset(preset_name)
+    if e is None:
+        return None
+    out = {"preset": preset_name, "study": e.get("study"), "rmse_band": e.get("rmse_band"),
+           "psnr_band_db": e.get("psnr_band_db"), "ssim_band": e.get("ssim_band"),
+           "source": "docs/accuracy.md (analytic scenes; error over glossy pixels)"}
+    if e.get("ms_per_megapixel"):
+        out["ms_per_frame_estimate"] = round(e["ms_per_megapixel"] * width * height / 1e6, 1)
+    return out
+
+
 def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
               progress: Optional[Callable[[int, int, dict], None]] = None,
               state: SequenceState = SequenceState()) -> list[Path]:
@@ -83,6 +97,7 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
         write_layers(exr_path, res.layers, header)
         report = dict(res.report)
         report["preset"] = preset_name
+        report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
         report["config"] = cfg.to_dict()
         report["output"] = str(exr_path)
         write_json_atomic(json_path, report)

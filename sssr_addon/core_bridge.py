@@ -81,6 +81,19 @@ def core_module(sub: str):
         raise DependencyError(f"Part of the SSSR core is missing ({exc}); reinstall the extension.") from None
 
 
+_EXPECTED_CACHE: dict = {}
+
+
+def expected_for_preset(name: str) -> dict | None:
+    """The accuracy study's error band and time for a preset (cached: the panel redraws often)."""
+    if name not in _EXPECTED_CACHE:
+        try:
+            _EXPECTED_CACHE[name] = core_module("study").expected_for_preset(name)
+        except Exception:  # the panel must draw even without the study data
+            _EXPECTED_CACHE[name] = None
+    return _EXPECTED_CACHE[name]
+
+
 def presets() -> dict:
     """Preset name -> overrides; importing core.config needs no third-party package."""
     try:

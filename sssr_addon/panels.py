@@ -1,6 +1,8 @@
 """The SSSR panel in Render properties (shown when the render engine is Cycles)."""
 import bpy
 
+from . import core_bridge
+
 
 class RENDER_PT_sssr(bpy.types.Panel):
     bl_label = "Screen Space Reflections (SSSR)"
@@ -23,6 +25,14 @@ class RENDER_PT_sssr(bpy.types.Panel):
 
         col = layout.column()
         col.prop(props, "preset")
+        exp = core_bridge.expected_for_preset(props.preset.lower())
+        if exp and exp.get("rmse_band"):
+            lo, hi = exp["rmse_band"]
+            mpx = exp.get("ms_per_megapixel")
+            sub = col.column(align=True)
+            sub.scale_y = 0.8
+            sub.label(text=f"Study: RMSE {lo:.2f}-{hi:.2f}" + (f", ~{mpx / 1000:.1f} s per megapixel" if mpx else ""),
+                      icon="INFO")
         col.prop(props, "samples_per_quad")
         col.prop(props, "roughness_threshold")
         col.prop(props, "temporal")

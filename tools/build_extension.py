@@ -98,7 +98,8 @@ def stage(staging: Path, manifest: dict) -> None:
     if (addon / "core").exists():
         raise BuildError("sssr_addon/core exists in the repository; remove it (the build vendors core/).")
     (staging / "core").mkdir()
-    for src in sorted((ROOT / "core").glob("*.py")):
+    # Python modules plus the study's data (preset expectations) the panel shows.
+    for src in sorted([*(ROOT / "core").glob("*.py"), *(ROOT / "core").glob("*.json")]):
         shutil.copy2(src, staging / "core" / src.name)
     for extra in ("LICENSE", "README.md"):
         if (ROOT / extra).is_file():

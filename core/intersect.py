@@ -328,7 +328,9 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     out_rayhit = np.zeros((n, 3), np.float32)
     dbg_o = np.zeros((n if debug else 0, 3), np.float64)
     dbg_d = np.zeros((n if debug else 0, 3), np.float64)
-    env = (np.asarray(frame.environment, np.float64).reshape(3) * float(cfg.environment_intensity))
+    # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
+    env = np.minimum(np.asarray(frame.environment, np.float64).reshape(3) * float(cfg.environment_intensity),
+                     float(cfg.radiance_clamp))
     max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
     _intersect_kernel(rays, pyramid.data, pyramid.offsets, pyramid.widths, pyramid.heights, pyramid.levels,
                       frame.radiance, frame.normal, classification.alpha, noise, proj, n_to_view, c2w3,

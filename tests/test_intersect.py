@@ -235,3 +235,13 @@ def test_orthographic_camera_mirror_floor():
     ok = np.all((hit_col >= lo - 1e-3) & (hit_col <= hi + 1e-3), axis=-1)
     assert ok[seen].mean() >= 0.995
     assert np.mean(res.confidence[seen] > 0.8) >= 0.99
+
+
+def test_environment_times_intensity_is_clamped():
+    frame = A.render(A.demo_scene(), A.demo_camera(48, 27))
+    frame.environment = np.array([3e38, 1.0, 0.0], np.float32)
+    cfg = SSSRConfig(environment_intensity=1000.0, radiance_clamp=3e38)
+    _, cls, res = trace(frame, cfg)
+    assert np.all(np.isfinite(res.radiance)) and res.radiance.max() <= np.float32(3e38)
+    miss = cls.needs_ray & (res.confidence == 0)
+    assert miss.any() and np.allclose(res.radiance[miss][:, 0], 3e38, rtol=1e-6)

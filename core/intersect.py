@@ -20,6 +20,13 @@ Deviations from the SDK, each for robustness on arbitrary frames:
   test stays on mip 1 as in the SDK.
 - Ray length (world units) uses the stop point with its depth clamped to the clip end (misses that
   reached the sky plane would otherwise report 1e10).
+- environment * environment_intensity is clamped to cfg.radiance_clamp (float32/half stay finite).
+
+Outputs (core/buffers.py TraceResult): radiance = lerp(environment, hit texel, confidence) on traced
+pixels and their quad copies, 0 elsewhere; ray_length likewise (0 untraced); hit_pixel = continuous
+(col, row) of the hit where confidence > 0, NaN elsewhere; iterations and ray_hit (raw traversal end
+px, py, zm) per ray in ray_list order. Misses and capped rays keep FFX's semantics: a ray at the
+iteration cap is validated where it stopped (SDK valid_hit is always true).
 """
 from __future__ import annotations
 

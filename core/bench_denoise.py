@@ -1,12 +1,18 @@
-"""Benchmark of the reflection denoiser stages (spatial, temporal, blur) on a synthetic frame.
+"""Benchmark of the reflection denoiser stages (spatial, temporal, blur).
 
-`bench_denoise()` times each stage with the JIT warm (median of `repeats`) on a 1920x1080 frame of
-a floor and a back wall seen by a slowly moving camera: roughness in bands over [0, 0.6] so most
-pixels are denoised (about 3/4), some are mirrors and some too rough. Memory is what the denoiser
-allocates per frame beyond its inputs: the new history plus the spatial and blur outputs.
+`bench_denoise()` times each stage with the JIT warm (median of `repeats`) on frame 2 of a
+1920x1080 sequence whose camera moves slightly (so every reprojection path runs), with the real
+trace as input (classify + intersect, outside the timings):
+- scene="demo": the demo-layout analytic frame (tests/analytic.py, the frame core/bench_trace.py
+  uses): about 1/3 of the pixels are denoised;
+- scene="planes": a floor and a wall filling the view, roughness bands over [0, 0.56]: about 61%
+  denoised, the heavy case; its input is synthetic noise.
+Memory is what the denoiser allocates per frame beyond its inputs: the new history plus the
+spatial and blur outputs (and, for the peak, the previous history still alive).
 """
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -62,12 +68,27 @@ def classification_from_frame(frame: Frame, cfg: SSSRConfig) -> Classification:
                           tile_needs_denoiser=tiles, alpha=alpha)
 
 
-def bench_denoise(width: int = 1920, height: int = 1080, repeats: int = 5) -> dict:
-    from .blur import resolve_blur
-    from .spatial import resolve_spatial
-    from .temporal import resolve_temporal
+def _demo_inputs(width, height, cfg):
+    from .bench_trace import _analytic
+    from .classify import classify_tiles
+    from .depth_pyramid import build_depth_pyramid
+    from .intersect import intersect
+    an = _analytic()
+    c0 = an.demo_camera(width, height)
+    eye = c0.position + np.array([0.03, 0.02, 0.0])
+    c1 = look_at_camera(eye, (0.03, 2.5, 0.9), width=width, height=height, fov_x_deg=55.0,
+                        clip_start=0.1, clip_end=100.0)
+    scene = an.demo_scene()
+    out = []
+    for k, (cam, prev) in enumerate(((c0, None), (c1, c0))):
+        f = an.render(scene, cam, prev_camera=prev, frame_number=k)
+        cls = classify_tiles(f, cfg)
+        tr = intersect(f, build_depth_pyramid(f), cls, cfg, k)
+        out.append((f, cls, tr.radiance, tr.ray_length))
+    return out
 
-    cfg = SSSRConfig()
+
+def _planes_inputs(width, height, cfg):
     rng = np.random.default_rng(1)
     f0 = _planes_frame(width, height, (0.0, 0.0, 1.6), 0, rng)
     f1 = _planes_frame(width, height, (0.02, 0.03, 1.6), 1, rng)
@@ -76,28 +97,47 @@ def bench_denoise(width: int = 1920, height: int = 1080, repeats: int = 5) -> di
     ppx, ppy, _ = f0.camera.world_to_pixel(p_world)
     px, py = f1.camera.pixel_centres()
     f1.motion = np.nan_to_num(np.stack([ppx - px, ppy - py], -1), nan=1e9).astype(np.float32)
-    c0 = classification_from_frame(f0, cfg)
-    c1 = classification_from_frame(f1, cfg)
-    ray_len = np.where(c1.glossy, 3.0, 0.0).astype(np.float32)
-    _, _, hist, _ = resolve_temporal(f0.radiance, ray_len, f0, c0, None, cfg)
+    out = []
+    for f in (f0, f1):
+        c = classification_from_frame(f, cfg)
+        out.append((f, c, f.radiance, np.where(c.glossy, 3.0, 0.0).astype(np.float32)))
+    return out
+
+
+def bench_denoise(width: int = 1920, height: int = 1080, repeats: int = 5, scene: str = "demo") -> dict:
+    from .blur import resolve_blur
+    from .spatial import resolve_spatial
+    from .temporal import resolve_temporal
+
+    cfg = SSSRConfig()
+    (f0, c0, r0, l0), (f1, c1, r1, ray_len) = (_demo_inputs if scene == "demo" else _planes_inputs)(width, height, cfg)
+    _, _, hist, _ = resolve_temporal(r0, l0, f0, c0, None, cfg)
 
     times = {"spatial": [], "temporal": [], "blur": []}
+    cpu = {"spatial": [], "temporal": [], "blur": []}
     stats = {}
     for _ in range(repeats + 1):  # the first round warms the JIT (and loads the cache)
-        t = time.perf_counter()
-        s_rad, s_len, stats["spatial"] = resolve_spatial(f1.radiance, ray_len, f1, c1, cfg)
+        t, c = time.perf_counter(), time.process_time()
+        s_rad, s_len, stats["spatial"] = resolve_spatial(r1, ray_len, f1, c1, cfg, history=hist)
         times["spatial"].append(time.perf_counter() - t)
-        t = time.perf_counter()
+        cpu["spatial"].append(time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
         t_rad, var, new_hist, stats["temporal"] = resolve_temporal(s_rad, s_len, f1, c1, hist, cfg)
         times["temporal"].append(time.perf_counter() - t)
-        t = time.perf_counter()
-        b_rad, stats["blur"] = resolve_blur(t_rad, f1, c1, cfg)
+        cpu["temporal"].append(time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
+        b_rad, stats["blur"] = resolve_blur(t_rad, f1, c1, cfg, history=new_hist)
         times["blur"].append(time.perf_counter() - t)
+        cpu["blur"].append(time.process_time() - c)
     med = {k: float(np.median(v[1:]) * 1e3) for k, v in times.items()}
     npx = width * height
     alloc = new_hist.nbytes + s_rad.nbytes + b_rad.nbytes
     return {
-        "width": width, "height": height, "repeats": repeats,
+        "width": width, "height": height, "repeats": repeats, "scene": scene,
+        "ms_min": {k: round(float(np.min(v[1:]) * 1e3), 2) for k, v in times.items()},
+        # CPU time of all threads / 2: what 2 otherwise idle cores would take (the machine is shared)
+        "cpu_ms_per_core": {k: round(float(np.median(v[1:]) * 1e3 / 2), 2) for k, v in cpu.items()},
+        "load_average": [round(x, 2) for x in os.getloadavg()],
         "ms": {**{k: round(v, 2) for k, v in med.items()}, "total": round(sum(med.values()), 2)},
         "pixels": {k: int(stats[k]["pixels"]) for k in stats},
         "temporal_stats": {k: v for k, v in stats["temporal"].items() if k not in ("ms",)},

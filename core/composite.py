@@ -30,7 +30,9 @@ def reflection_layer(frame: Frame, traced: np.ndarray | None, classification: Cl
     if classification is not None:
         rough = rough & ~classification.glossy
     gi = frame.glossy_indirect if frame.glossy_indirect is not None else 0.0
-    refl[rough] = (np.broadcast_to(gi, (h, w, 3))[rough] + environment[None, :]).astype(np.float32)
+    # float64 sum, kept within float32 (both terms may sit at a radiance_clamp near the float32 limit)
+    rough_light = np.broadcast_to(gi, (h, w, 3))[rough].astype(np.float64) + np.asarray(environment, np.float64)[None, :]
+    refl[rough] = np.minimum(rough_light, float(np.finfo(np.float32).max)).astype(np.float32)
     if traced is not None and classification is not None:
         g = classification.glossy
         refl[g] = traced[g]
@@ -42,7 +44,12 @@ def composite(frame: Frame, reflection: np.ndarray) -> tuple[np.ndarray | None, 
     if frame.glossy_color is None or frame.glossy_indirect is None:
         missing = "Glossy Color" if frame.glossy_color is None else "Glossy Indirect"
         return None, f"no {missing} pass in the input, so the reflections cannot replace Cycles' own"
-    out = frame.radiance + frame.glossy_color * (reflection - frame.glossy_indirect)
-    # Noise in Cycles' glossy passes can make the subtraction dip just below zero.
-    out = np.clip(np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0), 0.0, None)
+    # Only surfaces SSSR is responsible for change: sky and pixels without a usable normal keep
+    # Combined as it is (their Glossy Indirect, if any, is not replaced by anything).
+    # float64: with radiance_clamp near the float32 limit the product overflows float32.
+    delta = frame.glossy_color.astype(np.float64) * (reflection.astype(np.float64) - frame.glossy_indirect)
+    out = frame.radiance + np.where(frame.reflective[..., None], delta, 0.0)
+    # Noise in Cycles' glossy passes can make the subtraction dip just below zero; a sum beyond
+    # float32 is stored as the largest float32, not as Inf (or 0).
+    out = np.clip(np.nan_to_num(out, nan=0.0), 0.0, float(np.finfo(np.float32).max))
     return out.astype(np.float32), "ran"

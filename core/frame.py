@@ -1,7 +1,8 @@
 """One rendered frame as the core sees it, read from the add-on's multilayer EXR.
 
 Sanitising rule (applied to every frame, analytic or read from disk; counts are reported):
-- depth: NaN, +-Inf, <= 0, or >= 1e9 (Blender's background reads 1e10) -> sky (SKY_DEPTH, sky mask).
+- depth: NaN, +-Inf, <= 0 or denormal (< 1.2e-38, whose reciprocal overflows float32), or >= 1e9
+  (Blender's background reads 1e10) -> sky (SKY_DEPTH, sky mask).
 - normal: a pixel with any non-finite component or length < 1e-6 -> (0, 0, 0), not reflective;
   otherwise renormalised to unit length.
 - roughness: NaN -> 1 (not reflective); clipped to [0, 1].
@@ -68,6 +69,13 @@ class Frame:
         """Pixels with a surface and a usable normal (FFX IsReflectiveSurface, plus the normal)."""
         return ~self.sky & np.any(self.normal != 0, axis=-1)
 
+    def environment_light(self, intensity: float, radiance_clamp: float) -> np.ndarray:
+        """(3,) float32 world colour x environment_intensity, clamped to [0, radiance_clamp] like every
+        radiance input (the scaled colour could otherwise overflow float32). Every pass that falls
+        back to the environment uses this."""
+        env = np.asarray(self.environment, np.float64).reshape(3) * float(intensity)
+        return np.clip(np.nan_to_num(env, nan=0.0), 0.0, float(radiance_clamp)).astype(np.float32)
+
     @classmethod
     def from_arrays(cls, *, depth, normal, roughness, radiance, camera: Camera, radiance_clamp: float = 65504.0,
                     **kw) -> "Frame":
@@ -97,7 +105,8 @@ class Frame:
 
 
 def _shaped(a, shape, channels, name):
-    a = np.asarray(a, dtype=np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32 -> +-Inf, sanitised below
+        a = np.asarray(a, dtype=np.float32)
     want = shape if channels is None else (*shape, channels)
     if a.shape != want:
         if channels is not None and a.ndim == 3 and a.shape[:2] == shape and a.shape[2] > channels:
@@ -112,9 +121,10 @@ def _count(report, key, nonfinite, replaced):
 
 
 def _sanitize_depth(depth, report):
-    d = np.asarray(depth, np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32 -> +-Inf: sky
+        d = np.asarray(depth, np.float32)
     finite = np.isfinite(d)
-    bad = ~finite | (d <= 0)
+    bad = ~finite | ~(d >= np.finfo(np.float32).tiny)  # 0, negative and denormal depths
     sky = bad | (d >= SKY_DEPTH_TEST)
     _count(report, "depth", np.count_nonzero(~finite), np.count_nonzero(bad))
     return np.where(sky, np.float32(SKY_DEPTH), d).astype(np.float32), sky

@@ -90,7 +90,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape
-    env = (frame.environment * cfg.environment_intensity).astype(np.float32)
+    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp)
 
     cut = camera_cut(frame, state)
     history = None if cut else state.history

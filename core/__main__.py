@@ -62,6 +62,7 @@ def main(argv=None) -> int:
     p.add_argument("--width", type=int, default=1920)
     p.add_argument("--height", type=int, default=1080)
     p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--json", metavar="FILE", help="also write every figure to FILE")
 
     p = sub.add_parser("study", help="accuracy-versus-time study: writes docs/accuracy.md, docs/accuracy.png "
                        "and core/preset_expectations.json (about 15 minutes; --quick: under a minute)")

@@ -115,6 +115,26 @@ def _short(e: Exception) -> str:
 LAYER_CHANNELS = {1: ("V",), 2: ("X", "Y"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
 
 
+@contextlib.contextmanager
+def atomic_output(path, suffix=".tmp"):
+    """Yield a temporary path beside `path`; on success it is renamed to `path` (with the mode an
+    ordinary open() would give), on any failure removed. Readers never see a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, FILE_MODE)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
 def write_layers(path, layers: dict[str, np.ndarray], header: dict | None = None,
                  channel_names: dict[str, tuple[str, ...]] | None = None, half: tuple[str, ...] = ()) -> Path:
     """Write {layer name: (H, W) or (H, W, C) array} as a multi-part EXR, one part per layer,
@@ -139,16 +159,6 @@ def write_layers(path, layers: dict[str, np.ndarray], header: dict | None = None
         h = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
         h.update(header or {})
         parts.append(OpenEXR.Part(h, chans, name=lname))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.exr", dir=path.parent)
-    os.close(fd)
-    try:
-        OpenEXR.File(parts).write(tmp)
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    with atomic_output(path, suffix=".tmp.exr") as tmp:
+        OpenEXR.File(parts).write(str(tmp))
     return path

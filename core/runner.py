@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -11,7 +9,7 @@ import OpenEXR
 
 from .config import SSSRConfig
 from .errors import SSSRInputError
-from .exr import EXR_MAGIC, FILE_MODE, write_layers
+from .exr import EXR_MAGIC, atomic_output, write_layers
 from .frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame
 
@@ -46,19 +44,8 @@ def header_meta(path) -> tuple[str, int, int, int]:
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(data, fh, indent=2, default=_json_default)
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    with atomic_output(path) as tmp, open(tmp, "w") as fh:
+        json.dump(data, fh, indent=2, default=_json_default)
 
 
 def _json_default(o):

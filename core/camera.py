@@ -54,8 +54,7 @@ class Camera:
                 f"{path}: the EXR header has no camera ({e.args[0]}); render it with the SSSR "
                 "add-on (Render SSSR or the batch command), which writes the camera into each frame."
             ) from None
-        if not (np.all(np.isfinite(w2c)) and np.all(np.isfinite(w2n))) or abs(np.linalg.det(w2c)) < 1e-12:
-            raise SSSRInputError(f"{path}: the camera matrices in the EXR header are not finite or not invertible.")
+        _check_matrices(w2c, w2n, f"{path}: the camera matrices in the EXR header")
         res = header.get("sssrResolution")
         disp = header.get("dataWindow")
         if res is not None:
@@ -66,6 +65,11 @@ class Camera:
             raise SSSRInputError(f"{path}: the EXR header gives no resolution.")
         clip = header.get("sssrClipRange", (0.1, 1000.0))
         return cls(w2c, w2n, width, height, float(clip[0]), float(clip[1]))
+
+    def check(self, what: str = "frame") -> "Camera":
+        """Raise SSSRInputError (one sentence) unless the matrices are finite and invertible."""
+        _check_matrices(self.world_to_camera, self.world_to_ndc, f"{what}: the camera matrices")
+        return self
 
     def to_header(self) -> dict:
         return {
@@ -153,6 +157,17 @@ class Camera:
         return (self.width == other.width and self.height == other.height
                 and np.allclose(self.world_to_ndc, other.world_to_ndc, atol=tol)
                 and np.allclose(self.world_to_camera, other.world_to_camera, atol=tol))
+
+
+def _check_matrices(w2c, w2n, what: str) -> None:
+    """Finite, worldToCamera invertible, and worldToNDC not singular (a zero or NaN projection would
+    turn every ray into NaN). det(worldToNDC) = det(projection) for a rigid camera: about fx fy times
+    2 f n / (f - n) for Blender's cameras, far above 1e-30."""
+    w2c = np.asarray(w2c, np.float64)
+    w2n = np.asarray(w2n, np.float64)
+    if (not (np.all(np.isfinite(w2c)) and np.all(np.isfinite(w2n))) or abs(np.linalg.det(w2c)) < 1e-12
+            or not abs(np.linalg.det(w2n)) > 1e-30):
+        raise SSSRInputError(f"{what} are not finite or not invertible; render the frame again with the SSSR add-on.")
 
 
 def look_at_camera(eye, target, up=(0.0, 0.0, 1.0), *, width: int, height: int, fov_x_deg: float = 60.0,

@@ -12,6 +12,7 @@ Sanitising rule (applied to every frame, analytic or read from disk; counts are 
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -64,9 +65,10 @@ class Frame:
     def width(self) -> int:
         return int(self.depth.shape[1])
 
-    @property
+    @functools.cached_property
     def reflective(self) -> np.ndarray:
-        """Pixels with a surface and a usable normal (FFX IsReflectiveSurface, plus the normal)."""
+        """Pixels with a surface and a usable normal (FFX IsReflectiveSurface, plus the normal).
+        Computed once: a frame is not changed after construction."""
         return ~self.sky & np.any(self.normal != 0, axis=-1)
 
     def environment_light(self, intensity: float, radiance_clamp: float) -> np.ndarray:
@@ -96,6 +98,7 @@ class Frame:
             kw["motion"] = _sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
         env = np.asarray(kw.pop("environment", np.zeros(3)), np.float64).reshape(-1)[:3]
         env = np.clip(np.nan_to_num(env, nan=0.0, posinf=radiance_clamp, neginf=0.0), 0.0, radiance_clamp)
+        camera.check(kw.get('path') or 'frame')
         if camera.width != shape[1] or camera.height != shape[0]:
             raise SSSRInputError(
                 f"{kw.get('path', 'frame')}: the camera is for {camera.width}x{camera.height} but the passes are "

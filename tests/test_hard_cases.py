@@ -444,3 +444,32 @@ def test_inputs_that_cannot_be_honoured_get_one_sentence():
         with pytest.raises(SSSRInputError, match=needle) as e:
             Frame.from_arrays(**args)
         assert "\n" not in str(e.value) and str(e.value).endswith(".")
+
+
+def test_unusable_cameras_get_one_sentence_and_extreme_ones_work():
+    """A NaN, zero or singular camera is refused by Frame.from_arrays as by the EXR reader (found:
+    from_arrays accepted them and every ray became NaN); extreme but real cameras run."""
+    from core.camera import Camera
+    h, w = 6, 8
+    c = camera(w, h)
+    sing = c.world_to_camera.copy()
+    sing[0] = 0
+    with np.errstate(invalid="ignore"):
+        bad = [dataclasses.replace(c, world_to_ndc=c.world_to_ndc * np.nan),
+               dataclasses.replace(c, world_to_ndc=c.world_to_ndc * 0.0),
+               dataclasses.replace(c, world_to_camera=sing),
+               dataclasses.replace(c, world_to_camera=c.world_to_camera * np.inf)]
+    for cam in bad:
+        with pytest.raises(SSSRInputError, match="not finite or not invertible") as e:
+            make_frame(h, w, cam=cam, normal=(0.0, -1.0, 0.0))
+        assert "\n" not in str(e.value)
+    header = {**c.to_header(), "worldToNDC": np.zeros((4, 4), np.float32)}
+    with pytest.raises(SSSRInputError, match="not finite or not invertible"):
+        Camera.from_header(header, "f.exr")
+    for cam in (camera(w, h, fov_x_deg=179.9), camera(w, h, fov_x_deg=1e-4),
+                camera(w, h, eye=(1e12, -5e12, 3e12), target=(1e12, 0, 3e12)),
+                camera(w, h, clip_start=1.0, clip_end=1.0 + 1e-9), ortho_camera(w, h, scale=1e4, clip_end=1e7)):
+        rng = np.random.default_rng(1)
+        f = make_frame(h, w, cam=cam, normal=cam.direction_to_world(rng.normal(size=(h, w, 3)) + (0, 0, 1)),
+                       depth=rng.choice([0.5, 3.0, 50.0, 1e10], size=(h, w)), roughness=rng.choice([0, 0.1, 0.3], size=(h, w)))
+        check_sequence([f, dataclasses.replace(f, frame_number=2)])

@@ -16,6 +16,7 @@ the missing part:
 from __future__ import annotations
 
 import numpy as np
+from numba import njit, prange
 
 from .buffers import Classification
 from .frame import Frame
@@ -53,3 +54,51 @@ def composite(frame: Frame, reflection: np.ndarray) -> tuple[np.ndarray | None, 
     # float32 is stored as the largest float32, not as Inf (or 0).
     out = np.clip(np.nan_to_num(out, nan=0.0), 0.0, float(np.finfo(np.float32).max))
     return out.astype(np.float32), "ran"
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _composite_kernel(radiance, gcol, gind, reflective, glossy, traced, has_traced, has_gind, has_comp, env,
+                      refl_out, comp_out):
+    h, w = reflective.shape
+    for y in prange(h):
+        for x in range(w):
+            refl_px = reflective[y, x]
+            g = glossy[y, x]
+            for c in range(3):
+                gi = gind[y, x, c] if has_gind else 0.0
+                if g:
+                    r = traced[y, x, c] if has_traced else 0.0
+                elif refl_px:
+                    r = min(float(gi) + env[c], _F32_MAX)  # float64 sum kept within float32
+                else:
+                    r = 0.0
+                refl_out[y, x, c] = r
+                if has_comp:
+                    out = float(radiance[y, x, c])
+                    if refl_px:
+                        out += float(gcol[y, x, c]) * (float(refl_out[y, x, c]) - gi)
+                    if not out >= 0.0:  # also NaN
+                        out = 0.0
+                    comp_out[y, x, c] = min(out, _F32_MAX)
+
+
+def reflection_and_composite(frame: Frame, traced: np.ndarray | None, classification: Classification,
+                             environment: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """Both layers in one fused pass (the NumPy functions above are its oracle in the tests):
+    (Reflection, Composite or None, reason)."""
+    h, w = frame.depth.shape
+    dummy = np.zeros((1, 1, 3), np.float32)
+    has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
+    refl = np.empty((h, w, 3), np.float32)
+    comp = np.empty((h, w, 3), np.float32) if has_comp else dummy
+    _composite_kernel(frame.radiance, frame.glossy_color if has_comp else dummy,
+                      frame.glossy_indirect if frame.glossy_indirect is not None else dummy,
+                      frame.reflective, classification.glossy, traced if traced is not None else dummy,
+                      traced is not None, frame.glossy_indirect is not None, has_comp,
+                      np.asarray(environment, np.float64).reshape(3), refl, comp)
+    if not has_comp:
+        return refl, *composite(frame, refl)
+    return refl, comp, "ran"

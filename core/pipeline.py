@@ -122,8 +122,10 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         else:
             from . import blur, spatial, temporal
             if cfg.spatial_enabled:
+                # Last frame's history lets the spatial kernel shrink as samples accumulate (DN1.2 idea).
                 radiance, ray_length, _ = timer.run("spatial", spatial.resolve_spatial, radiance, ray_length,
-                                                    frame, cls, cfg, pixels=n_denoise)
+                                                    frame, cls, cfg, pixels=n_denoise,
+                                                    history=history if cfg.temporal_enabled else None)
             else:
                 timer.skip("spatial", "switched off (spatial_enabled=false)")
             if not cfg.temporal_enabled:
@@ -139,13 +141,13 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                     # The stage still runs to start the history, but reprojects nothing.
                     timer.stages["temporal"]["reason"] = f"history started ({reason})"
             if cfg.blur_enabled:
-                radiance, _ = timer.run("blur", blur.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise)
+                radiance, _ = timer.run("blur", blur.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise,
+                                        history=new_history)
             else:
                 timer.skip("blur", "switched off (blur_enabled=false)")
 
     t0 = time.perf_counter()
-    reflection = compositing.reflection_layer(frame, radiance, cls, env)
-    comp, why = compositing.composite(frame, reflection)
+    reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
     layers = {"Reflection": reflection}

@@ -215,7 +215,9 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
     if cls.ray_count:
         tr = intersect(f, pyr, cls, cfg, f.frame_number + cfg.seed)
         check_trace(f, cfg, cls, tr, env)
-        s, rl, _ = resolve_spatial(tr.radiance, tr.ray_length, f, cls, cfg)
+        # as run_frame calls them (spatial and blur read the sample counts of the history)
+        s, rl, _ = resolve_spatial(tr.radiance, tr.ray_length, f, cls, cfg,
+                                   history=history if cfg.temporal_enabled else None)
         within("spatial", s, channel_max(tr.radiance))
         assert np.array_equal(s[~cls.needs_denoiser], tr.radiance[~cls.needs_denoiser])
         t, var, hist, tstats = resolve_temporal(s, rl, f, cls, history, cfg)
@@ -229,7 +231,7 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
         for k in ("radiance", "depth", "variance"):
             finite(f"new history {k}", getattr(hist, k))
         assert np.all(hist.samples() <= cfg.max_history_samples + 1 / 64)
-        b, _ = resolve_blur(t, f, cls, cfg)
+        b, _ = resolve_blur(t, f, cls, cfg, history=hist)
         within("blur", b, channel_max(t))
         assert np.array_equal(b[~cls.needs_denoiser], t[~cls.needs_denoiser])
         traced = b
@@ -239,6 +241,9 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
     finite("Reflection", refl)
     g = res.classification.glossy
     within("Reflection (glossy)", refl, bound, g)
+    if traced is not None and cfg.spatial_enabled and cfg.temporal_enabled and cfg.blur_enabled:
+        # run_frame ran exactly the stages checked above
+        assert np.array_equal(refl[g], traced[g]), "run_frame's Reflection differs from the stages run one by one"
     assert np.array_equal(res.classification.needs_ray, cls.needs_ray)
     rough = f.reflective & ~g
     gi = f.glossy_indirect if f.glossy_indirect is not None else np.zeros((h, w, 3), np.float32)
@@ -260,6 +265,9 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
     assert np.all(res.layers["Confidence"] >= 0) and np.all(res.layers["Confidence"] <= 1)
     assert np.all(res.layers["HitDistance"] >= 0)
     assert set(np.unique(res.layers["TileClass"])) <= {0, 1, 2, 3}
+    assert set(np.unique(res.layers["RaysPerPixel"])) <= {0, 1}
+    if "Variance" in res.layers:
+        assert np.all((res.layers["Variance"] >= 0) & (res.layers["Variance"] <= 1))
     rep = check_report(res.report)
     assert rep["rays_traced"] == cls.ray_count and rep["glossy_pixels"] == int(g.sum())
     assert rep["width"] == w and rep["height"] == h

@@ -9,7 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from core.camera import look_at_camera
@@ -17,7 +17,10 @@ from core.config import SSSRConfig
 from core.frame import Frame
 from hard_guarantees import check_frame, check_sequence, ortho_camera
 
-PROPS = settings(derandomize=True, max_examples=40, deadline=None,
+# No shrink phase: each example runs the whole chain, and shrinking a failure took over 10 minutes;
+# derandomize makes the first failing example (printed by hypothesis) reproducible as it is.
+PHASES = (Phase.explicit, Phase.reuse, Phase.generate)
+PROPS = settings(derandomize=True, max_examples=40, deadline=None, phases=PHASES,
                  suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 DEPTH_SPECIAL = [1e10, np.inf, -np.inf, np.nan, 0.0, -1.0, 1e-45, 1e-30, 1e-3, 0.1, 1e6, 9e8, 1e9, 3e38]
@@ -57,7 +60,7 @@ def hostile_frame(draw):
     w = draw(st.integers(1, 24))
     seed = draw(st.integers(0, 2**32 - 1))
     rng = np.random.default_rng(seed)
-    ortho = draw(st.booleans().filter(lambda b: True)) and draw(st.integers(0, 4)) == 0
+    ortho = draw(st.integers(0, 4)) == 0
     if ortho:
         cam = ortho_camera(w, h, scale=draw(st.sampled_from([0.01, 4.0, 1e4])))
     else:
@@ -134,7 +137,7 @@ def test_random_two_frame_sequence_with_history(case, change):
     check_sequence([f, g, dataclasses.replace(g, frame_number=3)], cfg, write=False)
 
 
-@settings(derandomize=True, max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(derandomize=True, max_examples=8, deadline=None, phases=PHASES, suppress_health_check=[HealthCheck.too_slow])
 @given(hostile_frame())
 def test_random_hostile_frame_written_as_exr_reads_back_finite(case):
     f, cfg, _ = case

@@ -4,7 +4,7 @@ Prints, with the machine it ran on:
 - tracing (depth pyramid, classify, intersect) at 1 and 4 samples per quad (issue 3 bars:
   classify + intersect <= 120 ms at 1 spq, <= 350 ms at 4 spq);
 - the denoiser (spatial, temporal, blur) and its memory per pixel (issue 4: <= 150 ms, <= 64 B/px);
-- the whole chain, classification to composite, on frame 2 of a moving-camera pair (<= 400 ms);
+- the whole chain, classification to composite, on frame 3 of a camera move (<= 400 ms);
 - the cost against the share of reflective pixels, 0/10/50/100 % (issue 8: cost follows content);
 - a process start with the Numba cache warm (<= 3 s).
 Timings on a shared machine are noisy: each figure is a median, the load average is printed.
@@ -50,20 +50,29 @@ def _median_ms(fn, repeats):
 
 
 def bench_chain(width=1920, height=1080, repeats=5) -> dict:
-    """Whole run_frame (classify .. composite) on frame 2 of a moving-camera pair."""
-    from .bench_denoise import _demo_inputs
+    """Whole run_frame (classify .. composite) on frame 3 of a slow camera move: the steady state.
+    (Frame 2 traces at full rate: FFX marks every pixel without history with variance 1.)"""
+    from .bench_trace import _analytic
+    from .camera import look_at_camera
     from .pipeline import run_frame
+    an = _analytic()
     cfg = SSSRConfig()
-    (f0, *_), (f1, *_) = _demo_inputs(width, height, cfg)
-    state = run_frame(f0, cfg).state
+    scene = an.demo_scene()
+    cams = [look_at_camera((0.3 + 0.02 * k, -6.5, 2.3), (0.0 + 0.02 * k, 2.5, 0.9), width=width, height=height,
+                           fov_x_deg=55.0, clip_start=0.1, clip_end=100.0) for k in range(3)]
+    frames = [an.render(scene, c, prev_camera=cams[k - 1] if k else None, frame_number=k + 1)
+              for k, c in enumerate(cams)]
+    state = run_frame(frames[0], cfg).state
+    state = run_frame(frames[1], cfg, state).state
     res = {}
 
     def once():
-        res["r"] = run_frame(f1, cfg, state)
+        res["r"] = run_frame(frames[2], cfg, state)
     ms = _median_ms(once, repeats)
     rep = res["r"].report
     return {"total_ms": ms, "stages_ms_last": {k: v["ms"] for k, v in rep["stages"].items()},
-            "rays": rep["rays_traced"], "denoised_pixels": rep["denoised_pixels"]}
+            "rays": rep["rays_traced"], "variance_rays": rep["variance_rays"],
+            "denoised_pixels": rep["denoised_pixels"]}
 
 
 def bench_reflective_share(width=1920, height=1080, repeats=3, shares=(0.0, 0.1, 0.5, 1.0)) -> list[dict]:
@@ -136,7 +145,8 @@ def main(args) -> int:
           f"{bpp['peak_with_previous_history']:.0f} B/px peak with last frame's history (bar 64)")
     c = bench_chain(w, h, repeats=n)
     out["chain"] = c
-    print(f"whole chain (frame 2, moving camera): {c['total_ms']:.1f} ms (bar 400); {c['rays']} rays")
+    print(f"whole chain (frame 3 of a camera move): {c['total_ms']:.1f} ms (bar 400); {c['rays']} rays "
+          f"({c['variance_rays']} added by variance-guided tracing)")
     rows = bench_reflective_share(w, h, repeats=max(3, n // 2))
     out["reflective_share"] = rows
     print("cost vs reflective share: " + ", ".join(f"{r['glossy_share']:.0%}: {r['total_ms']:.0f} ms ({r['rays']} rays)"

@@ -2,8 +2,24 @@
 chain (tests/hard_guarantees.py: finite, non-negative, within the convex-combination bound,
 classification sane, report JSON without NaN, written EXR finite).
 
-Cases that found a bug, and the fix (see also the final report of issue 7):
-(filled in below as they are found)
+Cases that found a bug, and the fix (fixed in the shared mechanism, not per case):
+- sky everywhere / NaN normals with a non-zero Glossy Indirect: Composite subtracted it on pixels
+  SSSR is not responsible for. Fix (composite.py): only reflective pixels change; others keep Combined.
+- depth 1e-45, 1e-40, 1.17e-38 (denormals): the depth pyramid's 1/d overflowed to Inf. Fix
+  (frame.py sanitising rule): denormal depth counts as 0, i.e. sky.
+- radiance_clamp 3e38 with environment_intensity 1000: world colour x intensity overflowed float32
+  (Inf in intersect and Reflection), and at the default clamp exceeded it 1000-fold. Fix:
+  Frame.environment_light clamps it to radiance_clamp (pipeline); intersect clamps the same way
+  (commit e875e4b by its owner).
+- hypothesis, 13x4 frame at radiance_clamp 3e38: Reflection of rough pixels (Glossy Indirect +
+  environment) overflowed to Inf. Fix (composite.py): float64 sum saturated at the float32 maximum.
+- the same inputs in Composite (Combined + Color x (Reflection - Indirect)): overflow became Inf and
+  then 0, a black pixel (seen reading the code for the check "never darker where light is added").
+  Fix: float64, saturated at the float32 maximum.
+- float64 input beyond the float32 range (1e300): a RuntimeWarning from the cast in Frame.from_arrays
+  (an error under -W error). Fix: cast under errstate; the value becomes +-Inf and is sanitised.
+- NaN, zero or singular camera matrices: Frame.from_arrays accepted them (the EXR reader did not),
+  every ray became NaN or numpy raised LinAlgError. Fix (camera.py): one Camera.check used by both.
 """
 from __future__ import annotations
 
@@ -473,3 +489,28 @@ def test_unusable_cameras_get_one_sentence_and_extreme_ones_work():
         f = make_frame(h, w, cam=cam, normal=cam.direction_to_world(rng.normal(size=(h, w, 3)) + (0, 0, 1)),
                        depth=rng.choice([0.5, 3.0, 50.0, 1e10], size=(h, w)), roughness=rng.choice([0, 0.1, 0.3], size=(h, w)))
         check_sequence([f, dataclasses.replace(f, frame_number=2)])
+
+
+def test_demo_scene_sequence_with_hostile_values_in_every_pass():
+    """Real hits (mirror, glossy floor, emitters) and real reprojection, with NaN/Inf/huge values
+    sprinkled into every pass of a moving-camera sequence."""
+    import analytic
+    from core.camera import look_at_camera
+    rng = np.random.default_rng(5)
+    scene = analytic.demo_scene()
+    cams = [look_at_camera((0.3 + 0.05 * i, -6.5, 2.3), (0.0, 2.5, 0.9), width=64, height=36, fov_x_deg=55.0,
+                           clip_start=0.1, clip_end=100.0) for i in range(3)]
+    frames = []
+    for i, cam in enumerate(cams):
+        base = analytic.render(scene, cam, prev_camera=cams[max(0, i - 1)], frame_number=i + 1)
+        passes = {}
+        for key in ("depth", "normal", "roughness", "radiance", "motion", "glossy_color", "glossy_indirect"):
+            a = np.array(getattr(base, key), np.float64)
+            sel = rng.random(a.shape) < 0.03
+            a[sel] = rng.choice([np.nan, np.inf, -np.inf, 1e30, 0.0, -1.0], size=int(sel.sum()))
+            passes[key] = a
+        frames.append(Frame.from_arrays(camera=cam, environment=base.environment, frame_number=i + 1,
+                                        glossy_direct=base.glossy_direct, **passes))
+    res = check_sequence(frames, write=True)
+    assert all(r.report["trace"]["confident_hits"] > 50 for r in res)
+    assert res[2].report["stages"]["temporal"]["reason"] == "ran"

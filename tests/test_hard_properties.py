@@ -12,6 +12,7 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
+import analytic
 from core.camera import look_at_camera
 from core.config import SSSRConfig
 from core.frame import Frame
@@ -107,15 +108,41 @@ def hostile_frame(draw):
     return f, cfg, rng
 
 
+@st.composite
+def hostile_scene(draw):
+    """The analytic demo layout (mirror, glossy floor, emitters: rays really hit things) from a
+    drawn viewpoint, with hostile values injected into every pass."""
+    h = draw(st.integers(1, 24))
+    w = draw(st.integers(max(1, h // 2), 24))  # mostly wide, like the demo camera
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    eye = np.array([0.3, -6.5, 2.3]) + np.array(draw(st.tuples(*[st.floats(-2, 2)] * 3)))
+    cam = look_at_camera(eye, (0.0, 2.5, 0.9), width=w, height=h, fov_x_deg=draw(st.sampled_from([20.0, 55.0, 120.0])),
+                         clip_start=0.1, clip_end=100.0)
+    base = analytic.render(analytic.demo_scene(), cam, prev_camera=cam)
+    p = draw(st.sampled_from([0.0, 0.02, 0.1]))
+    passes = dict(depth=_mix(rng, (h, w), base.depth, draw(st.lists(st.sampled_from(DEPTH_SPECIAL), max_size=3)), p),
+                  normal=_mix(rng, (h, w, 3), base.normal, draw(st.lists(st.sampled_from([0.0, np.nan, np.inf, 1e-30]), max_size=2)), p),
+                  roughness=_mix(rng, (h, w), base.roughness, draw(st.lists(st.sampled_from(ROUGH_SPECIAL), max_size=3)), p),
+                  motion=_mix(rng, (h, w, 2), base.motion, draw(st.lists(st.sampled_from(MOTION_SPECIAL), max_size=3)), p))
+    rad_spec = draw(st.lists(st.sampled_from(RAD_SPECIAL), max_size=3))
+    for k, key in (("radiance", "radiance"), ("glossy_color", "glossy_color"), ("glossy_indirect", "glossy_indirect"),
+                   ("glossy_direct", "glossy_direct")):
+        passes[k] = _mix(rng, (h, w, 3), getattr(base, key), rad_spec, p)
+    cfg = SSSRConfig(**dict(draw(st.sampled_from(CONFIGS))))
+    f = Frame.from_arrays(camera=cam, environment=base.environment, radiance_clamp=cfg.radiance_clamp, frame_number=1,
+                          **passes)
+    return f, cfg, rng
+
+
 @PROPS
-@given(hostile_frame())
+@given(st.one_of(hostile_frame(), hostile_scene()))
 def test_random_hostile_frame_meets_the_guarantees_on_every_stage(case):
     f, cfg, _ = case
     check_frame(f, cfg, write=False)
 
 
 @PROPS
-@given(hostile_frame(), st.sampled_from(["same", "brighter", "moved", "other_size"]))
+@given(st.one_of(hostile_frame(), hostile_scene()), st.sampled_from(["same", "brighter", "moved", "other_size"]))
 def test_random_two_frame_sequence_with_history(case, change):
     f, cfg, rng = case
     if change == "same":

@@ -128,7 +128,7 @@ def _hit_plane(shape, ro, rd, tmin):
     dz = rd[:, 2]
     ok = np.abs(dz) > 1e-15
     t = np.where(ok, -ro[:, 2] / np.where(ok, dz, 1.0), np.inf)
-    p = ro + t[:, None] * rd
+    p = ro + np.where(ok, t, 0.0)[:, None] * rd  # inf * 0 would be NaN where the ray is parallel
     ok &= (t > tmin) & (np.abs(p[:, 0]) <= shape.half_u) & (np.abs(p[:, 1]) <= shape.half_v)
     n = np.zeros_like(ro)
     n[:, 2] = 1.0

@@ -47,10 +47,7 @@ def static_run():
     return f, ref, seq
 
 
-def test_static_error_falls_with_synthetic_noise():
-    """Noise-dominated input (truth + roughness-dependent noise, one value per quad): the error
-    falls frame by frame. Issue 4 asks frame 8 <= 0.5 x frame 1; measured 0.63 (the spatial and
-    blur bias floor), so this asserts 0.7 until the spatial stage is made variance-guided."""
+def _synthetic_errors():
     from core.blur import resolve_blur
     from core.spatial import resolve_spatial
     from core.temporal import resolve_temporal
@@ -70,8 +67,24 @@ def test_static_error_falls_with_synthetic_noise():
         errs.append(rmse(b, truth, m))
         raw_errs.append(rmse(noisy, truth, m))
     print("synthetic RMSE per frame", np.round(errs, 4), "raw", np.round(raw_errs, 4))
+    return errs, raw_errs
+
+
+def test_static_error_falls_with_synthetic_noise():
+    """Noise-dominated input (truth + roughness-dependent noise, one value per quad): the error
+    falls frame by frame and every frame beats the raw input. Regression guard at 0.7x; the
+    issue's 0.5x target is the strict xfail below."""
+    errs, raw_errs = _synthetic_errors()
     assert errs[7] <= 0.7 * errs[0] and errs[7] < errs[3] < errs[0]
     assert all(e < r for e, r in zip(errs, raw_errs))
+
+
+@pytest.mark.xfail(strict=True, reason="issue 4 target not met yet: frame 8 / frame 1 RMSE measures 0.63 "
+                   "(frame 1 is already spatially filtered to 0.108; frame 8 at 0.068 beats a plain 8-frame "
+                   "average, 0.081, but not 0.054)")
+def test_issue4_target_frame8_at_most_half_of_frame1():
+    errs, _ = _synthetic_errors()
+    assert errs[7] <= 0.5 * errs[0]
 
 
 def test_static_real_trace_converges_and_beats_raw_per_roughness(static_run):

@@ -514,3 +514,17 @@ def test_demo_scene_sequence_with_hostile_values_in_every_pass():
     res = check_sequence(frames, write=True)
     assert all(r.report["trace"]["confident_hits"] > 50 for r in res)
     assert res[2].report["stages"]["temporal"]["reason"] == "ran"
+
+
+def test_runner_refuses_a_frame_with_an_unusable_camera_and_writes_nothing_for_it(tmp_path):
+    from core.runner import run_files
+    from exr_fixtures import blender_like_passes, write_blender_like_exr
+    good = write_blender_like_exr(tmp_path / "frame_0001.exr", blender_like_passes(6, 10, seed=1), frame=1)
+    bad = write_blender_like_exr(tmp_path / "frame_0002.exr", blender_like_passes(6, 10, seed=2), frame=2,
+                                 extra_header={"worldToNDC": np.zeros((4, 4), np.float32)})
+    out = tmp_path / "out"
+    with pytest.raises(SSSRInputError, match="frame_0002.exr.*not finite or not invertible") as e:
+        run_files([good, bad], out, CFG)
+    assert "\n" not in str(e.value)
+    # the first frame is complete, the refused one left nothing (no partial or temporary file)
+    assert sorted(p.name for p in out.iterdir()) == ["frame_0001.sssr.exr", "frame_0001.sssr.json"]

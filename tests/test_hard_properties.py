@@ -1,6 +1,6 @@
 """Issue 7, property-based half: hypothesis draws random hostile frames (sizes 1..24, depth mixes of
 sky / tiny / huge / NaN, normals incl. zero and NaN, roughness in [-1, 2] plus NaN, radiance incl.
-0, huge, Inf, NaN, motion incl. NaN, extreme settings) and every stage, a single frame and a
+0, huge, Inf, NaN, motion incl. NaN, every setting anywhere in its range) and every stage, a single frame and a
 2-frame sequence with history carried, must meet the guarantees of tests/hard_guarantees.py.
 Fixed seed (derandomize) and a bounded example count keep CI quick and reproducible.
 """
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 import analytic
 from core.camera import look_at_camera
-from core.config import SSSRConfig
+from core.config import SSSRConfig, describe
 from core.frame import Frame
 from hard_guarantees import check_frame, check_sequence, ortho_camera
 
@@ -44,6 +44,29 @@ CONFIGS = [
     {"spatial_enabled": False, "blur_enabled": False},
     {"temporal_enabled": False, "roughness_threshold": 0.0},
 ]
+
+
+@st.composite
+def random_config(draw):
+    """Every setting at its low or high end, its default or anywhere in its range."""
+    kw = {}
+    for d in describe():
+        lo, hi = d["range"]
+        if d["choices"]:
+            kw[d["name"]] = draw(st.sampled_from(d["choices"]))
+        elif d["type"] == "bool":
+            kw[d["name"]] = draw(st.booleans())
+        elif d["type"] == "int":
+            kw[d["name"]] = draw(st.one_of(st.sampled_from([int(lo), int(hi), int(d["default"])]),
+                                           st.integers(int(lo), int(hi))))
+        else:
+            kw[d["name"]] = draw(st.one_of(st.sampled_from([float(lo), float(hi), float(d["default"])]),
+                                           st.floats(float(lo), float(hi))))
+    kw["blur_roughness_sigma_max"] = max(kw["blur_roughness_sigma_max"], kw["blur_roughness_sigma_min"])
+    return SSSRConfig(**kw)
+
+
+CONFIG = st.one_of(st.sampled_from(CONFIGS).map(lambda over: SSSRConfig(**over)), random_config())
 
 
 def _mix(rng, shape, base, specials, p):
@@ -97,8 +120,7 @@ def hostile_frame(draw):
         motion = _mix(rng, (h, w, 2), rng.normal(0, draw(st.sampled_from([0.1, 3.0, 100.0])), (h, w, 2)),
                       draw(st.lists(st.sampled_from(MOTION_SPECIAL), max_size=4)), draw(st.sampled_from([0.0, 0.2, 1.0])))
     env = np.array(draw(st.tuples(*[st.sampled_from([0.0, 0.3, 1.0, 1e5, 3e38, np.nan, np.inf, -1.0])] * 3)))
-    cfg_over = dict(draw(st.sampled_from(CONFIGS)))
-    cfg = SSSRConfig(**cfg_over)
+    cfg = draw(CONFIG)
     dtype = draw(st.sampled_from([np.float64, np.float32, np.float16]))
     with np.errstate(over="ignore", invalid="ignore"):
         cast = lambda a: None if a is None else np.asarray(a, dtype)
@@ -128,7 +150,7 @@ def hostile_scene(draw):
     for k, key in (("radiance", "radiance"), ("glossy_color", "glossy_color"), ("glossy_indirect", "glossy_indirect"),
                    ("glossy_direct", "glossy_direct")):
         passes[k] = _mix(rng, (h, w, 3), getattr(base, key), rad_spec, p)
-    cfg = SSSRConfig(**dict(draw(st.sampled_from(CONFIGS))))
+    cfg = draw(CONFIG)
     f = Frame.from_arrays(camera=cam, environment=base.environment, radiance_clamp=cfg.radiance_clamp, frame_number=1,
                           **passes)
     return f, cfg, rng

@@ -425,9 +425,13 @@ def test_environment_times_intensity_stays_within_the_radiance_clamp():
     so a miss never returns more than radiance_clamp (found: up to 6.5e7, and Inf at clamp 3e38)."""
     for clamp, env in ((65504.0, (65504.0, 100.0, 0.0)), (3.0e38, (3.0e38, 1.0, 0.0))):
         cfg = CFG.with_overrides(environment_intensity=1000.0, radiance_clamp=clamp)
-        f = make_frame(8, 8, depth=5.0, roughness=0.0, env=env, radiance_clamp=clamp)  # wall: every ray misses
+        rough = np.zeros((8, 8))
+        rough[:, 4:] = 0.9  # rough pixels: Reflection = Glossy Indirect + environment
+        f = make_frame(8, 8, depth=5.0, roughness=rough, env=env, radiance_clamp=clamp)  # wall: every ray misses
         res, _ = check_frame(f, cfg)
-        assert res.layers["Reflection"].max() == np.float32(clamp)
+        refl = res.layers["Reflection"]
+        assert refl[:, :4].max() == np.float32(clamp)  # glossy misses: the clamped environment
+        assert refl[:, 4:, 0].max() == np.float32(np.float64(np.float32(0.1)) + clamp)  # + Glossy Indirect
         assert np.array_equal(f.environment_light(1000.0, clamp), np.minimum(np.asarray(env) * 1000.0, clamp).astype(np.float32))
 
 

@@ -16,8 +16,9 @@ Deviations from the SDK, each for robustness on arbitrary frames:
   without marching (it can only re-hit its own pixel, which the 2-pixel guard rejects anyway).
 - The march stops as soon as the ray leaves the screen (FFX keeps looping on out-of-bounds loads).
 - Thickness distance uses the mip-0 depth at the hit texel (SDK: mip 1, the min of 2x2, which at
-  grazing 1080p floors differs from the hit surface by more than the thickness). The background
-  test stays on mip 1 as in the SDK.
+  grazing 1080p floors differs from the hit surface by more than the thickness), and is measured
+  along the hit texel's normal, from its tangent plane (SDK: along the view ray, which at grazing
+  angles exceeds any thickness inside one pixel). The background test stays on mip 1 as in the SDK.
 - Ray length (world units) uses the stop point with its depth clamped to the clip end (misses that
   reached the sky plane would otherwise report 1e10).
 - environment * environment_intensity is clamped to cfg.radiance_clamp (float32/half stay finite).
@@ -46,6 +47,7 @@ _BIG = 1e30
 _SELF_HIT_PX = 2.0
 _VIGNETTE = 0.05
 _UV_OFFSET = 0.005
+_MIN_HORIZON_COS = 0.01  # reflected rays leave the surface at >= ~0.6 degrees
 
 
 @njit(cache=True, error_model="numpy")
@@ -145,6 +147,36 @@ def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip
     return px, py, pz, i, on
 
 
+@njit(cache=True, error_model="numpy")
+def _above_horizon(lx, ly, lz, nx, ny, nz):
+    """Fold a reflected direction that points into the surface back above it (mirror it in the
+    tangent plane). VNDF gives such directions for rough lobes at grazing views; FFX traces them
+    as they are, and they re-hit the surface itself a few pixels away: dark stripes on floors.
+    Their BRDF weight is zero (shadowing), so any above-horizon stand-in near the lobe is better."""
+    nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if nl < 1e-12:
+        return lx, ly, lz
+    nx /= nl
+    ny /= nl
+    nz /= nl
+    d = lx * nx + ly * ny + lz * nz
+    if d >= _MIN_HORIZON_COS:
+        return lx, ly, lz
+    if d < 0.0:  # mirror in the tangent plane: L.N becomes -d
+        lx -= 2.0 * d * nx
+        ly -= 2.0 * d * ny
+        lz -= 2.0 * d * nz
+        d = -d
+    if d < _MIN_HORIZON_COS:  # lift a tangent direction just clear of the surface
+        lx += (_MIN_HORIZON_COS - d) * nx
+        ly += (_MIN_HORIZON_COS - d) * ny
+        lz += (_MIN_HORIZON_COS - d) * nz
+    ll = math.sqrt(lx * lx + ly * ly + lz * lz)
+    if ll < 1e-12:
+        return nx, ny, nz
+    return lx / ll, ly / ll, lz / ll
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radiance, normal, alpha, noise,
                       proj, n_to_view, c2w, ortho, sky_test, clip_end, copy_h, copy_v, copy_d, env,
@@ -176,6 +208,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
             lx, ly, lz = sample_reflection_disk(0.0, 0.0, -1.0, nx, ny, nz, a, p1, p2)
         else:
             lx, ly, lz = sample_reflection_disk(vx, vy, vz, nx, ny, nz, a, p1, p2)
+        lx, ly, lz = _above_horizon(lx, ly, lz, nx, ny, nz)
         # screen-space direction, with the end point kept in front of the camera
         w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
         wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
@@ -222,8 +255,22 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                             + normal[hiy, hix, 2] * rz) > 0.0
                     s0 = pyr[hiy * width + hix]
                     if (not back) and s0 > sky_test:
-                        sx, sy, sz = _unproject(proj, ortho, hx, hy, s0, fw, fh)
-                        dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+                        # Thickness = how far the ray point lies behind the hit texel's surface,
+                        # measured along that surface's normal (its tangent plane through the
+                        # texel centre). FFX measures along the view ray, which at grazing angles
+                        # exceeds any thickness within one pixel and rejected valid floor hits
+                        # in stripes; the plane distance is what "thickness" means.
+                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
+                        hnx = normal[hiy, hix, 0]
+                        hny = normal[hiy, hix, 1]
+                        hnz = normal[hiy, hix, 2]
+                        mx = n_to_view[0, 0] * hnx + n_to_view[0, 1] * hny + n_to_view[0, 2] * hnz
+                        my = n_to_view[1, 0] * hnx + n_to_view[1, 1] * hny + n_to_view[1, 2] * hnz
+                        mz = n_to_view[2, 0] * hnx + n_to_view[2, 1] * hny + n_to_view[2, 2] * hnz
+                        if mx * mx + my * my + mz * mz > 0.25:
+                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
+                        else:  # no usable normal at the hit: distance to the texel's surface point
+                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
                         c = 1.0 - _smoothstep(0.0, thickness, dist)
                         u = hx / fw
                         v = hy / fh

@@ -29,12 +29,12 @@ import json
 import numpy as np
 import pytest
 
-from core.config import MIRROR_ALPHA, SKY_DEPTH, SSSRConfig
+from core.config import MIRROR_ALPHA, SSSRConfig
 from core.errors import SSSRInputError
 from core.frame import Frame
-from core.pipeline import SequenceState, check_sequence as check_order, run_frame
+from core.pipeline import check_sequence as check_order
 from hard_guarantees import (camera, check_frame, check_sequence, facing_normal, floor_arrays, make_frame,
-                             ortho_camera, within)
+                             ortho_camera)
 
 CFG = SSSRConfig()
 DENORMALS = (1e-45, 1e-40, 1.17e-38)

@@ -532,3 +532,34 @@ def test_runner_refuses_a_frame_with_an_unusable_camera_and_writes_nothing_for_i
     assert "\n" not in str(e.value)
     # the first frame is complete, the refused one left nothing (no partial or temporary file)
     assert sorted(p.name for p in out.iterdir()) == ["frame_0001.sssr.exr", "frame_0001.sssr.json"]
+
+
+def test_half_float_exr_files_with_inf_and_nan(tmp_path):
+    """A file whose passes are stored as HALF (Blender's "Float (Half)"): sky is +Inf there, and
+    glossy/combined may hold half Inf/NaN. Read, run and written back finite."""
+    import OpenEXR
+    from core.exr import read_channels
+    from core.runner import run_files
+    from exr_fixtures import LAYER, blender_like_passes
+    paths = []
+    for i in (1, 2):
+        passes = blender_like_passes(10, 14, seed=i)
+        passes["Depth"][1][:3, :, 0] = np.inf               # sky as a half file stores it
+        passes["Roughness"][1][...] = 0.1
+        passes["Combined"][1][5, 5, :3] = (np.nan, np.inf, 7e4)  # 7e4 is above the half range: Inf
+        cam = camera(14, 10)
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **cam.to_header(),
+                  "sssrFrame": i, "sssrWorldColor": (0.1, 0.2, 0.4)}
+        parts = []
+        with np.errstate(over="ignore"):
+            for pname, (chans, arr) in passes.items():
+                ch = {f"{LAYER}.{pname}.{c}": np.ascontiguousarray(arr[..., k], np.float16) for k, c in enumerate(chans)}
+                parts.append(OpenEXR.Part(dict(header), ch, name=f"{LAYER}.{pname}"))
+        p = tmp_path / f"frame_{i:04d}.exr"
+        OpenEXR.File(parts).write(str(p))
+        paths.append(p)
+    assert read_channels(paths[0])[0][f"{LAYER}.Depth.Z"].dtype == np.float16
+    for o in run_files(paths, tmp_path / "out", CFG):
+        ch, _ = read_channels(o)
+        assert all(np.all(np.isfinite(a)) for a in ch.values())
+        assert ch["Reflection.R"].min() >= 0 and ch["Composite.R"].min() >= 0

@@ -265,7 +265,7 @@ def run_jobs(jobs: list[dict], repeats: int, log=None) -> list[dict]:
             log(f"  round {rnd + 1}/{repeats}: {len(jobs)} points ({time.perf_counter() - t0:.0f} s)")
     for k in range(len(jobs)):
         rows[k].update(timing_summary(reports[k]))
-        rows[k]["ms_to_result"] = rows[k]["total_ms"] * rows[k]["frames"]
+        rows[k]["ms_to_result"] = rows[k][FRONT_TIME] * rows[k]["frames"]
     return rows
 
 
@@ -318,9 +318,12 @@ def sweep_points(quick: bool = False) -> list[dict]:
 # The front and the presets use the error on pixels whose reflection is on screen: what the knobs
 # can improve (the off-screen share is reported separately and no knob changes it).
 FRONT_METRIC = "rmse_onscreen"
+# ...and the fastest of the repeated runs as the time: load from other processes only ever adds
+# time, so the minimum is the figure least distorted by it (the median is still reported).
+FRONT_TIME = "total_ms_min"
 
 
-def pareto_front(rows, x="total_ms", y=FRONT_METRIC) -> list[int]:
+def pareto_front(rows, x=FRONT_TIME, y=FRONT_METRIC) -> list[int]:
     """Indices of rows no other row beats in both time and error (ties kept once)."""
     order = sorted(range(len(rows)), key=lambda i: (rows[i][x], rows[i][y]))
     front, best = [], float("inf")
@@ -339,13 +342,13 @@ PRESET_KNOBS = ("samples_per_quad", "max_traversal_iterations", "most_detailed_m
 
 
 def choose_presets(rows, front, y=FRONT_METRIC) -> dict:
-    cheap = min(front, key=lambda j: rows[j]["total_ms"])
+    cheap = min(front, key=lambda j: rows[j][FRONT_TIME])
     best = min(rows[i][y] for i in front)
     span = max(rows[cheap][y] - best, 1e-12)
     out = {}
     for name, share in PRESET_RULE.items():
         ok = [i for i in front if (rows[cheap][y] - rows[i][y]) / span >= share - 1e-9]
-        out[name] = min(ok, key=lambda j: rows[j]["total_ms"])
+        out[name] = min(ok, key=lambda j: rows[j][FRONT_TIME])
     return out
 
 
@@ -481,20 +484,20 @@ def plot(result: dict, path: Path) -> None:
     base = [r for r in rows if r["scene"] == "demo" and (r["width"], r["height"]) == res
             and r["group"] in ("knob", "grid") and r["frames"] == an["frames"]]
     y = FRONT_METRIC
-    ax.scatter([r["total_ms"] for r in base], [r[y] for r in base], s=12, c="0.65", label="sweep points")
+    ax.scatter([r[FRONT_TIME] for r in base], [r[y] for r in base], s=12, c="0.65", label="sweep points")
     acc = [r for r in rows if r["knob"] == "frames accumulated"]
     if acc:
         ax.plot([r["ms_to_result"] for r in acc], [r[y] for r in acc], "s--", c="tab:green", ms=4,
                 label="frames accumulated 1..16 (x: frames x ms per frame)")
-    front = sorted([rows[i] for i in an["front"]], key=lambda r: r["total_ms"])
-    ax.plot([r["total_ms"] for r in front], [r[y] for r in front], "o-", c="tab:red", ms=5, label="Pareto front")
+    front = sorted([rows[i] for i in an["front"]], key=lambda r: r[FRONT_TIME])
+    ax.plot([r[FRONT_TIME] for r in front], [r[y] for r in front], "o-", c="tab:red", ms=5, label="Pareto front")
     for name, pr in an["presets"].items():
         r = rows[pr["row"]]
-        ax.annotate(name, (r["total_ms"], r[y]), xytext=(6, 6 + 9 * list(an["presets"]).index(name)),
+        ax.annotate(name, (r[FRONT_TIME], r[y]), xytext=(6, 6 + 9 * list(an["presets"]).index(name)),
                     textcoords="offset points", fontsize=9, color="tab:red",
                     arrowprops={"arrowstyle": "-", "color": "tab:red", "lw": 0.6})
     ax.set_xscale("log")
-    ax.set_xlabel(f"SSSR ms per frame (median, {res[0]}x{res[1]})")
+    ax.set_xlabel(f"SSSR ms per frame (fastest of the repeats, {res[0]}x{res[1]})")
     ax.set_ylabel("RMSE (on-screen pixels) of Reflection vs analytic lobe reference")
     ax.set_title("Analytic demo scene")
     ax.grid(True, which="both", alpha=0.3)
@@ -722,9 +725,9 @@ def write_markdown(result: dict, path: Path, png_name: str) -> None:
           "Bands span the analytic scenes (demo, mirror_wall) and resolutions measured; "
           "`core/preset_expectations.json` holds them for the run report and the add-on.", ""]
     # front
-    front = sorted([rows[i] for i in an["front"]], key=lambda r: r["total_ms"])
-    L += ["## Pareto front", "", _md_table(["settings", "total ms", "RMSE on-screen", "RMSE", "PSNR", "SSIM", "rays"],
-                                           [[_settings_text(r["overrides"]), _fmt(r["total_ms"], 2),
+    front = sorted([rows[i] for i in an["front"]], key=lambda r: r[FRONT_TIME])
+    L += ["## Pareto front", "", _md_table(["settings", "total ms (fastest)", "RMSE on-screen", "RMSE", "PSNR", "SSIM", "rays"],
+                                           [[_settings_text(r["overrides"]), _fmt(r[FRONT_TIME], 2),
                                              _fmt(r["rmse_onscreen"], 4), _fmt(r["rmse"], 4), _fmt(r["psnr"], 2), _fmt(r["ssim"], 3),
                                              str(r["rays"])] for r in front]), ""]
     cyc = result.get("cycles")

@@ -90,14 +90,14 @@ def test_lobe_reference_converges():
 
 
 def test_pareto_front_and_preset_rule():
-    rows = [{"total_ms": t, "rmse_onscreen": e} for t, e in
+    rows = [{study.FRONT_TIME: t, "rmse_onscreen": e} for t, e in
             [(1, 1.0), (2, 0.5), (3, 0.6), (4, 0.3), (5, 0.3), (8, 0.25), (9, 0.9)]]
     front = study.pareto_front(rows)
     assert front == [0, 1, 3, 5]
     ch = study.choose_presets(rows, front)
     assert set(ch.values()) <= set(front)
     assert ch["reference"] == 5 and ch["fast"] == 1      # 0.5 of the way from 1.0 to 0.25: 0.5 at 2 ms
-    times = [rows[ch[n]]["total_ms"] for n in ("fast", "balanced", "high", "reference")]
+    times = [rows[ch[n]][study.FRONT_TIME] for n in ("fast", "balanced", "high", "reference")]
     assert times == sorted(times)
 
 

@@ -383,8 +383,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     dbg_o = np.zeros((n if debug else 0, 3), np.float64)
     dbg_d = np.zeros((n if debug else 0, 3), np.float64)
     # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
-    env = np.minimum(np.asarray(frame.environment, np.float64).reshape(3) * float(cfg.environment_intensity),
-                     float(cfg.radiance_clamp))
+    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp).astype(np.float64)
     max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
     _intersect_kernel(rays, pyramid.data, pyramid.offsets, pyramid.widths, pyramid.heights, pyramid.levels,
                       frame.radiance, frame.normal, classification.alpha, noise, proj, n_to_view, c2w3,

@@ -26,11 +26,12 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import HALTON_OFFSETS, check_tiles, exp_neg, f32c, lobe_scale, neighbour_scale
+from .denoise_common import (HALTON_OFFSETS, check_tiles, exp_neg, f32c, lobe_scale, neighbour_scale, normal_pow,
+                             sigma_as_int)
 
 
 @njit(cache=True, parallel=True)
-def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, inv_dsig, r_full, nscale, use_nscale, out):
+def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full, nscale, use_nscale, out):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -78,10 +79,9 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                         if nd <= 0.0:
                             continue
                         rel = abs(float(dc) - float(depth[qy, qx])) * inv_dc * inv_dsig
-                        e = 0.5 * rel * rel
-                        if nd < 0.9999995:  # pow(nd, sigma) = exp(sigma ln nd); 1 for equal normals
-                            e -= nsig * np.log(float(nd))
-                        wq = lobe * exp_neg(e)
+                        # pow by squaring for an integer sigma (the default 64: 6 multiplies,
+                        # cheaper than the log it replaces)
+                        wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(0.5 * rel * rel)
                         if wq <= 0.0:
                             continue
                         ar += wq * rad[qy, qx, 0]
@@ -120,6 +120,7 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
                               np.ascontiguousarray(classification.glossy, dtype=np.bool_),
                               np.ascontiguousarray(classification.needs_denoiser, dtype=np.bool_),
                               tiles, HALTON_OFFSETS, float(cfg.spatial_normal_sigma),
+                              sigma_as_int(cfg.spatial_normal_sigma),
                               1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
                               nscale, use_nscale, out)
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),

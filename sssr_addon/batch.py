@@ -288,7 +288,14 @@ def _demo_outputs(job, summary, log) -> None:
              f"- frames rendered: {_ranges(summary['rendered']) or 'none'}; run: {_ranges(summary['ran']) or 'none'}; "
              f"skipped (complete): {_ranges(summary['skipped']) or 'none'}",
              f"- passes: {', '.join(job.plan.passes)}",
-             "", "| frame | status | render s | core s | rays | stages run | skipped stages (reason) |",
+             ""]
+    mid = job.frames[len(job.frames) // 2]
+    if (pdir / f"{job.pass_path(mid).stem}_sheet.png").is_file():
+        lines += [f"![frame {mid}](previews/{job.pass_path(mid).stem}_sheet.png)", "",
+                  f"Frame {mid}. Top: Cycles' Combined (emitters and sky invisible to glossy rays), SSSR's "
+                  "Composite, SSSR's Reflection. Bottom: Cycles' Glossy Indirect (what SSSR replaces), roughness, "
+                  "tile classes (blue: denoised glossy, yellow: mirror, grey: rough, black: sky).", ""]
+    lines += ["| frame | status | render s | core s | rays | stages run | skipped stages (reason) |",
              "|---:|---|---:|---:|---:|---|---|"]
     for f in job.frames:
         rec = job.records[f]

@@ -120,4 +120,26 @@ def frame_previews(pass_exr, result_exr, out_dir, core) -> list[Path]:
             items["sssr_confidence"] = grey_preview(conf[..., 0])
     for key, img in items.items():
         written.append(write_png(out_dir / f"{stem}_{key}.png", img))
+    sheet = contact_sheet(items)
+    if sheet is not None:
+        written.append(write_png(out_dir / f"{stem}_sheet.png", sheet))
     return written
+
+
+# Contact sheet layout (what REPORT.md shows): Cycles' frame, SSSR's composite, the reflection;
+# below, Cycles' own glossy indirect, the roughness, the tile classes.
+SHEET = (("combined", "sssr_composite", "sssr_reflection"), ("glossy_indirect", "roughness", "sssr_tileclass"))
+
+
+def contact_sheet(items: dict, gap: int = 2) -> np.ndarray | None:
+    """The SHEET grid of previews in one picture (white gaps), or None if a tile is missing."""
+    if not all(k in items for row in SHEET for k in row):
+        return None
+    h, w = items[SHEET[0][0]].shape[:2]
+    out = np.full((2 * h + gap, 3 * w + 2 * gap, 3), 255, np.uint8)
+    for r, row in enumerate(SHEET):
+        for c, key in enumerate(row):
+            img = items[key]
+            img = img if img.ndim == 3 else np.repeat(img[..., None], 3, -1)
+            out[r * (h + gap):r * (h + gap) + h, c * (w + gap):c * (w + gap) + w] = img[..., :3]
+    return out

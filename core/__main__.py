@@ -89,21 +89,10 @@ def cmd_info(args) -> int:
     return 0
 
 
-def parse_sets(items) -> dict:
-    from .errors import SSSRConfigError
-    kv = {}
-    for item in items:
-        if "=" not in item:
-            raise SSSRConfigError(f"--set needs KEY=VALUE, got '{item}'.")
-        k, v = item.split("=", 1)
-        kv[k.strip()] = v
-    return kv
-
-
 def cmd_run(args) -> int:
-    from .config import preset
+    from .config import parse_assignments, preset
     from .runner import run_files
-    cfg = preset(args.preset, **parse_sets(args.set))
+    cfg = preset(args.preset, **parse_assignments(args.set))
     t0 = time.perf_counter()
 
     def progress(i, n, report):

@@ -12,8 +12,28 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from .errors import SSSRInputError
+
+
+@njit(cache=True, inline="always")
+def unproject_point(p, px, py, d, w, h):
+    """Camera.unproject for one point, for Numba kernels: view-space (x, y, z) at continuous pixel
+    coords (px, py) and view depth d, with p the view -> clip projection (column form)."""
+    nx = 2.0 * px / w - 1.0
+    ny = 1.0 - 2.0 * py / h
+    z = -d
+    a00 = p[0, 0] - nx * p[3, 0]
+    a01 = p[0, 1] - nx * p[3, 1]
+    a10 = p[1, 0] - ny * p[3, 0]
+    a11 = p[1, 1] - ny * p[3, 1]
+    b0 = nx * (p[3, 2] * z + p[3, 3]) - (p[0, 2] * z + p[0, 3])
+    b1 = ny * (p[3, 2] * z + p[3, 3]) - (p[1, 2] * z + p[1, 3])
+    det = a00 * a11 - a01 * a10
+    if abs(det) <= 1e-30:
+        return 0.0, 0.0, z
+    return (b0 * a11 - a01 * b1) / det, (a00 * b1 - b0 * a10) / det, z
 
 
 @dataclass(frozen=True)

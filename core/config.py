@@ -168,6 +168,17 @@ def _check(f, value):
         raise SSSRConfigError(f"Setting '{f.name}' must be one of {list(choices)}, got {value}.")
 
 
+def parse_assignments(items) -> dict[str, str]:
+    """['key=value', ...] from --set options -> {key: value} (values parsed later by with_overrides)."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise SSSRConfigError(f"--set '{item}' must be KEY=VALUE (see 'python -m core settings').")
+        k, v = item.split("=", 1)
+        out[k.strip()] = v.strip()
+    return out
+
+
 def describe() -> list[dict]:
     """Name, default, range and doc of every setting (for --help, the add-on and the docs)."""
     out = []

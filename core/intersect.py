@@ -39,6 +39,7 @@ from numba import njit, prange
 
 from .blue_noise import blue_noise_for_frame
 from .buffers import TraceResult
+from .camera import unproject_point
 from .config import SSSRConfig
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
 from .vndf import disk_table, sample_reflection_disk
@@ -83,23 +84,9 @@ def _project(proj, ortho, x, y, z, width, height):
 
 @njit(cache=True, error_model="numpy")
 def _unproject(proj, ortho, px, py, zm, width, height):
-    """(px, py, zm) -> view point (same 2x2 solve as Camera.unproject)."""
-    if ortho:
-        z = zm
-    else:
-        z = -1.0 / max(zm, 1e-30)
-    nx = 2.0 * px / width - 1.0
-    ny = 1.0 - 2.0 * py / height
-    a00 = proj[0, 0] - nx * proj[3, 0]
-    a01 = proj[0, 1] - nx * proj[3, 1]
-    a10 = proj[1, 0] - ny * proj[3, 0]
-    a11 = proj[1, 1] - ny * proj[3, 1]
-    b0 = nx * (proj[3, 2] * z + proj[3, 3]) - (proj[0, 2] * z + proj[0, 3])
-    b1 = ny * (proj[3, 2] * z + proj[3, 3]) - (proj[1, 2] * z + proj[1, 3])
-    det = a00 * a11 - a01 * a10
-    if abs(det) < 1e-30:
-        return 0.0, 0.0, z
-    return (b0 * a11 - a01 * b1) / det, (a00 * b1 - b0 * a10) / det, z
+    """(px, py, zm) -> view point: march depth back to view depth, then the shared solve."""
+    d = -zm if ortho else 1.0 / max(zm, 1e-30)
+    return unproject_point(proj, px, py, d, width, height)
 
 
 @njit(cache=True, error_model="numpy")

@@ -53,7 +53,7 @@ import numpy as np
 from numba import njit, prange
 
 from .buffers import TILE, Classification
-from .camera import Camera
+from .camera import Camera, unproject_point
 from .config import SSSRConfig
 from .denoise_common import SAMPLE_SCALE, SNORM16, UNORM16, check_tiles, exp_neg, f32c, smoothstep
 
@@ -102,25 +102,10 @@ class TemporalHistory:
                                       self.sample_count, self.variance))
 
 
+_unproject = unproject_point  # one scalar unproject for every kernel (core/camera.py)
+
+
 # ---- small matrix helpers (float64 scalars) ---------------------------------------------------
-@njit(cache=True, inline="always")
-def _unproject(p, px, py, d, w, h):
-    """Camera.unproject for one point: view-space (x, y, z) at pixel coords (px, py), depth d."""
-    nx = 2.0 * px / w - 1.0
-    ny = 1.0 - 2.0 * py / h
-    z = -d
-    a00 = p[0, 0] - nx * p[3, 0]
-    a01 = p[0, 1] - nx * p[3, 1]
-    a10 = p[1, 0] - ny * p[3, 0]
-    a11 = p[1, 1] - ny * p[3, 1]
-    b0 = nx * (p[3, 2] * z + p[3, 3]) - (p[0, 2] * z + p[0, 3])
-    b1 = ny * (p[3, 2] * z + p[3, 3]) - (p[1, 2] * z + p[1, 3])
-    det = a00 * a11 - a01 * a10
-    if abs(det) <= 1e-30:
-        return 0.0, 0.0, z
-    return (b0 * a11 - a01 * b1) / det, (a00 * b1 - b0 * a10) / det, z
-
-
 @njit(cache=True, inline="always")
 def _xform(m, x, y, z):
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3],

@@ -124,13 +124,13 @@ def parse_resolution(text: str):
 
 
 def parse_sets(items) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise UsageError(f"--set '{item}' must be KEY=VALUE (see 'python -m core settings').")
-        k, v = item.split("=", 1)
-        out[k.strip()] = v.strip()
-    return out
+    """--set KEY=VALUE options, parsed by the core's own rule (a usage error here)."""
+    from . import core_bridge
+    config = core_bridge.core_module("config")
+    try:
+        return config.parse_assignments(items)
+    except config.SSSRConfigError as e:
+        raise UsageError(str(e)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:

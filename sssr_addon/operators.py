@@ -272,11 +272,4 @@ class SSSR_OT_show_layer(bpy.types.Operator):
 classes = (SSSR_OT_render_frame, SSSR_OT_render_range, SSSR_OT_show_layer)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -62,11 +62,4 @@ class RENDER_PT_sssr(bpy.types.Panel):
 classes = (RENDER_PT_sssr,)
 
 
-def register():
-    for cls in classes:
-        bpy.utils.register_class(cls)
-
-
-def unregister():
-    for cls in reversed(classes):
-        bpy.utils.unregister_class(cls)
+register, unregister = bpy.utils.register_classes_factory(classes)

@@ -190,12 +190,13 @@ def describe() -> list[dict]:
 
 
 # Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 240x135)
-# chosen by the accuracy study run 20261213-0841 (docs/accuracy.md; `python -m core study` re-derives
-# them and writes their error band and time to core/preset_expectations.json).
+# chosen by the accuracy study run 20261213-0924 (docs/accuracy.md; `python -m core study` re-derives
+# them and writes their error band and time to core/preset_expectations.json). The iteration caps
+# were measured at 240x135, where 64 steps reach as far as 128; at 1080p a ray may need more.
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {"variance_guided_tracing": False},
-    "balanced": {},
-    "high": {"samples_per_quad": 4, "blur_enabled": False},
+    "fast": {"max_traversal_iterations": 64, "most_detailed_mip": 1},
+    "balanced": {"max_traversal_iterations": 64, "variance_guided_tracing": False},
+    "high": {"samples_per_quad": 2, "max_traversal_iterations": 32, "variance_guided_tracing": False},
     "reference": {"samples_per_quad": 4, "spatial_enabled": False},
 }
 

@@ -344,7 +344,9 @@ PRESET_KNOBS = ("samples_per_quad", "max_traversal_iterations", "most_detailed_m
 def choose_presets(rows, front, y=FRONT_METRIC) -> dict:
     cheap = min(front, key=lambda j: rows[j][FRONT_TIME])
     best = min(rows[i][y] for i in front)
-    span = max(rows[cheap][y] - best, 1e-12)
+    if rows[cheap][y] - best <= 1e-12:  # the cheapest point is also the most accurate
+        return {name: cheap for name in PRESET_RULE}
+    span = rows[cheap][y] - best
     out = {}
     for name, share in PRESET_RULE.items():
         ok = [i for i in front if (rows[cheap][y] - rows[i][y]) / span >= share - 1e-9]

@@ -101,6 +101,13 @@ def test_pareto_front_and_preset_rule():
     assert times == sorted(times)
 
 
+def test_preset_rule_when_the_cheapest_point_is_also_the_best():
+    rows = [{study.FRONT_TIME: 1.0, "rmse_onscreen": 0.2}, {study.FRONT_TIME: 2.0, "rmse_onscreen": 0.3}]
+    front = study.pareto_front(rows)
+    assert front == [0]
+    assert set(study.choose_presets(rows, front).values()) == {0}
+
+
 def test_expected_for_preset_reads_the_study_data(tmp_path):
     assert study.expected_for_preset("no-such-preset") is None
     assert study.expected_for_preset("fast", tmp_path / "missing.json") is None

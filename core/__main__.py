@@ -102,7 +102,8 @@ def cmd_run(args) -> int:
             print(f"[{i + 1}/{n}] frame {report['frame']}: {report['rays_traced']} rays, "
                   f"{report['total_ms']:.0f} ms ({ran})", flush=True)
 
-    outs = run_files(args.frames, args.out, cfg, preset_name=args.preset, progress=progress)
+    outs = run_files(args.frames, args.out, cfg, preset_name=args.preset, progress=progress,
+                     log=None if args.quiet else (lambda msg: print(msg, flush=True)))
     if not args.quiet:
         print(f"wrote {len(outs)} frame(s) to {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0

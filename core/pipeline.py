@@ -214,3 +214,27 @@ def run_sequence(frames: list, cfg: SSSRConfig, on_frame: Callable[[FrameResult,
         if on_frame is not None:
             on_frame(res, i, n)
     return state
+
+
+def warm_up(cfg: SSSRConfig) -> float:
+    """Run every stage once on two tiny frames (the second with history and motion) so Numba has
+    compiled, or loaded from its cache, every kernel before the real frames: their times are then
+    the real cost, and the one-time compile is reported on its own. Returns seconds."""
+    from .camera import look_at_camera
+    t0 = time.perf_counter()
+    h, w = 16, 24
+    cam = look_at_camera((0.0, -4.0, 1.5), (0.0, 0.0, 0.5), width=w, height=h)
+    px, py = cam.pixel_centres()
+    d = cam.view_to_world(cam.unproject(px, py, np.ones((h, w)))) - cam.position
+    t = np.where(d[..., 2] < -1e-6, -cam.position[2] / np.minimum(d[..., 2], -1e-6), 1e10)
+    depth = np.where(t < 1e9, -cam.world_to_view(cam.position + d * np.minimum(t, 1e3)[..., None])[..., 2], 1e10)
+    normal = np.where((t < 1e9)[..., None], np.array([0.0, 0.0, 1.0]), 0.0)
+    rough = np.tile(np.linspace(0.0, 0.4, w), (h, 1))  # mirrors and glossy pixels
+    state = SequenceState()
+    for k in range(2):
+        f = Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.full((h, w, 3), 0.5),
+                              camera=cam, glossy_color=np.full((h, w, 3), 0.5),
+                              glossy_indirect=np.zeros((h, w, 3)), motion=np.zeros((h, w, 2)),
+                              environment=(0.2, 0.3, 0.5), frame_number=k + 1)
+        state = run_frame(f, cfg, state).state
+    return time.perf_counter() - t0

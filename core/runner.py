@@ -11,7 +11,7 @@ from .config import SSSRConfig
 from .errors import SSSRInputError
 from .exr import EXR_MAGIC, atomic_output, write_layers
 from .frame import read_frame
-from .pipeline import SequenceState, check_sequence, run_frame
+from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
 DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
 
@@ -70,9 +70,14 @@ def expected_summary(preset_name: str, width: int, height: int) -> dict | None:
 
 def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
               progress: Optional[Callable[[int, int, dict], None]] = None,
-              state: SequenceState = SequenceState()) -> list[Path]:
+              state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None) -> list[Path]:
     metas = [header_meta(p) for p in paths]
     check_sequence(metas)
+    if log is not None:
+        log("preparing the SSSR kernels (Numba compiles them on the first run, about a minute; then cached)")
+    warm_s = warm_up(cfg)
+    if log is not None:
+        log(f"kernels ready in {warm_s:.1f} s")
     outs = []
     for i, p in enumerate(paths):
         frame = read_frame(p, radiance_clamp=cfg.radiance_clamp)
@@ -85,6 +90,7 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
         report = dict(res.report)
         report["preset"] = preset_name
         report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
+        report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
         report["config"] = cfg.to_dict()
         report["output"] = str(exr_path)
         write_json_atomic(json_path, report)

@@ -236,7 +236,7 @@ def run(args) -> int:
             log(f"  sssr   frame {rec.frame:4d}  [{i + 1}/{n}]  {render}core {(rec.core_ms or 0) / 1000:.2f} s, "
                 f"{rec.rays:,} rays")
 
-    job.run_core(on_core)
+    job.run_core(on_core, log=log)
     summary = job.summary()
     summary["command"] = "batch"
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 3)

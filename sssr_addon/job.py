@@ -204,7 +204,7 @@ class Job:
         return seconds
 
     def run_core(self, progress: Optional[Callable[[FrameRecord, int, int], None]] = None,
-                 cancelled: Optional[Callable[[], bool]] = None) -> None:
+                 cancelled: Optional[Callable[[], bool]] = None, log: Optional[Callable[[str], None]] = None) -> None:
         """Run the core over self.core_frames (one run_files call: the history carries across)."""
         if not self.core_frames:
             return
@@ -241,7 +241,7 @@ class Job:
 
         try:
             runner.run_files([str(p) for p in paths], self.work, self.cfg, preset_name=self.s.preset,
-                             progress=on_frame)
+                             progress=on_frame, log=log)
         finally:
             shutil.rmtree(self.work, ignore_errors=True)
 

@@ -266,7 +266,7 @@ def _visible_files(folder: Path):
 
 def _stable_report(path):
     rep = json.loads(Path(path).read_text())
-    for key in ("total_ms", "output", "file"):
+    for key in ("total_ms", "kernel_warmup_s", "output", "file"):  # timings and paths vary
         rep.pop(key, None)
     for st in rep.get("stages", {}).values():
         st.pop("ms", None)

@@ -201,9 +201,11 @@ def test_cli_run_writes_results_and_reports(tmp_path):
     out = tmp_path / "out"
     r = _cli("run", *map(str, paths), "--out", str(out))
     assert r.returncode == 0, r.stderr
+    assert "kernels ready in" in r.stdout
     for i in (1, 2):
         rep = json.loads((out / f"frame_{i:04d}.sssr.json").read_text())
         assert rep["frame"] == i and set(rep["stages"]) >= {"classify", "intersect", "temporal", "composite"}
+        assert (rep["kernel_warmup_s"] > 0) == (i == 1)  # the one-time JIT warm-up is reported once
         ch, hdr = exr.read_channels(out / f"frame_{i:04d}.sssr.exr")
         assert {"Reflection.R", "Composite.R", "TileClass.V", "RaysPerPixel.V"} <= set(ch)
         assert all(np.all(np.isfinite(c)) for c in ch.values())

@@ -34,6 +34,7 @@ from __future__ import annotations
 import math
 import time
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -337,6 +338,21 @@ def _clear(rad, length, conf, hit):
             hit[y, x, 1] = np.nan
 
 
+RAY_CHUNK = 64
+
+
+def balanced_order(n: int, threads: int, chunk: int = RAY_CHUNK) -> np.ndarray:
+    """Permutation of the ray list for the trace kernel: chunks of `chunk` rays (neighbours in a
+    tile stay together) dealt round-robin to the threads. prange gives each thread one contiguous
+    block, and rays in one part of the screen march further than in another (5-10% at 1080p)."""
+    if threads <= 1 or n <= chunk:
+        return np.arange(n)
+    chunks = np.arange((n + chunk - 1) // chunk)
+    dealt = np.concatenate([chunks[t::threads] for t in range(threads)])
+    idx = (dealt[:, None] * chunk + np.arange(chunk)[None, :]).ravel()
+    return idx[idx < n]
+
+
 def _matrices(camera):
     proj = np.ascontiguousarray(camera.projection, np.float64)
     w2c3 = camera.world_to_camera[:3, :3]
@@ -358,8 +374,10 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     cam = frame.camera
     proj, n_to_view, c2w3 = _matrices(cam)
     noise = disk_table(blue_noise_for_frame(int(frame_index) + int(cfg.seed)))
-    rays = np.ascontiguousarray(classification.ray_list, np.int32)
-    n = rays.shape[0]
+    rays_in = np.ascontiguousarray(classification.ray_list, np.int32)
+    n = rays_in.shape[0]
+    order = balanced_order(n, numba.get_num_threads())
+    rays = np.ascontiguousarray(rays_in[order])
     out_rad = np.empty((h, w, 3), np.float32)
     out_len = np.empty((h, w), np.float32)
     out_conf = np.empty((h, w), np.float32)
@@ -379,6 +397,13 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
                       int(cfg.max_traversal_iterations), int(cfg.most_detailed_mip), int(max_mip),
                       float(cfg.depth_thickness), int(w), int(h), float(MIRROR_ALPHA),
                       out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit, bool(debug), dbg_o, dbg_d)
+    # per-ray outputs back in ray_list order
+    out_iter[order] = out_iter.copy()
+    out_rayhit[order] = out_rayhit.copy()
+    if debug:
+        dbg_o[order] = dbg_o.copy()
+        dbg_d[order] = dbg_d.copy()
+    rays = rays_in
     stats = {
         "rays": int(n),
         "mean_iterations": float(out_iter.mean()) if n else 0.0,

@@ -245,3 +245,34 @@ def test_environment_times_intensity_is_clamped():
     assert np.all(np.isfinite(res.radiance)) and res.radiance.max() <= np.float32(3e38)
     miss = cls.needs_ray & (res.confidence == 0)
     assert miss.any() and np.allclose(res.radiance[miss][:, 0], 3e38, rtol=1e-6)
+
+
+def test_balanced_order_is_a_permutation_of_whole_chunks():
+    from core.intersect import balanced_order
+    for n, t in ((0, 2), (10, 2), (1000, 2), (1000, 3), (129, 4)):
+        o = balanced_order(n, t, chunk=8)
+        assert sorted(o.tolist()) == list(range(n))
+        # chunks stay whole and in tile order: runs of consecutive indices start on a chunk boundary
+        breaks = np.nonzero(np.diff(o) != 1)[0] + 1
+        for run in (np.split(o, breaks) if n else []):
+            assert run[0] % 8 == 0 and (len(run) % 8 == 0 or run[-1] == n - 1)
+
+
+def test_trace_is_identical_whatever_the_thread_count():
+    import numba
+    from core.intersect import intersect
+    f = A.demo_frame(160, 90)
+    cfg = SSSRConfig()
+    cls = classify_tiles(f, cfg)
+    pyr = build_depth_pyramid(f)
+    was = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        a = intersect(f, pyr, cls, cfg, 3)
+        numba.set_num_threads(was)
+        b = intersect(f, pyr, cls, cfg, 3)
+    finally:
+        numba.set_num_threads(was)
+    np.testing.assert_array_equal(a.radiance, b.radiance)
+    np.testing.assert_array_equal(a.iterations, b.iterations)
+    np.testing.assert_array_equal(a.ray_hit, b.ray_hit)

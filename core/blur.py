@@ -19,16 +19,18 @@ from numba import njit, prange
 from .buffers import TILE, Classification
 from .config import SSSRConfig
 from .denoise_common import check_tiles, f32c, lobe_scale, neighbour_scale, smoothstep
+from .schedule import balanced_order
 
 BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 
 
 @njit(cache=True, parallel=True)
-def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, use_nscale, out):
+def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, use_nscale, out, bands):
     h, w = rough.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
-    for ty in prange(th):
+    for band in prange(th):
+        ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         for y in range(y0, y1):
@@ -108,6 +110,6 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
                            tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
                            float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
-                           nscale, use_nscale, out)
+                           nscale, use_nscale, out, balanced_order(tiles.shape[0]))
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

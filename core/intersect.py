@@ -34,7 +34,6 @@ from __future__ import annotations
 import math
 import time
 
-import numba
 import numpy as np
 from numba import njit, prange
 
@@ -43,6 +42,7 @@ from .buffers import TraceResult
 from .camera import unproject_point
 from .config import SSSRConfig
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
+from .schedule import balanced_order
 from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
@@ -338,19 +338,7 @@ def _clear(rad, length, conf, hit):
             hit[y, x, 1] = np.nan
 
 
-RAY_CHUNK = 64
-
-
-def balanced_order(n: int, threads: int, chunk: int = RAY_CHUNK) -> np.ndarray:
-    """Permutation of the ray list for the trace kernel: chunks of `chunk` rays (neighbours in a
-    tile stay together) dealt round-robin to the threads. prange gives each thread one contiguous
-    block, and rays in one part of the screen march further than in another (5-10% at 1080p)."""
-    if threads <= 1 or n <= chunk:
-        return np.arange(n)
-    chunks = np.arange((n + chunk - 1) // chunk)
-    dealt = np.concatenate([chunks[t::threads] for t in range(threads)])
-    idx = (dealt[:, None] * chunk + np.arange(chunk)[None, :]).ravel()
-    return idx[idx < n]
+RAY_CHUNK = 64  # rays of one tile stay together on one thread (core/schedule.py)
 
 
 def _matrices(camera):
@@ -376,7 +364,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     noise = disk_table(blue_noise_for_frame(int(frame_index) + int(cfg.seed)))
     rays_in = np.ascontiguousarray(classification.ray_list, np.int32)
     n = rays_in.shape[0]
-    order = balanced_order(n, numba.get_num_threads())
+    order = balanced_order(n, chunk=RAY_CHUNK)
     rays = np.ascontiguousarray(rays_in[order])
     out_rad = np.empty((h, w, 3), np.float32)
     out_len = np.empty((h, w), np.float32)

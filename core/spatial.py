@@ -28,15 +28,18 @@ from .buffers import TILE, Classification
 from .config import SSSRConfig
 from .denoise_common import (HALTON_OFFSETS, check_tiles, exp_neg, f32c, lobe_scale, neighbour_scale, normal_pow,
                              sigma_as_int)
+from .schedule import balanced_order
 
 
 @njit(cache=True, parallel=True)
-def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full, nscale, use_nscale, out):
+def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full, nscale,
+                    use_nscale, out, bands):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
     n_off = offsets.shape[0]
-    for ty in prange(th):
+    for band in prange(th):
+        ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         # pass-through copy of this band, then overwrite the denoised pixels
@@ -122,7 +125,7 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
                               tiles, HALTON_OFFSETS, float(cfg.spatial_normal_sigma),
                               sigma_as_int(cfg.spatial_normal_sigma),
                               1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
-                              nscale, use_nscale, out)
+                              nscale, use_nscale, out, balanced_order(tiles.shape[0]))
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
              "ms": (time.perf_counter() - t0) * 1e3}
     return out, ray_length, stats

@@ -56,6 +56,7 @@ from .buffers import TILE, Classification
 from .camera import Camera, unproject_point
 from .config import SSSRConfig
 from .denoise_common import SAMPLE_SCALE, SNORM16, UNORM16, check_tiles, exp_neg, f32c, smoothstep
+from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
 DISOCCLUSION_DEPTH_WEIGHT = 1.0    # DN1.2
@@ -209,12 +210,13 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                      motion, has_motion, has_hist, cproj, c2w, pw2n, pw2c, pproj,
                      h_rad, h_nrm, h_rough, h_depth, h_samp, h_var,
                      hit_rough, clip_scale, stability, max_samples, lum_floor,
-                     o_rad, o_nrm, o_rough, o_depth, o_samp, o_var):
+                     o_rad, o_nrm, o_rough, o_depth, o_samp, o_var, bands):
     h, w = depth.shape
     th = tiles.shape[0]
     counts = np.zeros((th, 5), np.int64)
     one = np.uint16(SAMPLE_SCALE)
-    for ty in prange(th):
+    for band in prange(th):
+        ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
             for x in range(w):
                 # guide channels of the new history
@@ -427,7 +429,7 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
         np.ascontiguousarray(pproj, np.float64), *hist,
         float(cfg.hit_reprojection_roughness), float(cfg.clip_box_scale), float(cfg.temporal_stability),
         float(cfg.max_history_samples), float(cfg.temporal_variance_luminance_floor),
-        o_rad, o_nrm, o_rough, o_depth, o_samp, o_var)
+        o_rad, o_nrm, o_rough, o_depth, o_samp, o_var, balanced_order(tiles.shape[0]))
     for a in (o_rad, o_nrm, o_rough, o_depth, o_samp, o_var):
         a.setflags(write=False)
     new_history = TemporalHistory(o_rad, o_nrm, o_rough, o_depth, o_samp, o_var, cam, int(frame.frame_number))

@@ -248,7 +248,7 @@ def test_environment_times_intensity_is_clamped():
 
 
 def test_balanced_order_is_a_permutation_of_whole_chunks():
-    from core.intersect import balanced_order
+    from core.schedule import balanced_order
     for n, t in ((0, 2), (10, 2), (1000, 2), (1000, 3), (129, 4)):
         o = balanced_order(n, t, chunk=8)
         assert sorted(o.tolist()) == list(range(n))

@@ -586,7 +586,7 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
 # Rendering
 # --------------------------------------------------------------------------------------------------
 
-class _Restorer:
+class SceneRestorer:
     """Records every change made to the scene and undoes them in reverse order."""
 
     def __init__(self):
@@ -711,7 +711,8 @@ def _set_resolution(stash, render, resolution):
     stash.set(render, "resolution_percentage", 100)
 
 
-def _set_image_settings(stash, settings):
+def set_float_exr_output(stash, settings):
+    """Multilayer EXR, float32, lossless; restored by `stash` (also used by the study's renders)."""
     old = (settings.media_type, settings.file_format, settings.color_depth, settings.exr_codec)
 
     def undo():
@@ -790,7 +791,7 @@ def _prepare_scene(stash, scene, view_layer, plan: ScenePlan, samples):
         stash.set(scene.cycles, "samples", int(samples))
     if "Vector" in plan.passes:
         stash.set(render, "use_motion_blur", False)  # Cycles writes no Vector pass with blur on
-    _set_image_settings(stash, render.image_settings)
+    set_float_exr_output(stash, render.image_settings)
 
     for layer in scene.view_layers:
         stash.set(layer, "use", layer == view_layer)
@@ -870,7 +871,7 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
     view_layer = render_view_layer(scene)
     layer_name = view_layer.name
     original_frame, original_sub = scene.frame_current, scene.frame_subframe
-    stash = _Restorer()
+    stash = SceneRestorer()
     written: list[Path] = []
     blender_tmp = None
     try:

@@ -42,29 +42,6 @@ def file_hash(path) -> str:
     return hashlib.sha1(Path(path).read_bytes()).hexdigest()[:16]
 
 
-class _Stash:
-    """Set attributes and put them back in reverse order (the scene on disk is never written)."""
-
-    def __init__(self):
-        self._undo = []
-
-    def set(self, owner, attr, value):
-        self._undo.append((owner, attr, getattr(owner, attr)))
-        setattr(owner, attr, value)
-
-    def on_restore(self, fn):
-        self._undo.append(fn)
-
-    def restore(self):
-        while self._undo:
-            item = self._undo.pop()
-            if callable(item):
-                item()
-            else:
-                owner, attr, old = item
-                setattr(owner, attr, old)
-
-
 def _glossy_channels(path):
     from core.exr import read_channels
     ch, _ = read_channels(path)
@@ -82,7 +59,9 @@ def _glossy_channels(path):
 def render_glossy_reference(scene, frame: int, resolution, samples: int, seed: int, tmp_dir: Path):
     """(Glossy Direct + Glossy Indirect (H, W, 3) float32 with lamps glossy-invisible, seconds)."""
     import bpy
-    stash = _Stash()
+
+    from sssr_addon import render_passes
+    stash = render_passes.SceneRestorer()
     render = scene.render
     try:
         stash.set(render, "engine", "CYCLES")
@@ -99,21 +78,7 @@ def render_glossy_reference(scene, frame: int, resolution, samples: int, seed: i
         stash.set(render, "resolution_percentage", 100)
         for attr in ("use_border", "use_stamp", "use_compositing", "use_sequencer", "use_motion_blur"):
             stash.set(render, attr, False)
-        settings = render.image_settings
-        old = (settings.media_type, settings.file_format, settings.color_depth, settings.exr_codec)
-
-        def undo_image():
-            # media_type first: a file_format outside the current media type is rejected
-            settings.media_type = old[0]
-            settings.file_format = old[1]
-            settings.color_depth = old[2]
-            if settings.file_format in ("OPEN_EXR", "OPEN_EXR_MULTILAYER"):
-                settings.exr_codec = old[3]
-        stash.on_restore(undo_image)
-        settings.media_type = "MULTI_LAYER_IMAGE"
-        settings.file_format = "OPEN_EXR_MULTILAYER"
-        settings.color_depth = "32"
-        settings.exr_codec = "ZIP"
+        render_passes.set_float_exr_output(stash, render.image_settings)
         layer = scene.view_layers[0]
         for lay in scene.view_layers:
             stash.set(lay, "use", lay == layer)

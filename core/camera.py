@@ -36,6 +36,14 @@ def unproject_point(p, px, py, d, w, h):
     return (b0 * a11 - a01 * b1) / det, (a00 * b1 - b0 * a10) / det, z
 
 
+@njit(cache=True, inline="always")
+def rotate3(m, x, y, z):
+    """The 3x3 part of m applied to (x, y, z), for Numba kernels (directions, normals)."""
+    return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z,
+            m[1, 0] * x + m[1, 1] * y + m[1, 2] * z,
+            m[2, 0] * x + m[2, 1] * y + m[2, 2] * z)
+
+
 @dataclass(frozen=True)
 class Camera:
     world_to_camera: np.ndarray  # (4, 4) float64, column-vector form

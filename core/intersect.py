@@ -39,7 +39,7 @@ from numba import njit, prange
 
 from .blue_noise import blue_noise_for_frame
 from .buffers import TraceResult
-from .camera import unproject_point
+from .camera import rotate3, unproject_point
 from .config import SSSRConfig
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
 from .schedule import balanced_order
@@ -186,9 +186,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
         oz = pyr[offs[md] + (row >> md) * widths[md] + (col >> md)]
         vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
         wx, wy, wz = normal[row, col, 0], normal[row, col, 1], normal[row, col, 2]
-        nx = n_to_view[0, 0] * wx + n_to_view[0, 1] * wy + n_to_view[0, 2] * wz
-        ny = n_to_view[1, 0] * wx + n_to_view[1, 1] * wy + n_to_view[1, 2] * wz
-        nz = n_to_view[2, 0] * wx + n_to_view[2, 1] * wy + n_to_view[2, 2] * wz
+        nx, ny, nz = rotate3(n_to_view, wx, wy, wz)
         p1 = noise[row & 127, col & 127, 0]
         p2 = noise[row & 127, col & 127, 1]
         if ortho:
@@ -236,9 +234,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                     qx = px_ - vx
                     qy = py_ - vy
                     qz = pz_ - vz
-                    rx = c2w[0, 0] * qx + c2w[0, 1] * qy + c2w[0, 2] * qz
-                    ry = c2w[1, 0] * qx + c2w[1, 1] * qy + c2w[1, 2] * qz
-                    rz = c2w[2, 0] * qx + c2w[2, 1] * qy + c2w[2, 2] * qz
+                    rx, ry, rz = rotate3(c2w, qx, qy, qz)
                     back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry
                             + normal[hiy, hix, 2] * rz) > 0.0
                     s0 = pyr[hiy * width + hix]
@@ -252,9 +248,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                         hnx = normal[hiy, hix, 0]
                         hny = normal[hiy, hix, 1]
                         hnz = normal[hiy, hix, 2]
-                        mx = n_to_view[0, 0] * hnx + n_to_view[0, 1] * hny + n_to_view[0, 2] * hnz
-                        my = n_to_view[1, 0] * hnx + n_to_view[1, 1] * hny + n_to_view[1, 2] * hnz
-                        mz = n_to_view[2, 0] * hnx + n_to_view[2, 1] * hny + n_to_view[2, 2] * hnz
+                        mx, my, mz = rotate3(n_to_view, hnx, hny, hnz)
                         if mx * mx + my * my + mz * mz > 0.25:
                             dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
                         else:  # no usable normal at the hit: distance to the texel's surface point
@@ -275,9 +269,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                             hit_g = radiance[hiy, hix, 1]
                             hit_b = radiance[hiy, hix, 2]
         # ---- shading: lerp(environment, hit, confidence) ----
-        gx = c2w[0, 0] * lx + c2w[0, 1] * ly + c2w[0, 2] * lz
-        gy = c2w[1, 0] * lx + c2w[1, 1] * ly + c2w[1, 2] * lz
-        gz = c2w[2, 0] * lx + c2w[2, 1] * ly + c2w[2, 2] * lz
+        gx, gy, gz = rotate3(c2w, lx, ly, lz)
         er, eg, eb = environment_radiance(env, gx, gy, gz)
         cr = er + (hit_r - er) * conf
         cg = eg + (hit_g - eg) * conf
@@ -291,9 +283,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
         qx = tx_ - vx
         qy = ty_ - vy
         qz = tz_ - vz
-        rx = c2w[0, 0] * qx + c2w[0, 1] * qy + c2w[0, 2] * qz
-        ry = c2w[1, 0] * qx + c2w[1, 1] * qy + c2w[1, 2] * qz
-        rz = c2w[2, 0] * qx + c2w[2, 1] * qy + c2w[2, 2] * qz
+        rx, ry, rz = rotate3(c2w, qx, qy, qz)
         length = math.sqrt(rx * rx + ry * ry + rz * rz)
         if not (length < 3.0e38):
             length = 0.0

@@ -34,7 +34,6 @@ def test_mirror_ground_truth_matches_the_mirrored_camera():
     with np.errstate(divide="ignore", invalid="ignore"):
         tw = (5.0 - eye_m[1]) / dirm[:, 1]  # wall plane y = 5
         pw = eye_m + tw[:, None] * dirm
-    pw = eye_m + tw[:, None] * dirm
     hit = floor.reshape(-1) & (pw[:, 2] >= 0) & (pw[:, 2] <= 6.0) & (tw > 1)
     got = gt["hit"].reshape(-1)
     assert np.array_equal(got[floor.reshape(-1)], hit[floor.reshape(-1)])

@@ -189,15 +189,15 @@ def describe() -> list[dict]:
     return out
 
 
-# Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 240x135)
-# chosen by the accuracy study run 20261213-0924 (docs/accuracy.md; `python -m core study` re-derives
-# them and writes their error band and time to core/preset_expectations.json). The iteration caps
-# were measured at 240x135, where 64 steps reach as far as 128; at 1080p a ray may need more.
+# Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 480x270,
+# candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261213-1003
+# (docs/accuracy.md; `python -m core study` re-derives them and writes their error band and time to
+# core/preset_expectations.json).
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {"max_traversal_iterations": 64, "most_detailed_mip": 1},
-    "balanced": {"max_traversal_iterations": 64, "variance_guided_tracing": False},
-    "high": {"samples_per_quad": 2, "max_traversal_iterations": 32, "variance_guided_tracing": False},
-    "reference": {"samples_per_quad": 4, "spatial_enabled": False},
+    "fast": {"spatial_enabled": False},
+    "balanced": {},
+    "high": {"samples_per_quad": 2},
+    "reference": {"samples_per_quad": 4},
 }
 
 

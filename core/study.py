@@ -336,7 +336,11 @@ def pareto_front(rows, x=FRONT_TIME, y=FRONT_METRIC) -> list[int]:
 
 # Presets on the front: the cheapest front point that achieves this share of the error reduction
 # from the front's cheapest point to its most accurate one.
-PRESET_RULE = {"fast": 0.5, "balanced": 0.8, "high": 0.95, "reference": 1.0}
+# (The front starts at "denoiser off", far worse than anything else, so the shares sit high.)
+PRESET_RULE = {"fast": 0.8, "balanced": 0.95, "high": 0.99, "reference": 1.0}
+# Measured at 1920x1080 on the analytic demo: a cap of 64 Hi-Z steps stops 4 % of the rays early
+# (RMSE +0.034 against an uncapped trace), 32 stops a third (+0.17); at 240x135 both look free.
+PRESET_MIN_ITERATIONS = 128
 PRESET_KNOBS = ("samples_per_quad", "max_traversal_iterations", "most_detailed_mip", "variance_guided_tracing",
                 "spatial_enabled", "temporal_enabled", "blur_enabled")
 
@@ -348,9 +352,16 @@ def choose_presets(rows, front, y=FRONT_METRIC) -> dict:
         return {name: cheap for name in PRESET_RULE}
     span = rows[cheap][y] - best
     out = {}
+    by_time = sorted(front, key=lambda j: rows[j][FRONT_TIME])
     for name, share in PRESET_RULE.items():
         ok = [i for i in front if (rows[cheap][y] - rows[i][y]) / span >= share - 1e-9]
-        out[name] = min(ok, key=lambda j: rows[j][FRONT_TIME])
+        pick = min(ok, key=lambda j: rows[j][FRONT_TIME])
+        # two presets should not name the same point: take the next front point when there is one
+        taken = set(out.values())
+        if pick in taken:
+            later = [j for j in by_time if rows[j][FRONT_TIME] >= rows[pick][FRONT_TIME] and j not in taken]
+            pick = later[0] if later else pick
+        out[name] = pick
     return out
 
 
@@ -386,7 +397,9 @@ def run_analytic(quick: bool = False, log=print) -> dict:
         res, repeats, ref_samples = (96, 54), 5, 64
         resolutions, scenes = [], ["demo"]
     else:
-        res, repeats, ref_samples = (240, 135), 3, 1024
+        # 480x270: at 240x135 the knobs' costs differ by about a millisecond, within this machine's
+        # noise, and the presets came out in an arbitrary order.
+        res, repeats, ref_samples = (480, 270), 3, 1024
         resolutions, scenes = [(120, 68), (240, 135), (480, 270)], ["demo", "mirror_wall"]
     w, h = res
 
@@ -415,8 +428,12 @@ def run_analytic(quick: bool = False, log=print) -> dict:
     front = [cfg_rows[i] for i in front_local]
     for i in front:
         rows[i]["pareto"] = True
-    chosen_local = choose_presets([rows[i] for i in cfg_rows], front_local)
-    presets = {name: {"row": cfg_rows[i], "overrides": _preset_overrides(rows[cfg_rows[i]])}
+    # Presets come from the front of the points whose iteration cap holds at production sizes (see
+    # PRESET_MIN_ITERATIONS): at this small size a low cap looks free.
+    elig = [i for i in cfg_rows if rows[i]["overrides"].get(
+        "max_traversal_iterations", SSSRConfig().max_traversal_iterations) >= PRESET_MIN_ITERATIONS]
+    chosen_local = choose_presets([rows[i] for i in elig], pareto_front([rows[i] for i in elig]))
+    presets = {name: {"row": elig[i], "overrides": _preset_overrides(rows[elig[i]])}
                for name, i in chosen_local.items()}
     for name, pr in presets.items():
         rows[pr["row"]].setdefault("presets", []).append(name)
@@ -712,7 +729,9 @@ def write_markdown(result: dict, path: Path, png_name: str) -> None:
           "Rule: the cheapest front point (time vs on-screen RMSE) that achieves this share of the error "
           "reduction from the front's cheapest point to its most accurate: "
           + ", ".join(f"{n} {f:.0%}" for n, f in PRESET_RULE.items())
-          + f" (analytic demo scene, {res[0]}x{res[1]}, {an['frames']} frames).", ""]
+          + f" (analytic demo scene, {res[0]}x{res[1]}, {an['frames']} frames), among points with at least "
+          f"{PRESET_MIN_ITERATIONS} traversal iterations: at 1920x1080 a cap of 64 stops 4 % of the rays early "
+          "and 32 a third, which this small size cannot show.", ""]
     exp = result.get("expectations", {}).get("presets", {})
     hdr = ["preset", "settings", "ms per frame", "RMSE band", "PSNR band (dB)", "SSIM band"]
     body = []

@@ -96,9 +96,20 @@ def test_pareto_front_and_preset_rule():
     assert front == [0, 1, 3, 5]
     ch = study.choose_presets(rows, front)
     assert set(ch.values()) <= set(front)
-    assert ch["reference"] == 5 and ch["fast"] == 1      # 0.5 of the way from 1.0 to 0.25: 0.5 at 2 ms
+    # 80 % of the way from 1.0 to 0.25 is 0.4: first reached at 4 ms; 95 % (0.2875) only at 8 ms
+    assert ch["fast"] == 3 and ch["balanced"] == 5 and ch["reference"] == 5
     times = [rows[ch[n]][study.FRONT_TIME] for n in ("fast", "balanced", "high", "reference")]
     assert times == sorted(times)
+
+
+def test_presets_name_distinct_points_when_the_front_has_them():
+    rows = [{study.FRONT_TIME: t, "rmse_onscreen": e} for t, e in
+            [(1, 1.0), (2, 0.12), (3, 0.11), (4, 0.105), (5, 0.1)]]
+    front = study.pareto_front(rows)
+    ch = study.choose_presets(rows, front)
+    assert len(set(ch.values())) == 4          # 80 % and 95 % are both met at 2 ms
+    times = [rows[ch[n]][study.FRONT_TIME] for n in ("fast", "balanced", "high", "reference")]
+    assert times == sorted(times) and ch["reference"] == 4
 
 
 def test_preset_rule_when_the_cheapest_point_is_also_the_best():

@@ -16,7 +16,7 @@ help:
 	@echo "make demo   - render demo.blend and run SSSR on it (output in out/demo/)"
 	@echo "make test   - run the test suite"
 	@echo "make bench  - per-stage timing benchmark (1920x1080 analytic frame)"
-	@echo "make study  - accuracy-versus-time study (docs/accuracy.md, docs/accuracy.png; ~15 min)"
+	@echo "make study  - accuracy-versus-time study (docs/accuracy.md, docs/accuracy.png; 2-9 min)"
 	@echo "make extension - build the installable Blender extension zip in dist/"
 
 venv: $(STAMP)

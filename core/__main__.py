@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", metavar="FILE", help="also write every figure to FILE")
 
     p = sub.add_parser("study", help="accuracy-versus-time study: writes docs/accuracy.md, docs/accuracy.png "
-                       "and core/preset_expectations.json (about 15 minutes; --quick: under a minute)")
+                       "and core/preset_expectations.json (2-9 minutes, shorter with its caches warm; --quick: under a minute)")
     p.add_argument("--quick", action="store_true", help="reduced form (tiny resolution, two knobs) into out/study-quick/")
     p.add_argument("--out", default=None, help="output folder (default docs/, or out/study-quick/ with --quick)")
     p.add_argument("--no-cycles", action="store_true", help="analytic scenes only (no bpy renders)")

@@ -41,6 +41,7 @@ from .blue_noise import blue_noise_for_frame
 from .buffers import TraceResult
 from .camera import rotate3, unproject_point
 from .config import SSSRConfig
+from .denoise_common import smoothstep
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
 from .schedule import balanced_order
 from .vndf import disk_table, sample_reflection_disk
@@ -57,14 +58,6 @@ def environment_radiance(env, dx, dy, dz):
     """World light along world direction d. Constant world colour for now (the one place an
     equirectangular lookup slots in)."""
     return env[0], env[1], env[2]
-
-
-@njit(cache=True, error_model="numpy")
-def _smoothstep(e0, e1, x):
-    if e1 <= e0:
-        return 1.0 if x >= e1 else 0.0
-    t = min(max((x - e0) / (e1 - e0), 0.0), 1.0)
-    return t * t * (3.0 - 2.0 * t)
 
 
 @njit(cache=True, error_model="numpy")
@@ -253,7 +246,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                             dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
                         else:  # no usable normal at the hit: distance to the texel's surface point
                             dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
-                        c = 1.0 - _smoothstep(0.0, thickness, dist)
+                        c = 1.0 - smoothstep(0.0, thickness, dist)
                         u = hx / fw
                         v = hy / fh
                         fx = _VIGNETTE * fh / fw
@@ -261,8 +254,8 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                         if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
                             vig = 1.0  # inside the border: every smoothstep factor is 1
                         else:
-                            vig = (_smoothstep(0.0, fx, u) * (1.0 - _smoothstep(1.0 - fx, 1.0, u))
-                                   * _smoothstep(0.0, fy, v) * (1.0 - _smoothstep(1.0 - fy, 1.0, v)))
+                            vig = (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
+                                   * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
                         conf = vig * c * c
                         if conf > 0.0:
                             hit_r = radiance[hiy, hix, 0]

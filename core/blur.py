@@ -18,7 +18,7 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import check_tiles, f32c, lobe_scale, neighbour_scale, smoothstep
+from .denoise_common import check_tiles, copy_rows, f32c, lobe_scale, neighbour_scale, smoothstep
 from .schedule import balanced_order
 
 BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
@@ -33,11 +33,7 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, u
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
-        for y in range(y0, y1):
-            for x in range(w):
-                out[y, x, 0] = rad[y, x, 0]
-                out[y, x, 1] = rad[y, x, 1]
-                out[y, x, 2] = rad[y, x, 2]
+        copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
         cnt = 0
         for tx in range(tw):
             if not tiles[ty, tx]:

@@ -34,6 +34,17 @@ def smoothstep(e0, e1, x):
 
 
 @njit(cache=True, inline="always")
+def copy_rows(src, dst, y0, y1):
+    """dst[y0:y1] = src[y0:y1] for (H, W, 3) images: a band's pass-through before its
+    denoised pixels are overwritten."""
+    for y in range(y0, y1):
+        for x in range(src.shape[1]):
+            dst[y, x, 0] = src[y, x, 0]
+            dst[y, x, 1] = src[y, x, 1]
+            dst[y, x, 2] = src[y, x, 2]
+
+
+@njit(cache=True, inline="always")
 def luminance(r, g, b):
     return 0.299 * r + 0.587 * g + 0.114 * b
 

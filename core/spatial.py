@@ -12,8 +12,8 @@ value, mirrors included); everything that is not a denoised pixel is passed thro
 length is passed through, as in DN1.0 (hit reprojection wants the pixel's own hit distance).
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
-for non-finite weights) falls back to the centre. Both edge stops share one exp (table, see
-denoise_common.exp_neg): w = exp(-(0.5 rel^2 - sigma ln(n.n'))). Neighbour weights are scaled by
+for non-finite weights) falls back to the centre. w = pow(n.n', sigma) (by squaring for an integer
+sigma) x exp(-0.5 rel^2) (table, denoise_common.exp_neg). Neighbour weights are scaled by
 min(1, (r / spatial_full_roughness)^2) (see the field): below that roughness the reflection lobe
 covers fewer pixels than the 7x7 footprint, and DN1.0's fixed kernel blurs shiny reflections.
 """
@@ -26,8 +26,8 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (HALTON_OFFSETS, check_tiles, exp_neg, f32c, lobe_scale, neighbour_scale, normal_pow,
-                             sigma_as_int)
+from .denoise_common import (HALTON_OFFSETS, check_tiles, copy_rows, exp_neg, f32c, lobe_scale, neighbour_scale,
+                             normal_pow, sigma_as_int)
 from .schedule import balanced_order
 
 
@@ -42,12 +42,7 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
-        # pass-through copy of this band, then overwrite the denoised pixels
-        for y in range(y0, y1):
-            for x in range(w):
-                out[y, x, 0] = rad[y, x, 0]
-                out[y, x, 1] = rad[y, x, 1]
-                out[y, x, 2] = rad[y, x, 2]
+        copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
         cnt = 0
         for tx in range(tw):
             if not tiles[ty, tx]:

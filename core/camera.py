@@ -21,8 +21,8 @@ from .errors import SSSRInputError
 def unproject_point(p, px, py, d, w, h):
     """Camera.unproject for one point, for Numba kernels: view-space (x, y, z) at continuous pixel
     coords (px, py) and view depth d, with p the view -> clip projection (column form)."""
-    nx = 2.0 * px / w - 1.0
-    ny = 1.0 - 2.0 * py / h
+    nx = px * (2.0 / w) - 1.0  # 2 / w is loop-invariant in the kernels: hoisted
+    ny = 1.0 - py * (2.0 / h)
     z = -d
     a00 = p[0, 0] - nx * p[3, 0]
     a01 = p[0, 1] - nx * p[3, 1]
@@ -33,7 +33,8 @@ def unproject_point(p, px, py, d, w, h):
     det = a00 * a11 - a01 * a10
     if abs(det) <= 1e-30:
         return 0.0, 0.0, z
-    return (b0 * a11 - a01 * b1) / det, (a00 * b1 - b0 * a10) / det, z
+    r = 1.0 / det
+    return (b0 * a11 - a01 * b1) * r, (a00 * b1 - b0 * a10) * r, z
 
 
 @njit(cache=True, inline="always")

@@ -14,6 +14,12 @@ Mip sizes are ceil(size / 2^m) and every texel is the max over the texels it cov
 included: conservative, unlike SPD which drops them). A texel (x, y) of mip m covers pixels
 [x 2^m, (x+1) 2^m) x [y 2^m, (y+1) 2^m), so the traversal can use cell size 2^m in pixel units and
 FFX's res(m) = size 0.5^m mismatch for odd sizes does not arise. Levels go down to 1x1.
+
+Layout (a CPU choice; a GPU keeps one texture with mips): the mips are stacked vertically in one
+flat float32 buffer with the row stride of mip 0 (width W). Mip m <= MAX_TRAVERSAL_MIP starts at
+row 2 Hp - 2 Hp / 2^m, where Hp is the height rounded up to a multiple of 2^MAX_TRAVERSAL_MIP, so the
+trace kernel finds a texel from the cell size it already carries, without a per-mip table lookup
+(core/intersect.py's vectorised step). Coarser mips follow the last one. About 2 W Hp floats.
 """
 from __future__ import annotations
 
@@ -30,13 +36,15 @@ MAX_TRAVERSAL_MIP = 6
 
 @dataclass
 class DepthPyramid:
-    data: np.ndarray      # flat float32, all mips concatenated (mip 0 first, row-major)
-    offsets: np.ndarray   # (levels,) int64 start of each mip in data
+    data: np.ndarray      # flat float32, mips stacked vertically with row stride `row_stride`
+    offsets: np.ndarray   # (levels,) int64 start of each mip in data (a multiple of row_stride)
     widths: np.ndarray    # (levels,) int64
     heights: np.ndarray   # (levels,) int64
     orthographic: bool    # zm = -d (True) or 1/d (False)
     sky_zm: float         # zm stored for sky pixels (the far plane)
     sky_test_zm: float    # zm <= this is sky
+    row_stride: int = 0   # = mip-0 width
+    stack_rows: int = 0   # 2 Hp: mip m <= MAX_TRAVERSAL_MIP starts at row stack_rows (1 - 2^-m)
 
     @property
     def levels(self) -> int:
@@ -44,8 +52,8 @@ class DepthPyramid:
 
     def mip(self, m: int) -> np.ndarray:
         """(h, w) view of mip m."""
-        o, h, w = int(self.offsets[m]), int(self.heights[m]), int(self.widths[m])
-        return self.data[o:o + h * w].reshape(h, w)
+        o, h, w, s = int(self.offsets[m]), int(self.heights[m]), int(self.widths[m]), int(self.row_stride)
+        return self.data[o:o + h * s].reshape(h, s)[:, :w]
 
     def depth_of(self, zm):
         """View depth from march depth (sky -> SKY_DEPTH)."""
@@ -87,16 +95,40 @@ def _march_depth_into(depth, out, orthographic, sky_zm, sky_depth_test):
 
 
 @njit(cache=True, parallel=True)
-def _reduce_max(src, sh, sw, dst, dh, dw):
+def _reduce_max(data, stride, so, sh, sw, do, dh, dw):
+    """Mip (dh, dw) at data[do:] from the mip (sh, sw) at data[so:], both with row stride `stride`."""
     for y in prange(dh):
         y0 = 2 * y
         y1 = min(y0 + 1, sh - 1)
+        r0 = so + y0 * stride
+        r1 = so + y1 * stride
         for x in range(dw):
             x0 = 2 * x
             x1 = min(x0 + 1, sw - 1)
-            a = max(src[y0 * sw + x0], src[y0 * sw + x1])
-            b = max(src[y1 * sw + x0], src[y1 * sw + x1])
-            dst[y * dw + x] = max(a, b)
+            a = max(data[r0 + x0], data[r0 + x1])
+            b = max(data[r1 + x0], data[r1 + x1])
+            data[do + y * stride + x] = max(a, b)
+
+
+def stack_layout(h: int, w: int) -> tuple[list[int], list[int], np.ndarray, int, int]:
+    """Mip sizes and row offsets of the stacked layout (module doc): widths, heights, offsets,
+    total rows, stack_rows (2 Hp)."""
+    widths, heights = [w], [h]
+    while widths[-1] > 1 or heights[-1] > 1:
+        widths.append((widths[-1] + 1) // 2)
+        heights.append((heights[-1] + 1) // 2)
+    cell = 1 << MAX_TRAVERSAL_MIP
+    hp = -(-h // cell) * cell
+    stack_rows = 2 * hp
+    rows = []
+    for m in range(len(heights)):
+        if m <= MAX_TRAVERSAL_MIP:
+            rows.append(stack_rows - (stack_rows >> m))  # heights[m] <= hp >> m: no overlap
+        else:
+            rows.append(rows[-1] + heights[m - 1])
+    total = rows[-1] + heights[-1]
+    offsets = np.array(rows, np.int64) * w
+    return widths, heights, offsets, total, stack_rows
 
 
 def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPyramid:
@@ -110,17 +142,11 @@ def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPy
         depth = depth.astype(np.float32)
     h, w = depth.shape
     sky, sky_test = sky_levels(orthographic)
-    widths, heights = [w], [h]
-    while widths[-1] > 1 or heights[-1] > 1:
-        widths.append((widths[-1] + 1) // 2)
-        heights.append((heights[-1] + 1) // 2)
-    sizes = np.array(widths, np.int64) * np.array(heights, np.int64)
-    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    data = np.empty(int(sizes.sum()), np.float32)
+    widths, heights, offsets, total_rows, stack_rows = stack_layout(h, w)
+    # zeros: padding is never read, but stays defined (and pages never touched cost nothing)
+    data = np.zeros(total_rows * w, np.float32)
     _march_depth_into(depth, data[:h * w], orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST))
     for m in range(1, len(widths)):
-        o0, o1 = offsets[m - 1], offsets[m]
-        _reduce_max(data[o0:o0 + sizes[m - 1]], heights[m - 1], widths[m - 1],
-                    data[o1:o1 + sizes[m]], heights[m], widths[m])
+        _reduce_max(data, w, offsets[m - 1], heights[m - 1], widths[m - 1], offsets[m], heights[m], widths[m])
     return DepthPyramid(data, offsets, np.array(widths, np.int64), np.array(heights, np.int64),
-                        orthographic, float(sky), float(sky_test))
+                        orthographic, float(sky), float(sky_test), int(w), int(stack_rows))

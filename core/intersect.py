@@ -43,7 +43,7 @@ from .camera import rotate3, unproject_point
 from .config import SSSRConfig
 from .denoise_common import smoothstep
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
-from .schedule import balanced_order
+from .schedule import balanced_block_starts, balanced_order
 from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
@@ -84,8 +84,7 @@ def _unproject(proj, ortho, px, py, zm, width, height):
 
 
 @njit(cache=True, error_model="numpy")
-def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter,
-                 width, height):
+def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter, width, height):
     """FFX Hi-Z march from o along d (px, py, zm). Returns (x, y, z, iterations, on_screen)."""
     ix = 1.0 / dx if dx != 0.0 else _BIG
     iy = 1.0 / dy if dy != 0.0 else _BIG
@@ -109,7 +108,7 @@ def hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md, max_mip
             return px, py, pz, i, False
         icx = int(px) >> mip  # px >= 0: truncation == floor
         icy = int(py) >> mip
-        s = pyr[offs[mip] + icy * widths[mip] + icx]
+        s = pyr[offs[mip] + icy * stride + icx]
         cell = float(1 << mip)
         tx = ((icx + fox) * cell + offx - ox) * ix
         ty = ((icy + foy) * cell + offy - oy) * iy
@@ -135,14 +134,13 @@ def _above_horizon(lx, ly, lz, nx, ny, nz):
     as they are, and they re-hit the surface itself a few pixels away: dark stripes on floors.
     Their BRDF weight is zero (shadowing), so any above-horizon stand-in near the lobe is better."""
     nl = math.sqrt(nx * nx + ny * ny + nz * nz)
-    if nl < 1e-12:
-        return lx, ly, lz
-    nx /= nl
-    ny /= nl
-    nz /= nl
+    if nl < 1e-12 or lx * nx + ly * ny + lz * nz >= _MIN_HORIZON_COS * nl:
+        return lx, ly, lz  # the common case: already above the horizon
+    r = 1.0 / nl
+    nx *= r
+    ny *= r
+    nz *= r
     d = lx * nx + ly * ny + lz * nz
-    if d >= _MIN_HORIZON_COS:
-        return lx, ly, lz
     if d < 0.0:  # mirror in the tangent plane: L.N becomes -d
         lx -= 2.0 * d * nx
         ly -= 2.0 * d * ny
@@ -155,19 +153,18 @@ def _above_horizon(lx, ly, lz, nx, ny, nz):
     ll = math.sqrt(lx * lx + ly * ly + lz * lz)
     if ll < 1e-12:
         return nx, ny, nz
-    return lx / ll, ly / ll, lz / ll
+    r = 1.0 / ll
+    return lx * r, ly * r, lz * r
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radiance, normal, alpha, noise,
-                      proj, n_to_view, c2w, ortho, sky_test, clip_end, copy_h, copy_v, copy_d, env,
-                      max_iter, most_detailed, max_mip, thickness, width, height, mirror_alpha,
-                      out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit, debug, dbg_o, dbg_d):
-    n_rays = rays.shape[0]
+def _ray_setup_kernel(rays, pyr, offs, stride, alpha, normal, noise, proj, n_to_view, c2w, ortho, env,
+                      most_detailed, max_mip, width, height, mirror_alpha, ray_o, ray_d, ray_md, ray_env):
+    """Per ray: screen-space origin and direction (px, py, zm), start mip, and the environment light
+    along the sampled reflection (needed only on a miss, but its direction is known only here)."""
     fw = float(width)
     fh = float(height)
-    mip1 = 1 if depth_mip0_levels > 1 else 0
-    for k in prange(n_rays):
+    for k in prange(rays.shape[0]):
         row = rays[k, 0]
         col = rays[k, 1]
         a = alpha[row, col]
@@ -176,10 +173,9 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
             md = max_mip
         ox = col + 0.5
         oy = row + 0.5
-        oz = pyr[offs[md] + (row >> md) * widths[md] + (col >> md)]
+        oz = pyr[offs[md] + (row >> md) * stride + (col >> md)]
         vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
-        wx, wy, wz = normal[row, col, 0], normal[row, col, 1], normal[row, col, 2]
-        nx, ny, nz = rotate3(n_to_view, wx, wy, wz)
+        nx, ny, nz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
         p1 = noise[row & 127, col & 127, 0]
         p2 = noise[row & 127, col & 127, 1]
         if ortho:
@@ -195,33 +191,251 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
         if wl < 0.0:
             s = min(1.0, 0.5 * w0 / (-wl))
         ex, ey, ez = _project(proj, ortho, vx + s * lx, vy + s * ly, vz + s * lz, fw, fh)
-        dx = ex - ox
-        dy = ey - oy
-        dz = ez - oz
-        if debug:
-            dbg_o[k, 0] = ox
-            dbg_o[k, 1] = oy
-            dbg_o[k, 2] = oz
-            dbg_d[k, 0] = dx
-            dbg_d[k, 1] = dy
-            dbg_d[k, 2] = dz
-        if abs(dx) < 1e-9 and abs(dy) < 1e-9:
-            hx, hy, hz, it, on = ox, oy, oz, 0, False
-        else:
-            hx, hy, hz, it, on = hiz_traverse(pyr, offs, widths, heights, ox, oy, oz, dx, dy, dz, md,
-                                              max_mip, max_iter, fw, fh)
-        out_iter[k] = it
-        out_rayhit[k, 0] = hx
-        out_rayhit[k, 1] = hy
-        out_rayhit[k, 2] = hz
-        # ---- hit validation (FFX_SSSR_ValidateHit) ----
+        ray_o[k, 0] = ox
+        ray_o[k, 1] = oy
+        ray_o[k, 2] = oz
+        ray_d[k, 0] = ex - ox
+        ray_d[k, 1] = ey - oy
+        ray_d[k, 2] = ez - oz
+        ray_md[k] = md
+        gx, gy, gz = rotate3(c2w, lx, ly, lz)
+        er, eg, eb = environment_radiance(env, gx, gy, gz)
+        ray_env[k, 0] = er
+        ray_env[k, 1] = eg
+        ray_env[k, 2] = eb
+
+
+# The traversal's lanes (struct of arrays: row r of the flat lane state S is S[r * LANES + lane]).
+# 32 rays per thread: enough independent work to hide the texel loads, and the rows still fit L1.
+TRAVERSAL_LANES = 32
+_L = TRAVERSAL_LANES
+(_OX, _OY, _OZ, _DX, _DY, _DZ, _IX, _IY, _IZ, _ZB, _FOX, _FOY, _OFFX, _OFFY, _T, _PX, _PY, _PZ, _MIP, _MD,
+ _CELL, _ICELL, _IT, _LIVE, _SV) = range(25)
+_LANE_ROWS = 25
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_start(S, j, k, ray_o, ray_d, ray_md):
+    """Load ray k into lane j: hiz_traverse's set-up up to its first loop test. False when the ray
+    has no screen direction (it then ends where it starts, as in _intersect's zero-length rule)."""
+    ox = ray_o[k, 0]
+    oy = ray_o[k, 1]
+    oz = ray_o[k, 2]
+    dx = ray_d[k, 0]
+    dy = ray_d[k, 1]
+    dz = ray_d[k, 2]
+    md = ray_md[k]
+    S[_OX * _L + j] = ox
+    S[_OY * _L + j] = oy
+    S[_OZ * _L + j] = oz
+    if abs(dx) < 1e-9 and abs(dy) < 1e-9:
+        S[_PX * _L + j] = ox
+        S[_PY * _L + j] = oy
+        S[_PZ * _L + j] = oz
+        return False
+    ix = 1.0 / dx if dx != 0.0 else _BIG
+    iy = 1.0 / dy if dy != 0.0 else _BIG
+    cell = float(1 << md)
+    offx = _UV_OFFSET * cell if dx >= 0.0 else -_UV_OFFSET * cell
+    offy = _UV_OFFSET * cell if dy >= 0.0 else -_UV_OFFSET * cell
+    fox = 1.0 if dx >= 0.0 else 0.0
+    foy = 1.0 if dy >= 0.0 else 0.0
+    tx = ((math.floor(ox / cell) + fox) * cell + offx - ox) * ix
+    ty = ((math.floor(oy / cell) + foy) * cell + offy - oy) * iy
+    t = min(tx, ty)
+    S[_DX * _L + j] = dx
+    S[_DY * _L + j] = dy
+    S[_DZ * _L + j] = dz
+    S[_IX * _L + j] = ix
+    S[_IY * _L + j] = iy
+    # tz = (s - oz) iz + zb: the descent plane when dz < 0, else _BIG (adding 0 is exact)
+    S[_IZ * _L + j] = 1.0 / dz if dz < 0.0 else 0.0
+    S[_ZB * _L + j] = 0.0 if dz < 0.0 else _BIG
+    S[_FOX * _L + j] = fox
+    S[_FOY * _L + j] = foy
+    S[_OFFX * _L + j] = offx
+    S[_OFFY * _L + j] = offy
+    S[_T * _L + j] = t
+    S[_PX * _L + j] = ox + t * dx
+    S[_PY * _L + j] = oy + t * dy
+    S[_PZ * _L + j] = oz + t * dz
+    S[_MIP * _L + j] = md
+    S[_MD * _L + j] = md
+    S[_CELL * _L + j] = cell
+    S[_ICELL * _L + j] = 1.0 / cell
+    S[_IT * _L + j] = 0.0
+    S[_LIVE * _L + j] = 1.0
+    return True
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen):
+    """Give lane j the next ray of the block range [nxt, end) that takes a first step; rays that end
+    before it are written out at once. Returns the new nxt; K[j] = -1 when none is left."""
+    while nxt < end:
+        k = nxt
+        nxt += 1
+        K[j] = k
+        if _lane_start(S, j, k, ray_o, ray_d, ray_md):
+            px = S[_PX * _L + j]
+            py = S[_PY * _L + j]
+            if px >= 0.0 and px < fw and py >= 0.0 and py < fh:
+                return nxt
+        hit[k, 0] = S[_PX * _L + j]
+        hit[k, 1] = S[_PY * _L + j]
+        hit[k, 2] = S[_PZ * _L + j]
+        iters[k] = 0
+        on_screen[k] = False
+    K[j] = -1
+    S[_LIVE * _L + j] = 0.0
+    return nxt
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_texel_index(S, idx, stride, stack_rows, last):
+    """Texel of every lane in the stacked pyramid (core/depth_pyramid.py): row stack_rows (1 -
+    2^-mip) + y / 2^mip. Idle lanes hold stale positions: the index is clamped into the buffer (a
+    no-op for live lanes, which are on screen)."""
+    for j in range(_L):
+        ic = S[_ICELL * _L + j]
+        icx = math.floor(S[_PX * _L + j] * ic)  # x / 2^mip is exact: floor == hiz_traverse's >>
+        icy = math.floor(S[_PY * _L + j] * ic)
+        v = (stack_rows - stack_rows * ic + icy) * stride + icx
+        v = v if v >= 0.0 else 0.0     # clamped as a float (NaN -> 0): int() of it is defined
+        v = v if v <= last else last
+        idx[j] = int(v)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_load(pyr, idx, S):
+    """The texel loads, on their own: a loop with an indirect load cannot be vectorised."""
+    for j in range(_L):
+        S[_SV * _L + j] = pyr[idx[j]]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_march(S, max_mip, max_iter, fw, fh):
+    """hiz_traverse's loop body and loop test for every lane, without branches (selects only), so
+    LLVM runs it as SIMD vectors; the cell size moves by exact factors of 2 with the mip."""
+    for j in range(_L):
+        cell = S[_CELL * _L + j]
+        ic = S[_ICELL * _L + j]
+        icx = math.floor(S[_PX * _L + j] * ic)
+        icy = math.floor(S[_PY * _L + j] * ic)
+        s = S[_SV * _L + j]
+        ox = S[_OX * _L + j]
+        oy = S[_OY * _L + j]
+        oz = S[_OZ * _L + j]
+        tx = ((icx + S[_FOX * _L + j]) * cell + S[_OFFX * _L + j] - ox) * S[_IX * _L + j]
+        ty = ((icy + S[_FOY * _L + j]) * cell + S[_OFFY * _L + j] - oy) * S[_IY * _L + j]
+        tz = (s - oz) * S[_IZ * _L + j] + S[_ZB * _L + j]
+        tmin = min(tx, ty, tz)
+        above = s < S[_PZ * _L + j]
+        t = tmin if above else S[_T * _L + j]
+        S[_T * _L + j] = t
+        npx = ox + t * S[_DX * _L + j]
+        npy = oy + t * S[_DY * _L + j]
+        S[_PX * _L + j] = npx
+        S[_PY * _L + j] = npy
+        S[_PZ * _L + j] = oz + t * S[_DZ * _L + j]
+        skipped = above & (tmin != tz)
+        mip = S[_MIP * _L + j]
+        up = skipped & (mip < max_mip)
+        down = ~skipped
+        nm = mip + 1.0 if up else (mip - 1.0 if down else mip)
+        S[_MIP * _L + j] = nm
+        S[_CELL * _L + j] = cell * 2.0 if up else (cell * 0.5 if down else cell)
+        S[_ICELL * _L + j] = ic * 0.5 if up else (ic * 2.0 if down else ic)
+        it = S[_IT * _L + j] + 1.0
+        S[_IT * _L + j] = it
+        on = (npx >= 0.0) & (npx < fw) & (npy >= 0.0) & (npy < fh)
+        go_on = on & (nm >= S[_MD * _L + j]) & (it < max_iter)
+        S[_LIVE * _L + j] = S[_LIVE * _L + j] if go_on else 0.0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _traverse_kernel(ray_o, ray_d, ray_md, block_starts, pyr, stride, stack_rows, max_mip, max_iter,
+                     width, height, hit, iters, on_screen):
+    """hiz_traverse for every ray, TRAVERSAL_LANES rays at a time per thread.
+
+    One ray's Hi-Z steps form a chain of dependent operations (texel load, boundary planes, min,
+    select): scalar code waits on it, about 15 ns a step here. The lanes step together instead:
+    index (vectorised), load (scalar), march (vectorised), then lanes whose ray ended are written
+    out and take the next ray of the thread's block, so no lane waits for the longest ray. Same
+    arithmetic as hiz_traverse: the results are identical (tests/test_intersect.py).
+    One prange iteration per block of core/schedule.py's balanced order."""
+    fw = float(width)
+    fh = float(height)
+    last = float(pyr.shape[0] - 1)
+    fmax_mip = float(max_mip)
+    fmax_iter = float(max_iter)
+    fstack = float(stack_rows)
+    for b in prange(block_starts.shape[0] - 1):
+        nxt = block_starts[b]
+        end = block_starts[b + 1]
+        S = np.zeros(_LANE_ROWS * _L)
+        K = np.empty(_L, np.int64)      # the lane's ray, -1 = idle
+        idx = np.zeros(_L, np.int64)
+        for j in range(_L):
+            S[_CELL * _L + j] = 1.0
+            S[_ICELL * _L + j] = 1.0
+        live = 0
+        for j in range(_L):
+            nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
+            live += K[j] >= 0
+        while live > 0:
+            _step_texel_index(S, idx, stride, fstack, last)
+            _step_load(pyr, idx, S)
+            _step_march(S, fmax_mip, fmax_iter, fw, fh)
+            for j in range(_L):
+                if S[_LIVE * _L + j] != 0.0 or K[j] < 0:
+                    continue
+                k = K[j]
+                px = S[_PX * _L + j]
+                py = S[_PY * _L + j]
+                hit[k, 0] = px
+                hit[k, 1] = py
+                hit[k, 2] = S[_PZ * _L + j]
+                iters[k] = int(S[_IT * _L + j])
+                on_screen[k] = px >= 0.0 and px < fw and py >= 0.0 and py < fh
+                nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
+                live -= K[j] < 0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _validate_kernel(rays, order, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
+                     depth_mip0_levels, radiance, normal, proj, n_to_view, c2w, ortho, sky_test, clip_end,
+                     copy_h, copy_v, copy_d, thickness, width, height, out_rad, out_len, out_conf, out_hit,
+                     out_iter, out_rayhit):
+    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray;
+    the per-ray outputs go back to ray-list order (order[k]). Returns the confident hit count."""
+    fw = float(width)
+    fh = float(height)
+    inv_w = 1.0 / fw
+    inv_h = 1.0 / fh
+    mip1 = 1 if depth_mip0_levels > 1 else 0
+    confident = 0
+    for k in prange(rays.shape[0]):
+        row = rays[k, 0]
+        col = rays[k, 1]
+        ox = ray_o[k, 0]
+        oy = ray_o[k, 1]
+        vx, vy, vz = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
+        hx = hit[k, 0]
+        hy = hit[k, 1]
+        hz = hit[k, 2]
+        q = order[k]
+        out_iter[q] = iters[k]
+        out_rayhit[q, 0] = hx
+        out_rayhit[q, 1] = hy
+        out_rayhit[q, 2] = hz
         conf = 0.0
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
-        if on:
+        if on_screen[k]:
             hix = int(hx)  # on screen: hx >= 0
             hiy = int(hy)
             if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
-                s1 = pyr[offs[mip1] + (hiy >> mip1) * widths[mip1] + (hix >> mip1)]
+                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
                 if s1 > sky_test:
                     px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
                     qx = px_ - vx
@@ -247,8 +461,8 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                         else:  # no usable normal at the hit: distance to the texel's surface point
                             dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
                         c = 1.0 - smoothstep(0.0, thickness, dist)
-                        u = hx / fw
-                        v = hy / fh
+                        u = hx * inv_w
+                        v = hy * inv_h
                         fx = _VIGNETTE * fh / fw
                         fy = _VIGNETTE
                         if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
@@ -262,8 +476,9 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
                             hit_g = radiance[hiy, hix, 1]
                             hit_b = radiance[hiy, hix, 2]
         # ---- shading: lerp(environment, hit, confidence) ----
-        gx, gy, gz = rotate3(c2w, lx, ly, lz)
-        er, eg, eb = environment_radiance(env, gx, gy, gz)
+        er = ray_env[k, 0]
+        eg = ray_env[k, 1]
+        eb = ray_env[k, 2]
         cr = er + (hit_r - er) * conf
         cg = eg + (hit_g - eg) * conf
         cb = eb + (hit_b - eb) * conf
@@ -282,6 +497,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
             length = 0.0
         hpx = hx if conf > 0.0 else np.nan
         hpy = hy if conf > 0.0 else np.nan
+        confident += conf > 0.0
         # write the pixel and its quad copies (each target has exactly one writer)
         for c in range(4):
             if c == 0:
@@ -305,6 +521,7 @@ def _intersect_kernel(rays, pyr, offs, widths, heights, depth_mip0_levels, radia
             out_conf[tr, tc] = conf
             out_hit[tr, tc, 0] = hpx
             out_hit[tr, tc, 1] = hpy
+    return confident
 
 
 @njit(cache=True, parallel=True)
@@ -348,39 +565,56 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     rays_in = np.ascontiguousarray(classification.ray_list, np.int32)
     n = rays_in.shape[0]
     order = balanced_order(n, chunk=RAY_CHUNK)
+    starts = balanced_block_starts(n, chunk=RAY_CHUNK)
     rays = np.ascontiguousarray(rays_in[order])
     out_rad = np.empty((h, w, 3), np.float32)
     out_len = np.empty((h, w), np.float32)
     out_conf = np.empty((h, w), np.float32)
     out_hit = np.empty((h, w, 2), np.float32)
     _clear(out_rad, out_len, out_conf, out_hit)  # parallel first touch
-    out_iter = np.zeros(n, np.int32)
-    out_rayhit = np.zeros((n, 3), np.float32)
-    dbg_o = np.zeros((n if debug else 0, 3), np.float64)
-    dbg_d = np.zeros((n if debug else 0, 3), np.float64)
     # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
     env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp).astype(np.float64)
     max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
-    _intersect_kernel(rays, pyramid.data, pyramid.offsets, pyramid.widths, pyramid.heights, pyramid.levels,
-                      frame.radiance, frame.normal, classification.alpha, noise, proj, n_to_view, c2w3,
-                      bool(pyramid.orthographic), float(pyramid.sky_test_zm), float(cam.clip_end),
-                      classification.copy_h, classification.copy_v, classification.copy_d, env,
-                      int(cfg.max_traversal_iterations), int(cfg.most_detailed_mip), int(max_mip),
-                      float(cfg.depth_thickness), int(w), int(h), float(MIRROR_ALPHA),
-                      out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit, bool(debug), dbg_o, dbg_d)
-    # per-ray outputs back in ray_list order
-    out_iter[order] = out_iter.copy()
-    out_rayhit[order] = out_rayhit.copy()
-    if debug:
-        dbg_o[order] = dbg_o.copy()
-        dbg_d[order] = dbg_d.copy()
-    rays = rays_in
+    ray_o = np.empty((n, 3), np.float64)
+    ray_d = np.empty((n, 3), np.float64)
+    ray_md = np.empty(n, np.int64)
+    ray_env = np.empty((n, 3), np.float32)
+    t_setup = time.perf_counter()
+    _ray_setup_kernel(rays, pyramid.data, pyramid.offsets, pyramid.row_stride, classification.alpha,
+                      frame.normal, noise, proj, n_to_view, c2w3, bool(pyramid.orthographic), env,
+                      int(cfg.most_detailed_mip), int(max_mip), int(w), int(h), float(MIRROR_ALPHA),
+                      ray_o, ray_d, ray_md, ray_env)
+    t_trav = time.perf_counter()
+    hit = np.empty((n, 3), np.float64)
+    iters = np.empty(n, np.int32)
+    on_screen = np.empty(n, np.bool_)
+    _traverse_kernel(ray_o, ray_d, ray_md, starts, pyramid.data, pyramid.row_stride, pyramid.stack_rows,
+                     int(max_mip), int(cfg.max_traversal_iterations), int(w), int(h), hit, iters, on_screen)
+    t_valid = time.perf_counter()
+    out_iter = np.empty(n, np.int32)
+    out_rayhit = np.empty((n, 3), np.float32)
+    confident = _validate_kernel(rays, order, ray_o, ray_env, hit, iters, on_screen, pyramid.data,
+                                 pyramid.offsets, pyramid.row_stride, pyramid.levels, frame.radiance,
+                                 frame.normal, proj, n_to_view, c2w3, bool(pyramid.orthographic),
+                                 float(pyramid.sky_test_zm), float(cam.clip_end), classification.copy_h,
+                                 classification.copy_v, classification.copy_d, float(cfg.depth_thickness),
+                                 int(w), int(h), out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit)
+    t_end = time.perf_counter()
+    if debug:  # per-ray set-up back in ray_list order
+        dbg_o = np.empty_like(ray_o)
+        dbg_d = np.empty_like(ray_d)
+        dbg_o[order] = ray_o
+        dbg_d[order] = ray_d
     stats = {
         "rays": int(n),
         "mean_iterations": float(out_iter.mean()) if n else 0.0,
         "max_iterations_hit": int(np.count_nonzero(out_iter >= cfg.max_traversal_iterations)),
-        "confident_hits": int(np.count_nonzero(out_conf[rays[:, 0], rays[:, 1]] > 0)) if n else 0,
+        "confident_hits": int(confident),
         "seconds": time.perf_counter() - t0,
+        # the three kernels' shares (ray setup + VNDF, Hi-Z traversal, validation + copies)
+        "setup_seconds": t_trav - t_setup,
+        "traverse_seconds": t_valid - t_trav,
+        "validate_seconds": t_end - t_valid,
     }
     if debug:
         stats["ray_origin"] = dbg_o

@@ -21,3 +21,16 @@ def balanced_order(n: int, threads: int | None = None, chunk: int = 1) -> np.nda
     dealt = np.concatenate([chunks[t::threads] for t in range(threads)])
     idx = (dealt[:, None] * chunk + np.arange(chunk, dtype=np.int64)[None, :]).ravel()
     return idx[idx < n]
+
+
+def balanced_block_starts(n: int, threads: int | None = None, chunk: int = 1) -> np.ndarray:
+    """(threads + 1,) int64 start of each thread's block within `balanced_order(n, threads, chunk)`,
+    for kernels that hand each thread its block explicitly (one prange iteration per block)."""
+    threads = numba.get_num_threads() if threads is None else threads
+    if threads <= 1 or n <= chunk:
+        return np.array([0, n], np.int64)
+    n_chunks = (n + chunk - 1) // chunk
+    sizes = np.array([len(range(t, n_chunks, threads)) * chunk for t in range(threads)], np.int64)
+    last = (n_chunks - 1) % threads          # the block holding the (possibly short) last chunk
+    sizes[last] -= n_chunks * chunk - n
+    return np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)

@@ -125,22 +125,24 @@ def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
     vl = math.sqrt(vx * vx + vy * vy + vz * vz)
     if vl < 1e-30:
         vx, vy, vz, vl = 0.0, 0.0, -1.0, 1.0
-    vx /= vl
-    vy /= vl
-    vz /= vl
+    r = 1.0 / vl  # one division per normalisation: the trace kernel is divider-bound here
+    vx *= r
+    vy *= r
+    vz *= r
     nl = math.sqrt(nx * nx + ny * ny + nz * nz)
     if nl < 1e-12:
         nx, ny, nz, nl = -vx, -vy, -vz, 1.0
-    nx /= nl
-    ny /= nl
-    nz /= nl
+    r = 1.0 / nl
+    nx *= r
+    ny *= r
+    nz *= r
     # FFX tangent frame: rows U, B, N
     if nz != 0.0:
-        s = math.sqrt(ny * ny + nz * nz)
-        ux, uy, uz = 0.0, -nz / s, ny / s
+        r = 1.0 / math.sqrt(ny * ny + nz * nz)
+        ux, uy, uz = 0.0, -nz * r, ny * r
     else:
-        s = math.sqrt(nx * nx + ny * ny)
-        ux, uy, uz = ny / s, -nx / s, 0.0
+        r = 1.0 / math.sqrt(nx * nx + ny * ny)
+        ux, uy, uz = ny * r, -nx * r, 0.0
     bx = ny * uz - nz * uy
     by = nz * ux - nx * uz
     bz = nx * uy - ny * ux
@@ -148,19 +150,19 @@ def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
     ex = -(ux * vx + uy * vy + uz * vz)
     ey = -(bx * vx + by * vy + bz * vz)
     ez = max(-(nx * vx + ny * vy + nz * vz), _MIN_VZ)
-    el = math.sqrt(ex * ex + ey * ey + ez * ez)
-    ex /= el
-    ey /= el
-    ez /= el
+    r = 1.0 / math.sqrt(ex * ex + ey * ey + ez * ez)
+    ex *= r
+    ey *= r
+    ez *= r
     if alpha < MIRROR_ALPHA:
         mx, my, mz = 0.0, 0.0, 1.0
     else:
         # Heitz 2018: stretch, basis, disk, warp, lift, unstretch
         hx, hy, hz = alpha * ex, alpha * ey, ez
-        hl = math.sqrt(hx * hx + hy * hy + hz * hz)
-        hx /= hl
-        hy /= hl
-        hz /= hl
+        r = 1.0 / math.sqrt(hx * hx + hy * hy + hz * hz)
+        hx *= r
+        hy *= r
+        hz *= r
         lensq = hx * hx + hy * hy
         if lensq > 0.0:
             il = 1.0 / math.sqrt(lensq)
@@ -181,9 +183,10 @@ def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
         if ml < 1e-30:
             mx, my, mz = 0.0, 0.0, 1.0
         else:
-            mx /= ml
-            my /= ml
-            mz /= ml
+            r = 1.0 / ml
+            mx *= r
+            my *= r
+            mz *= r
     d = 2.0 * (ex * mx + ey * my + ez * mz)
     ltx, lty, ltz = d * mx - ex, d * my - ey, d * mz - ez
     lx = ltx * ux + lty * bx + ltz * nx
@@ -192,7 +195,8 @@ def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
     ll = math.sqrt(lx * lx + ly * ly + lz * lz)
     if ll < 1e-30:
         return nx, ny, nz
-    return lx / ll, ly / ll, lz / ll
+    r = 1.0 / ll
+    return lx * r, ly * r, lz * r
 
 
 @njit(cache=True, error_model="numpy")

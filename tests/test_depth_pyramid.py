@@ -39,7 +39,8 @@ def test_march_depth_is_reciprocal_and_sky_is_far_plane():
     assert pyr.mip(0)[0, 2] <= pyr.sky_test_zm and pyr.mip(0)[0, 1] > pyr.sky_test_zm
     # all-sky frame: every level is the far plane
     sky = build_depth_pyramid(depth=np.full((9, 5), SKY_DEPTH, np.float32), orthographic=False)
-    assert np.all(sky.data <= sky.sky_test_zm)
+    assert all(np.all(sky.mip(m) <= sky.sky_test_zm) for m in range(sky.levels))
+    assert np.all(np.isfinite(sky.data))  # the stacked layout's padding is initialised too
 
 
 def test_orthographic_march_depth():
@@ -60,3 +61,17 @@ def test_from_frame_uses_camera_kind():
     pyr = build_depth_pyramid(f)
     assert not pyr.orthographic
     np.testing.assert_allclose(pyr.mip(0), 0.25)
+
+
+@pytest.mark.parametrize("h, w", [(1, 1), (3, 7), (64, 64), (65, 130), (1080, 1920), (200, 3)])
+def test_stacked_layout_rows_follow_the_cell_size(h, w):
+    """Mips <= MAX_TRAVERSAL_MIP start at row stack_rows (1 - 2^-m) (what the vectorised trace
+    computes from the cell size), and no two mips overlap."""
+    from core.depth_pyramid import MAX_TRAVERSAL_MIP
+    pyr = build_depth_pyramid(depth=np.ones((h, w), np.float32), orthographic=False)
+    rows = pyr.offsets // pyr.row_stride
+    assert np.all(pyr.offsets % pyr.row_stride == 0)
+    for m in range(min(pyr.levels, MAX_TRAVERSAL_MIP + 1)):
+        assert rows[m] == pyr.stack_rows - pyr.stack_rows * 2.0 ** -m
+    assert np.all(rows[1:] >= rows[:-1] + pyr.heights[:-1])
+    assert rows[-1] + pyr.heights[-1] <= pyr.data.shape[0] // pyr.row_stride

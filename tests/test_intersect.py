@@ -276,3 +276,49 @@ def test_trace_is_identical_whatever_the_thread_count():
     np.testing.assert_array_equal(a.radiance, b.radiance)
     np.testing.assert_array_equal(a.iterations, b.iterations)
     np.testing.assert_array_equal(a.ray_hit, b.ray_hit)
+
+
+def _scalar_reference_trace(pyr, cls, cfg, res):
+    """hiz_traverse (one ray at a time, the readable loop) on every ray of a debug trace."""
+    from core.config import MIRROR_ALPHA
+    from core.depth_pyramid import MAX_TRAVERSAL_MIP
+    from core.intersect import hiz_traverse
+    max_mip = min(MAX_TRAVERSAL_MIP, pyr.levels - 1)
+    o, d = res.stats["ray_origin"], res.stats["ray_dir"]
+    h, w = cls.alpha.shape
+    out = []
+    for k, (row, col) in enumerate(cls.ray_list):
+        md = 0 if cls.alpha[row, col] < MIRROR_ALPHA else min(cfg.most_detailed_mip, max_mip)
+        if abs(d[k, 0]) < 1e-9 and abs(d[k, 1]) < 1e-9:
+            out.append((o[k, 0], o[k, 1], o[k, 2], 0))
+            continue
+        x, y, z, it, _ = hiz_traverse(pyr.data, pyr.offsets, pyr.row_stride, o[k, 0], o[k, 1], o[k, 2],
+                                      d[k, 0], d[k, 1], d[k, 2], md, max_mip,
+                                      cfg.max_traversal_iterations, float(w), float(h))
+        out.append((x, y, z, it))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("width, height, spq, iters, ortho", [(161, 97, 4, 128, False), (96, 54, 1, 7, False),
+                                                               (5, 3, 4, 128, False), (90, 60, 2, 128, True)])
+def test_lane_traversal_is_identical_to_the_scalar_loop(width, height, spq, iters, ortho):
+    """The vectorised lanes (core/intersect.py _traverse_kernel) against hiz_traverse, ray by ray:
+    same end point and iteration count, bit for bit (odd sizes, a low iteration cap, orthographic)."""
+    if ortho:
+        from core.camera import Camera
+        base = look_at_camera((0, -3, 2.5), (0, 5, 0.0), width=width, height=height)
+        vw, vh, n, fa = 8.0, 8.0 * height / width, 0.1, 100.0
+        proj = np.array([[2 / vw, 0, 0, 0], [0, 2 / vh, 0, 0], [0, 0, -2 / (fa - n), -(fa + n) / (fa - n)],
+                         [0, 0, 0, 1.0]])
+        cam = Camera(base.world_to_camera, proj @ base.world_to_camera, width, height, n, fa)
+        f = A.render(A.demo_scene(), cam)
+    else:
+        f = A.demo_frame(width, height)
+    cfg = SSSRConfig().with_overrides(samples_per_quad=spq, max_traversal_iterations=iters)
+    pyr, cls, res = trace(f, cfg, 2, debug=True)
+    assert cls.ray_count > 0
+    ref = _scalar_reference_trace(pyr, cls, cfg, res)
+    np.testing.assert_array_equal(res.iterations, ref[:, 3].astype(np.int32))
+    np.testing.assert_array_equal(res.ray_hit, ref[:, :3].astype(np.float32))
+    if iters == 7:
+        assert np.any(res.iterations == 7)  # the cap is exercised

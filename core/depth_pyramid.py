@@ -108,6 +108,8 @@ def _reduce_max(data, stride, so, sh, sw, do, dh, dw):
             a = max(data[r0 + x0], data[r0 + x1])
             b = max(data[r1 + x0], data[r1 + x1])
             data[do + y * stride + x] = max(a, b)
+        for x in range(dw, stride):  # the row's padding: never read, but defined
+            data[do + y * stride + x] = 0.0
 
 
 def stack_layout(h: int, w: int) -> tuple[list[int], list[int], np.ndarray, int, int]:
@@ -143,10 +145,13 @@ def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPy
     h, w = depth.shape
     sky, sky_test = sky_levels(orthographic)
     widths, heights, offsets, total_rows, stack_rows = stack_layout(h, w)
-    # zeros: padding is never read, but stays defined (and pages never touched cost nothing)
-    data = np.zeros(total_rows * w, np.float32)
+    data = np.empty(total_rows * w, np.float32)
     _march_depth_into(depth, data[:h * w], orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST))
     for m in range(1, len(widths)):
         _reduce_max(data, w, offsets[m - 1], heights[m - 1], widths[m - 1], offsets[m], heights[m], widths[m])
+    # the rows between mips: never read either, zeroed so the whole buffer is defined
+    ends = offsets + np.array(heights, np.int64) * w
+    for m in range(len(widths)):
+        data[ends[m]:offsets[m + 1] if m + 1 < len(widths) else data.shape[0]] = 0.0
     return DepthPyramid(data, offsets, np.array(widths, np.int64), np.array(heights, np.int64),
                         orthographic, float(sky), float(sky_test), int(w), int(stack_rows))

@@ -17,7 +17,7 @@ from numba import njit
 from .errors import SSSRInputError
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def unproject_point(p, px, py, d, w, h):
     """Camera.unproject for one point, for Numba kernels: view-space (x, y, z) at continuous pixel
     coords (px, py) and view depth d, with p the view -> clip projection (column form)."""
@@ -37,7 +37,7 @@ def unproject_point(p, px, py, d, w, h):
     return (b0 * a11 - a01 * b1) * r, (a00 * b1 - b0 * a10) * r, z
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def rotate3(m, x, y, z):
     """The 3x3 part of m applied to (x, y, z), for Numba kernels (directions, normals)."""
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z,

@@ -157,6 +157,17 @@ def _above_horizon(lx, ly, lz, nx, ny, nz):
     return lx * r, ly * r, lz * r
 
 
+# Ray set-up works on chunks of rays in struct-of-arrays form (row r of the chunk buffer G is
+# G[r * _SETUP_CHUNK + j]): gather (scalar: the pixel loads), compute (no loads but G, so LLVM
+# vectorises the VNDF sample and projections), scatter. Per ray it is a long chain of square
+# roots and divisions; one ray at a time, the core waits on it.
+_SETUP_CHUNK = 64
+_C = _SETUP_CHUNK
+(_G_OX, _G_OY, _G_OZ, _G_NX, _G_NY, _G_NZ, _G_A, _G_P1, _G_P2, _G_DX, _G_DY, _G_DZ, _G_GX, _G_GY,
+ _G_GZ) = range(15)
+_SETUP_ROWS = 15
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _ray_setup_kernel(rays, pyr, offs, stride, alpha, normal, noise, proj, n_to_view, c2w, ortho, env,
                       most_detailed, max_mip, width, height, mirror_alpha, ray_o, ray_d, ray_md, ray_env):
@@ -164,45 +175,66 @@ def _ray_setup_kernel(rays, pyr, offs, stride, alpha, normal, noise, proj, n_to_
     along the sampled reflection (needed only on a miss, but its direction is known only here)."""
     fw = float(width)
     fh = float(height)
-    for k in prange(rays.shape[0]):
-        row = rays[k, 0]
-        col = rays[k, 1]
-        a = alpha[row, col]
-        md = 0 if a < mirror_alpha else most_detailed
-        if md > max_mip:
-            md = max_mip
-        ox = col + 0.5
-        oy = row + 0.5
-        oz = pyr[offs[md] + (row >> md) * stride + (col >> md)]
-        vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
-        nx, ny, nz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
-        p1 = noise[row & 127, col & 127, 0]
-        p2 = noise[row & 127, col & 127, 1]
-        if ortho:
+    n = rays.shape[0]
+    for c in prange((n + _C - 1) // _C):
+        k0 = c * _C
+        m = min(n, k0 + _C) - k0
+        G = np.empty(_SETUP_ROWS * _C)
+        for j in range(m):  # gather
+            k = k0 + j
+            row = rays[k, 0]
+            col = rays[k, 1]
+            a = alpha[row, col]
+            md = 0 if a < mirror_alpha else most_detailed
+            if md > max_mip:
+                md = max_mip
+            ray_md[k] = md
+            G[_G_OX * _C + j] = col + 0.5
+            G[_G_OY * _C + j] = row + 0.5
+            G[_G_OZ * _C + j] = pyr[offs[md] + (row >> md) * stride + (col >> md)]
+            G[_G_NX * _C + j] = normal[row, col, 0]
+            G[_G_NY * _C + j] = normal[row, col, 1]
+            G[_G_NZ * _C + j] = normal[row, col, 2]
+            G[_G_A * _C + j] = a
+            G[_G_P1 * _C + j] = noise[row & 127, col & 127, 0]
+            G[_G_P2 * _C + j] = noise[row & 127, col & 127, 1]
+        for j in range(m):  # compute: every branch below is a select of arithmetic
+            ox = G[_G_OX * _C + j]
+            oy = G[_G_OY * _C + j]
+            oz = G[_G_OZ * _C + j]
+            vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
+            nx, ny, nz = rotate3(n_to_view, G[_G_NX * _C + j], G[_G_NY * _C + j], G[_G_NZ * _C + j])
             # orthographic view rays are parallel to -Z
-            lx, ly, lz = sample_reflection_disk(0.0, 0.0, -1.0, nx, ny, nz, a, p1, p2)
-        else:
-            lx, ly, lz = sample_reflection_disk(vx, vy, vz, nx, ny, nz, a, p1, p2)
-        lx, ly, lz = _above_horizon(lx, ly, lz, nx, ny, nz)
-        # screen-space direction, with the end point kept in front of the camera
-        w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
-        wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
-        s = 1.0
-        if wl < 0.0:
-            s = min(1.0, 0.5 * w0 / (-wl))
-        ex, ey, ez = _project(proj, ortho, vx + s * lx, vy + s * ly, vz + s * lz, fw, fh)
-        ray_o[k, 0] = ox
-        ray_o[k, 1] = oy
-        ray_o[k, 2] = oz
-        ray_d[k, 0] = ex - ox
-        ray_d[k, 1] = ey - oy
-        ray_d[k, 2] = ez - oz
-        ray_md[k] = md
-        gx, gy, gz = rotate3(c2w, lx, ly, lz)
-        er, eg, eb = environment_radiance(env, gx, gy, gz)
-        ray_env[k, 0] = er
-        ray_env[k, 1] = eg
-        ray_env[k, 2] = eb
+            sx = 0.0 if ortho else vx
+            sy = 0.0 if ortho else vy
+            sz = -1.0 if ortho else vz
+            lx, ly, lz = sample_reflection_disk(sx, sy, sz, nx, ny, nz, G[_G_A * _C + j],
+                                                G[_G_P1 * _C + j], G[_G_P2 * _C + j])
+            lx, ly, lz = _above_horizon(lx, ly, lz, nx, ny, nz)
+            # screen-space direction, with the end point kept in front of the camera
+            w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
+            wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
+            s = min(1.0, 0.5 * w0 / (-wl)) if wl < 0.0 else 1.0
+            ex, ey, ez = _project(proj, ortho, vx + s * lx, vy + s * ly, vz + s * lz, fw, fh)
+            G[_G_DX * _C + j] = ex - ox
+            G[_G_DY * _C + j] = ey - oy
+            G[_G_DZ * _C + j] = ez - oz
+            gx, gy, gz = rotate3(c2w, lx, ly, lz)
+            G[_G_GX * _C + j] = gx
+            G[_G_GY * _C + j] = gy
+            G[_G_GZ * _C + j] = gz
+        for j in range(m):  # scatter
+            k = k0 + j
+            ray_o[k, 0] = G[_G_OX * _C + j]
+            ray_o[k, 1] = G[_G_OY * _C + j]
+            ray_o[k, 2] = G[_G_OZ * _C + j]
+            ray_d[k, 0] = G[_G_DX * _C + j]
+            ray_d[k, 1] = G[_G_DY * _C + j]
+            ray_d[k, 2] = G[_G_DZ * _C + j]
+            er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j])
+            ray_env[k, 0] = er
+            ray_env[k, 1] = eg
+            ray_env[k, 2] = eb
 
 
 # The traversal's lanes (struct of arrays: row r of the flat lane state S is S[r * LANES + lane]).

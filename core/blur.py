@@ -6,8 +6,18 @@ on perceptual roughness (frame.roughness, the unit every roughness setting in co
 DN1.0 applies the same sigmas to GGX alpha, which is a looser stop for r > 0.5 and a stricter one
 below). Only needs_denoiser pixels of flagged tiles are written; neighbours must be glossy and not
 mirrors (needs_denoiser). Neighbour weights are also scaled by min(1, (r / spatial_full_roughness)^2),
-as in core/spatial.py (not in DN1.0: its fixed 5x5 blurs shiny reflections). The centre has weight 36/256, so the weight sum never vanishes; float64
-accumulation rounded once to float32 keeps the result within [min, max] of the contributing taps.
+as in core/spatial.py (not in DN1.0: its fixed 5x5 blurs shiny reflections).
+
+With `history` (this frame's new TemporalHistory, whose radiance is the blur's input) neighbours
+also get a radiance edge stop, SVGF's luminance weight guided by the temporal noise estimate:
+    exp(-|L_q - L_c| / (BLUR_LUMINANCE_K * sqrt(nu_c / n_c) * L_c))
+with nu and n the history's noise estimate and sample count (core/temporal.py step 7): sqrt(nu/n)
+L_c is the expected error of the accumulated value, so the blur removes what is left of the noise
+without flattening detail the history has resolved. For n <= 1 (no temporal estimate yet) the stop
+is off: DN1.0's blur. This replaced a max(0.1, 1/n) shrink of all neighbour weights.
+
+The centre has weight 36/256, so the weight sum never vanishes; float64 accumulation rounded once
+to float32 keeps the result within [min, max] of the contributing taps.
 """
 from __future__ import annotations
 
@@ -18,14 +28,18 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import check_tiles, copy_rows, f32c, lobe_scale, neighbour_scale, smoothstep
+from .denoise_common import (SAMPLE_SCALE, check_tiles, copy_rows, exp_neg, f16_value, f32c, lobe_scale, luminance,
+                             smoothstep)
 from .schedule import balanced_order
 
 BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
+# Width of the luminance edge stop in expected errors of the accumulated value (SVGF uses 4 on a
+# per-frame variance; measured here on tests/test_denoiser_sequences.py's static sequence: 1-2 best).
+BLUR_LUMINANCE_K = 1.0
 
 
 @njit(cache=True, parallel=True)
-def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, use_nscale, out, bands):
+def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
     h, w = rough.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -47,8 +61,14 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, u
                     cnt += 1
                     rc = float(rough[y, x])
                     lobe = lobe_scale(rc, r_full)
-                    if use_nscale:
-                        lobe *= nscale[y, x]
+                    lc = luminance(float(rad[y, x, 0]), float(rad[y, x, 1]), float(rad[y, x, 2]))
+                    lum_stop = False
+                    inv_sl = 0.0
+                    if use_lum and samp[y, x] > SAMPLE_SCALE:
+                        sl = k_lum * np.sqrt(f16_value(nu[y, x]) / (samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
+                        if sl > 1e-30:
+                            lum_stop = True
+                            inv_sl = 1.0 / sl
                     ar = 0.0
                     ag = 0.0
                     ab = 0.0
@@ -71,6 +91,9 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, nscale, u
                                 wq = lobe * ky * kern[i + 2]
                                 if dr > s_min:
                                     wq *= 1.0 - smoothstep(s_min, s_max, dr)
+                                if lum_stop:
+                                    lq = luminance(float(rad[qy, qx, 0]), float(rad[qy, qx, 1]), float(rad[qy, qx, 2]))
+                                    wq *= exp_neg(abs(lq - lc) * inv_sl)
                             if wq <= 0.0:
                                 continue
                             ar += wq * rad[qy, qx, 0]
@@ -90,8 +113,8 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
                  out: np.ndarray | None = None, history=None):
     """Edge-aware blur. Returns (radiance (H, W, 3) float32, stats). `out` may be a spare buffer
     (e.g. the spatial result, no longer needed once temporal has run) to avoid an allocation; it
-    must not be `radiance` itself. With `history` (this frame's new TemporalHistory) neighbour
-    weights shrink to max(0.1, 1/n) of the sample count, as in resolve_spatial."""
+    must not be `radiance` itself. `history` (this frame's new TemporalHistory, or None) enables the
+    luminance edge stop of the module docstring."""
     t0 = time.perf_counter()
     h, w = frame.depth.shape
     rad = f32c(radiance)
@@ -102,10 +125,14 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     elif out is rad or np.shares_memory(out, rad):
         raise ValueError("resolve_blur: out must not alias the input radiance.")
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
-    nscale, use_nscale = neighbour_scale(history, h, w)
+    use_lum = history is not None and tuple(history.depth.shape) == (h, w)
+    if use_lum:
+        nu, samp = history.noise.view(np.uint16), history.sample_count
+    else:
+        nu, samp = np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16)
     touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
                            tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
                            float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
-                           nscale, use_nscale, out, balanced_order(tiles.shape[0]))
+                           out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K)
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

@@ -1,11 +1,15 @@
 """Pieces shared by the reflection denoiser stages (core/spatial.py, temporal.py, blur.py).
 
 Numba has no float16 on the CPU, so compact history channels are stored as integers here:
-normals as snorm16 xyz, roughness as unorm16, sample counts as fixed point (SAMPLE_SCALE).
+normal and roughness packed in one uint32 (octahedral normal 11 + 11 bits, roughness 10 bits),
+sample counts as fixed point (SAMPLE_SCALE), and variance / noise as float16 arrays whose bits the
+kernels read and write through uint16 views (f16_bits, f16_value).
 """
 from __future__ import annotations
 
 import numpy as np
+import math
+
 from numba import njit
 
 from .buffers import TILE
@@ -19,8 +23,6 @@ HALTON_OFFSETS = np.array(
 # Rec.601 luma as FidelityFX uses it.
 LUMA = (0.299, 0.587, 0.114)
 
-SNORM16 = 32767.0
-UNORM16 = 65535.0
 SAMPLE_SCALE = 64.0  # sample count fixed point: n * 64 in uint16 (max 1023 samples > cfg cap 256)
 
 
@@ -105,17 +107,56 @@ def lobe_scale(r, r_full):
     return t * t
 
 
-# DN1.2 shrinks its spatial filter as the history converges (prefilter neighbour weight
-# max(0.1, 1 - exp(-4.4 var))); here the same floor on the sample count: max(0.1, 1 / n).
-MIN_NEIGHBOUR_SCALE = 0.1
+# Cap of the relative noise variance estimate (core/temporal.py step 7): a relative std of 4.
+NOISE_MAX = 16.0
 
 
-def neighbour_scale(history, h, w):
-    """(scale (H, W) float32, used) from a TemporalHistory's sample counts, or a dummy."""
-    if history is None or tuple(history.depth.shape) != (h, w):
-        return np.ones((1, 1), np.float32), False
-    n = history.sample_count.astype(np.float32) * np.float32(1.0 / SAMPLE_SCALE)
-    return np.maximum(np.float32(MIN_NEIGHBOUR_SCALE), np.float32(1.0) / np.maximum(n, np.float32(1.0))), True
+@njit(cache=True, inline="always")
+def f16_bits(v):
+    """float16 bit pattern (uint16) of v >= 0, rounded to nearest; clamped to [0, 65504]; NaN -> 0."""
+    if not (v > 0.0):
+        return np.uint16(0)
+    if v >= 65504.0:
+        return np.uint16(0x7BFF)
+    if v < 6.103515625e-05:  # subnormal: multiples of 2^-24
+        return np.uint16(int(v * 16777216.0 + 0.5))
+    m, e = math.frexp(v)  # v = m 2^e, m in [0.5, 1)
+    ex = e + 14
+    mant = int((m * 2.0 - 1.0) * 1024.0 + 0.5)
+    if mant >= 1024:
+        mant = 0
+        ex += 1
+    if ex >= 31:
+        return np.uint16(0x7BFF)
+    return np.uint16((ex << 10) | mant)
+
+
+@njit(cache=True, inline="always")
+def f16_value(b):
+    """Value of a float16 bit pattern (finite, non-negative patterns as f16_bits writes them)."""
+    ex = (int(b) >> 10) & 0x1F
+    mant = int(b) & 0x3FF
+    if ex == 0:
+        return mant * 5.9604644775390625e-08  # 2^-24
+    return math.ldexp(1.0 + mant * (1.0 / 1024.0), ex - 15)
+
+
+def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(normals (H, W, 3) float32, roughness (H, W) float32) from the packed uint32 history channel
+    (the NumPy twin of core/temporal.py's _unpack_nr)."""
+    b = packed.astype(np.uint32)
+    u = (b & 0x7FF).astype(np.float64) * (2.0 / 2047.0) - 1.0
+    v = ((b >> 11) & 0x7FF).astype(np.float64) * (2.0 / 2047.0) - 1.0
+    r = ((b >> 22) & 0x3FF).astype(np.float64) / 1023.0
+    z = 1.0 - np.abs(u) - np.abs(v)
+    fold = z < 0
+    su = np.where(u >= 0, 1.0, -1.0)
+    sv = np.where(v >= 0, 1.0, -1.0)
+    u2 = np.where(fold, (1.0 - np.abs(v)) * su, u)
+    v2 = np.where(fold, (1.0 - np.abs(u)) * sv, v)
+    n = np.stack([u2, v2, z], -1)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    return n.astype(np.float32), r.astype(np.float32)
 
 
 def sigma_as_int(sigma: float) -> int:

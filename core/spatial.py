@@ -4,18 +4,31 @@ Per needs_denoiser pixel of a flagged tile: the centre (weight 1) plus the 15 Ha
 7x7, mirrored on each axis by the pixel's position in its 2x2 quad (DN1.0: offset * (2*(x&1)-1)), so
 the four pixels of a quad, which share one ray at 1 sample per quad, gather different neighbours.
 
-    w(q) = pow(max(n_c . n_q, 0), spatial_normal_sigma) * exp(-0.5 * (|d_c - d_q| / d_c / spatial_depth_sigma)^2)
+    w(q) = lobe * pow(max(n_c . n_q, 0), spatial_normal_sigma) * exp(-0.5 * (|d_c - d_q| / d_c / spatial_depth_sigma)^2) * g(q)
 
 d is view depth: the relative difference makes the depth sigma scale-free (DN1.0 used raw device
 depth, which depends on the clip range). Neighbours must be glossy (they hold a traced or copied
 value, mirrors included); everything that is not a denoised pixel is passed through. The ray
 length is passed through, as in DN1.0 (hit reprojection wants the pixel's own hit distance).
 
+lobe = min(1, (r / spatial_full_roughness)^2) (see the field): below that roughness the reflection
+lobe covers fewer pixels than the 7x7 footprint, and DN1.0's fixed kernel blurs shiny reflections.
+
+g(q) is a radiance edge stop guided by last frame's history (`history`, a TemporalHistory), the
+idea of the recurrent blurs the FidelityFX denoiser slides cite (NVIDIA, "Fast Denoising with
+Self-Stabilizing Recurrent Blurs", 2020) in the place of DN1.2's variance-scaled prefilter weight:
+    g(q) = exp(-|L_h(q) - L_h(c)| / (SPATIAL_GUIDE_K * sqrt(nu_c / n_c) * L_h(c)))
+L_h is the history's luminance at the pixel the centre's motion vector points to (rounded; the
+same shift for every tap), nu and n the history's noise estimate and sample count there
+(core/temporal.py step 7), so sqrt(nu / n) * L_h is the expected error of the history. A single
+frame cannot tell texture from noise; the accumulated history can, and taps across a real edge of
+the history stop while taps within its noise keep full weight. Without a history there (first
+frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This replaced the earlier
+max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike.
+
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
-for non-finite weights) falls back to the centre. w = pow(n.n', sigma) (by squaring for an integer
-sigma) x exp(-0.5 rel^2) (table, denoise_common.exp_neg). Neighbour weights are scaled by
-min(1, (r / spatial_full_roughness)^2) (see the field): below that roughness the reflection lobe
-covers fewer pixels than the 7x7 footprint, and DN1.0's fixed kernel blurs shiny reflections.
+for non-finite weights) falls back to the centre. pow by squaring for an integer sigma, exp from a
+table (denoise_common.exp_neg).
 """
 from __future__ import annotations
 
@@ -26,14 +39,25 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (HALTON_OFFSETS, check_tiles, copy_rows, exp_neg, f32c, lobe_scale, neighbour_scale,
-                             normal_pow, sigma_as_int)
+from .denoise_common import (HALTON_OFFSETS, SAMPLE_SCALE, check_tiles, copy_rows, exp_neg, f16_value, f32c,
+                             lobe_scale, luminance, normal_pow, sigma_as_int)
 from .schedule import balanced_order
+
+# Width of the history-guided radiance edge stop, in expected errors of the history (see above).
+SPATIAL_GUIDE_K = 0.7
+
+
+@njit(cache=True, inline="always")
+def _guide_lum(g_rad, g_samp, gx, gy, w, h):
+    """History luminance at (gx, gy), or -1 where there is none."""
+    if gx < 0 or gy < 0 or gx >= w or gy >= h or g_samp[gy, gx] == 0:
+        return -1.0
+    return luminance(float(g_rad[gy, gx, 0]), float(g_rad[gy, gx, 1]), float(g_rad[gy, gx, 2]))
 
 
 @njit(cache=True, parallel=True)
-def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full, nscale,
-                    use_nscale, out, bands):
+def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full,
+                    out, bands, g_rad, g_nu, g_samp, use_guide, k_guide, motion, has_motion):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -66,8 +90,26 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                     ws = 1.0
                     inv_dc = 1.0 / dc if dc > 1e-30 else 0.0
                     lobe = lobe_scale(float(rough[y, x]), r_full)
-                    if use_nscale:
-                        lobe *= nscale[y, x]
+                    # history guide (see the module docstring)
+                    guide = False
+                    gox = 0
+                    goy = 0
+                    lgc = 0.0
+                    inv_sg = 0.0
+                    if use_guide:
+                        if has_motion:
+                            mx = motion[y, x, 0]
+                            my = motion[y, x, 1]
+                            if abs(mx) < 1e6 and abs(my) < 1e6:  # also False for NaN
+                                gox = int(np.floor(mx + 0.5))
+                                goy = int(np.floor(my + 0.5))
+                        lgc = _guide_lum(g_rad, g_samp, x + gox, y + goy, w, h)
+                        if lgc >= 0.0:
+                            nn = g_samp[y + goy, x + gox] * (1.0 / SAMPLE_SCALE)
+                            sg = k_guide * np.sqrt(f16_value(g_nu[y + goy, x + gox]) / nn) * lgc
+                            if sg > 1e-30:
+                                inv_sg = 1.0 / sg
+                                guide = True
                     for k in range(n_off):
                         qx = x + sx * offsets[k, 0]
                         qy = y + sy * offsets[k, 1]
@@ -77,9 +119,11 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                         if nd <= 0.0:
                             continue
                         rel = abs(float(dc) - float(depth[qy, qx])) * inv_dc * inv_dsig
-                        # pow by squaring for an integer sigma (the default 64: 6 multiplies,
-                        # cheaper than the log it replaces)
                         wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(0.5 * rel * rel)
+                        if guide:
+                            lq = _guide_lum(g_rad, g_samp, qx + gox, qy + goy, w, h)
+                            if lq >= 0.0:
+                                wq *= exp_neg(abs(lq - lgc) * inv_sg)
                         if wq <= 0.0:
                             continue
                         ar += wq * rad[qy, qx, 0]
@@ -102,9 +146,8 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
 def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classification: Classification,
                     cfg: SSSRConfig, out: np.ndarray | None = None, history=None):
     """Spatial resolve. Returns (radiance (H, W, 3) float32 new array or `out`, ray_length (passed
-    through, the same array), stats). With `history` (last frame's TemporalHistory) neighbour
-    weights shrink to max(0.1, 1/n) of the pixel's sample count (DN1.2-style: once the history has
-    converged, the spatial filter's bias would dominate its noise reduction)."""
+    through, the same array), stats). `history` (last frame's TemporalHistory, or None) guides the
+    radiance edge stop described in the module docstring."""
     t0 = time.perf_counter()
     h, w = frame.depth.shape
     rad = f32c(radiance)
@@ -113,14 +156,21 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
     if out is None:
         out = np.empty_like(rad)
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
-    nscale, use_nscale = neighbour_scale(history, h, w)
+    use_guide = history is not None and tuple(history.depth.shape) == (h, w)
+    if use_guide:
+        guide = (history.radiance, history.noise.view(np.uint16), history.sample_count)
+    else:
+        guide = (np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16))
+    has_motion = frame.motion is not None
+    motion = f32c(frame.motion) if has_motion else np.zeros((1, 1, 2), np.float32)
     touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness),
                               np.ascontiguousarray(classification.glossy, dtype=np.bool_),
                               np.ascontiguousarray(classification.needs_denoiser, dtype=np.bool_),
                               tiles, HALTON_OFFSETS, float(cfg.spatial_normal_sigma),
                               sigma_as_int(cfg.spatial_normal_sigma),
                               1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
-                              nscale, use_nscale, out, balanced_order(tiles.shape[0]))
+                              out, balanced_order(tiles.shape[0]), *guide, use_guide, SPATIAL_GUIDE_K,
+                              motion, has_motion)
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
              "ms": (time.perf_counter() - t0) * 1e3}
     return out, ray_length, stats

@@ -20,28 +20,48 @@ Per needs_denoiser pixel c (view depth d, world normal n, perceptual roughness r
    > 0.9999, similarity + 1e-3 > surface similarity, and |r_hit - r| < |r_surf - r| + 1e-3;
    else surface if its F >= 0.9; else the history is rejected (disocclusion / off screen).
 4. Clip (DN1.2's ClipAABB toward the box centre, which keeps hue better than a per-channel clamp):
-   box = mean +- clip_box_scale * std over the glossy pixels of the 3x3 neighbourhood of the
-   current (spatial) result (DN1.0's box). The clipped history lies on the segment between the box
-   mean and the history, so the blend below stays a convex combination of its inputs.
+   box = mean +- clip_box_scale * sqrt(std^2 + nu_hist * mean^2) per channel, mean and std over the
+   glossy pixels of the 3x3 neighbourhood of the current (spatial) result (DN1.0's box) and nu_hist
+   the reprojected history's noise estimate (step 7). Why: the spatial result is correlated over its
+   7x7 footprint, so its 3x3 std is far below its real frame-to-frame noise; DN1.0's box then clips
+   valid static history toward the noisy current value every frame and accumulation stalls (frame 8
+   error 0.63 of frame 1's with DN1.0's box, 0.54 with no box at all). DN1.2 widens its box the same
+   way, with moments over 9x9 and its per-pixel variance; SSSR1.0 used 8x the box for a static
+   reprojection. Here the width follows the measured noise, so a real change (several noise
+   widths) is still clipped. The clipped history lies on the segment between the box mean and the
+   history, so the blend below stays a convex combination of its inputs.
 5. Accumulate (DN1.2 sample count): n = min(cap, n_hist * F + 1), cap = min(max_history_samples,
    max(8, max_history_samples * (1 - exp(-100 alpha)))); history weight
    h = min(1 - 1/n, temporal_stability): a running mean while the history is short, capped by the
    DN1.0 stability factor once converged. out = lerp(current, clipped history, h).
 6. Temporal variance (DN1.2's squared relative luminance difference, against the *unclipped*
    reprojected history so a changed reflection is seen even though the clip already hides it):
-   v = (|L(out) - L(hist)| / max(L(out), L(hist), temporal_variance_luminance_floor))^2.
+   v = (|L(out3) - L(hist)| / max(L(out3), L(hist), temporal_variance_luminance_floor))^2, where
+   out3 is the blend of step 5 with the history clipped to DN1.0's plain 3x3 box (clip_box_scale *
+   std): a change detector as sensitive as DN1.0's, independent of the wider blend box of step 4
+   (DN1.0 also derived its variance bit from its own comparison, not from the blend).
    Rejected history -> out = current, n = 1, v = 1 (DN1.2: forces rays next frame).
    Compared with cfg.temporal_variance_threshold by the next frame's classification.
+7. Noise estimate (the role of DN1.2's variance buffer and SVGF's temporal moments, on the same
+   relative scale as v): nu = lerp(nu_hist, d^2, 1/n) with d = max over channels of
+   |current - clipped history| / max((current + clipped history) / 2, luminance floor), capped at
+   NOISE_MAX; started (n = 1) from the relative 3x3 variance of the current result. sqrt(nu / n) * L
+   is then the expected error of the accumulated result, which the spatial resolve (next frame) and
+   the blur use as a radiance edge stop (core/spatial.py, core/blur.py).
 
 First frame (history None), a history of another size, or an unrelated camera (everything rejected):
 out = current, n = 1, v = 1 for denoised pixels, like a full-frame disocclusion, so frame 2 traces
 at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway) but are stored.
 Non-glossy pixels pass through with n = 0 (no history).
 
-History storage (30 bytes/pixel): radiance float32 RGB, normal snorm16 xyz, roughness unorm16,
-depth float32, sample count uint16 fixed point (x64), variance float32. The function returns a
-NEW history; its radiance and variance arrays are also the returned radiance and variance, marked
-read-only so nothing downstream can modify the history in place.
+History storage (26 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
+uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
+roughness 10 bits, +-5e-4), depth float32 (4), sample count uint16 fixed point x64 (2), variance
+float16 (2: [0, 1], relative error <= 2^-11, 0.05 %, far below the 0.002 threshold it is compared
+with) and noise float16 (2). Numba has no float16, so the kernel writes their bits through a
+uint16 view (denoise_common.f16_bits). The function returns a NEW history; its radiance and
+variance arrays are also the returned radiance (float32) and variance (float16), marked read-only
+so nothing downstream can modify the history in place.
 """
 from __future__ import annotations
 
@@ -55,7 +75,8 @@ from numba import njit, prange
 from .buffers import TILE, Classification
 from .camera import Camera, unproject_point
 from .config import SSSRConfig
-from .denoise_common import SAMPLE_SCALE, SNORM16, UNORM16, check_tiles, exp_neg, f32c, smoothstep
+from .denoise_common import (NOISE_MAX, SAMPLE_SCALE, check_tiles, decode_normal_roughness, exp_neg, f16_bits,
+                             f16_value, f32c, smoothstep)
 from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
@@ -64,10 +85,8 @@ DISOCCLUSION_THRESHOLD = 0.9       # DN1.2
 TEXEL_THRESHOLD = 0.45             # DN1.2 edge path: texels below this F get no bilinear weight
 TEXEL_EXPONENT = float(-np.log(TEXEL_THRESHOLD))
 NORMAL_SIMILARITY_THRESHOLD = 0.9999  # DN1.2 parallax choice
-ROUGHNESS_STOP = (0.01, 0.1)
-INV_SNORM16 = 1.0 / SNORM16
-INV_UNORM16 = 1.0 / UNORM16
-INV_SAMPLE_SCALE = 1.0 / SAMPLE_SCALE       # SSSR1.0 temporal roughness weight, on perceptual roughness
+ROUGHNESS_STOP = (0.01, 0.1)       # SSSR1.0 temporal roughness weight, on perceptual roughness
+INV_SAMPLE_SCALE = 1.0 / SAMPLE_SCALE
 # per-band counters
 _C_TOUCHED, _C_HIT, _C_SURFACE, _C_REJECTED, _C_OFFSCREEN = range(5)
 
@@ -75,12 +94,12 @@ _C_TOUCHED, _C_HIT, _C_SURFACE, _C_REJECTED, _C_OFFSCREEN = range(5)
 @dataclass(frozen=True)
 class TemporalHistory:
     """What the temporal resolve carries from one frame to the next (ping-pong: never mutated)."""
-    radiance: np.ndarray      # (H, W, 3) float32 temporal output (pre-blur, as FFX)
-    normal: np.ndarray        # (H, W, 3) int16 snorm world normal
-    roughness: np.ndarray     # (H, W) uint16 unorm perceptual roughness
-    depth: np.ndarray         # (H, W) float32 view depth
-    sample_count: np.ndarray  # (H, W) uint16, samples * SAMPLE_SCALE; 0 = no history
-    variance: np.ndarray      # (H, W) float32 temporal variance
+    radiance: np.ndarray          # (H, W, 3) float32 temporal output (pre-blur, as FFX)
+    normal_roughness: np.ndarray  # (H, W) uint32: octahedral normal 11+11 bits, roughness 10 bits
+    depth: np.ndarray             # (H, W) float32 view depth
+    sample_count: np.ndarray      # (H, W) uint16, samples * SAMPLE_SCALE; 0 = no history
+    variance: np.ndarray          # (H, W) float16 temporal variance (fed to classification)
+    noise: np.ndarray             # (H, W) float16 relative noise variance of the input (step 7)
     camera: Camera
     frame_number: int
 
@@ -92,15 +111,15 @@ class TemporalHistory:
         return self.sample_count.astype(np.float32) / SAMPLE_SCALE
 
     def normals(self) -> np.ndarray:
-        return self.normal.astype(np.float32) / SNORM16
+        return decode_normal_roughness(self.normal_roughness)[0]
 
     def roughness_values(self) -> np.ndarray:
-        return self.roughness.astype(np.float32) / UNORM16
+        return decode_normal_roughness(self.normal_roughness)[1]
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.radiance, self.normal, self.roughness, self.depth,
-                                      self.sample_count, self.variance))
+        return sum(a.nbytes for a in (self.radiance, self.normal_roughness, self.depth, self.sample_count,
+                                      self.variance, self.noise))
 
 
 _unproject = unproject_point  # one scalar unproject for every kernel (core/camera.py)
@@ -126,11 +145,44 @@ def _to_pixel(m, x, y, z, w, h):
 
 
 @njit(cache=True, inline="always")
+def _unpack_nr(b):
+    """uint32 -> (nx, ny, nz, roughness) (_pack_nr; NumPy twin: denoise_common.decode_normal_roughness)."""
+    u = (b & 0x7FF) * (2.0 / 2047.0) - 1.0
+    v = ((b >> 11) & 0x7FF) * (2.0 / 2047.0) - 1.0
+    r = ((b >> 22) & 0x3FF) * (1.0 / 1023.0)
+    z = 1.0 - abs(u) - abs(v)
+    if z < 0.0:
+        uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
+        v = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+        u = uu
+    ln = np.sqrt(u * u + v * v + z * z)  # >= 1/sqrt(3) on the octahedron
+    inv = 1.0 / ln
+    return u * inv, v * inv, z * inv, r
+
+
+@njit(cache=True, inline="always")
+def _pack_nr(nx, ny, nz, r):
+    l1 = abs(nx) + abs(ny) + abs(nz)
+    if not (l1 > 1e-20):  # no normal (sky / sanitised): store +z
+        nx, ny, nz, l1 = 0.0, 0.0, 1.0, 1.0
+    u = nx / l1
+    v = ny / l1
+    if nz < 0.0:
+        uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
+        v = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+        u = uu
+    ui = np.uint32(min(max(u * 0.5 + 0.5, 0.0), 1.0) * 2047.0 + 0.5)
+    vi = np.uint32(min(max(v * 0.5 + 0.5, 0.0), 1.0) * 2047.0 + 0.5)
+    ri = np.uint32(min(max(r, 0.0), 1.0) * 1023.0 + 0.5)
+    return ui | (vi << np.uint32(11)) | (ri << np.uint32(22))
+
+
+@njit(cache=True, inline="always")
 def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
-                    pproj, pw2c, hw, hh, h_rad, h_nrm, h_rough, h_depth, h_samp, h_var):
+                    pproj, pw2c, hw, hh, h_rad, h_nr, h_depth, h_samp, h_nu):
     """Bilinear, disocclusion-weighted history fetch at prev pixel (px, py).
 
-    Returns (ok, F, R, G, B, samples, variance, normal similarity, roughness)."""
+    Returns (ok, F, R, G, B, samples, noise, normal similarity, roughness)."""
     fail = (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0)
     if not (px >= 0.0 and py >= 0.0 and px < hw and py < hh):  # also False for NaN
         return fail
@@ -165,6 +217,7 @@ def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
     sn = 0.0
     ss = 0.0
     srr = 0.0
+    snu = 0.0
     for k in range(4):
         qx = x0 + (k & 1)
         qy = y0 + (k >> 1)
@@ -175,11 +228,10 @@ def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
         bw = (tx if (k & 1) else 1.0 - tx) * (ty if (k >> 1) else 1.0 - ty)
         if bw <= 0.0:
             continue
-        # snorm16 normals are unit to 3e-5: no renormalisation needed for these thresholds
-        sim = (nwx * h_nrm[qy, qx, 0] + nwy * h_nrm[qy, qx, 1] + nwz * h_nrm[qy, qx, 2]) * INV_SNORM16
+        hnx, hny, hnz, rq = _unpack_nr(h_nr[qy, qx])
+        sim = nwx * hnx + nwy * hny + nwz * hnz
         e = (DISOCCLUSION_NORMAL_WEIGHT * abs(1.0 - max(0.0, sim))
              + DISOCCLUSION_DEPTH_WEIGHT * min(abs(float(h_depth[qy, qx]) - z_e) * inv_ze, 100.0))
-        rq = h_rough[qy, qx] * INV_UNORM16
         dr = abs(rq - r)
         g = 1.0
         if dr > ROUGHNESS_STOP[0]:
@@ -197,33 +249,84 @@ def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
         sn += bw * (h_samp[qy, qx] * INV_SAMPLE_SCALE)
         ss += bw * sim
         srr += bw * rq
+        snu += bw * f16_value(h_nu[qy, qx])
     if sw < 1e-3:
         return fail
     inv = 1.0 / sw
     # F: weighted geometric mean of the texels' factors (one exp per fetch instead of four)
     f = exp_neg(se * inv) * (sgr * inv)
-    return (True, f, sr * inv, sg * inv, sb * inv, sn * inv, 0.0, ss * inv, srr * inv)
+    return (True, f, sr * inv, sg * inv, sb * inv, sn * inv, snu * inv, ss * inv, srr * inv)
+
+
+@njit(cache=True, inline="always")
+def _box3(rad, glossy, x, y, w, h):
+    """Mean and std per channel over the glossy pixels of the 3x3 neighbourhood (centre glossy)."""
+    m0 = 0.0
+    m1 = 0.0
+    m2 = 0.0
+    q0 = 0.0
+    q1 = 0.0
+    q2 = 0.0
+    cnt = 0
+    for j in range(-1, 2):
+        qy = y + j
+        if qy < 0 or qy >= h:
+            continue
+        for i in range(-1, 2):
+            qx = x + i
+            if qx < 0 or qx >= w or not glossy[qy, qx]:
+                continue
+            a = float(rad[qy, qx, 0])
+            b = float(rad[qy, qx, 1])
+            e = float(rad[qy, qx, 2])
+            m0 += a
+            m1 += b
+            m2 += e
+            q0 += a * a
+            q1 += b * b
+            q2 += e * e
+            cnt += 1
+    inv_c = 1.0 / max(cnt, 1)
+    m0 *= inv_c
+    m1 *= inv_c
+    m2 *= inv_c
+    return (m0, m1, m2, np.sqrt(max(q0 * inv_c - m0 * m0, 0.0)), np.sqrt(max(q1 * inv_c - m1 * m1, 0.0)),
+            np.sqrt(max(q2 * inv_c - m2 * m2, 0.0)))
+
+
+@njit(cache=True, inline="always")
+def _clip_ratio(p0, p1, p2, e0, e1, e2):
+    """ClipAABB's scale: 1 / max |offset / extent| when > 1, else 1 (extents > 0)."""
+    ratio = max(abs(p0) / e0, max(abs(p1) / e1, abs(p2) / e2))
+    return 1.0 / ratio if ratio > 1.0 else 1.0
+
+
+@njit(cache=True, inline="always")
+def _nu_start(rad, glossy, x, y, w, h, lum_floor):
+    """Noise estimate of a pixel without history: relative variance of its 3x3 luminance."""
+    m0, m1, m2, e0, e1, e2 = _box3(rad, glossy, x, y, w, h)
+    r = (0.299 * e0 + 0.587 * e1 + 0.114 * e2) / max(0.299 * m0 + 0.587 * m1 + 0.114 * m2, lum_floor)
+    return min(r * r, NOISE_MAX)
 
 
 @njit(cache=True, parallel=True)
 def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, needs, tiles,
                      motion, has_motion, has_hist, cproj, c2w, pw2n, pw2c, pproj,
-                     h_rad, h_nrm, h_rough, h_depth, h_samp, h_var,
+                     h_rad, h_nr, h_depth, h_samp, h_nu,
                      hit_rough, clip_scale, stability, max_samples, lum_floor,
-                     o_rad, o_nrm, o_rough, o_depth, o_samp, o_var, bands):
+                     o_rad, o_nr, o_depth, o_samp, o_var, o_nu, bands):
     h, w = depth.shape
     th = tiles.shape[0]
     counts = np.zeros((th, 5), np.int64)
     one = np.uint16(SAMPLE_SCALE)
+    f16_one = f16_bits(1.0)
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
             for x in range(w):
                 # guide channels of the new history
-                for c in range(3):
-                    v = min(max(float(normal[y, x, c]), -1.0), 1.0)
-                    o_nrm[y, x, c] = np.int16(np.floor(v * SNORM16 + 0.5))
-                o_rough[y, x] = np.uint16(min(max(float(rough[y, x]), 0.0), 1.0) * UNORM16 + 0.5)
+                o_nr[y, x] = _pack_nr(float(normal[y, x, 0]), float(normal[y, x, 1]), float(normal[y, x, 2]),
+                                      float(rough[y, x]))
                 o_depth[y, x] = depth[y, x]
                 r0 = rad[y, x, 0]
                 g0 = rad[y, x, 1]
@@ -231,13 +334,15 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                 o_rad[y, x, 0] = r0
                 o_rad[y, x, 1] = g0
                 o_rad[y, x, 2] = b0
-                o_var[y, x] = 0.0
+                o_var[y, x] = 0
+                o_nu[y, x] = 0
                 o_samp[y, x] = one if glossy[y, x] else np.uint16(0)
                 if not (needs[y, x] and tiles[ty, x >> 3]) or mirror[y, x]:
                     continue
                 counts[ty, _C_TOUCHED] += 1
                 if not has_hist:
-                    o_var[y, x] = 1.0
+                    o_var[y, x] = f16_one
+                    o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
                     counts[ty, _C_REJECTED] += 1
                     continue
                 d = float(depth[y, x])
@@ -258,7 +363,7 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                     spy = pcy
                 s_ok, s_f, s_r, s_g, s_b, s_n, s_v, s_sim, s_rr = _sample_history(
                     spx, spy, wx, wy, wz, nwx, nwy, nwz, rc, pproj, pw2c, w, h,
-                    h_rad, h_nrm, h_rough, h_depth, h_samp, h_var)
+                    h_rad, h_nr, h_depth, h_samp, h_nu)
                 s_ok = s_ok and s_f >= DISOCCLUSION_THRESHOLD
                 use_hit = False
                 k_f = 0.0
@@ -266,6 +371,7 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                 k_g = 0.0
                 k_b = 0.0
                 k_n = 0.0
+                k_nu = 0.0
                 if rc < hit_rough and ray_len[y, x] > 0.0:
                     # hit (parallax) reprojection: virtual point ray_length behind the surface
                     ox, oy, oz = _unproject(cproj, pcx, pcy, 0.0, w, h)
@@ -279,70 +385,40 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                         hpx, hpy = _to_pixel(pw2n, hx, hy, hz, w, h)
                         h_ok, h_f, h_r, h_g, h_b, h_n, h_v, h_sim, h_rr = _sample_history(
                             hpx, hpy, wx, wy, wz, nwx, nwy, nwz, rc, pproj, pw2c, w, h,
-                            h_rad, h_nrm, h_rough, h_depth, h_samp, h_var)
+                            h_rad, h_nr, h_depth, h_samp, h_nu)
                         if h_ok and h_f >= DISOCCLUSION_THRESHOLD and h_sim > NORMAL_SIMILARITY_THRESHOLD:
                             s_sim_c = s_sim if s_ok else -1.0
                             s_dr = abs(s_rr - rc) if s_ok else 1e30
                             if h_sim + 1e-3 > s_sim_c and abs(h_rr - rc) < s_dr + 1e-3:
                                 use_hit = True
-                                k_f, k_r, k_g, k_b, k_n = h_f, h_r, h_g, h_b, h_n
+                                k_f, k_r, k_g, k_b, k_n, k_nu = h_f, h_r, h_g, h_b, h_n, h_v
                 if use_hit:
                     counts[ty, _C_HIT] += 1
                 elif s_ok:
                     counts[ty, _C_SURFACE] += 1
-                    k_f, k_r, k_g, k_b, k_n = s_f, s_r, s_g, s_b, s_n
+                    k_f, k_r, k_g, k_b, k_n, k_nu = s_f, s_r, s_g, s_b, s_n, s_v
                 else:
-                    o_var[y, x] = 1.0
+                    o_var[y, x] = f16_one
+                    o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
                     counts[ty, _C_REJECTED] += 1
                     if not (spx >= 0.0 and spy >= 0.0 and spx < w and spy < h):
                         counts[ty, _C_OFFSCREEN] += 1
                     continue
-                # 3x3 clip box of the current result over glossy pixels
-                m0 = 0.0
-                m1 = 0.0
-                m2 = 0.0
-                q0 = 0.0
-                q1 = 0.0
-                q2 = 0.0
-                cnt = 0
-                for j in range(-1, 2):
-                    qy = y + j
-                    if qy < 0 or qy >= h:
-                        continue
-                    for i in range(-1, 2):
-                        qx = x + i
-                        if qx < 0 or qx >= w or not glossy[qy, qx]:
-                            continue
-                        a = float(rad[qy, qx, 0])
-                        b = float(rad[qy, qx, 1])
-                        e = float(rad[qy, qx, 2])
-                        m0 += a
-                        m1 += b
-                        m2 += e
-                        q0 += a * a
-                        q1 += b * b
-                        q2 += e * e
-                        cnt += 1
-                inv_c = 1.0 / cnt  # >= 1: the centre is glossy
-                m0 *= inv_c
-                m1 *= inv_c
-                m2 *= inv_c
-                e0 = clip_scale * np.sqrt(max(q0 * inv_c - m0 * m0, 0.0)) + 1e-7 * (1.0 + m0)
-                e1 = clip_scale * np.sqrt(max(q1 * inv_c - m1 * m1, 0.0)) + 1e-7 * (1.0 + m1)
-                e2 = clip_scale * np.sqrt(max(q2 * inv_c - m2 * m2, 0.0)) + 1e-7 * (1.0 + m2)
+                # clip boxes (step 4): DN1.0's 3x3 box for the change detector, widened by the
+                # history's noise estimate for the blend
+                m0, m1, m2, t0, t1, t2 = _box3(rad, glossy, x, y, w, h)
+                k_nu = min(max(k_nu, 0.0), NOISE_MAX)
                 p0 = k_r - m0
                 p1 = k_g - m1
                 p2 = k_b - m2
-                ratio = max(abs(p0) / e0, max(abs(p1) / e1, abs(p2) / e2))
-                if ratio > 1.0:
-                    inv_r = 1.0 / ratio
-                    c0 = m0 + p0 * inv_r
-                    c1 = m1 + p1 * inv_r
-                    c2 = m2 + p2 * inv_r
-                else:
-                    c0 = k_r
-                    c1 = k_g
-                    c2 = k_b
+                s3 = _clip_ratio(p0, p1, p2, clip_scale * t0 + 1e-7 * (1.0 + m0),
+                                 clip_scale * t1 + 1e-7 * (1.0 + m1), clip_scale * t2 + 1e-7 * (1.0 + m2))
+                sb_ = _clip_ratio(p0, p1, p2, clip_scale * np.sqrt(t0 * t0 + k_nu * m0 * m0) + 1e-7 * (1.0 + m0),
+                                  clip_scale * np.sqrt(t1 * t1 + k_nu * m1 * m1) + 1e-7 * (1.0 + m1),
+                                  clip_scale * np.sqrt(t2 * t2 + k_nu * m2 * m2) + 1e-7 * (1.0 + m2))
+                c0 = m0 + p0 * sb_
+                c1 = m1 + p1 * sb_
+                c2 = m2 + p2 * sb_
                 # accumulate
                 cap = min(max_samples, max(8.0, max_samples * (1.0 - np.exp(-100.0 * alpha[y, x]))))
                 n = min(cap, k_n * k_f + 1.0)
@@ -361,11 +437,18 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                 o_rad[y, x, 1] = np.float32(out1)
                 o_rad[y, x, 2] = np.float32(out2)
                 o_samp[y, x] = np.uint16(n * SAMPLE_SCALE + 0.5)
-                lo = 0.299 * out0 + 0.587 * out1 + 0.114 * out2
+                # temporal variance (step 6) from the blend with the 3x3-clipped history
+                ls = 0.299 * f0 + 0.587 * f1 + 0.114 * f2
+                l3 = 0.299 * (m0 + p0 * s3) + 0.587 * (m1 + p1 * s3) + 0.114 * (m2 + p2 * s3)
+                lo = ls + hw_ * (l3 - ls)
                 lh = 0.299 * k_r + 0.587 * k_g + 0.114 * k_b
-                den = max(max(lo, lh), lum_floor)
-                rel = abs(lo - lh) / den
-                o_var[y, x] = np.float32(min(rel * rel, 1.0))
+                rel = abs(lo - lh) / max(max(lo, lh), lum_floor)
+                o_var[y, x] = f16_bits(min(rel * rel, 1.0))
+                # noise estimate (step 7)
+                dd = max(abs(f0 - c0) / max(0.5 * (f0 + c0), lum_floor),
+                         max(abs(f1 - c1) / max(0.5 * (f1 + c1), lum_floor),
+                             abs(f2 - c2) / max(0.5 * (f2 + c2), lum_floor)))
+                o_nu[y, x] = f16_bits(min(k_nu + (min(dd * dd, NOISE_MAX) - k_nu) / n, NOISE_MAX))
     return counts.sum(axis=0)
 
 
@@ -375,9 +458,8 @@ _EMPTY_HIST = None
 def _empty_history_arrays():
     global _EMPTY_HIST
     if _EMPTY_HIST is None:
-        _EMPTY_HIST = (np.zeros((1, 1, 3), np.float32), np.zeros((1, 1, 3), np.int16),
-                       np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.float32),
-                       np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.float32))
+        _EMPTY_HIST = (np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.uint32), np.zeros((1, 1), np.float32),
+                       np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16))
     return _EMPTY_HIST
 
 
@@ -392,7 +474,7 @@ def history_usable(history: Optional[TemporalHistory], h: int, w: int) -> Option
 
 def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classification: Classification,
                      history: Optional[TemporalHistory], cfg: SSSRConfig):
-    """Temporal resolve. Returns (radiance (H, W, 3) float32, variance (H, W) float32,
+    """Temporal resolve. Returns (radiance (H, W, 3) float32, variance (H, W) float16,
     new_history, stats); radiance and variance are the new history's (read-only) arrays."""
     t0 = time.perf_counter()
     h, w = frame.depth.shape
@@ -405,8 +487,8 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
     cam = frame.camera
     if why_not is None:
         prev = history.camera
-        hist = (history.radiance, history.normal, history.roughness, history.depth,
-                history.sample_count, history.variance)
+        hist = (history.radiance, history.normal_roughness, history.depth, history.sample_count,
+                history.noise.view(np.uint16))
         pw2n, pw2c, pproj = prev.world_to_ndc, prev.world_to_camera, prev.projection
     else:
         hist = _empty_history_arrays()
@@ -415,11 +497,11 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
     has_motion = motion is not None
     motion_arr = f32c(motion) if has_motion else np.zeros((1, 1, 2), np.float32)
     o_rad = np.empty((h, w, 3), np.float32)
-    o_nrm = np.empty((h, w, 3), np.int16)
-    o_rough = np.empty((h, w), np.uint16)
+    o_nr = np.empty((h, w), np.uint32)
     o_depth = np.empty((h, w), np.float32)
     o_samp = np.empty((h, w), np.uint16)
-    o_var = np.empty((h, w), np.float32)
+    o_var = np.empty((h, w), np.float16)
+    o_nu = np.empty((h, w), np.float16)
     counts = _temporal_kernel(
         rad, rlen, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), f32c(classification.alpha),
         np.ascontiguousarray(classification.glossy, np.bool_), np.ascontiguousarray(classification.mirror, np.bool_),
@@ -429,10 +511,10 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
         np.ascontiguousarray(pproj, np.float64), *hist,
         float(cfg.hit_reprojection_roughness), float(cfg.clip_box_scale), float(cfg.temporal_stability),
         float(cfg.max_history_samples), float(cfg.temporal_variance_luminance_floor),
-        o_rad, o_nrm, o_rough, o_depth, o_samp, o_var, balanced_order(tiles.shape[0]))
-    for a in (o_rad, o_nrm, o_rough, o_depth, o_samp, o_var):
+        o_rad, o_nr, o_depth, o_samp, o_var.view(np.uint16), o_nu.view(np.uint16), balanced_order(tiles.shape[0]))
+    for a in (o_rad, o_nr, o_depth, o_samp, o_var, o_nu):
         a.setflags(write=False)
-    new_history = TemporalHistory(o_rad, o_nrm, o_rough, o_depth, o_samp, o_var, cam, int(frame.frame_number))
+    new_history = TemporalHistory(o_rad, o_nr, o_depth, o_samp, o_var, o_nu, cam, int(frame.frame_number))
     touched = int(counts[_C_TOUCHED])
     stats = {"pixels": touched, "hit_reprojected": int(counts[_C_HIT]),
              "surface_reprojected": int(counts[_C_SURFACE]), "rejected": int(counts[_C_REJECTED]),

@@ -10,7 +10,9 @@ import math
 
 import numpy as np
 
-from core.denoise_common import HALTON_OFFSETS, SAMPLE_SCALE
+from core.blur import BLUR_LUMINANCE_K
+from core.denoise_common import HALTON_OFFSETS, NOISE_MAX, SAMPLE_SCALE
+from core.spatial import SPATIAL_GUIDE_K
 from core.temporal import (DISOCCLUSION_DEPTH_WEIGHT, DISOCCLUSION_NORMAL_WEIGHT, DISOCCLUSION_THRESHOLD,
                            NORMAL_SIMILARITY_THRESHOLD, ROUGHNESS_STOP, TEXEL_THRESHOLD)
 
@@ -31,7 +33,17 @@ def _active(cls, y, x):
     return bool(cls.needs_denoiser[y, x]) and bool(cls.tile_needs_denoiser[y // 8, x // 8])
 
 
-def spatial_reference(radiance, frame, cls, cfg):
+LUMA = np.array([0.299, 0.587, 0.114])
+
+
+def _hist_lum(hist, x, y):
+    h, w = hist.shape
+    if not (0 <= x < w and 0 <= y < h) or hist.sample_count[y, x] == 0:
+        return None
+    return float(hist.radiance[y, x].astype(np.float64) @ LUMA)
+
+
+def spatial_reference(radiance, frame, cls, cfg, history=None):
     h, w = frame.depth.shape
     out = radiance.astype(np.float64).copy()
     for y in range(h):
@@ -44,6 +56,15 @@ def spatial_reference(radiance, frame, cls, cfg):
             acc = radiance[y, x].astype(np.float64).copy()
             ws = 1.0
             lobe = _lobe(float(frame.roughness[y, x]), cfg)
+            g_shift, lgc = (0, 0), None
+            if history is not None:
+                if frame.motion is not None and np.all(np.abs(frame.motion[y, x]) < 1e6):
+                    g_shift = tuple(int(math.floor(float(v) + 0.5)) for v in frame.motion[y, x])
+                lgc = _hist_lum(history, x + g_shift[0], y + g_shift[1])
+                if lgc is not None:
+                    n = history.samples()[y + g_shift[1], x + g_shift[0]]
+                    sg = SPATIAL_GUIDE_K * math.sqrt(float(history.noise[y + g_shift[1], x + g_shift[0]]) / n) * lgc
+                    lgc = (lgc, sg) if sg > 1e-30 else None
             for ox, oy in HALTON_OFFSETS:
                 qx, qy = x + sx * ox, y + sy * oy
                 if not (0 <= qx < w and 0 <= qy < h) or not cls.glossy[qy, qx]:
@@ -53,13 +74,17 @@ def spatial_reference(radiance, frame, cls, cfg):
                     continue
                 rel = abs(dc - float(frame.depth[qy, qx])) / dc / cfg.spatial_depth_sigma
                 wq = lobe * min(nd, 1.0) ** cfg.spatial_normal_sigma * math.exp(-0.5 * rel * rel)
+                if lgc is not None:
+                    lq = _hist_lum(history, qx + g_shift[0], qy + g_shift[1])
+                    if lq is not None:
+                        wq *= math.exp(-abs(lq - lgc[0]) / lgc[1])
                 acc += wq * radiance[qy, qx]
                 ws += wq
             out[y, x] = acc / ws
     return out.astype(np.float32)
 
 
-def blur_reference(radiance, frame, cls, cfg):
+def blur_reference(radiance, frame, cls, cfg, history=None):
     h, w = frame.depth.shape
     k = np.array([1, 4, 6, 4, 1], np.float64) / 16
     out = radiance.astype(np.float64).copy()
@@ -69,6 +94,11 @@ def blur_reference(radiance, frame, cls, cfg):
                 continue
             acc = np.zeros(3)
             ws = 0.0
+            lc = float(radiance[y, x].astype(np.float64) @ LUMA)
+            sl = None
+            if history is not None and history.sample_count[y, x] > SAMPLE_SCALE:
+                sl = BLUR_LUMINANCE_K * math.sqrt(float(history.noise[y, x]) / history.samples()[y, x]) * lc
+                sl = sl if sl > 1e-30 else None
             for j in range(-2, 3):
                 for i in range(-2, 3):
                     qx, qy = x + i, y + j
@@ -78,6 +108,8 @@ def blur_reference(radiance, frame, cls, cfg):
                     stop = 1.0 if (i == 0 and j == 0) else _lobe(float(frame.roughness[y, x]), cfg) * (1.0 - _smoothstep(
                         cfg.blur_roughness_sigma_min, cfg.blur_roughness_sigma_max, dr))
                     wq = k[i + 2] * k[j + 2] * stop
+                    if sl is not None and not (i == 0 and j == 0):
+                        wq *= math.exp(-abs(float(radiance[qy, qx].astype(np.float64) @ LUMA) - lc) / sl)
                     acc += wq * radiance[qy, qx]
                     ws += wq
             out[y, x] = acc / ws
@@ -105,7 +137,7 @@ def _fetch(hist, prev, px, py, p_world, n_world, r):
     fx, fy = px - 0.5, py - 0.5
     x0, y0 = int(math.floor(fx)), int(math.floor(fy))
     tx, ty = fx - x0, fy - y0
-    acc = {"w": 0.0, "e": 0.0, "g": 0.0, "rad": np.zeros(3), "n": 0.0, "sim": 0.0, "r": 0.0}
+    acc = {"w": 0.0, "e": 0.0, "g": 0.0, "rad": np.zeros(3), "n": 0.0, "sim": 0.0, "r": 0.0, "nu": 0.0}
     for k in range(4):
         qx, qy = x0 + (k & 1), y0 + (k >> 1)
         if not (0 <= qx < w and 0 <= qy < h) or hist.sample_count[qy, qx] == 0:
@@ -127,11 +159,12 @@ def _fetch(hist, prev, px, py, p_world, n_world, r):
         acc["n"] += bw * float(samples[qy, qx])
         acc["sim"] += bw * sim
         acc["r"] += bw * float(rough[qy, qx])
+        acc["nu"] += bw * float(hist.noise[qy, qx])
     if acc["w"] < 1e-3:
         return None
     ww = acc["w"]
     return {"F": math.exp(-acc["e"] / ww) * acc["g"] / ww, "rad": acc["rad"] / ww, "n": acc["n"] / ww,
-            "sim": acc["sim"] / ww, "r": acc["r"] / ww}
+            "sim": acc["sim"] / ww, "r": acc["r"] / ww, "nu": acc["nu"] / ww}
 
 
 def temporal_reference(radiance, ray_length, frame, cls, hist, cfg):
@@ -180,10 +213,15 @@ def temporal_reference(radiance, ray_length, frame, cls, hist, cfg):
                   for qx in range(max(0, x - 1), min(w, x + 2)) if cls.glossy[qy, qx]]
             nb = np.array(nb)
             mean = nb.mean(axis=0)
-            ext = cfg.clip_box_scale * np.sqrt(np.maximum((nb ** 2).mean(axis=0) - mean ** 2, 0)) + 1e-7 * (1 + mean)
+            std = np.sqrt(np.maximum((nb ** 2).mean(axis=0) - mean ** 2, 0))
+            nu = min(max(pick["nu"], 0.0), NOISE_MAX)
             old = pick["rad"]
-            ratio = np.max(np.abs(old - mean) / ext)
-            clipped = mean + (old - mean) / ratio if ratio > 1 else old
+
+            def clip(ext):
+                ratio = np.max(np.abs(old - mean) / ext)
+                return mean + (old - mean) / ratio if ratio > 1 else old
+            clipped3 = clip(cfg.clip_box_scale * std + 1e-7 * (1 + mean))            # change detector
+            clipped = clip(cfg.clip_box_scale * np.sqrt(std ** 2 + nu * mean ** 2) + 1e-7 * (1 + mean))  # blend
             cap = min(cfg.max_history_samples,
                       max(8.0, cfg.max_history_samples * (1 - math.exp(-100 * float(cls.alpha[y, x])))))
             nn = min(cap, pick["n"] * pick["F"] + 1)
@@ -192,8 +230,7 @@ def temporal_reference(radiance, ray_length, frame, cls, hist, cfg):
             res = cur + hw * (clipped - cur)
             out[y, x] = res
             samples[y, x] = nn
-            lum = np.array([0.299, 0.587, 0.114])
-            lo, lh = float(res @ lum), float(old @ lum)
+            lo, lh = float((cur + hw * (clipped3 - cur)) @ LUMA), float(old @ LUMA)
             rel = abs(lo - lh) / max(lo, lh, cfg.temporal_variance_luminance_floor)
             var[y, x] = min(rel * rel, 1.0)
     return out.astype(np.float32), var.astype(np.float32), samples, choice

@@ -72,17 +72,17 @@ def _synthetic_errors():
 
 def test_static_error_falls_with_synthetic_noise():
     """Noise-dominated input (truth + roughness-dependent noise, one value per quad): the error
-    falls frame by frame and every frame beats the raw input. Regression guard at 0.7x; the
-    issue's 0.5x target is the strict xfail below."""
+    falls frame by frame and every frame beats the raw input (the issue's 0.5x target is the test
+    below)."""
     errs, raw_errs = _synthetic_errors()
     assert errs[7] <= 0.7 * errs[0] and errs[7] < errs[3] < errs[0]
     assert all(e < r for e, r in zip(errs, raw_errs))
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 target not met yet: frame 8 / frame 1 RMSE measures 0.63 "
-                   "(frame 1 is already spatially filtered to 0.108; frame 8 at 0.068 beats a plain 8-frame "
-                   "average, 0.081, but not 0.054)")
 def test_issue4_target_frame8_at_most_half_of_frame1():
+    """Issue 4: frame 8 RMSE <= 0.5 x frame 1's. Measured 0.489 (0.1046 -> 0.0511); it was 0.63 with
+    DN1.0's 3x3 clip box and the 1/n shrink of the spatial and blur weights (core/temporal.py step 4,
+    core/spatial.py, core/blur.py say what replaced them)."""
     errs, _ = _synthetic_errors()
     assert errs[7] <= 0.5 * errs[0]
 

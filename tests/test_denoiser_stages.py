@@ -86,6 +86,37 @@ def test_blur_matches_reference(pair):
     assert np.array_equal(out[~c1.needs_denoiser], rad[~c1.needs_denoiser])
 
 
+def test_history_guided_spatial_and_blur_match_reference(pair):
+    """With a history, spatial and blur add the history-guided radiance edge stops (noise estimate
+    and sample counts of the history): the kernels still match the plain reference."""
+    f0, f1, c0, c1 = pair
+    _, _, hist, _ = resolve_temporal(_noisy(f0, c0, 20), _ray_len(f0, c0, 21), f0, c0, None, CFG)
+    rad1, rl1 = _noisy(f1, c1, 22), _ray_len(f1, c1, 23)
+    _, _, hist1, _ = resolve_temporal(rad1, rl1, f1, c1, hist, CFG)
+    assert np.count_nonzero(hist1.samples()[c1.needs_denoiser] > 1) > 100  # the guides are active
+    rad2 = _noisy(f1, c1, 24)
+    s, _, _ = resolve_spatial(rad2, rl1, f1, c1, CFG, history=hist1)
+    np.testing.assert_allclose(s, spatial_reference(rad2, f1, c1, CFG, history=hist1), rtol=2e-4, atol=1e-5)
+    assert not np.allclose(s, spatial_reference(rad2, f1, c1, CFG))  # the guide changes the result
+    b, _ = resolve_blur(rad2, f1, c1, CFG, history=hist1)
+    np.testing.assert_allclose(b, blur_reference(rad2, f1, c1, CFG, history=hist1), rtol=2e-4, atol=1e-5)
+    assert not np.allclose(b, blur_reference(rad2, f1, c1, CFG))
+
+
+def test_history_packing_precision(pair):
+    """Packed history channels: normals within 2.5e-3 rad (n.n' > 0.999997, far above the 0.9999 of
+    the parallax choice), roughness within 5e-4, depth exact."""
+    f0, _, c0, _ = pair
+    _, _, hist, _ = resolve_temporal(_noisy(f0, c0, 25), None, f0, c0, None, CFG)
+    n = f0.normal / np.maximum(np.linalg.norm(f0.normal, axis=-1, keepdims=True), 1e-30)
+    has = np.linalg.norm(f0.normal, axis=-1) > 0.5
+    cosang = np.sum(hist.normals() * n, -1)[has]
+    assert np.all(cosang > np.cos(2.5e-3))
+    assert np.max(np.abs(hist.roughness_values() - np.clip(f0.roughness, 0, 1))) <= 5e-4 + 1e-7
+    assert np.array_equal(hist.depth, f0.depth)
+    assert hist.nbytes == 26 * f0.depth.size
+
+
 def test_temporal_matches_reference(pair):
     f0, f1, c0, c1 = pair
     _, _, hist, s0 = resolve_temporal(_noisy(f0, c0, 4), _ray_len(f0, c0, 5), f0, c0, None, CFG)
@@ -95,7 +126,9 @@ def test_temporal_matches_reference(pair):
     act = c1.needs_denoiser
     # threshold decisions (F >= 0.9, texel cuts) may flip on a handful of pixels: the kernel uses a
     # table for exp(); everything else must agree
-    close = np.all(np.abs(out - ref) <= 2e-4 * (1 + np.abs(ref)), axis=-1) & (np.abs(var - ref_var) <= 2e-4)
+    # the variance is stored as float16 (relative rounding <= 2^-11): compare within that too
+    var_tol = 2e-4 + np.abs(ref_var) * 2.0 ** -11
+    close = np.all(np.abs(out - ref) <= 2e-4 * (1 + np.abs(ref)), axis=-1) & (np.abs(var.astype(np.float32) - ref_var) <= var_tol)
     assert np.mean(close[act]) > 0.995, np.mean(close[act])
     assert np.mean(np.abs(new_hist.samples() - ref_n)[act] <= 1 / 32) > 0.995
     assert stats["hit_reprojected"] == int(np.sum(choice == 2)) or abs(stats["hit_reprojected"] - np.sum(choice == 2)) <= 3

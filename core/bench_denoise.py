@@ -7,13 +7,16 @@ trace as input (classify + intersect, outside the timings):
   uses): about 1/3 of the pixels are denoised;
 - scene="planes": a floor and a wall filling the view, roughness bands over [0, 0.56]: about 61%
   denoised, the heavy case; its input is synthetic noise.
-Memory is what the denoiser allocates per frame beyond its inputs: the new history plus the
-spatial and blur outputs (and, for the peak, the previous history still alive).
+Memory is what the denoiser allocates per frame beyond its inputs, measured with tracemalloc
+(NumPy reports its allocations to it) over one spatial -> temporal -> blur call sequence as
+core/pipeline.py makes it (the spatial output is dropped once temporal has read it, before the
+blur allocates its output), plus, for the peak, the previous history still alive.
 """
 from __future__ import annotations
 
 import os
 import time
+import tracemalloc
 
 import numpy as np
 
@@ -132,6 +135,15 @@ def bench_denoise(width: int = 1920, height: int = 1080, repeats: int = 5, scene
     med = {k: float(np.median(v[1:]) * 1e3) for k, v in times.items()}
     npx = width * height
     alloc = new_hist.nbytes + s_rad.nbytes + b_rad.nbytes
+    del s_rad, t_rad, var, b_rad, new_hist
+    tracemalloc.start()
+    base = tracemalloc.get_traced_memory()[0]
+    rad, rl, _ = resolve_spatial(r1, ray_len, f1, c1, cfg, history=hist)
+    rad, var, new_hist, _ = resolve_temporal(rad, rl, f1, c1, hist, cfg)   # drops the spatial output
+    rad, _ = resolve_blur(rad, f1, c1, cfg, history=new_hist)
+    cur, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    del rad, var
     return {
         "width": width, "height": height, "repeats": repeats, "scene": scene,
         "ms_min": {k: round(float(np.min(v[1:]) * 1e3), 2) for k, v in times.items()},
@@ -144,8 +156,10 @@ def bench_denoise(width: int = 1920, height: int = 1080, repeats: int = 5, scene
         "bytes_per_pixel": {
             "history": new_hist.nbytes / npx,
             "per_frame_allocated": alloc / npx,     # new history + spatial out + blur out
-            "per_frame_with_blur_reusing_spatial": (alloc - b_rad.nbytes) / npx,
-            "peak_with_previous_history": (alloc + hist.nbytes) / npx,
+            # measured (tracemalloc) over spatial -> temporal -> blur as the pipeline calls them
+            "measured_kept_after_frame": (cur - base) / npx,
+            "measured_peak_during_frame": (peak - base) / npx,
+            "peak_with_previous_history": (peak - base + hist.nbytes) / npx,
         },
     }
 

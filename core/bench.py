@@ -137,6 +137,9 @@ def main(args) -> int:
         print(f"trace {spq} spq: pyramid {t['pyramid_ms']:.1f} ms, classify {t['classify_ms']:.1f} ms, intersect "
               f"{t['intersect_ms']:.1f} ms -> classify+intersect {ci:.1f} ms (bar {bar}); {t['rays']} rays, "
               f"{t['mean_iterations']:.1f} iterations/ray, {t['rays_per_s'] / 1e6:.2f} M rays/s")
+        kt = t["intersect_kernels_ms"]
+        print(f"  intersect kernels: set-up {kt['setup']:.1f} ms, traversal {kt['traverse']:.1f} ms "
+              f"({t['traversal_ns_per_step']:.2f} ns per Hi-Z step, all threads), validation {kt['validate']:.1f} ms")
     d = bench_denoise(w, h, repeats=n)
     out["denoise"] = d
     med, bpp = d["ms"], d["bytes_per_pixel"]

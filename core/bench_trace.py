@@ -42,6 +42,7 @@ def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=No
     warm_s = time.perf_counter() - t0
     load_before = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     times = {"pyramid": [], "classify": [], "intersect": []}
+    kernels = {"setup": [], "traverse": [], "validate": []}
     res = None
     for i in range(max(1, int(repeats))):
         t = time.perf_counter()
@@ -54,6 +55,8 @@ def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=No
         times["pyramid"].append(t1 - t)
         times["classify"].append(t2 - t1)
         times["intersect"].append(t3 - t2)
+        for k in kernels:
+            kernels[k].append(res.stats[k + "_seconds"])
     med = {k: float(np.median(v)) * 1e3 for k, v in times.items()}
     best = {k: float(np.min(v)) * 1e3 for k, v in times.items()}
     rays = cls.ray_count
@@ -62,10 +65,13 @@ def bench_trace(width=1920, height=1080, samples_per_quad=1, repeats=5, frame=No
         "repeats": int(repeats),
         "pyramid_ms": med["pyramid"], "classify_ms": med["classify"], "intersect_ms": med["intersect"],
         "classify_plus_intersect_ms": med["classify"] + med["intersect"],
+        # intersect's three kernels: ray set-up + VNDF, Hi-Z traversal, validation + quad copies
+        "intersect_kernels_ms": {k: float(np.median(v)) * 1e3 for k, v in kernels.items()},
         "total_ms": sum(med.values()),
         "rays": int(rays), "mean_iterations": float(res.iterations.mean()) if rays else 0.0,
         "rays_per_s": float(rays / (med["intersect"] / 1e3)) if med["intersect"] > 0 else 0.0,
         "iterations_per_s": float(res.iterations.sum() / (med["intersect"] / 1e3)) if med["intersect"] > 0 else 0.0,
+        "traversal_ns_per_step": (float(np.median(kernels["traverse"])) * 1e9 / max(1, int(res.iterations.sum()))),
         "confident_hits": int(res.stats["confident_hits"]),
         "min_ms": best,  # least-disturbed run: the machine is shared, medians include others' load
         "frame_build_s": build_s, "warmup_s": warm_s,

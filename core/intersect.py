@@ -83,21 +83,30 @@ def _unproject(proj, ortho, px, py, zm, width, height):
     return unproject_point(proj, px, py, d, width, height)
 
 
-@njit(cache=True, error_model="numpy")
-def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter, width, height):
-    """FFX Hi-Z march from o along d (px, py, zm). Returns (x, y, z, iterations, on_screen)."""
+@njit(cache=True, error_model="numpy", inline="always")
+def _march_start(ox, oy, dx, dy, md):
+    """FFX's set-up of a Hi-Z march at mip md: inverse direction, cell-boundary offsets, and the
+    initial advance t to the boundary of the origin's cell (avoids the self-hit).
+    Returns (ix, iy, offx, offy, fox, foy, t); shared by hiz_traverse and the lanes."""
     ix = 1.0 / dx if dx != 0.0 else _BIG
     iy = 1.0 / dy if dy != 0.0 else _BIG
-    iz = 1.0 / dz if dz != 0.0 else _BIG
     cell = float(1 << md)
     offx = _UV_OFFSET * cell if dx >= 0.0 else -_UV_OFFSET * cell
     offy = _UV_OFFSET * cell if dy >= 0.0 else -_UV_OFFSET * cell
     fox = 1.0 if dx >= 0.0 else 0.0
     foy = 1.0 if dy >= 0.0 else 0.0
-    # initial advance to the boundary of the origin's cell at mip md (avoids self-hit)
     tx = ((math.floor(ox / cell) + fox) * cell + offx - ox) * ix
     ty = ((math.floor(oy / cell) + foy) * cell + offy - oy) * iy
-    t = min(tx, ty)
+    return ix, iy, offx, offy, fox, foy, min(tx, ty)
+
+
+@njit(cache=True, error_model="numpy")
+def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter, width, height):
+    """FFX Hi-Z march from o along d (px, py, zm). Returns (x, y, z, iterations, on_screen).
+    The readable one-ray form: the trace runs the same steps in _traverse_kernel's lanes (tested
+    identical, ray by ray)."""
+    ix, iy, offx, offy, fox, foy, t = _march_start(ox, oy, dx, dy, md)
+    iz = 1.0 / dz if dz != 0.0 else _BIG
     px = ox + t * dx
     py = oy + t * dy
     pz = oz + t * dz
@@ -115,7 +124,6 @@ def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_ite
         tz = (s - oz) * iz if dz < 0.0 else _BIG
         tmin = min(tx, ty, tz)
         above = s < pz
-        # branch-free form of FFX's update (selects instead of unpredictable branches)
         t = tmin if above else t
         px = ox + t * dx
         py = oy + t * dy
@@ -265,16 +273,8 @@ def _lane_start(S, j, k, ray_o, ray_d, ray_md):
         S[_PY * _L + j] = oy
         S[_PZ * _L + j] = oz
         return False
-    ix = 1.0 / dx if dx != 0.0 else _BIG
-    iy = 1.0 / dy if dy != 0.0 else _BIG
+    ix, iy, offx, offy, fox, foy, t = _march_start(ox, oy, dx, dy, md)
     cell = float(1 << md)
-    offx = _UV_OFFSET * cell if dx >= 0.0 else -_UV_OFFSET * cell
-    offy = _UV_OFFSET * cell if dy >= 0.0 else -_UV_OFFSET * cell
-    fox = 1.0 if dx >= 0.0 else 0.0
-    foy = 1.0 if dy >= 0.0 else 0.0
-    tx = ((math.floor(ox / cell) + fox) * cell + offx - ox) * ix
-    ty = ((math.floor(oy / cell) + foy) * cell + offy - oy) * iy
-    t = min(tx, ty)
     S[_DX * _L + j] = dx
     S[_DY * _L + j] = dy
     S[_DZ * _L + j] = dz

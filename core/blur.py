@@ -38,8 +38,16 @@ BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 BLUR_LUMINANCE_K = 1.0
 
 
-@njit(cache=True, parallel=True)
-def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
+@njit(cache=True, parallel=True, error_model="numpy")
+def _luminance_image(rad, out):
+    h, w = out.shape
+    for y in prange(h):
+        for x in range(w):
+            out[y, x] = luminance(float(rad[y, x, 0]), float(rad[y, x, 1]), float(rad[y, x, 2]))
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum, lum):
     h, w = rough.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -61,7 +69,7 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
                     cnt += 1
                     rc = float(rough[y, x])
                     lobe = lobe_scale(rc, r_full)
-                    lc = luminance(float(rad[y, x, 0]), float(rad[y, x, 1]), float(rad[y, x, 2]))
+                    lc = lum[y, x] if use_lum else 0.0
                     lum_stop = False
                     inv_sl = 0.0
                     if use_lum and samp[y, x] > SAMPLE_SCALE:
@@ -92,8 +100,7 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
                                 if dr > s_min:
                                     wq *= 1.0 - smoothstep(s_min, s_max, dr)
                                 if lum_stop:
-                                    lq = luminance(float(rad[qy, qx, 0]), float(rad[qy, qx, 1]), float(rad[qy, qx, 2]))
-                                    wq *= exp_neg(abs(lq - lc) * inv_sl)
+                                    wq *= exp_neg(abs(lum[qy, qx] - lc) * inv_sl)
                             if wq <= 0.0:
                                 continue
                             ar += wq * rad[qy, qx, 0]
@@ -128,11 +135,14 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     use_lum = history is not None and tuple(history.depth.shape) == (h, w)
     if use_lum:
         nu, samp = history.noise.view(np.uint16), history.sample_count
+        lum = np.empty((h, w), np.float64)  # once per pixel, not once per tap
+        _luminance_image(rad, lum)
     else:
         nu, samp = np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16)
+        lum = np.zeros((1, 1), np.float64)
     touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
                            tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
                            float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
-                           out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K)
+                           out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K, lum)
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

@@ -140,7 +140,7 @@ def classify_tiles_numpy(frame, cfg: SSSRConfig, variance_history=None) -> Class
 
 
 # ---- Numba form (what the pipeline runs: one pass over the frame, ~10x faster) -------------------
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, use_var, var_threshold,
                      glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha,
                      tile_den, tile_count, var_count):
@@ -217,7 +217,7 @@ def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, 
                         tile_count[ty, t] += 1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _fill_ray_list(needs_ray, tile_start, rays):
     h, w = needs_ray.shape
     th, tw = tile_start.shape

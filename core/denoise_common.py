@@ -26,7 +26,7 @@ LUMA = (0.299, 0.587, 0.114)
 SAMPLE_SCALE = 64.0  # sample count fixed point: n * 64 in uint16 (max 1023 samples > cfg cap 256)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def smoothstep(e0, e1, x):
     if e1 <= e0:
         return 1.0 if x >= e1 else 0.0
@@ -35,7 +35,7 @@ def smoothstep(e0, e1, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def copy_rows(src, dst, y0, y1):
     """dst[y0:y1] = src[y0:y1] for (H, W, 3) images: a band's pass-through before its
     denoised pixels are overwritten."""
@@ -46,12 +46,12 @@ def copy_rows(src, dst, y0, y1):
             dst[y, x, 2] = src[y, x, 2]
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def luminance(r, g, b):
     return 0.299 * r + 0.587 * g + 0.114 * b
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def int_pow(x, n):
     """x**n for a non-negative integer n by squaring: much cheaper than pow() per tap."""
     result = 1.0
@@ -64,7 +64,7 @@ def int_pow(x, n):
     return result
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def normal_pow(x, sigma, sigma_int):
     """pow(max(x, 0), sigma); sigma_int >= 0 selects the integer fast path."""
     if x <= 0.0:
@@ -85,7 +85,7 @@ EXP_LUT = np.exp(-np.arange(EXP_STEPS + 2, dtype=np.float64) / EXP_SCALE)
 EXP_LUT[-1] = 0.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def exp_neg(e):
     """exp(-e) for e >= 0 (table); 0 beyond EXP_RANGE; exact 1 at 0."""
     if e <= 0.0:
@@ -98,7 +98,7 @@ def exp_neg(e):
     return EXP_LUT[i] + f * (EXP_LUT[i + 1] - EXP_LUT[i])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def lobe_scale(r, r_full):
     """Neighbour weight scale min(1, (r / r_full)^2) = alpha / alpha_full; 1 when r_full = 0."""
     if r_full <= 0.0 or r >= r_full:
@@ -111,7 +111,7 @@ def lobe_scale(r, r_full):
 NOISE_MAX = 16.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def f16_bits(v):
     """float16 bit pattern (uint16) of v >= 0, rounded to nearest; clamped to [0, 65504]; NaN -> 0."""
     if not (v > 0.0):
@@ -131,7 +131,7 @@ def f16_bits(v):
     return np.uint16((ex << 10) | mant)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def f16_value(b):
     """Value of a float16 bit pattern (finite, non-negative patterns as f16_bits writes them)."""
     ex = (int(b) >> 10) & 0x1F

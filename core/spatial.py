@@ -47,17 +47,30 @@ from .schedule import balanced_order
 SPATIAL_GUIDE_K = 0.7
 
 
-@njit(cache=True, inline="always")
-def _guide_lum(g_rad, g_samp, gx, gy, w, h):
+@njit(cache=True, parallel=True, error_model="numpy")
+def _guide_luminance(g_rad, g_samp, out):
+    """The history's luminance per pixel, -1 where it has no samples: read once per tap below
+    instead of three radiance channels and the sample count."""
+    h, w = g_samp.shape
+    for y in prange(h):
+        for x in range(w):
+            if g_samp[y, x] == 0:
+                out[y, x] = -1.0
+            else:
+                out[y, x] = luminance(float(g_rad[y, x, 0]), float(g_rad[y, x, 1]), float(g_rad[y, x, 2]))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _guide_lum(g_lum, gx, gy, w, h):
     """History luminance at (gx, gy), or -1 where there is none."""
-    if gx < 0 or gy < 0 or gx >= w or gy >= h or g_samp[gy, gx] == 0:
+    if gx < 0 or gy < 0 or gx >= w or gy >= h:
         return -1.0
-    return luminance(float(g_rad[gy, gx, 0]), float(g_rad[gy, gx, 1]), float(g_rad[gy, gx, 2]))
+    return g_lum[gy, gx]
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full,
-                    out, bands, g_rad, g_nu, g_samp, use_guide, k_guide, motion, has_motion):
+                    out, bands, g_lum, g_nu, g_samp, use_guide, k_guide, motion, has_motion):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -103,7 +116,7 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                             if abs(mx) < 1e6 and abs(my) < 1e6:  # also False for NaN
                                 gox = int(np.floor(mx + 0.5))
                                 goy = int(np.floor(my + 0.5))
-                        lgc = _guide_lum(g_rad, g_samp, x + gox, y + goy, w, h)
+                        lgc = _guide_lum(g_lum, x + gox, y + goy, w, h)
                         if lgc >= 0.0:
                             nn = g_samp[y + goy, x + gox] * (1.0 / SAMPLE_SCALE)
                             sg = k_guide * np.sqrt(f16_value(g_nu[y + goy, x + gox]) / nn) * lgc
@@ -121,7 +134,7 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                         rel = abs(float(dc) - float(depth[qy, qx])) * inv_dc * inv_dsig
                         wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(0.5 * rel * rel)
                         if guide:
-                            lq = _guide_lum(g_rad, g_samp, qx + gox, qy + goy, w, h)
+                            lq = _guide_lum(g_lum, qx + gox, qy + goy, w, h)
                             if lq >= 0.0:
                                 wq *= exp_neg(abs(lq - lgc) * inv_sg)
                         if wq <= 0.0:
@@ -158,9 +171,11 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
     use_guide = history is not None and tuple(history.depth.shape) == (h, w)
     if use_guide:
-        guide = (history.radiance, history.noise.view(np.uint16), history.sample_count)
+        g_lum = np.empty((h, w), np.float64)
+        _guide_luminance(history.radiance, history.sample_count, g_lum)
+        guide = (g_lum, history.noise.view(np.uint16), history.sample_count)
     else:
-        guide = (np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16))
+        guide = (np.zeros((1, 1), np.float64), np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16))
     has_motion = frame.motion is not None
     motion = f32c(frame.motion) if has_motion else np.zeros((1, 1, 2), np.float32)
     touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness),

@@ -126,14 +126,14 @@ _unproject = unproject_point  # one scalar unproject for every kernel (core/came
 
 
 # ---- small matrix helpers (float64 scalars) ---------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _xform(m, x, y, z):
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3],
             m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3],
             m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3])
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _to_pixel(m, x, y, z, w, h):
     """World point -> previous frame's continuous pixel coords; NaN when behind the camera."""
     cx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
@@ -144,7 +144,7 @@ def _to_pixel(m, x, y, z, w, h):
     return (cx / cw + 1.0) * 0.5 * w, (1.0 - cy / cw) * 0.5 * h
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _unpack_nr(b):
     """uint32 -> (nx, ny, nz, roughness) (_pack_nr; NumPy twin: denoise_common.decode_normal_roughness)."""
     u = (b & 0x7FF) * (2.0 / 2047.0) - 1.0
@@ -160,7 +160,7 @@ def _unpack_nr(b):
     return u * inv, v * inv, z * inv, r
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _pack_nr(nx, ny, nz, r):
     l1 = abs(nx) + abs(ny) + abs(nz)
     if not (l1 > 1e-20):  # no normal (sky / sanitised): store +z
@@ -177,7 +177,7 @@ def _pack_nr(nx, ny, nz, r):
     return ui | (vi << np.uint32(11)) | (ri << np.uint32(22))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
                     pproj, pw2c, hw, hh, h_rad, h_nr, h_depth, h_samp, h_nu):
     """Bilinear, disocclusion-weighted history fetch at prev pixel (px, py).
@@ -258,7 +258,7 @@ def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
     return (True, f, sr * inv, sg * inv, sb * inv, sn * inv, snu * inv, ss * inv, srr * inv)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _box3(rad, glossy, x, y, w, h):
     """Mean and std per channel over the glossy pixels of the 3x3 neighbourhood (centre glossy)."""
     m0 = 0.0
@@ -294,14 +294,14 @@ def _box3(rad, glossy, x, y, w, h):
             np.sqrt(max(q2 * inv_c - m2 * m2, 0.0)))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _clip_ratio(p0, p1, p2, e0, e1, e2):
     """ClipAABB's scale: 1 / max |offset / extent| when > 1, else 1 (extents > 0)."""
     ratio = max(abs(p0) / e0, max(abs(p1) / e1, abs(p2) / e2))
     return 1.0 / ratio if ratio > 1.0 else 1.0
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True, error_model="numpy", inline="always")
 def _nu_start(rad, glossy, x, y, w, h, lum_floor):
     """Noise estimate of a pixel without history: relative variance of its 3x3 luminance."""
     m0, m1, m2, e0, e1, e2 = _box3(rad, glossy, x, y, w, h)
@@ -309,7 +309,7 @@ def _nu_start(rad, glossy, x, y, w, h, lum_floor):
     return min(r * r, NOISE_MAX)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, needs, tiles,
                      motion, has_motion, has_hist, cproj, c2w, pw2n, pw2c, pproj,
                      h_rad, h_nr, h_depth, h_samp, h_nu,

@@ -138,7 +138,8 @@ def f16_value(b):
     mant = int(b) & 0x3FF
     if ex == 0:
         return mant * 5.9604644775390625e-08  # 2^-24
-    return math.ldexp(1.0 + mant * (1.0 / 1024.0), ex - 15)
+    # (1 + mant / 1024) 2^(ex - 15) = (1024 + mant) 2^ex 2^-25: exact, without a libm call
+    return float((1024 + mant) << ex) * 2.9802322387695312e-08
 
 
 def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -39,15 +39,7 @@ BLUR_LUMINANCE_K = 1.0
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _luminance_image(rad, out):
-    h, w = out.shape
-    for y in prange(h):
-        for x in range(w):
-            out[y, x] = luminance(float(rad[y, x, 0]), float(rad[y, x, 1]), float(rad[y, x, 2]))
-
-
-@njit(cache=True, parallel=True, error_model="numpy")
-def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum, lum):
+def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
     h, w = rough.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
@@ -56,6 +48,15 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
+        # the band's luminance (rows y0 - 2 .. y1 + 2), once per pixel instead of once per tap; a
+        # band-sized buffer, so the frame's peak memory does not grow
+        ly0 = max(y0 - 2, 0)
+        lum = np.empty((min(y1 + 2, h) - ly0, w) if use_lum else (1, 1))
+        if use_lum:
+            for yy in range(ly0, min(y1 + 2, h)):
+                for xx in range(w):
+                    lum[yy - ly0, xx] = luminance(float(rad[yy, xx, 0]), float(rad[yy, xx, 1]),
+                                                  float(rad[yy, xx, 2]))
         cnt = 0
         for tx in range(tw):
             if not tiles[ty, tx]:
@@ -69,7 +70,7 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
                     cnt += 1
                     rc = float(rough[y, x])
                     lobe = lobe_scale(rc, r_full)
-                    lc = lum[y, x] if use_lum else 0.0
+                    lc = lum[y - ly0, x] if use_lum else 0.0
                     lum_stop = False
                     inv_sl = 0.0
                     if use_lum and samp[y, x] > SAMPLE_SCALE:
@@ -100,7 +101,7 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
                                 if dr > s_min:
                                     wq *= 1.0 - smoothstep(s_min, s_max, dr)
                                 if lum_stop:
-                                    wq *= exp_neg(abs(lum[qy, qx] - lc) * inv_sl)
+                                    wq *= exp_neg(abs(lum[qy - ly0, qx] - lc) * inv_sl)
                             if wq <= 0.0:
                                 continue
                             ar += wq * rad[qy, qx, 0]
@@ -135,14 +136,11 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     use_lum = history is not None and tuple(history.depth.shape) == (h, w)
     if use_lum:
         nu, samp = history.noise.view(np.uint16), history.sample_count
-        lum = np.empty((h, w), np.float64)  # once per pixel, not once per tap
-        _luminance_image(rad, lum)
     else:
         nu, samp = np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16)
-        lum = np.zeros((1, 1), np.float64)
     touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
                            tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
                            float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
-                           out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K, lum)
+                           out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K)
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

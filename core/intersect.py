@@ -435,32 +435,36 @@ def _traverse_kernel(ray_o, ray_d, ray_md, block_starts, pyr, stride, stack_rows
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _validate_kernel(rays, order, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
+def _validate_kernel(rays, slot, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
                      depth_mip0_levels, radiance, normal, proj, n_to_view, c2w, ortho, sky_test, clip_end,
                      copy_h, copy_v, copy_d, thickness, width, height, out_rad, out_len, out_conf, out_hit,
                      out_iter, out_rayhit):
-    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray;
-    the per-ray outputs go back to ray-list order (order[k]). Returns the confident hit count."""
+    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray.
+
+    Runs in ray-list order (rays: the ray list; slot[i]: ray i's index in the per-ray arrays, which
+    are in balanced order), so each thread writes one contiguous part of the screen: dealt in
+    chunks, neighbouring tiles of the two threads shared cache lines of every output row, and the
+    kernel did not scale past one thread. Returns the confident hit count."""
     fw = float(width)
     fh = float(height)
     inv_w = 1.0 / fw
     inv_h = 1.0 / fh
     mip1 = 1 if depth_mip0_levels > 1 else 0
     confident = 0
-    for k in prange(rays.shape[0]):
-        row = rays[k, 0]
-        col = rays[k, 1]
+    for i in prange(rays.shape[0]):
+        k = slot[i]
+        row = rays[i, 0]
+        col = rays[i, 1]
         ox = ray_o[k, 0]
         oy = ray_o[k, 1]
         vx, vy, vz = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
         hx = hit[k, 0]
         hy = hit[k, 1]
         hz = hit[k, 2]
-        q = order[k]
-        out_iter[q] = iters[k]
-        out_rayhit[q, 0] = hx
-        out_rayhit[q, 1] = hy
-        out_rayhit[q, 2] = hz
+        out_iter[i] = iters[k]
+        out_rayhit[i, 0] = hx
+        out_rayhit[i, 1] = hy
+        out_rayhit[i, 2] = hz
         conf = 0.0
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
         if on_screen[k]:
@@ -625,7 +629,9 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     t_valid = time.perf_counter()
     out_iter = np.empty(n, np.int32)
     out_rayhit = np.empty((n, 3), np.float32)
-    confident = _validate_kernel(rays, order, ray_o, ray_env, hit, iters, on_screen, pyramid.data,
+    slot = np.empty(n, np.int64)
+    slot[order] = np.arange(n, dtype=np.int64)
+    confident = _validate_kernel(rays_in, slot, ray_o, ray_env, hit, iters, on_screen, pyramid.data,
                                  pyramid.offsets, pyramid.row_stride, pyramid.levels, frame.radiance,
                                  frame.normal, proj, n_to_view, c2w3, bool(pyramid.orthographic),
                                  float(pyramid.sky_test_zm), float(cam.clip_end), classification.copy_h,

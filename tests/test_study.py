@@ -131,3 +131,12 @@ def test_expected_for_preset_reads_the_study_data(tmp_path):
         assert e["study"] == data["study"]
         # core/config.py's PRESETS are the points this study chose
         assert PRESETS[name] == e["settings"], name
+
+
+def test_config_presets_are_the_studys_choice():
+    """core/config.py PRESETS must be what the committed study chose (its error bands and times in
+    core/preset_expectations.json are reported for those presets): rerunning the study without
+    pasting its choice fails here."""
+    from core.config import PRESETS
+    data = json.loads(study.EXPECTATIONS.read_text())
+    assert {n: data["presets"][n]["settings"] for n in data["presets"]} == PRESETS

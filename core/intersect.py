@@ -1,6 +1,12 @@
 """Intersect pass (SDK ffx_sssr_intersect.h; ffx_sssr.md sections 4, 5): per ray in the ray list,
 GGX VNDF direction from blue noise, Hi-Z traversal of the depth hierarchy, hit validation,
-environment fallback, then the quad copies. One @njit(parallel) kernel, prange over rays.
+environment fallback, then the quad copies. Three @njit(parallel) kernels, the SDK's one pass split
+where the work changes shape (a GPU backend keeps the one pass):
+- _ray_setup_kernel: origin, VNDF direction, screen-space direction, environment light, in
+  64-ray struct-of-arrays chunks so the arithmetic vectorises;
+- _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
+  (hiz_traverse is the readable one-ray form, tested identical ray by ray);
+- _validate_kernel: hit validation, environment blend, ray length and quad copies.
 
 Screen space here is (px, py, zm): continuous pixel coordinates (row 0 top) and the march depth of
 core/depth_pyramid.py (1/d, inverted-depth comparisons). Cells of mip m are 2^m pixels wide, so

@@ -177,14 +177,16 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
 
 def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
     h, w = frame.depth.shape
-    tile_class = np.zeros((h, w), np.float32)  # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror
-    tile_class[frame.reflective] = 1
-    tile_class[cls.needs_denoiser] = 2
-    tile_class[cls.mirror] = 3
+    # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror: mirror and needs_denoiser are
+    # disjoint parts of reflective, so the class is reflective + needs_denoiser + 2 mirror (three
+    # passes over the frame instead of three masked writes)
+    tile_class = np.add(frame.reflective, cls.needs_denoiser, dtype=np.float32)
+    tile_class += cls.mirror
+    tile_class += cls.mirror
     out = {"TileClass": tile_class, "RaysPerPixel": cls.needs_ray.astype(np.float32)}
-    if trace is not None:
-        out["Confidence"] = trace.confidence.astype(np.float32)
-        out["HitDistance"] = trace.ray_length.astype(np.float32)
+    if trace is not None:  # float32 already: no copy (nothing writes to them afterwards)
+        out["Confidence"] = np.asarray(trace.confidence, np.float32)
+        out["HitDistance"] = np.asarray(trace.ray_length, np.float32)
     else:
         out["Confidence"] = np.zeros((h, w), np.float32)
         out["HitDistance"] = np.zeros((h, w), np.float32)

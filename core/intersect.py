@@ -82,11 +82,19 @@ def _project(proj, ortho, x, y, z, width, height):
     return px, py, zm
 
 
+# Not inline="always": inlined at Numba's level inside the set-up's compute loop it stopped LLVM
+# vectorising that loop (measured); LLVM inlines it itself.
 @njit(cache=True, error_model="numpy")
 def _unproject(proj, ortho, px, py, zm, width, height):
     """(px, py, zm) -> view point: march depth back to view depth, then the shared solve."""
     d = -zm if ortho else 1.0 / max(zm, 1e-30)
     return unproject_point(proj, px, py, d, width, height)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _on_screen(px, py, width, height):
+    """The march's screen test (False for NaN)."""
+    return px >= 0.0 and px < width and py >= 0.0 and py < height
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -119,7 +127,7 @@ def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_ite
     mip = md
     i = 0
     while mip >= md and i < max_iter:
-        if not (px >= 0.0 and px < width and py >= 0.0 and py < height):
+        if not _on_screen(px, py, width, height):
             return px, py, pz, i, False
         icx = int(px) >> mip  # px >= 0: truncation == floor
         icy = int(py) >> mip
@@ -137,8 +145,7 @@ def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_ite
         skipped = above and tmin != tz
         mip = min(mip + 1, max_mip) if skipped else mip - 1
         i += 1
-    on = px >= 0.0 and px < width and py >= 0.0 and py < height
-    return px, py, pz, i, on
+    return px, py, pz, i, _on_screen(px, py, width, height)
 
 
 @njit(cache=True, error_model="numpy")
@@ -307,6 +314,16 @@ def _lane_start(S, j, k, ray_o, ray_d, ray_md):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _lane_end(S, j, k, it, on, hit, iters, on_screen):
+    """Write out where ray k (in lane j) stopped."""
+    hit[k, 0] = S[_PX * _L + j]
+    hit[k, 1] = S[_PY * _L + j]
+    hit[k, 2] = S[_PZ * _L + j]
+    iters[k] = it
+    on_screen[k] = on
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen):
     """Give lane j the next ray of the block range [nxt, end) that takes a first step; rays that end
     before it are written out at once. Returns the new nxt; K[j] = -1 when none is left."""
@@ -314,16 +331,9 @@ def _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_s
         k = nxt
         nxt += 1
         K[j] = k
-        if _lane_start(S, j, k, ray_o, ray_d, ray_md):
-            px = S[_PX * _L + j]
-            py = S[_PY * _L + j]
-            if px >= 0.0 and px < fw and py >= 0.0 and py < fh:
-                return nxt
-        hit[k, 0] = S[_PX * _L + j]
-        hit[k, 1] = S[_PY * _L + j]
-        hit[k, 2] = S[_PZ * _L + j]
-        iters[k] = 0
-        on_screen[k] = False
+        if _lane_start(S, j, k, ray_o, ray_d, ray_md) and _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh):
+            return nxt
+        _lane_end(S, j, k, 0, False, hit, iters, on_screen)
     K[j] = -1
     S[_LIVE * _L + j] = 0.0
     return nxt
@@ -428,14 +438,8 @@ def _traverse_kernel(ray_o, ray_d, ray_md, block_starts, pyr, stride, stack_rows
             for j in range(_L):
                 if S[_LIVE * _L + j] != 0.0 or K[j] < 0:
                     continue
-                k = K[j]
-                px = S[_PX * _L + j]
-                py = S[_PY * _L + j]
-                hit[k, 0] = px
-                hit[k, 1] = py
-                hit[k, 2] = S[_PZ * _L + j]
-                iters[k] = int(S[_IT * _L + j])
-                on_screen[k] = px >= 0.0 and px < fw and py >= 0.0 and py < fh
+                _lane_end(S, j, K[j], int(S[_IT * _L + j]),
+                          _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh), hit, iters, on_screen)
                 nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
                 live -= K[j] < 0
 

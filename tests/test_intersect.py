@@ -258,6 +258,22 @@ def test_balanced_order_is_a_permutation_of_whole_chunks():
             assert run[0] % 8 == 0 and (len(run) % 8 == 0 or run[-1] == n - 1)
 
 
+def test_balanced_block_starts_bound_each_threads_chunks():
+    """Block b of balanced_block_starts holds exactly the chunks dealt to thread b (b, b + T, ...)."""
+    from core.schedule import balanced_block_starts, balanced_order
+    for n in (0, 1, 5, 63, 64, 65, 1000, 12345):
+        for t in (1, 2, 3, 4):
+            for c in (1, 8, 64):
+                o, s = balanced_order(n, t, c), balanced_block_starts(n, t, c)
+                assert s[0] == 0 and s[-1] == n and np.all(np.diff(s) >= 0)
+                if t > 1 and n > c:
+                    assert len(s) == t + 1
+                    for b in range(t):
+                        assert np.all((o[s[b]:s[b + 1]] // c) % t == b), (n, t, c, b)
+                else:
+                    assert len(s) == 2
+
+
 def test_trace_is_identical_whatever_the_thread_count():
     import numba
     from core.intersect import intersect

@@ -51,8 +51,11 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
         # the band's luminance (rows y0 - 2 .. y1 + 2), once per pixel instead of once per tap; a
         # band-sized buffer, so the frame's peak memory does not grow
         ly0 = max(y0 - 2, 0)
-        lum = np.empty((min(y1 + 2, h) - ly0, w) if use_lum else (1, 1))
-        if use_lum:
+        band_used = False  # bands without a flagged tile (sky, rough surfaces) need none
+        for tx in range(tw):
+            band_used = band_used or tiles[ty, tx]
+        lum = np.empty((min(y1 + 2, h) - ly0, w) if use_lum and band_used else (1, 1))
+        if use_lum and band_used:
             for yy in range(ly0, min(y1 + 2, h)):
                 for xx in range(w):
                     lum[yy - ly0, xx] = luminance(float(rad[yy, xx, 0]), float(rad[yy, xx, 1]),

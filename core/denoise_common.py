@@ -160,8 +160,9 @@ def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return n.astype(np.float32), r.astype(np.float32)
 
 
-def sigma_as_int(sigma: float) -> int:
-    return int(sigma) if float(sigma).is_integer() and sigma <= 1 << 20 else -1
+def sigma_as_int(sigma: float, limit: int = 1 << 20) -> int:
+    """sigma as an int for the pow-by-squaring paths when it is a whole number <= limit, else -1."""
+    return int(sigma) if float(sigma).is_integer() and 0 <= sigma <= limit else -1
 
 
 def tiles_shape(h: int, w: int) -> tuple[int, int]:
@@ -178,3 +179,4 @@ def check_tiles(tile_flags: np.ndarray, h: int, w: int) -> np.ndarray:
 def f32c(a) -> np.ndarray:
     """Contiguous float32 view/copy (no copy when it already is one)."""
     return np.ascontiguousarray(a, dtype=np.float32)
+

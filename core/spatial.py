@@ -18,17 +18,23 @@ g(q) is a radiance edge stop guided by last frame's history (`history`, a Tempor
 idea of the recurrent blurs the FidelityFX denoiser slides cite (NVIDIA, "Fast Denoising with
 Self-Stabilizing Recurrent Blurs", 2020) in the place of DN1.2's variance-scaled prefilter weight:
     g(q) = exp(-|L_h(q) - L_h(c)| / (SPATIAL_GUIDE_K * sqrt(nu_c / n_c) * L_h(c)))
-L_h is the history's luminance at the pixel the centre's motion vector points to (rounded; the
-same shift for every tap), nu and n the history's noise estimate and sample count there
-(core/temporal.py step 7), so sqrt(nu / n) * L_h is the expected error of the history. A single
+L_h(p) is the history's luminance at the pixel p's own motion vector points to (rounded), nu and n
+the history's noise estimate and sample count at the centre's, (core/temporal.py step 7), so
+sqrt(nu / n) * L_h is the expected error of the history. Both are computed once per pixel into two
+planes (_guide_planes) that the taps read in place; until this session every tap took the centre's
+shift, a scattered read per tap that cost more than the rest of the guide. A single
 frame cannot tell texture from noise; the accumulated history can, and taps across a real edge of
 the history stop while taps within its noise keep full weight. Without a history there (first
 frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This replaced the earlier
 max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike.
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
-for non-finite weights) falls back to the centre. pow by squaring for an integer sigma, exp from a
-table (denoise_common.exp_neg).
+for non-finite weights) falls back to the centre. pow by squaring for an integer sigma; the two
+exponential stops share one exp from a table (denoise_common.exp_neg). The offsets are the module's
+constant table with a constant count, so LLVM unrolls the tap loop (122 vs 135 ms single-threaded).
+A pixels-inner SIMD form (taps outer, 64-pixel lanes, as core/intersect.py's traversal) vectorised
+but ran at 11 ns per lane and tap against 8 here: the stride-3 normal and radiance loads, the
+two mirror parities and the non-denoised pixels of a tile make it do 2.6x the taps.
 """
 from __future__ import annotations
 
@@ -43,38 +49,50 @@ from .denoise_common import (HALTON_OFFSETS, SAMPLE_SCALE, check_tiles, copy_row
                              lobe_scale, luminance, normal_pow, sigma_as_int)
 from .schedule import balanced_order
 
+N_TAPS = HALTON_OFFSETS.shape[0]
+
 # Width of the history-guided radiance edge stop, in expected errors of the history (see above).
 SPATIAL_GUIDE_K = 0.7
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _guide_luminance(g_rad, g_samp, out):
-    """The history's luminance per pixel, -1 where it has no samples: read once per tap below
-    instead of three radiance channels and the sample count."""
-    h, w = g_samp.shape
+def _guide_planes(g_rad, g_nu, g_samp, glossy, needs, motion, has_motion, k_guide, lum_out, inv_sigma_out):
+    """Per pixel q of this frame: the history's luminance at the pixel q's motion vector points to
+    (rounded), -1 where there is none, and at denoised pixels the inverse width of the edge stop
+    1 / (k sqrt(nu / n) L_h), 0 where the stop is off. Read by the taps as one plane each."""
+    h, w = glossy.shape
     for y in prange(h):
         for x in range(w):
-            if g_samp[y, x] == 0:
-                out[y, x] = -1.0
-            else:
-                out[y, x] = luminance(float(g_rad[y, x, 0]), float(g_rad[y, x, 1]), float(g_rad[y, x, 2]))
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def _guide_lum(g_lum, gx, gy, w, h):
-    """History luminance at (gx, gy), or -1 where there is none."""
-    if gx < 0 or gy < 0 or gx >= w or gy >= h:
-        return -1.0
-    return g_lum[gy, gx]
+            lum_out[y, x] = -1.0
+            inv_sigma_out[y, x] = 0.0
+            if not glossy[y, x]:
+                continue
+            ox = 0
+            oy = 0
+            if has_motion:
+                mx = float(motion[y, x, 0])
+                my = float(motion[y, x, 1])
+                if abs(mx) < 1e6 and abs(my) < 1e6:  # also False for NaN
+                    ox = int(np.floor(mx + 0.5))
+                    oy = int(np.floor(my + 0.5))
+            gx = x + ox
+            gy = y + oy
+            if gx < 0 or gy < 0 or gx >= w or gy >= h or g_samp[gy, gx] == 0:
+                continue
+            lh = luminance(float(g_rad[gy, gx, 0]), float(g_rad[gy, gx, 1]), float(g_rad[gy, gx, 2]))
+            lum_out[y, x] = lh
+            if needs[y, x]:
+                sg = k_guide * np.sqrt(f16_value(g_nu[gy, gx]) / (g_samp[gy, gx] * (1.0 / SAMPLE_SCALE))) * lh
+                if sg > 1e-30:
+                    inv_sigma_out[y, x] = 1.0 / sg
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, nsig, nsig_int, inv_dsig, r_full,
-                    out, bands, g_lum, g_nu, g_samp, use_guide, k_guide, motion, has_motion):
+def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, nsig_int, inv_dsig, r_full,
+                    out, bands, g_lum, g_isg, use_guide):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
-    n_off = offsets.shape[0]
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
@@ -93,7 +111,7 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                         continue
                     cnt += 1
                     sx = 2 * (x & 1) - 1
-                    dc = depth[y, x]
+                    dc = float(depth[y, x])
                     nx = normal[y, x, 0]
                     ny = normal[y, x, 1]
                     nz = normal[y, x, 2]
@@ -101,42 +119,27 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, offsets, ns
                     ag = float(rad[y, x, 1])
                     ab = float(rad[y, x, 2])
                     ws = 1.0
-                    inv_dc = 1.0 / dc if dc > 1e-30 else 0.0
+                    inv_dc = (1.0 / dc if dc > 1e-30 else 0.0) * inv_dsig
                     lobe = lobe_scale(float(rough[y, x]), r_full)
-                    # history guide (see the module docstring)
-                    guide = False
-                    gox = 0
-                    goy = 0
-                    lgc = 0.0
-                    inv_sg = 0.0
-                    if use_guide:
-                        if has_motion:
-                            mx = motion[y, x, 0]
-                            my = motion[y, x, 1]
-                            if abs(mx) < 1e6 and abs(my) < 1e6:  # also False for NaN
-                                gox = int(np.floor(mx + 0.5))
-                                goy = int(np.floor(my + 0.5))
-                        lgc = _guide_lum(g_lum, x + gox, y + goy, w, h)
-                        if lgc >= 0.0:
-                            nn = g_samp[y + goy, x + gox] * (1.0 / SAMPLE_SCALE)
-                            sg = k_guide * np.sqrt(f16_value(g_nu[y + goy, x + gox]) / nn) * lgc
-                            if sg > 1e-30:
-                                inv_sg = 1.0 / sg
-                                guide = True
-                    for k in range(n_off):
-                        qx = x + sx * offsets[k, 0]
-                        qy = y + sy * offsets[k, 1]
+                    # history guide (module docstring): on when the centre has a width for it
+                    lgc = float(g_lum[y, x]) if use_guide else -1.0
+                    isg = float(g_isg[y, x]) if use_guide else 0.0
+                    guide = isg > 0.0
+                    for k in range(N_TAPS):  # the global table and a constant count: unrolled
+                        qx = x + sx * HALTON_OFFSETS[k, 0]
+                        qy = y + sy * HALTON_OFFSETS[k, 1]
                         if qx < 0 or qy < 0 or qx >= w or qy >= h or not glossy[qy, qx]:
                             continue
                         nd = nx * normal[qy, qx, 0] + ny * normal[qy, qx, 1] + nz * normal[qy, qx, 2]
                         if nd <= 0.0:
                             continue
-                        rel = abs(float(dc) - float(depth[qy, qx])) * inv_dc * inv_dsig
-                        wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(0.5 * rel * rel)
+                        rel = (dc - float(depth[qy, qx])) * inv_dc
+                        e = 0.5 * rel * rel  # both exponential stops in one exp
                         if guide:
-                            lq = _guide_lum(g_lum, qx + gox, qy + goy, w, h)
+                            lq = float(g_lum[qy, qx])
                             if lq >= 0.0:
-                                wq *= exp_neg(abs(lq - lgc) * inv_sg)
+                                e += abs(lq - lgc) * isg
+                        wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(e)
                         if wq <= 0.0:
                             continue
                         ar += wq * rad[qy, qx, 0]
@@ -170,22 +173,22 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
         out = np.empty_like(rad)
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
     use_guide = history is not None and tuple(history.depth.shape) == (h, w)
+    glossy = np.ascontiguousarray(classification.glossy, dtype=np.bool_)
+    needs = np.ascontiguousarray(classification.needs_denoiser, dtype=np.bool_)
     if use_guide:
-        g_lum = np.empty((h, w), np.float64)
-        _guide_luminance(history.radiance, history.sample_count, g_lum)
-        guide = (g_lum, history.noise.view(np.uint16), history.sample_count)
+        g_lum = np.empty((h, w), np.float32)
+        g_isg = np.empty((h, w), np.float32)
+        has_motion = frame.motion is not None
+        motion = f32c(frame.motion) if has_motion else np.zeros((1, 1, 2), np.float32)
+        _guide_planes(history.radiance, history.noise.view(np.uint16), history.sample_count, glossy, needs,
+                      motion, has_motion, SPATIAL_GUIDE_K, g_lum, g_isg)
     else:
-        guide = (np.zeros((1, 1), np.float64), np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16))
-    has_motion = frame.motion is not None
-    motion = f32c(frame.motion) if has_motion else np.zeros((1, 1, 2), np.float32)
-    touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness),
-                              np.ascontiguousarray(classification.glossy, dtype=np.bool_),
-                              np.ascontiguousarray(classification.needs_denoiser, dtype=np.bool_),
-                              tiles, HALTON_OFFSETS, float(cfg.spatial_normal_sigma),
+        g_lum = g_isg = np.zeros((1, 1), np.float32)
+    touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), glossy, needs,
+                              tiles, float(cfg.spatial_normal_sigma),
                               sigma_as_int(cfg.spatial_normal_sigma),
                               1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
-                              out, balanced_order(tiles.shape[0]), *guide, use_guide, SPATIAL_GUIDE_K,
-                              motion, has_motion)
+                              out, balanced_order(tiles.shape[0]), g_lum, g_isg, use_guide)
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
              "ms": (time.perf_counter() - t0) * 1e3}
     return out, ray_length, stats

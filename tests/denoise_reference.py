@@ -43,6 +43,13 @@ def _hist_lum(hist, x, y):
     return float(hist.radiance[y, x].astype(np.float64) @ LUMA)
 
 
+def _guide_pos(frame, x, y):
+    """The history pixel the spatial guide reads for pixel (x, y): where its own motion vector points."""
+    if frame.motion is not None and np.all(np.abs(frame.motion[y, x]) < 1e6):
+        return tuple(int(math.floor(float(v) + 0.5)) + c for v, c in zip(frame.motion[y, x], (x, y)))
+    return x, y
+
+
 def spatial_reference(radiance, frame, cls, cfg, history=None):
     h, w = frame.depth.shape
     out = radiance.astype(np.float64).copy()
@@ -56,14 +63,13 @@ def spatial_reference(radiance, frame, cls, cfg, history=None):
             acc = radiance[y, x].astype(np.float64).copy()
             ws = 1.0
             lobe = _lobe(float(frame.roughness[y, x]), cfg)
-            g_shift, lgc = (0, 0), None
+            lgc = None
             if history is not None:
-                if frame.motion is not None and np.all(np.abs(frame.motion[y, x]) < 1e6):
-                    g_shift = tuple(int(math.floor(float(v) + 0.5)) for v in frame.motion[y, x])
-                lgc = _hist_lum(history, x + g_shift[0], y + g_shift[1])
+                gx, gy = _guide_pos(frame, x, y)
+                lgc = _hist_lum(history, gx, gy)
                 if lgc is not None:
-                    n = history.samples()[y + g_shift[1], x + g_shift[0]]
-                    sg = SPATIAL_GUIDE_K * math.sqrt(float(history.noise[y + g_shift[1], x + g_shift[0]]) / n) * lgc
+                    n = history.samples()[gy, gx]
+                    sg = SPATIAL_GUIDE_K * math.sqrt(float(history.noise[gy, gx]) / n) * lgc
                     lgc = (lgc, sg) if sg > 1e-30 else None
             for ox, oy in HALTON_OFFSETS:
                 qx, qy = x + sx * ox, y + sy * oy
@@ -75,7 +81,7 @@ def spatial_reference(radiance, frame, cls, cfg, history=None):
                 rel = abs(dc - float(frame.depth[qy, qx])) / dc / cfg.spatial_depth_sigma
                 wq = lobe * min(nd, 1.0) ** cfg.spatial_normal_sigma * math.exp(-0.5 * rel * rel)
                 if lgc is not None:
-                    lq = _hist_lum(history, qx + g_shift[0], qy + g_shift[1])
+                    lq = _hist_lum(history, *_guide_pos(frame, qx, qy))
                     if lq is not None:
                         wq *= math.exp(-abs(lq - lgc[0]) / lgc[1])
                 acc += wq * radiance[qy, qx]

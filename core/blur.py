@@ -89,18 +89,18 @@ def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, band
                         qy = y + j
                         if qy < 0 or qy >= h:
                             continue
-                        ky = kern[j + 2]
+                        ky = BINOMIAL5[j + 2]  # the module constant: LLVM unrolls the 5x5 loops
                         for i in range(-2, 3):
                             qx = x + i
                             if qx < 0 or qx >= w or not needs[qy, qx]:
                                 continue
                             if i == 0 and j == 0:
-                                wq = ky * kern[2]  # the centre always counts fully
+                                wq = ky * BINOMIAL5[2]  # the centre always counts fully
                             else:
                                 dr = abs(float(rough[qy, qx]) - rc)
                                 if dr >= s_max and s_max > s_min:
                                     continue
-                                wq = lobe * ky * kern[i + 2]
+                                wq = lobe * ky * BINOMIAL5[i + 2]
                                 if dr > s_min:
                                     wq *= 1.0 - smoothstep(s_min, s_max, dr)
                                 if lum_stop:

@@ -142,6 +142,35 @@ def f16_value(b):
     return float((1024 + mant) << ex) * 2.9802322387695312e-08
 
 
+# bfloat16 (the top 16 bits of a float32: its 8 exponent bits, 7 mantissa bits) keeps the history's
+# depth in 2 bytes with float32's range; relative rounding <= 2^-8 (0.4 %), against the ~10 % depth
+# difference the disocclusion test (core/temporal.py, F >= 0.9) tolerates.
+BF16_SCALE = np.array([2.0 ** (max(e, 1) - 127 - 7) for e in range(256)])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def bf16_bits(b):
+    """bfloat16 bits (uint16) of a float32 given by its uint32 bit pattern b, rounded to nearest even
+    (Inf and NaN patterns are truncated, so they stay Inf and NaN)."""
+    if (b & np.uint32(0x7F800000)) == np.uint32(0x7F800000):
+        return np.uint16(b >> np.uint32(16))
+    return np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def bf16_value(b):
+    """Value of a finite bfloat16 bit pattern (bf16_bits), as float64, without a libm call."""
+    e = (int(b) >> 7) & 0xFF
+    m = int(b) & 0x7F
+    v = (m if e == 0 else 128 + m) * BF16_SCALE[e]
+    return -v if int(b) & 0x8000 else v
+
+
+def decode_bf16(bits: np.ndarray) -> np.ndarray:
+    """float32 values of bfloat16 bits (the NumPy twin of bf16_value)."""
+    return (bits.astype(np.uint32) << 16).view(np.float32)
+
+
 def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(normals (H, W, 3) float32, roughness (H, W) float32) from the packed uint32 history channel
     (the NumPy twin of core/temporal.py's _unpack_nr)."""

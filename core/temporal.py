@@ -52,11 +52,14 @@ Per needs_denoiser pixel c (view depth d, world normal n, perceptual roughness r
 First frame (history None), a history of another size, or an unrelated camera (everything rejected):
 out = current, n = 1, v = 1 for denoised pixels, like a full-frame disocclusion, so frame 2 traces
 at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway) but are stored.
-Non-glossy pixels pass through with n = 0 (no history).
+Non-glossy pixels pass through with n = 0 (no history) and zeros in the normal, roughness and depth
+channels, which nothing reads where n = 0 (saves the packing of about half the frame).
 
-History storage (26 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
+History storage (24 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
 uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
-roughness 10 bits, +-5e-4), depth float32 (4), sample count uint16 fixed point x64 (2), variance
+roughness 10 bits, +-5e-4), depth bfloat16 (2: float32's range, relative rounding <= 2^-8, 0.4 %,
+which moves the disocclusion factor of step 2 by at most 0.4 % where 10 % decides; float32 until
+this session: the 2 bytes bring the denoiser's peak under 64 B/px), sample count uint16 fixed point x64 (2), variance
 float16 (2: [0, 1], relative error <= 2^-11, 0.05 %, far below the 0.002 threshold it is compared
 with) and noise float16 (2). Numba has no float16, so the kernel writes their bits through a
 uint16 view (denoise_common.f16_bits). The function returns a NEW history; its radiance and
@@ -75,8 +78,8 @@ from numba import njit, prange
 from .buffers import TILE, Classification
 from .camera import Camera, unproject_point
 from .config import SSSRConfig
-from .denoise_common import (NOISE_MAX, SAMPLE_SCALE, check_tiles, decode_normal_roughness, exp_neg, f16_bits,
-                             f16_value, f32c, smoothstep)
+from .denoise_common import (NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value, check_tiles, decode_bf16,
+                             decode_normal_roughness, exp_neg, f16_bits, f16_value, f32c, smoothstep)
 from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
@@ -96,7 +99,7 @@ class TemporalHistory:
     """What the temporal resolve carries from one frame to the next (ping-pong: never mutated)."""
     radiance: np.ndarray          # (H, W, 3) float32 temporal output (pre-blur, as FFX)
     normal_roughness: np.ndarray  # (H, W) uint32: octahedral normal 11+11 bits, roughness 10 bits
-    depth: np.ndarray             # (H, W) float32 view depth
+    depth: np.ndarray             # (H, W) uint16: view depth as bfloat16 bits (depths() decodes)
     sample_count: np.ndarray      # (H, W) uint16, samples * SAMPLE_SCALE; 0 = no history
     variance: np.ndarray          # (H, W) float16 temporal variance (fed to classification)
     noise: np.ndarray             # (H, W) float16 relative noise variance of the input (step 7)
@@ -106,6 +109,9 @@ class TemporalHistory:
     @property
     def shape(self) -> tuple[int, int]:
         return tuple(self.depth.shape)
+
+    def depths(self) -> np.ndarray:
+        return decode_bf16(self.depth)
 
     def samples(self) -> np.ndarray:
         return self.sample_count.astype(np.float32) / SAMPLE_SCALE
@@ -231,7 +237,7 @@ def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
         hnx, hny, hnz, rq = _unpack_nr(h_nr[qy, qx])
         sim = nwx * hnx + nwy * hny + nwz * hnz
         e = (DISOCCLUSION_NORMAL_WEIGHT * abs(1.0 - max(0.0, sim))
-             + DISOCCLUSION_DEPTH_WEIGHT * min(abs(float(h_depth[qy, qx]) - z_e) * inv_ze, 100.0))
+             + DISOCCLUSION_DEPTH_WEIGHT * min(abs(bf16_value(h_depth[qy, qx]) - z_e) * inv_ze, 100.0))
         dr = abs(rq - r)
         g = 1.0
         if dr > ROUGHNESS_STOP[0]:
@@ -310,7 +316,7 @@ def _nu_start(rad, glossy, x, y, w, h, lum_floor):
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, needs, tiles,
+def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glossy, mirror, needs, tiles,
                      motion, has_motion, has_hist, cproj, c2w, pw2n, pw2c, pproj,
                      h_rad, h_nr, h_depth, h_samp, h_nu,
                      hit_rough, clip_scale, stability, max_samples, lum_floor,
@@ -324,10 +330,6 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
             for x in range(w):
-                # guide channels of the new history
-                o_nr[y, x] = _pack_nr(float(normal[y, x, 0]), float(normal[y, x, 1]), float(normal[y, x, 2]),
-                                      float(rough[y, x]))
-                o_depth[y, x] = depth[y, x]
                 r0 = rad[y, x, 0]
                 g0 = rad[y, x, 1]
                 b0 = rad[y, x, 2]
@@ -336,7 +338,17 @@ def _temporal_kernel(rad, ray_len, depth, normal, rough, alpha, glossy, mirror, 
                 o_rad[y, x, 2] = b0
                 o_var[y, x] = 0
                 o_nu[y, x] = 0
-                o_samp[y, x] = one if glossy[y, x] else np.uint16(0)
+                if not glossy[y, x]:
+                    # no history here (n = 0): nothing reads its guide channels, store zeros
+                    o_samp[y, x] = 0
+                    o_nr[y, x] = 0
+                    o_depth[y, x] = 0
+                    continue
+                # guide channels of the new history
+                o_nr[y, x] = _pack_nr(float(normal[y, x, 0]), float(normal[y, x, 1]), float(normal[y, x, 2]),
+                                      float(rough[y, x]))
+                o_depth[y, x] = bf16_bits(depth_bits[y, x])
+                o_samp[y, x] = one
                 if not (needs[y, x] and tiles[ty, x >> 3]) or mirror[y, x]:
                     continue
                 counts[ty, _C_TOUCHED] += 1
@@ -458,7 +470,7 @@ _EMPTY_HIST = None
 def _empty_history_arrays():
     global _EMPTY_HIST
     if _EMPTY_HIST is None:
-        _EMPTY_HIST = (np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.uint32), np.zeros((1, 1), np.float32),
+        _EMPTY_HIST = (np.zeros((1, 1, 3), np.float32), np.zeros((1, 1), np.uint32), np.zeros((1, 1), np.uint16),
                        np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16))
     return _EMPTY_HIST
 
@@ -498,12 +510,13 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
     motion_arr = f32c(motion) if has_motion else np.zeros((1, 1, 2), np.float32)
     o_rad = np.empty((h, w, 3), np.float32)
     o_nr = np.empty((h, w), np.uint32)
-    o_depth = np.empty((h, w), np.float32)
+    o_depth = np.empty((h, w), np.uint16)
     o_samp = np.empty((h, w), np.uint16)
     o_var = np.empty((h, w), np.float16)
     o_nu = np.empty((h, w), np.float16)
+    depth = f32c(frame.depth)
     counts = _temporal_kernel(
-        rad, rlen, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), f32c(classification.alpha),
+        rad, rlen, depth, depth.view(np.uint32), f32c(frame.normal), f32c(frame.roughness), f32c(classification.alpha),
         np.ascontiguousarray(classification.glossy, np.bool_), np.ascontiguousarray(classification.mirror, np.bool_),
         np.ascontiguousarray(classification.needs_denoiser, np.bool_), tiles, motion_arr, has_motion,
         why_not is None, np.ascontiguousarray(cam.projection), np.ascontiguousarray(cam.camera_to_world),

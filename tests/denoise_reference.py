@@ -153,7 +153,7 @@ def _fetch(hist, prev, px, py, p_world, n_world, r):
             continue
         sim = float(n_world @ normals[qy, qx])
         e = (DISOCCLUSION_NORMAL_WEIGHT * abs(1 - max(0.0, sim))
-             + DISOCCLUSION_DEPTH_WEIGHT * min(abs(float(hist.depth[qy, qx]) - z_e) / z_e, 100.0))
+             + DISOCCLUSION_DEPTH_WEIGHT * min(abs(float(hist.depths()[qy, qx]) - z_e) / z_e, 100.0))
         dr = abs(float(rough[qy, qx]) - r)
         g = 1.0 if dr <= ROUGHNESS_STOP[0] else 1 - _smoothstep(*ROUGHNESS_STOP, dr)
         if g * math.exp(-e) <= TEXEL_THRESHOLD:

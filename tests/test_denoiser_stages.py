@@ -105,16 +105,22 @@ def test_history_guided_spatial_and_blur_match_reference(pair):
 
 def test_history_packing_precision(pair):
     """Packed history channels: normals within 2.5e-3 rad (n.n' > 0.999997, far above the 0.9999 of
-    the parallax choice), roughness within 5e-4, depth exact."""
+    the parallax choice), roughness within 5e-4, depth (bfloat16) within 2^-8 relative; the stored
+    bits are float32's top half rounded to nearest, so decoding gives a float32 value."""
     f0, _, c0, _ = pair
     _, _, hist, _ = resolve_temporal(_noisy(f0, c0, 25), None, f0, c0, None, CFG)
     n = f0.normal / np.maximum(np.linalg.norm(f0.normal, axis=-1, keepdims=True), 1e-30)
-    has = np.linalg.norm(f0.normal, axis=-1) > 0.5
+    # texels with history (glossy); the others store zeros, which nothing reads (n = 0)
+    has = (np.linalg.norm(f0.normal, axis=-1) > 0.5) & c0.glossy
+    assert np.count_nonzero(has) > 500 and np.all(hist.sample_count[has] > 0)
+    assert np.all(hist.sample_count[~c0.glossy] == 0) and np.all(hist.depth[~c0.glossy] == 0)
     cosang = np.sum(hist.normals() * n, -1)[has]
     assert np.all(cosang > np.cos(2.5e-3))
-    assert np.max(np.abs(hist.roughness_values() - np.clip(f0.roughness, 0, 1))) <= 5e-4 + 1e-7
-    assert np.array_equal(hist.depth, f0.depth)
-    assert hist.nbytes == 26 * f0.depth.size
+    assert np.max(np.abs(hist.roughness_values() - np.clip(f0.roughness, 0, 1))[has]) <= 5e-4 + 1e-7
+    assert hist.depth.dtype == np.uint16
+    rel = np.abs(hist.depths().astype(np.float64) / f0.depth - 1.0)[has]
+    assert np.max(rel) <= 2.0 ** -8  # half a unit in the 7-bit mantissa's last place
+    assert hist.nbytes == 24 * f0.depth.size
 
 
 def test_temporal_matches_reference(pair):

@@ -18,6 +18,12 @@ is off: DN1.0's blur. This replaced a max(0.1, 1/n) shrink of all neighbour weig
 
 The centre has weight 36/256, so the weight sum never vanishes; float64 accumulation rounded once
 to float32 keeps the result within [min, max] of the contributing taps.
+
+Layout (the traversal-lane pattern of core/intersect.py): per band, the radiance and luminance of its
+rows +-2 are copied into contiguous per-channel planes; each row of a run of flagged tiles is done
+in chunks of LANES pixels with the 24 taps outer and the pixels inner, every weight branch-free
+(exp by denoise_common.exp_neg_poly), so LLVM vectorises the pixel loop: 104 -> 71 ms
+single-threaded on the bench frame, same results within the weights' 5e-6.
 """
 from __future__ import annotations
 
@@ -28,8 +34,8 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (SAMPLE_SCALE, check_tiles, copy_rows, exp_neg, f16_value, f32c, lobe_scale, luminance,
-                             smoothstep)
+from .denoise_common import (LANES, SAMPLE_SCALE, check_tiles, copy_rows, exp_neg_poly, f16_value, f32c, lobe_scale,
+                             luminance)
 from .schedule import balanced_order
 
 BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
@@ -39,83 +45,129 @@ BLUR_LUMINANCE_K = 1.0
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _blur_kernel(rad, rough, needs, tiles, kern, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
+def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
     h, w = rough.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
+    step = s_max > s_min  # else the roughness stop is a step at s_max (smoothstep's degenerate case)
+    inv_range = 1.0 / (s_max - s_min) if step else 0.0
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        # the band's luminance (rows y0 - 2 .. y1 + 2), once per pixel instead of once per tap; a
-        # band-sized buffer, so the frame's peak memory does not grow
-        ly0 = max(y0 - 2, 0)
-        band_used = False  # bands without a flagged tile (sky, rough surfaces) need none
+        band_used = False  # bands without a flagged tile (sky, rough surfaces) need no planes
         for tx in range(tw):
             band_used = band_used or tiles[ty, tx]
-        lum = np.empty((min(y1 + 2, h) - ly0, w) if use_lum and band_used else (1, 1))
-        if use_lum and band_used:
-            for yy in range(ly0, min(y1 + 2, h)):
-                for xx in range(w):
-                    lum[yy - ly0, xx] = luminance(float(rad[yy, xx, 0]), float(rad[yy, xx, 1]),
-                                                  float(rad[yy, xx, 2]))
+        if not band_used:
+            touched[ty] = 0
+            continue
+        # the band's rows y0 - 2 .. y1 + 2 as contiguous planes (radiance per channel, luminance):
+        # the taps then load with unit stride, which LLVM vectorises; (H, W, 3) loads of stride 3
+        # measured 3x slower. Band-sized, so the frame's peak memory does not grow.
+        ly0 = max(y0 - 2, 0)
+        nrow = min(y1 + 2, h) - ly0
+        p_r = np.empty(nrow * w, np.float32)
+        p_g = np.empty(nrow * w, np.float32)
+        p_b = np.empty(nrow * w, np.float32)
+        p_l = np.empty(nrow * w, np.float32)
+        for yy in range(nrow):
+            for xx in range(w):
+                a = rad[ly0 + yy, xx, 0]
+                b = rad[ly0 + yy, xx, 1]
+                c = rad[ly0 + yy, xx, 2]
+                p_r[yy * w + xx] = a
+                p_g[yy * w + xx] = b
+                p_b[yy * w + xx] = c
+                p_l[yy * w + xx] = luminance(float(a), float(b), float(c))
+        c_r = np.empty(LANES)  # lane state: one row of LANES pixels
+        c_lobe = np.empty(LANES)
+        c_l = np.empty(LANES)
+        c_isl = np.empty(LANES)
+        a_r = np.empty(LANES)
+        a_g = np.empty(LANES)
+        a_b = np.empty(LANES)
+        a_w = np.empty(LANES)
         cnt = 0
-        for tx in range(tw):
+        tx = 0
+        while tx < tw:
             if not tiles[ty, tx]:
+                tx += 1
                 continue
-            x0 = tx * TILE
-            x1 = min(x0 + TILE, w)
+            te = tx  # a run of flagged tiles
+            while te < tw and tiles[ty, te]:
+                te += 1
+            run0 = tx * TILE
+            run1 = min(te * TILE, w)
+            tx = te
             for y in range(y0, y1):
-                for x in range(x0, x1):
-                    if not needs[y, x]:
+                for xa in range(run0, run1, LANES):
+                    n = min(LANES, run1 - xa)
+                    nneed = 0
+                    for i in range(n):
+                        nneed += needs[y, xa + i]
+                    if nneed == 0:
                         continue
-                    cnt += 1
-                    rc = float(rough[y, x])
-                    lobe = lobe_scale(rc, r_full)
-                    lc = lum[y - ly0, x] if use_lum else 0.0
-                    lum_stop = False
-                    inv_sl = 0.0
-                    if use_lum and samp[y, x] > SAMPLE_SCALE:
-                        sl = k_lum * np.sqrt(f16_value(nu[y, x]) / (samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
-                        if sl > 1e-30:
-                            lum_stop = True
-                            inv_sl = 1.0 / sl
-                    ar = 0.0
-                    ag = 0.0
-                    ab = 0.0
-                    ws = 0.0
+                    cnt += nneed
+                    wc = BINOMIAL5[2] * BINOMIAL5[2]  # the centre always counts fully
+                    crow = np.uint64((y - ly0) * w + xa)
+                    for i in range(np.uint64(n)):
+                        x = np.uint64(xa) + i
+                        rc = float(rough[y, x])
+                        c_r[i] = rc
+                        c_lobe[i] = lobe_scale(rc, r_full)
+                        lc = float(p_l[crow + i])
+                        c_l[i] = lc
+                        isl = 0.0  # 0: luminance stop off (exp(-0) = 1)
+                        if use_lum and samp[y, x] > SAMPLE_SCALE:
+                            sl = k_lum * np.sqrt(f16_value(nu[y, x]) / (samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
+                            isl = 1.0 / sl if sl > 1e-30 else 0.0
+                        c_isl[i] = isl
+                        a_r[i] = wc * p_r[crow + i]
+                        a_g[i] = wc * p_g[crow + i]
+                        a_b[i] = wc * p_b[crow + i]
+                        a_w[i] = wc
                     for j in range(-2, 3):
                         qy = y + j
                         if qy < 0 or qy >= h:
                             continue
-                        ky = BINOMIAL5[j + 2]  # the module constant: LLVM unrolls the 5x5 loops
-                        for i in range(-2, 3):
-                            qx = x + i
-                            if qx < 0 or qx >= w or not needs[qy, qx]:
+                        for di in range(-2, 3):
+                            if di == 0 and j == 0:
                                 continue
-                            if i == 0 and j == 0:
-                                wq = ky * BINOMIAL5[2]  # the centre always counts fully
-                            else:
-                                dr = abs(float(rough[qy, qx]) - rc)
-                                if dr >= s_max and s_max > s_min:
-                                    continue
-                                wq = lobe * ky * BINOMIAL5[i + 2]
-                                if dr > s_min:
-                                    wq *= 1.0 - smoothstep(s_min, s_max, dr)
-                                if lum_stop:
-                                    wq *= exp_neg(abs(lum[qy - ly0, qx] - lc) * inv_sl)
-                            if wq <= 0.0:
+                            kq = BINOMIAL5[j + 2] * BINOMIAL5[di + 2]
+                            i0 = max(0, -(xa + di))
+                            i1 = min(n, w - (xa + di))
+                            if i1 <= i0:
                                 continue
-                            ar += wq * rad[qy, qx, 0]
-                            ag += wq * rad[qy, qx, 1]
-                            ab += wq * rad[qy, qx, 2]
-                            ws += wq
-                    if ws > 1e-9:
-                        inv = 1.0 / ws
-                        out[y, x, 0] = np.float32(ar * inv)
-                        out[y, x, 1] = np.float32(ag * inv)
-                        out[y, x, 2] = np.float32(ab * inv)
+                            # unsigned indices: Numba wraps negative signed ones, and that select
+                            # hides the unit stride from LLVM's vectoriser
+                            u0 = np.uint64(i0)
+                            qb = np.uint64(xa + di + i0)
+                            prow = np.uint64((qy - ly0) * w + xa + di + i0)
+                            for jj in range(np.uint64(i1 - i0)):
+                                i = u0 + jj
+                                q = qb + jj
+                                dr = abs(float(rough[qy, q]) - c_r[i])
+                                if step:
+                                    t = (dr - s_min) * inv_range
+                                    t = t if t > 0.0 else 0.0  # ternaries: Numba's min/max do not vectorise
+                                    t = t if t < 1.0 else 1.0
+                                    stop = 1.0 - t * t * (3.0 - 2.0 * t)
+                                else:
+                                    stop = 0.0 if dr >= s_max else 1.0
+                                e = abs(float(p_l[prow + jj]) - c_l[i]) * c_isl[i]
+                                wq = kq * c_lobe[i] * stop * exp_neg_poly(e) if needs[qy, q] else 0.0
+                                a_r[i] += wq * p_r[prow + jj]
+                                a_g[i] += wq * p_g[prow + jj]
+                                a_b[i] += wq * p_b[prow + jj]
+                                a_w[i] += wq
+                    for i in range(n):
+                        x = xa + i
+                        if needs[y, x]:
+                            inv = 1.0 / a_w[i]  # >= the centre's 36/256
+                            out[y, x, 0] = np.float32(a_r[i] * inv)
+                            out[y, x, 1] = np.float32(a_g[i] * inv)
+                            out[y, x, 2] = np.float32(a_b[i] * inv)
         touched[ty] = cnt
     return touched.sum()
 
@@ -142,7 +194,7 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     else:
         nu, samp = np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16)
     touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
-                           tiles, BINOMIAL5, float(cfg.blur_roughness_sigma_min),
+                           tiles, float(cfg.blur_roughness_sigma_min),
                            float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
                            out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K)
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),

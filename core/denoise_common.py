@@ -209,3 +209,28 @@ def f32c(a) -> np.ndarray:
     """Contiguous float32 view/copy (no copy when it already is one)."""
     return np.ascontiguousarray(a, dtype=np.float32)
 
+
+
+# ---- lane (SIMD) helpers ------------------------------------------------------------------------
+# core/blur.py processes a row of a run of flagged tiles in chunks of LANES pixels: taps outer,
+# pixels inner, every weight branch-free so LLVM vectorises the pixel loop (the pattern of
+# core/intersect.py's traversal lanes).
+LANES = 64
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def exp_neg_poly(e):
+    """exp(-e) for e >= 0 without a table or libm call, so loops calling it vectorise: a degree-8
+    Taylor polynomial of exp(-e/64), squared six times (relative error < 5e-6 below EXP_RANGE);
+    exactly 1 at 0, 0 at and beyond EXP_RANGE (as exp_neg) and for NaN."""
+    y = e if e > 0.0 else 0.0  # NaN -> 0; ternaries, not min/max: Numba's min/max stop LLVM vectorising
+    y = (y if y < EXP_RANGE else EXP_RANGE) * (1.0 / 64.0)
+    p = 1.0 - y * (1.0 - y * (0.5 - y * (1.0 / 6.0 - y * (1.0 / 24.0 - y * (1.0 / 120.0 - y * (
+        1.0 / 720.0 - y * (1.0 / 5040.0 - y * (1.0 / 40320.0))))))))
+    p *= p
+    p *= p
+    p *= p
+    p *= p
+    p *= p
+    p *= p
+    return p if e < EXP_RANGE else 0.0

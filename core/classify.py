@@ -141,7 +141,7 @@ def classify_tiles_numpy(frame, cfg: SSSRConfig, variance_history=None) -> Class
 
 # ---- Numba form (what the pipeline runs: one pass over the frame, ~10x faster) -------------------
 @njit(cache=True, parallel=True, error_model="numpy")
-def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, use_var, var_threshold,
+def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, use_var, var_threshold, var_top,
                      glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha,
                      tile_den, tile_count, var_count):
     h, w = roughness.shape
@@ -194,7 +194,8 @@ def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, 
                     if use_var and nd[k] and not ray[k]:
                         y = 2 * qy + (k >> 1)
                         x = 2 * qx + (k & 1)
-                        if var[y, x] > var_threshold:
+                        v = var[y, x]
+                        if v > var_threshold and v <= var_top:  # NaN (and, as float16 bits, NaN or < 0) fails
                             ray[k] = True
                             var_count[ty] += 1
                 for k in range(4):
@@ -232,16 +233,30 @@ def _fill_ray_list(needs_ray, tile_start, rays):
                         n += 1
 
 
+def _f16_floor_bits(t: float) -> np.uint16:
+    """Bits of the largest non-negative float16 <= t (t >= 0): v > t <=> bits(v) > this, for v >= 0."""
+    f = np.float16(min(float(t), 65504.0))
+    b = int(f.view(np.uint16))
+    return np.uint16(b - 1 if float(f) > t and b > 0 else b)
+
+
 def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classification:
     """ClassifyTiles: per-pixel flags, copy flags, the tile-ordered ray list and tile metadata."""
     h, w = frame.height, frame.width
     th, tw = -(-h // TILE), -(-w // TILE)
     use_var = bool(cfg.variance_guided_tracing and variance_history is not None)
+    var_threshold, var_top = np.float32(cfg.temporal_variance_threshold), np.float32(np.inf)
     if use_var:
-        var = np.asarray(variance_history, np.float32)
+        var = np.asarray(variance_history)
         if var.shape != (h, w):
             raise ValueError(f"variance_history has shape {var.shape}, expected {(h, w)}")
-        var = np.nan_to_num(var, nan=0.0)
+        if var.dtype == np.float16 and var.flags.c_contiguous:
+            # the temporal resolve's own float16 output, compared as bits without a float32 copy
+            # (non-negative float16 patterns sort like their values; +inf is 0x7C00, NaN and
+            # negative patterns lie above it)
+            var, var_threshold, var_top = var.view(np.uint16), _f16_floor_bits(var_threshold), np.uint16(0x7C00)
+        else:
+            var = np.ascontiguousarray(var, np.float32)
     else:
         var = np.zeros((1, 1), np.float32)
     glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d = (np.empty((h, w), np.bool_) for _ in range(7))
@@ -252,7 +267,7 @@ def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classificat
     rough = np.ascontiguousarray(frame.roughness, np.float32)
     _classify_kernel(np.ascontiguousarray(frame.sky), np.ascontiguousarray(frame.normal, np.float32), rough,
                      np.float32(cfg.roughness_threshold), np.float32(MIRROR_ALPHA), int(cfg.samples_per_quad),
-                     var, use_var, np.float32(cfg.temporal_variance_threshold),
+                     var, use_var, var_threshold, var_top,
                      glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha, tile_den, tile_count, var_count)
     flat = tile_count.ravel()
     start = np.zeros_like(flat)

@@ -139,6 +139,23 @@ def test_variance_guided_rays():
     assert off.ray_count == 16 and off.variance_rays == 0
 
 
+
+def test_float16_variance_is_compared_as_bits_like_float32():
+    """The temporal resolve hands its float16 variance over as is (compared as bits): the same rays as
+    the float32 path, for values around the threshold, 0, NaN, +-inf and negative ones."""
+    rng = np.random.default_rng(3)
+    f = make_frame(32, 32, 0.3)
+    thr = 0.002
+    var = rng.choice(np.array([0.0, 0.0019989, 0.002, 0.0020008, 0.01, 1.0, np.nan, np.inf, -np.inf, -0.5,
+                               65504.0], np.float32), size=(32, 32)).astype(np.float16)
+    cfg = SSSRConfig(samples_per_quad=1, temporal_variance_threshold=thr)
+    c16 = classify_tiles(f, cfg, variance_history=var)
+    c32 = classify_tiles(f, cfg, variance_history=var.astype(np.float32))
+    assert c16.variance_rays == c32.variance_rays > 0
+    assert np.array_equal(c16.needs_ray, c32.needs_ray) and np.array_equal(c16.ray_list, c32.ray_list)
+    assert c16.variance_rays < np.count_nonzero(c32.needs_denoiser & ~classify_tiles(f, cfg).needs_ray)
+
+
 def test_fallback_base_when_the_quad_corner_is_sky():
     sky = np.zeros((2, 2), bool)
     sky[0, 0] = True

@@ -9,6 +9,7 @@ The header stores Imath row-vector matrices (p' = p . M); here everything is col
 """
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,12 +55,12 @@ class Camera:
     clip_start: float = 0.1
     clip_end: float = 1000.0
 
-    # ---- derived matrices -------------------------------------------------------------------
-    @property
+    # ---- derived matrices (computed once: a Camera's matrices are never changed) ---------------
+    @functools.cached_property
     def camera_to_world(self) -> np.ndarray:
         return np.linalg.inv(self.world_to_camera)
 
-    @property
+    @functools.cached_property
     def projection(self) -> np.ndarray:
         """View -> clip (column form)."""
         return self.world_to_ndc @ self.camera_to_world

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import math
 
-from numba import njit
+from numba import njit, prange
 
 from .buffers import TILE
 
@@ -169,6 +169,25 @@ def bf16_value(b):
 def decode_bf16(bits: np.ndarray) -> np.ndarray:
     """float32 values of bfloat16 bits (the NumPy twin of bf16_value)."""
     return (bits.astype(np.uint32) << 16).view(np.float32)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def f16_to_f32(bits, out):
+    """out[...] = the float16 values of `bits` (uint16 patterns, any: signs, subnormals, Inf, NaN)
+    as float32, in parallel; NumPy's float16 -> float32 cast is single-threaded and slower."""
+    h, w = bits.shape
+    for y in prange(h):
+        for x in range(w):
+            b = int(bits[y, x])
+            e = (b >> 10) & 0x1F
+            m = b & 0x3FF
+            if e == 0:
+                v = m * 5.9604644775390625e-08  # 2^-24
+            elif e == 31:
+                v = np.inf if m == 0 else np.nan
+            else:
+                v = float((1024 + m) << e) * 2.9802322387695312e-08  # (1024 + m) 2^(e - 25)
+            out[y, x] = np.float32(-v if b & 0x8000 else v)
 
 
 def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

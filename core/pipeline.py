@@ -14,10 +14,12 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+from numba import njit, prange
 
 from . import composite as compositing
 from .buffers import Classification
 from .config import SSSRConfig
+from .denoise_common import f16_to_f32
 from .errors import SSSRInputError
 from .frame import Frame
 
@@ -76,7 +78,10 @@ def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
     cosang = float(np.clip(np.dot(f0, f1) / max(np.linalg.norm(f0) * np.linalg.norm(f1), 1e-20), -1, 1))
     if np.degrees(np.arccos(cosang)) > CUT_ANGLE_DEG:
         return f"camera cut: the view turned {np.degrees(np.arccos(cosang)):.0f} degrees"
-    surf = frame.depth[~frame.sky]
+    # median depth of a strided sample (every 4th pixel each way): a scale for the heuristic, for
+    # a sixteenth of the cost (a full-frame median took 8 ms a frame)
+    sub = frame.depth[::4, ::4]
+    surf = sub[~frame.sky[::4, ::4]]
     if surf.size:
         scale = float(np.median(surf))
         move = float(np.linalg.norm(cam.position - prev.position))
@@ -175,15 +180,25 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     return FrameResult(layers, report, new_state, cls, trace)
 
 
+@njit(cache=True, parallel=True)
+def _class_and_rays(reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
+    """TileClass and RaysPerPixel in one pass (from three boolean masks and one, not five passes)."""
+    h, w = reflective.shape
+    for y in prange(h):
+        for x in range(w):
+            # mirror and needs_denoiser are disjoint parts of reflective
+            tile_class[y, x] = np.float32(reflective[y, x] + needs_denoiser[y, x] + 2 * mirror[y, x])
+            rays_per_pixel[y, x] = np.float32(needs_ray[y, x])
+
+
 def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
     h, w = frame.depth.shape
-    # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror: mirror and needs_denoiser are
-    # disjoint parts of reflective, so the class is reflective + needs_denoiser + 2 mirror (three
-    # passes over the frame instead of three masked writes)
-    tile_class = np.add(frame.reflective, cls.needs_denoiser, dtype=np.float32)
-    tile_class += cls.mirror
-    tile_class += cls.mirror
-    out = {"TileClass": tile_class, "RaysPerPixel": cls.needs_ray.astype(np.float32)}
+    # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror
+    tile_class = np.empty((h, w), np.float32)
+    rays = np.empty((h, w), np.float32)
+    _class_and_rays(np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
+                    np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
+    out = {"TileClass": tile_class, "RaysPerPixel": rays}
     if trace is not None:  # float32 already: no copy (nothing writes to them afterwards)
         out["Confidence"] = np.asarray(trace.confidence, np.float32)
         out["HitDistance"] = np.asarray(trace.ray_length, np.float32)
@@ -191,7 +206,11 @@ def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
         out["Confidence"] = np.zeros((h, w), np.float32)
         out["HitDistance"] = np.zeros((h, w), np.float32)
     if variance is not None:
-        out["Variance"] = variance.astype(np.float32)
+        if variance.dtype == np.float16 and variance.ndim == 2 and variance.flags.c_contiguous:
+            out["Variance"] = np.empty(variance.shape, np.float32)
+            f16_to_f32(variance.view(np.uint16), out["Variance"])
+        else:
+            out["Variance"] = variance.astype(np.float32)
     return out
 
 

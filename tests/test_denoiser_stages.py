@@ -249,3 +249,15 @@ def test_mirrors_pass_through_and_are_stored(pair):
     t, var, h1, _ = resolve_temporal(rad1, _ray_len(f1, c1, 4), f1, c1, hist, CFG)
     m = c1.mirror
     assert np.array_equal(t[m], rad1[m]) and np.all(var[m] == 0) and np.all(h1.samples()[m] == 1)
+
+
+def test_float16_decoder_matches_numpy_on_every_pattern():
+    """f16_to_f32 (the parallel float16 -> float32 decode of the Variance layer) on all 65536 bit
+    patterns: signs, subnormals, Inf and NaN as NumPy decodes them."""
+    from core.denoise_common import f16_to_f32
+    bits = np.arange(65536, dtype=np.uint16).reshape(256, 256)
+    out = np.empty(bits.shape, np.float32)
+    f16_to_f32(bits, out)
+    ref = bits.view(np.float16).astype(np.float32)
+    assert np.array_equal(out, ref, equal_nan=True)
+    assert np.array_equal(np.signbit(out[~np.isnan(ref)]), np.signbit(ref[~np.isnan(ref)]))

@@ -445,7 +445,7 @@ def _traverse_kernel(ray_o, ray_d, ray_md, block_starts, pyr, stride, stack_rows
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _validate_kernel(rays, slot, block_order, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
+def _validate_kernel(rays, slot, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
                      depth_mip0_levels, radiance, normal, proj, n_to_view, c2w, ortho, sky_test, clip_end,
                      copy_h, copy_v, copy_d, thickness, width, height, out_rad, out_len, out_conf, out_hit,
                      out_iter, out_rayhit):
@@ -454,128 +454,120 @@ def _validate_kernel(rays, slot, block_order, ray_o, ray_env, hit, iters, on_scr
     Runs in ray-list order (rays: the ray list; slot[i]: ray i's index in the per-ray arrays, which
     are in balanced order), so each thread writes one contiguous part of the screen: dealt in
     chunks, neighbouring tiles of the two threads shared cache lines of every output row, and the
-    kernel did not scale past one thread. The list is cut into contiguous blocks (several tile rows
-    each) dealt round-robin (block_order): one contiguous half per thread gave one thread the sky
-    and the other the floor. Returns the confident hit count."""
+    kernel did not scale past one thread. Returns the confident hit count."""
     fw = float(width)
     fh = float(height)
     inv_w = 1.0 / fw
     inv_h = 1.0 / fh
     mip1 = 1 if depth_mip0_levels > 1 else 0
-    n = rays.shape[0]
-    nblk = block_order.shape[0]
-    counts = np.zeros(nblk, np.int64)
-    for bi in prange(nblk):
-        b = block_order[bi]
-        cnt = 0
-        for i in range(b * n // nblk, (b + 1) * n // nblk):
-            k = slot[i]
-            row = rays[i, 0]
-            col = rays[i, 1]
-            ox = ray_o[k, 0]
-            oy = ray_o[k, 1]
-            vx, vy, vz = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
-            hx = hit[k, 0]
-            hy = hit[k, 1]
-            hz = hit[k, 2]
-            out_iter[i] = iters[k]
-            out_rayhit[i, 0] = hx
-            out_rayhit[i, 1] = hy
-            out_rayhit[i, 2] = hz
-            conf = 0.0
-            hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
-            if on_screen[k]:
-                hix = int(hx)  # on screen: hx >= 0
-                hiy = int(hy)
-                if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
-                    s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
-                    if s1 > sky_test:
-                        px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
-                        qx = px_ - vx
-                        qy = py_ - vy
-                        qz = pz_ - vz
-                        rx, ry, rz = rotate3(c2w, qx, qy, qz)
-                        back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry
-                                + normal[hiy, hix, 2] * rz) > 0.0
-                        s0 = pyr[hiy * width + hix]
-                        if (not back) and s0 > sky_test:
-                            # Thickness = how far the ray point lies behind the hit texel's surface,
-                            # measured along that surface's normal (its tangent plane through the
-                            # texel centre). FFX measures along the view ray, which at grazing angles
-                            # exceeds any thickness within one pixel and rejected valid floor hits
-                            # in stripes; the plane distance is what "thickness" means.
-                            sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
-                            hnx = normal[hiy, hix, 0]
-                            hny = normal[hiy, hix, 1]
-                            hnz = normal[hiy, hix, 2]
-                            mx, my, mz = rotate3(n_to_view, hnx, hny, hnz)
-                            if mx * mx + my * my + mz * mz > 0.25:
-                                dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
-                            else:  # no usable normal at the hit: distance to the texel's surface point
-                                dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
-                            c = 1.0 - smoothstep(0.0, thickness, dist)
-                            u = hx * inv_w
-                            v = hy * inv_h
-                            fx = _VIGNETTE * fh / fw
-                            fy = _VIGNETTE
-                            if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
-                                vig = 1.0  # inside the border: every smoothstep factor is 1
-                            else:
-                                vig = (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
-                                       * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
-                            conf = vig * c * c
-                            if conf > 0.0:
-                                hit_r = radiance[hiy, hix, 0]
-                                hit_g = radiance[hiy, hix, 1]
-                                hit_b = radiance[hiy, hix, 2]
-            # ---- shading: lerp(environment, hit, confidence) ----
-            er = ray_env[k, 0]
-            eg = ray_env[k, 1]
-            eb = ray_env[k, 2]
-            cr = er + (hit_r - er) * conf
-            cg = eg + (hit_g - eg) * conf
-            cb = eb + (hit_b - eb) * conf
-            # ray length to where the march stopped, depth clamped to the clip end
-            if ortho:
-                zs = min(max(hz, -clip_end), -1e-6)
+    confident = 0
+    for i in prange(rays.shape[0]):
+        k = slot[i]
+        row = rays[i, 0]
+        col = rays[i, 1]
+        ox = ray_o[k, 0]
+        oy = ray_o[k, 1]
+        vx, vy, vz = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
+        hx = hit[k, 0]
+        hy = hit[k, 1]
+        hz = hit[k, 2]
+        out_iter[i] = iters[k]
+        out_rayhit[i, 0] = hx
+        out_rayhit[i, 1] = hy
+        out_rayhit[i, 2] = hz
+        conf = 0.0
+        hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
+        if on_screen[k]:
+            hix = int(hx)  # on screen: hx >= 0
+            hiy = int(hy)
+            if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
+                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
+                if s1 > sky_test:
+                    px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
+                    qx = px_ - vx
+                    qy = py_ - vy
+                    qz = pz_ - vz
+                    rx, ry, rz = rotate3(c2w, qx, qy, qz)
+                    back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry
+                            + normal[hiy, hix, 2] * rz) > 0.0
+                    s0 = pyr[hiy * width + hix]
+                    if (not back) and s0 > sky_test:
+                        # Thickness = how far the ray point lies behind the hit texel's surface,
+                        # measured along that surface's normal (its tangent plane through the
+                        # texel centre). FFX measures along the view ray, which at grazing angles
+                        # exceeds any thickness within one pixel and rejected valid floor hits
+                        # in stripes; the plane distance is what "thickness" means.
+                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
+                        hnx = normal[hiy, hix, 0]
+                        hny = normal[hiy, hix, 1]
+                        hnz = normal[hiy, hix, 2]
+                        mx, my, mz = rotate3(n_to_view, hnx, hny, hnz)
+                        if mx * mx + my * my + mz * mz > 0.25:
+                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
+                        else:  # no usable normal at the hit: distance to the texel's surface point
+                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+                        c = 1.0 - smoothstep(0.0, thickness, dist)
+                        u = hx * inv_w
+                        v = hy * inv_h
+                        fx = _VIGNETTE * fh / fw
+                        fy = _VIGNETTE
+                        if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
+                            vig = 1.0  # inside the border: every smoothstep factor is 1
+                        else:
+                            vig = (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
+                                   * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
+                        conf = vig * c * c
+                        if conf > 0.0:
+                            hit_r = radiance[hiy, hix, 0]
+                            hit_g = radiance[hiy, hix, 1]
+                            hit_b = radiance[hiy, hix, 2]
+        # ---- shading: lerp(environment, hit, confidence) ----
+        er = ray_env[k, 0]
+        eg = ray_env[k, 1]
+        eb = ray_env[k, 2]
+        cr = er + (hit_r - er) * conf
+        cg = eg + (hit_g - eg) * conf
+        cb = eb + (hit_b - eb) * conf
+        # ray length to where the march stopped, depth clamped to the clip end
+        if ortho:
+            zs = min(max(hz, -clip_end), -1e-6)
+        else:
+            zs = max(hz, 1.0 / clip_end)
+        tx_, ty_, tz_ = _unproject(proj, ortho, hx, hy, zs, fw, fh)
+        qx = tx_ - vx
+        qy = ty_ - vy
+        qz = tz_ - vz
+        rx, ry, rz = rotate3(c2w, qx, qy, qz)
+        length = math.sqrt(rx * rx + ry * ry + rz * rz)
+        if not (length < 3.0e38):
+            length = 0.0
+        hpx = hx if conf > 0.0 else np.nan
+        hpy = hy if conf > 0.0 else np.nan
+        confident += conf > 0.0
+        # write the pixel and its quad copies (each target has exactly one writer)
+        for c in range(4):
+            if c == 0:
+                tr, tc = row, col
+            elif c == 1:
+                if not copy_h[row, col]:
+                    continue
+                tr, tc = row, col ^ 1
+            elif c == 2:
+                if not copy_v[row, col]:
+                    continue
+                tr, tc = row ^ 1, col
             else:
-                zs = max(hz, 1.0 / clip_end)
-            tx_, ty_, tz_ = _unproject(proj, ortho, hx, hy, zs, fw, fh)
-            qx = tx_ - vx
-            qy = ty_ - vy
-            qz = tz_ - vz
-            rx, ry, rz = rotate3(c2w, qx, qy, qz)
-            length = math.sqrt(rx * rx + ry * ry + rz * rz)
-            if not (length < 3.0e38):
-                length = 0.0
-            hpx = hx if conf > 0.0 else np.nan
-            hpy = hy if conf > 0.0 else np.nan
-            cnt += conf > 0.0
-            # write the pixel and its quad copies (each target has exactly one writer)
-            for c in range(4):
-                if c == 0:
-                    tr, tc = row, col
-                elif c == 1:
-                    if not copy_h[row, col]:
-                        continue
-                    tr, tc = row, col ^ 1
-                elif c == 2:
-                    if not copy_v[row, col]:
-                        continue
-                    tr, tc = row ^ 1, col
-                else:
-                    if not copy_d[row, col]:
-                        continue
-                    tr, tc = row ^ 1, col ^ 1
-                out_rad[tr, tc, 0] = cr
-                out_rad[tr, tc, 1] = cg
-                out_rad[tr, tc, 2] = cb
-                out_len[tr, tc] = length
-                out_conf[tr, tc] = conf
-                out_hit[tr, tc, 0] = hpx
-                out_hit[tr, tc, 1] = hpy
-        counts[b] = cnt
-    return counts.sum()
+                if not copy_d[row, col]:
+                    continue
+                tr, tc = row ^ 1, col ^ 1
+            out_rad[tr, tc, 0] = cr
+            out_rad[tr, tc, 1] = cg
+            out_rad[tr, tc, 2] = cb
+            out_len[tr, tc] = length
+            out_conf[tr, tc] = conf
+            out_hit[tr, tc, 0] = hpx
+            out_hit[tr, tc, 1] = hpy
+    return confident
 
 
 @njit(cache=True, parallel=True)
@@ -593,7 +585,6 @@ def _clear(rad, length, conf, hit):
 
 
 RAY_CHUNK = 64  # rays of one tile stay together on one thread (core/schedule.py)
-VALIDATE_BLOCKS = 64  # contiguous parts of the ray list the validation deals to the threads
 
 
 def _matrices(camera):
@@ -650,8 +641,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     out_rayhit = np.empty((n, 3), np.float32)
     slot = np.empty(n, np.int64)
     slot[order] = np.arange(n, dtype=np.int64)
-    confident = _validate_kernel(rays_in, slot, balanced_order(VALIDATE_BLOCKS), ray_o, ray_env, hit, iters,
-                                 on_screen, pyramid.data,
+    confident = _validate_kernel(rays_in, slot, ray_o, ray_env, hit, iters, on_screen, pyramid.data,
                                  pyramid.offsets, pyramid.row_stride, pyramid.levels, frame.radiance,
                                  frame.normal, proj, n_to_view, c2w3, bool(pyramid.orthographic),
                                  float(pyramid.sky_test_zm), float(cam.clip_end), classification.copy_h,

@@ -196,7 +196,7 @@ def describe() -> list[dict]:
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": {"spatial_enabled": False},
     "balanced": {"blur_enabled": False},  # with the noise-guided stops the blur buys little here
-    "high": {"samples_per_quad": 2},
+    "high": {"samples_per_quad": 2, "max_traversal_iterations": 256},
     "reference": {"samples_per_quad": 4},
 }
 

@@ -1,7 +1,6 @@
 """Accuracy study (issue 6): the reduced study runs and its table is well formed, time grows with
 samples per quad, the analytic lobe reference converges to the exact mirror, presets lie on the front."""
 import json
-import time
 
 import numpy as np
 import pytest
@@ -41,8 +40,10 @@ def test_rays_grow_with_samples_per_quad(quick):
     assert rays[0] < rays[1] < rays[2]
 
 
-def test_intersect_time_grows_with_samples_per_quad():
-    """Median over interleaved repeats (load from other jobs hits every setting alike)."""
+def test_intersect_work_grows_with_samples_per_quad():
+    """The study's time axis follows the work: more rays per quad, more Hi-Z steps traced. Counted
+    (rays, steps), not timed: a timed version of this test flaked on the shared machine (1 spq took
+    longer than 2 spq in one run); the times themselves are the bench's and the study's business."""
     from core.classify import classify_tiles
     from core.depth_pyramid import build_depth_pyramid
     from core.intersect import intersect
@@ -50,19 +51,11 @@ def test_intersect_time_grows_with_samples_per_quad():
     pyr = build_depth_pyramid(frame)
     cfgs = {s: SSSRConfig(samples_per_quad=s) for s in (1, 2, 4)}
     cls = {s: classify_tiles(frame, c) for s, c in cfgs.items()}
-    times = {s: [] for s in cfgs}
-    for s in cfgs:
-        intersect(frame, pyr, cls[s], cfgs[s], 0)   # warm
-    for i in range(9):
-        for s in cfgs:
-            t = time.perf_counter()
-            intersect(frame, pyr, cls[s], cfgs[s], i)
-            times[s].append(time.perf_counter() - t)
-    med = {s: float(np.median(v)) for s, v in times.items()}
+    steps = {s: int(intersect(frame, pyr, cls[s], cfgs[s], 0).iterations.sum()) for s in cfgs}
     assert cls[1].ray_count < cls[2].ray_count < cls[4].ray_count
-    # 4 spq traces ~2.5x the rays of 1 spq: its time must show it; neighbours may be within noise
-    assert med[4] > 1.2 * med[1], med
-    assert med[2] > 0.8 * med[1] and med[4] > 0.8 * med[2], med
+    assert steps[1] < steps[2] < steps[4], steps
+    # 4 spq traces ~2.5x the rays of 1 spq, and about as many steps per ray
+    assert steps[4] > 2.0 * steps[1], steps
 
 
 def test_lobe_reference_matches_mirror_at_low_roughness():

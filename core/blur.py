@@ -37,6 +37,7 @@ from .config import SSSRConfig
 from .denoise_common import (LANES, SAMPLE_SCALE, check_tiles, copy_rows, exp_neg_poly, f16_value, f32c, lobe_scale,
                              luminance)
 from .schedule import balanced_order
+from .temporal import history_usable
 
 BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 # Width of the luminance edge stop in expected errors of the accumulated value (SVGF uses 4 on a
@@ -188,7 +189,7 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
     elif out is rad or np.shares_memory(out, rad):
         raise ValueError("resolve_blur: out must not alias the input radiance.")
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
-    use_lum = history is not None and tuple(history.depth.shape) == (h, w)
+    use_lum = history_usable(history, h, w) is None
     if use_lum:
         nu, samp = history.noise.view(np.uint16), history.sample_count
     else:

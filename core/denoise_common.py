@@ -7,9 +7,9 @@ kernels read and write through uint16 views (f16_bits, f16_value).
 """
 from __future__ import annotations
 
-import numpy as np
 import math
 
+import numpy as np
 from numba import njit, prange
 
 from .buffers import TILE
@@ -179,14 +179,10 @@ def f16_to_f32(bits, out):
     for y in prange(h):
         for x in range(w):
             b = int(bits[y, x])
-            e = (b >> 10) & 0x1F
-            m = b & 0x3FF
-            if e == 0:
-                v = m * 5.9604644775390625e-08  # 2^-24
-            elif e == 31:
-                v = np.inf if m == 0 else np.nan
+            if (b & 0x7C00) == 0x7C00:  # exponent all ones: Inf or NaN
+                v = np.inf if (b & 0x3FF) == 0 else np.nan
             else:
-                v = float((1024 + m) << e) * 2.9802322387695312e-08  # (1024 + m) 2^(e - 25)
+                v = f16_value(b & 0x7FFF)  # the magnitude; f16_value decodes finite patterns
             out[y, x] = np.float32(-v if b & 0x8000 else v)
 
 
@@ -208,9 +204,9 @@ def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return n.astype(np.float32), r.astype(np.float32)
 
 
-def sigma_as_int(sigma: float, limit: int = 1 << 20) -> int:
-    """sigma as an int for the pow-by-squaring paths when it is a whole number <= limit, else -1."""
-    return int(sigma) if float(sigma).is_integer() and 0 <= sigma <= limit else -1
+def sigma_as_int(sigma: float) -> int:
+    """sigma as an int for the pow-by-squaring path when it is a whole number (<= 2^20), else -1."""
+    return int(sigma) if float(sigma).is_integer() and sigma <= 1 << 20 else -1
 
 
 def tiles_shape(h: int, w: int) -> tuple[int, int]:
@@ -227,7 +223,6 @@ def check_tiles(tile_flags: np.ndarray, h: int, w: int) -> np.ndarray:
 def f32c(a) -> np.ndarray:
     """Contiguous float32 view/copy (no copy when it already is one)."""
     return np.ascontiguousarray(a, dtype=np.float32)
-
 
 
 # ---- lane (SIMD) helpers ------------------------------------------------------------------------

@@ -19,10 +19,10 @@ idea of the recurrent blurs the FidelityFX denoiser slides cite (NVIDIA, "Fast D
 Self-Stabilizing Recurrent Blurs", 2020) in the place of DN1.2's variance-scaled prefilter weight:
     g(q) = exp(-|L_h(q) - L_h(c)| / (SPATIAL_GUIDE_K * sqrt(nu_c / n_c) * L_h(c)))
 L_h(p) is the history's luminance at the pixel p's own motion vector points to (rounded), nu and n
-the history's noise estimate and sample count at the centre's, (core/temporal.py step 7), so
+the history's noise estimate and sample count at the centre's (core/temporal.py step 7), so
 sqrt(nu / n) * L_h is the expected error of the history. Both are computed once per pixel into two
-planes (_guide_planes) that the taps read in place; until this session every tap took the centre's
-shift, a scattered read per tap that cost more than the rest of the guide. A single
+planes (_guide_planes) that the taps read in place; taking the centre's shift for every tap, as
+this did before, was a scattered read per tap that cost more than the rest of the guide. A single
 frame cannot tell texture from noise; the accumulated history can, and taps across a real edge of
 the history stop while taps within its noise keep full weight. Without a history there (first
 frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This replaced the earlier
@@ -48,6 +48,7 @@ from .config import SSSRConfig
 from .denoise_common import (HALTON_OFFSETS, SAMPLE_SCALE, check_tiles, copy_rows, exp_neg, f16_value, f32c,
                              lobe_scale, luminance, normal_pow, sigma_as_int)
 from .schedule import balanced_order
+from .temporal import history_usable
 
 N_TAPS = HALTON_OFFSETS.shape[0]
 
@@ -172,7 +173,7 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
     if out is None:
         out = np.empty_like(rad)
     tiles = check_tiles(classification.tile_needs_denoiser, h, w)
-    use_guide = history is not None and tuple(history.depth.shape) == (h, w)
+    use_guide = history_usable(history, h, w) is None
     glossy = np.ascontiguousarray(classification.glossy, dtype=np.bool_)
     needs = np.ascontiguousarray(classification.needs_denoiser, dtype=np.bool_)
     if use_guide:

@@ -58,8 +58,8 @@ channels, which nothing reads where n = 0 (saves the packing of about half the f
 History storage (24 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
 uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
 roughness 10 bits, +-5e-4), depth bfloat16 (2: float32's range, relative rounding <= 2^-8, 0.4 %,
-which moves the disocclusion factor of step 2 by at most 0.4 % where 10 % decides; float32 until
-this session: the 2 bytes bring the denoiser's peak under 64 B/px), sample count uint16 fixed point x64 (2), variance
+which moves the disocclusion factor of step 2 by at most 0.4 % where 10 % decides; it was float32,
+and the 2 bytes bring the denoiser's peak under 64 B/px), sample count uint16 fixed point x64 (2), variance
 float16 (2: [0, 1], relative error <= 2^-11, 0.05 %, far below the 0.002 threshold it is compared
 with) and noise float16 (2). Numba has no float16, so the kernel writes their bits through a
 uint16 view (denoise_common.f16_bits). The function returns a NEW history; its radiance and

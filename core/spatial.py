@@ -32,6 +32,14 @@ The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1
 for non-finite weights) falls back to the centre. pow by squaring for an integer sigma; the two
 exponential stops share one exp from a table (denoise_common.exp_neg). The offsets are the module's
 constant table with a constant count, so LLVM unrolls the tap loop (122 vs 135 ms single-threaded).
+
+Layout: per band of tile rows, every pixel a tap can reach (rows and columns +-3 of the band's
+flagged tiles) is copied once into a float32 record (normal, depth, guide luminance, radiance),
+with empty records (zero normal: weight 0) outside the image and at non-glossy pixels. A tap is then
+one 32-byte record at a per-quad-position offset, with no bounds, glossy or n.n' <= 0 test: 123 ->
+101 ms single-threaded on the bench frame (core/bench_denoise.py) with the same results; the stop
+arguments are float32, as the records (within 2e-7 of the float64 form). The records are band-sized
+(14 rows), so the frame's peak memory does not grow.
 A pixels-inner SIMD form (taps outer, 64-pixel lanes, as core/intersect.py's traversal) vectorised
 but ran at 11 ns per lane and tap against 8 here: the stride-3 normal and radiance loads, the
 two mirror parities and the non-denoised pixels of a tile make it do 2.6x the taps.
@@ -88,64 +96,116 @@ def _guide_planes(g_rad, g_nu, g_samp, glossy, needs, motion, has_motion, k_guid
                     inv_sigma_out[y, x] = 1.0 / sg
 
 
+# Neighbour records: per band, the rows y0 - 3 .. y1 + 3 of every pixel a tap can read, as one
+# float32 record each, with a 3-pixel border of empty records around the image.
+PAD = 3
+REC = 8
+_R_NX, _R_NY, _R_NZ, _R_DEPTH, _R_GUIDE, _R_R, _R_G, _R_B = range(REC)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _fill_records(recs, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow, xa, xb, stride):
+    """recs[(row - ry0) * stride + col + PAD] for rows ry0 .. ry0 + nrow and cols xa .. xb
+    (PAD outside the image allowed): normal, depth, guide luminance and radiance of glossy pixels;
+    empty records (zero normal, guide -1) elsewhere, which every tap weights 0 (n . n_q = 0)."""
+    h, w = depth.shape
+    for yy in range(nrow):
+        y = ry0 + yy
+        base = yy * stride + PAD
+        for x in range(xa, xb):
+            k = base + x
+            if y >= 0 and y < h and x >= 0 and x < w and glossy[y, x]:
+                recs[k, _R_NX] = normal[y, x, 0]
+                recs[k, _R_NY] = normal[y, x, 1]
+                recs[k, _R_NZ] = normal[y, x, 2]
+                recs[k, _R_DEPTH] = depth[y, x]
+                recs[k, _R_GUIDE] = g_lum[y, x] if use_guide else np.float32(-1.0)
+                recs[k, _R_R] = rad[y, x, 0]
+                recs[k, _R_G] = rad[y, x, 1]
+                recs[k, _R_B] = rad[y, x, 2]
+            else:
+                for c in range(REC):
+                    recs[k, c] = np.float32(0.0)
+                recs[k, _R_GUIDE] = np.float32(-1.0)
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
 def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, nsig_int, inv_dsig, r_full,
                     out, bands, g_lum, g_isg, use_guide):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
+    stride = w + 2 * PAD
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        cnt = 0
+        tx_lo = tw
+        tx_hi = -1
         for tx in range(tw):
+            if tiles[ty, tx]:
+                tx_lo = min(tx_lo, tx)
+                tx_hi = tx
+        if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
+            touched[ty] = 0
+            continue
+        # the records the band's taps can reach: one contiguous 32-byte record per tap, no bounds
+        # or glossy test (empty records weigh 0)
+        ry0 = y0 - PAD
+        nrow = y1 - y0 + 2 * PAD
+        xa = tx_lo * TILE - PAD
+        xb = min((tx_hi + 1) * TILE, w) + PAD
+        recs = np.empty((nrow * stride, REC), np.float32)
+        _fill_records(recs, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow, xa, xb, stride)
+        offs = np.empty((4, N_TAPS), np.int64)  # per quad position (y & 1, x & 1): record offsets
+        for p in range(4):
+            sx = 2 * (p & 1) - 1
+            sy = 2 * (p >> 1) - 1
+            for k in range(N_TAPS):
+                offs[p, k] = sy * HALTON_OFFSETS[k, 1] * stride + sx * HALTON_OFFSETS[k, 0]
+        cnt = 0
+        for tx in range(tx_lo, tx_hi + 1):
             if not tiles[ty, tx]:
                 continue
             x0 = tx * TILE
             x1 = min(x0 + TILE, w)
             for y in range(y0, y1):
-                sy = 2 * (y & 1) - 1
+                crow = (y - ry0) * stride + PAD
                 for x in range(x0, x1):
                     if not needs[y, x]:
                         continue
                     cnt += 1
-                    sx = 2 * (x & 1) - 1
-                    dc = float(depth[y, x])
-                    nx = normal[y, x, 0]
-                    ny = normal[y, x, 1]
-                    nz = normal[y, x, 2]
-                    ar = float(rad[y, x, 0])
-                    ag = float(rad[y, x, 1])
-                    ab = float(rad[y, x, 2])
+                    c = crow + x
+                    par = ((y & 1) << 1) | (x & 1)
+                    nx = recs[c, _R_NX]
+                    ny = recs[c, _R_NY]
+                    nz = recs[c, _R_NZ]
+                    dc = recs[c, _R_DEPTH]
+                    ar = float(recs[c, _R_R])
+                    ag = float(recs[c, _R_G])
+                    ab = float(recs[c, _R_B])
                     ws = 1.0
-                    inv_dc = (1.0 / dc if dc > 1e-30 else 0.0) * inv_dsig
+                    inv_dc = np.float32((1.0 / float(dc) if dc > 1e-30 else 0.0) * inv_dsig)
                     lobe = lobe_scale(float(rough[y, x]), r_full)
                     # history guide (module docstring): on when the centre has a width for it
-                    lgc = float(g_lum[y, x]) if use_guide else -1.0
-                    isg = float(g_isg[y, x]) if use_guide else 0.0
-                    guide = isg > 0.0
+                    lgc = recs[c, _R_GUIDE]
+                    isg = g_isg[y, x] if use_guide else np.float32(0.0)
+                    if not (isg > 0.0):
+                        isg = np.float32(0.0)
                     for k in range(N_TAPS):  # the global table and a constant count: unrolled
-                        qx = x + sx * HALTON_OFFSETS[k, 0]
-                        qy = y + sy * HALTON_OFFSETS[k, 1]
-                        if qx < 0 or qy < 0 or qx >= w or qy >= h or not glossy[qy, qx]:
-                            continue
-                        nd = nx * normal[qy, qx, 0] + ny * normal[qy, qx, 1] + nz * normal[qy, qx, 2]
-                        if nd <= 0.0:
-                            continue
-                        rel = (dc - float(depth[qy, qx])) * inv_dc
-                        e = 0.5 * rel * rel  # both exponential stops in one exp
-                        if guide:
-                            lq = float(g_lum[qy, qx])
-                            if lq >= 0.0:
-                                e += abs(lq - lgc) * isg
-                        wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(e)
-                        if wq <= 0.0:
-                            continue
-                        ar += wq * rad[qy, qx, 0]
-                        ag += wq * rad[qy, qx, 1]
-                        ab += wq * rad[qy, qx, 2]
+                        q = c + offs[par, k]
+                        nd = nx * recs[q, _R_NX] + ny * recs[q, _R_NY] + nz * recs[q, _R_NZ]
+                        # float32 stop arguments: the records are float32 already
+                        rel = (dc - recs[q, _R_DEPTH]) * inv_dc
+                        lq = recs[q, _R_GUIDE]
+                        e = np.float32(0.5) * rel * rel + (abs(lq - lgc) * isg if lq >= np.float32(0.0)
+                                                           else np.float32(0.0))
+                        # both exponential stops in one exp; nd <= 0 (and empty records) -> 0
+                        wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(float(e))
+                        ar += wq * recs[q, _R_R]
+                        ag += wq * recs[q, _R_G]
+                        ab += wq * recs[q, _R_B]
                         ws += wq
                     # ws >= 1 (centre). Accumulating in float64 keeps the weighted mean within
                     # float64 rounding of [min, max] of the taps, and rounding to the nearest

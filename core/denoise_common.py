@@ -7,10 +7,10 @@ kernels read and write through uint16 views (f16_bits, f16_value).
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit, prange, types
+from numba.extending import intrinsic
 
 from .buffers import TILE
 
@@ -111,24 +111,30 @@ def lobe_scale(r, r_full):
 NOISE_MAX = 16.0
 
 
+@intrinsic
+def f64_bits(typingctx, v):
+    """The IEEE bit pattern of a float64 as an int64 (a register move; Numba has no scalar view)."""
+    if not isinstance(v, types.Float) or v.bitwidth != 64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.int64))
+    return types.int64(types.float64), codegen
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def f16_bits(v):
-    """float16 bit pattern (uint16) of v >= 0, rounded to nearest; clamped to [0, 65504]; NaN -> 0."""
+    """float16 bit pattern (uint16) of v >= 0, rounded to nearest (halfway up); clamped to
+    [0, 65504]; NaN -> 0. Normal results come from v's float64 bits: the top 10 of its 52
+    mantissa bits, rounded, carry into the exponent by the integer add (no frexp call)."""
     if not (v > 0.0):
         return np.uint16(0)
     if v >= 65504.0:
         return np.uint16(0x7BFF)
     if v < 6.103515625e-05:  # subnormal: multiples of 2^-24
         return np.uint16(int(v * 16777216.0 + 0.5))
-    m, e = math.frexp(v)  # v = m 2^e, m in [0.5, 1)
-    ex = e + 14
-    mant = int((m * 2.0 - 1.0) * 1024.0 + 0.5)
-    if mant >= 1024:
-        mant = 0
-        ex += 1
-    if ex >= 31:
-        return np.uint16(0x7BFF)
-    return np.uint16((ex << 10) | mant)
+    b = f64_bits(v) + (1 << 41)  # half of the 42 dropped bits' unit
+    return np.uint16((b >> 42) - ((1023 - 15) << 10))
 
 
 @njit(cache=True, error_model="numpy", inline="always")

@@ -161,8 +161,9 @@ def _unpack_nr(b):
         uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
         v = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
         u = uu
-    ln = np.sqrt(u * u + v * v + z * z)  # >= 1/sqrt(3) on the octahedron
-    inv = 1.0 / ln
+    # |(u, v, z)| >= 1/sqrt(3) on the octahedron; float32 square root and division (relative error
+    # ~1e-7, far below the 11-bit quantisation): 4 or 8 per pixel, the fetch's costliest part
+    inv = float(np.float32(1.0) / np.sqrt(np.float32(u * u + v * v + z * z)))
     return u * inv, v * inv, z * inv, r
 
 
@@ -171,8 +172,9 @@ def _pack_nr(nx, ny, nz, r):
     l1 = abs(nx) + abs(ny) + abs(nz)
     if not (l1 > 1e-20):  # no normal (sky / sanitised): store +z
         nx, ny, nz, l1 = 0.0, 0.0, 1.0, 1.0
-    u = nx / l1
-    v = ny / l1
+    il = 1.0 / l1
+    u = nx * il
+    v = ny * il
     if nz < 0.0:
         uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
         v = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
@@ -432,9 +434,10 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                 c1 = m1 + p1 * sb_
                 c2 = m2 + p2 * sb_
                 # accumulate
-                cap = min(max_samples, max(8.0, max_samples * (1.0 - np.exp(-100.0 * alpha[y, x]))))
+                cap = min(max_samples, max(8.0, max_samples * (1.0 - exp_neg(100.0 * alpha[y, x]))))
                 n = min(cap, k_n * k_f + 1.0)
-                hw_ = min(1.0 - 1.0 / n, stability)
+                inv_n = 1.0 / n  # n >= 1
+                hw_ = min(1.0 - inv_n, stability)
                 f0 = float(r0)
                 f1 = float(g0)
                 f2 = float(b0)
@@ -460,7 +463,7 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                 dd = max(abs(f0 - c0) / max(0.5 * (f0 + c0), lum_floor),
                          max(abs(f1 - c1) / max(0.5 * (f1 + c1), lum_floor),
                              abs(f2 - c2) / max(0.5 * (f2 + c2), lum_floor)))
-                o_nu[y, x] = f16_bits(min(k_nu + (min(dd * dd, NOISE_MAX) - k_nu) / n, NOISE_MAX))
+                o_nu[y, x] = f16_bits(min(k_nu + (min(dd * dd, NOISE_MAX) - k_nu) * inv_n, NOISE_MAX))
     return counts.sum(axis=0)
 
 

@@ -16,14 +16,19 @@ L_c is the expected error of the accumulated value, so the blur removes what is 
 without flattening detail the history has resolved. For n <= 1 (no temporal estimate yet) the stop
 is off: DN1.0's blur. This replaced a max(0.1, 1/n) shrink of all neighbour weights.
 
-The centre has weight 36/256, so the weight sum never vanishes; float64 accumulation rounded once
-to float32 keeps the result within [min, max] of the contributing taps.
+The centre has weight 36/256, so the weight sum never vanishes. Weights and sums are float32; the
+sums' rounding could step a few ulps past the taps' values, so each lane also tracks [min, max] of
+its contributing taps (weight > 0) and the result is clamped to it: the output stays within the
+range of what it averages, exactly.
 
 Layout (the traversal-lane pattern of core/intersect.py): per band, the radiance and luminance of its
 rows +-2 are copied into contiguous per-channel planes; each row of a run of flagged tiles is done
 in chunks of LANES pixels with the 24 taps outer and the pixels inner, every weight branch-free
 (exp by denoise_common.exp_neg_poly), so LLVM vectorises the pixel loop: 104 -> 71 ms
-single-threaded on the bench frame, same results within the weights' 5e-6.
+single-threaded on the bench frame, same results within the weights' 5e-6. In float32 (8 lanes
+instead of 4) with the range clamp, 70 -> 50 ms, within 4e-6 of the float64 form. The lane state
+is one 2D array per kind (centre, sums, range): as 14 separate arrays LLVM needed more run-time
+overlap checks than it allows and did not vectorise at all (181 ms).
 """
 from __future__ import annotations
 
@@ -51,7 +56,14 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
     step = s_max > s_min  # else the roughness stop is a step at s_max (smoothstep's degenerate case)
-    inv_range = 1.0 / (s_max - s_min) if step else 0.0
+    # float32 lane math: 8 vector lanes where float64 gives 4 (module docstring)
+    inv_range = np.float32(1.0 / (s_max - s_min) if step else 0.0)
+    s_min32 = np.float32(s_min)
+    s_max32 = np.float32(s_max)
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
+    two = np.float32(2.0)
+    three = np.float32(3.0)
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
@@ -81,14 +93,11 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                 p_g[yy * w + xx] = b
                 p_b[yy * w + xx] = c
                 p_l[yy * w + xx] = luminance(float(a), float(b), float(c))
-        c_r = np.empty(LANES)  # lane state: one row of LANES pixels
-        c_lobe = np.empty(LANES)
-        c_l = np.empty(LANES)
-        c_isl = np.empty(LANES)
-        a_r = np.empty(LANES)
-        a_g = np.empty(LANES)
-        a_b = np.empty(LANES)
-        a_w = np.empty(LANES)
+        # lane state of one row of LANES pixels, one 2D array per kind: LLVM then needs no
+        # run-time overlap checks between them, which beyond 8 stop it vectorising
+        cen = np.empty((4, LANES), np.float32)  # centre roughness, lobe scale, luminance, 1 / stop width
+        acc = np.empty((4, LANES), np.float32)  # weighted sums r, g, b and the weight sum
+        rng = np.empty((6, LANES), np.float32)  # range of the contributing taps: the clamp below
         cnt = 0
         tx = 0
         while tx < tw:
@@ -110,24 +119,27 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                     if nneed == 0:
                         continue
                     cnt += nneed
-                    wc = BINOMIAL5[2] * BINOMIAL5[2]  # the centre always counts fully
+                    wc = np.float32(BINOMIAL5[2] * BINOMIAL5[2])  # the centre always counts fully
                     crow = np.uint64((y - ly0) * w + xa)
                     for i in range(np.uint64(n)):
                         x = np.uint64(xa) + i
                         rc = float(rough[y, x])
-                        c_r[i] = rc
-                        c_lobe[i] = lobe_scale(rc, r_full)
+                        cen[0, i] = rough[y, x]
+                        cen[1, i] = lobe_scale(rc, r_full)
                         lc = float(p_l[crow + i])
-                        c_l[i] = lc
+                        cen[2, i] = p_l[crow + i]
                         isl = 0.0  # 0: luminance stop off (exp(-0) = 1)
                         if use_lum and samp[y, x] > SAMPLE_SCALE:
                             sl = k_lum * np.sqrt(f16_value(nu[y, x]) / (samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
                             isl = 1.0 / sl if sl > 1e-30 else 0.0
-                        c_isl[i] = isl
-                        a_r[i] = wc * p_r[crow + i]
-                        a_g[i] = wc * p_g[crow + i]
-                        a_b[i] = wc * p_b[crow + i]
-                        a_w[i] = wc
+                        cen[3, i] = isl
+                        acc[0, i] = wc * p_r[crow + i]
+                        acc[1, i] = wc * p_g[crow + i]
+                        acc[2, i] = wc * p_b[crow + i]
+                        acc[3, i] = wc
+                        rng[0, i] = rng[3, i] = p_r[crow + i]
+                        rng[1, i] = rng[4, i] = p_g[crow + i]
+                        rng[2, i] = rng[5, i] = p_b[crow + i]
                     for j in range(-2, 3):
                         qy = y + j
                         if qy < 0 or qy >= h:
@@ -135,7 +147,7 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                         for di in range(-2, 3):
                             if di == 0 and j == 0:
                                 continue
-                            kq = BINOMIAL5[j + 2] * BINOMIAL5[di + 2]
+                            kq = np.float32(BINOMIAL5[j + 2] * BINOMIAL5[di + 2])
                             i0 = max(0, -(xa + di))
                             i1 = min(n, w - (xa + di))
                             if i1 <= i0:
@@ -148,27 +160,52 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                             for jj in range(np.uint64(i1 - i0)):
                                 i = u0 + jj
                                 q = qb + jj
-                                dr = abs(float(rough[qy, q]) - c_r[i])
+                                dr = abs(rough[qy, q] - cen[0, i])
                                 if step:
-                                    t = (dr - s_min) * inv_range
-                                    t = t if t > 0.0 else 0.0  # ternaries: Numba's min/max do not vectorise
-                                    t = t if t < 1.0 else 1.0
-                                    stop = 1.0 - t * t * (3.0 - 2.0 * t)
+                                    t = (dr - s_min32) * inv_range
+                                    t = t if t > zero else zero  # ternaries: Numba's min/max do not vectorise
+                                    t = t if t < one else one
+                                    stop = one - t * t * (three - two * t)
                                 else:
-                                    stop = 0.0 if dr >= s_max else 1.0
-                                e = abs(float(p_l[prow + jj]) - c_l[i]) * c_isl[i]
-                                wq = kq * c_lobe[i] * stop * exp_neg_poly(e) if needs[qy, q] else 0.0
-                                a_r[i] += wq * p_r[prow + jj]
-                                a_g[i] += wq * p_g[prow + jj]
-                                a_b[i] += wq * p_b[prow + jj]
-                                a_w[i] += wq
+                                    stop = zero if dr >= s_max32 else one
+                                e = abs(p_l[prow + jj] - cen[2, i]) * cen[3, i]
+                                wq = kq * cen[1, i] * stop * exp_neg_poly(e) if needs[qy, q] else zero
+                                vr = p_r[prow + jj]
+                                vg = p_g[prow + jj]
+                                vb = p_b[prow + jj]
+                                acc[0, i] += wq * vr
+                                acc[1, i] += wq * vg
+                                acc[2, i] += wq * vb
+                                acc[3, i] += wq
+                                # selects of loaded values (a load inside a branch, or `and`,
+                                # stops LLVM's vectoriser): the taps' range for the clamp below
+                                take = wq > zero
+                                l0 = rng[0, i]
+                                l1 = rng[1, i]
+                                l2 = rng[2, i]
+                                h0 = rng[3, i]
+                                h1 = rng[4, i]
+                                h2 = rng[5, i]
+                                m = vr if take else l0
+                                rng[0, i] = m if m < l0 else l0
+                                m = vg if take else l1
+                                rng[1, i] = m if m < l1 else l1
+                                m = vb if take else l2
+                                rng[2, i] = m if m < l2 else l2
+                                m = vr if take else h0
+                                rng[3, i] = m if m > h0 else h0
+                                m = vg if take else h1
+                                rng[4, i] = m if m > h1 else h1
+                                m = vb if take else h2
+                                rng[5, i] = m if m > h2 else h2
                     for i in range(n):
                         x = xa + i
                         if needs[y, x]:
-                            inv = 1.0 / a_w[i]  # >= the centre's 36/256
-                            out[y, x, 0] = np.float32(a_r[i] * inv)
-                            out[y, x, 1] = np.float32(a_g[i] * inv)
-                            out[y, x, 2] = np.float32(a_b[i] * inv)
+                            inv = 1.0 / float(acc[3, i])  # >= the centre's 36/256
+                            # float32 sums can round a few ulps past the taps' range: clamp
+                            out[y, x, 0] = np.float32(min(max(float(acc[0, i]) * inv, float(rng[0, i])), float(rng[3, i])))
+                            out[y, x, 1] = np.float32(min(max(float(acc[1, i]) * inv, float(rng[1, i])), float(rng[4, i])))
+                            out[y, x, 2] = np.float32(min(max(float(acc[2, i]) * inv, float(rng[2, i])), float(rng[5, i])))
         touched[ty] = cnt
     return touched.sum()
 

@@ -8,6 +8,8 @@ kernels read and write through uint16 views (f16_bits, f16_value).
 from __future__ import annotations
 
 
+import math
+
 import numpy as np
 from numba import njit, prange, types
 from numba.extending import intrinsic
@@ -238,19 +240,26 @@ def f32c(a) -> np.ndarray:
 LANES = 64
 
 
+_F32_RANGE = np.float32(EXP_RANGE)
+_F32_TAYLOR = tuple(np.float32(1.0 / math.factorial(k)) for k in range(9))  # 1/k!, k = 0 .. 8
+_F32_ZERO = np.float32(0.0)
+_F32_SCALE = np.float32(1.0 / 64.0)
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def exp_neg_poly(e):
-    """exp(-e) for e >= 0 without a table or libm call, so loops calling it vectorise: a degree-8
-    Taylor polynomial of exp(-e/64), squared six times (relative error < 5e-6 below EXP_RANGE);
-    exactly 1 at 0, 0 at and beyond EXP_RANGE (as exp_neg) and for NaN."""
-    y = e if e > 0.0 else 0.0  # NaN -> 0; ternaries, not min/max: Numba's min/max stop LLVM vectorising
-    y = (y if y < EXP_RANGE else EXP_RANGE) * (1.0 / 64.0)
-    p = 1.0 - y * (1.0 - y * (0.5 - y * (1.0 / 6.0 - y * (1.0 / 24.0 - y * (1.0 / 120.0 - y * (
-        1.0 / 720.0 - y * (1.0 / 5040.0 - y * (1.0 / 40320.0))))))))
+    """exp(-e) for float32 e >= 0 in float32, without a table or libm call, so loops calling it
+    vectorise (8 float32 lanes where float64 gives 4): a degree-8 Taylor polynomial of exp(-e/64),
+    squared six times (relative error < 7e-6 for e <= 20, 1.5e-5 up to EXP_RANGE, mostly the
+    squarings' float32 rounding); exactly 1 at 0, 0 at and beyond EXP_RANGE (as exp_neg) and for NaN."""
+    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _F32_TAYLOR
+    y = e if e > _F32_ZERO else _F32_ZERO  # NaN -> 0; ternaries, not min/max: Numba's min/max stop LLVM vectorising
+    y = (y if y < _F32_RANGE else _F32_RANGE) * _F32_SCALE
+    p = c0 - y * (c1 - y * (c2 - y * (c3 - y * (c4 - y * (c5 - y * (c6 - y * (c7 - y * c8)))))))
     p *= p
     p *= p
     p *= p
     p *= p
     p *= p
     p *= p
-    return p if e < EXP_RANGE else 0.0
+    return p if e < _F32_RANGE else _F32_ZERO

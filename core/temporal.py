@@ -425,11 +425,19 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                 p0 = k_r - m0
                 p1 = k_g - m1
                 p2 = k_b - m2
-                s3 = _clip_ratio(p0, p1, p2, clip_scale * t0 + 1e-7 * (1.0 + m0),
-                                 clip_scale * t1 + 1e-7 * (1.0 + m1), clip_scale * t2 + 1e-7 * (1.0 + m2))
-                sb_ = _clip_ratio(p0, p1, p2, clip_scale * np.sqrt(t0 * t0 + k_nu * m0 * m0) + 1e-7 * (1.0 + m0),
-                                  clip_scale * np.sqrt(t1 * t1 + k_nu * m1 * m1) + 1e-7 * (1.0 + m1),
-                                  clip_scale * np.sqrt(t2 * t2 + k_nu * m2 * m2) + 1e-7 * (1.0 + m2))
+                e0 = clip_scale * t0 + 1e-7 * (1.0 + m0)
+                e1 = clip_scale * t1 + 1e-7 * (1.0 + m1)
+                e2 = clip_scale * t2 + 1e-7 * (1.0 + m2)
+                if abs(p0) <= e0 and abs(p1) <= e1 and abs(p2) <= e2:
+                    # inside DN1.0's box, so inside the wider blend box too: no clip (saves the
+                    # ratios' six divisions and three square roots)
+                    s3 = 1.0
+                    sb_ = 1.0
+                else:
+                    s3 = _clip_ratio(p0, p1, p2, e0, e1, e2)
+                    sb_ = _clip_ratio(p0, p1, p2, clip_scale * np.sqrt(t0 * t0 + k_nu * m0 * m0) + 1e-7 * (1.0 + m0),
+                                      clip_scale * np.sqrt(t1 * t1 + k_nu * m1 * m1) + 1e-7 * (1.0 + m1),
+                                      clip_scale * np.sqrt(t2 * t2 + k_nu * m2 * m2) + 1e-7 * (1.0 + m2))
                 c0 = m0 + p0 * sb_
                 c1 = m1 + p1 * sb_
                 c2 = m2 + p2 * sb_

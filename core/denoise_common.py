@@ -125,18 +125,22 @@ def f64_bits(typingctx, v):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def f16_code(v):
+    """float16 bit pattern of v >= 0 as an int64, rounded to nearest (halfway up); clamped to
+    [0, 65504]; NaN -> 0. Without branches (every case is computed, then selected), so loops
+    calling it vectorise. Normal results come from v's float64 bits: the top 10 of its 52 mantissa
+    bits, rounded, carry into the exponent by the integer add (no frexp call)."""
+    normal = ((f64_bits(v) + (1 << 41)) >> 42) - ((1023 - 15) << 10)  # half of the 42 dropped bits' unit
+    small = v if v < 6.103515625e-05 else 0.0  # subnormal: multiples of 2^-24 (NaN -> 0.0)
+    code = normal if v >= 6.103515625e-05 else int(small * 16777216.0 + 0.5)
+    code = 0x7BFF if v >= 65504.0 else code
+    return code if v > 0.0 else 0
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def f16_bits(v):
-    """float16 bit pattern (uint16) of v >= 0, rounded to nearest (halfway up); clamped to
-    [0, 65504]; NaN -> 0. Normal results come from v's float64 bits: the top 10 of its 52
-    mantissa bits, rounded, carry into the exponent by the integer add (no frexp call)."""
-    if not (v > 0.0):
-        return np.uint16(0)
-    if v >= 65504.0:
-        return np.uint16(0x7BFF)
-    if v < 6.103515625e-05:  # subnormal: multiples of 2^-24
-        return np.uint16(int(v * 16777216.0 + 0.5))
-    b = f64_bits(v) + (1 << 41)  # half of the 42 dropped bits' unit
-    return np.uint16((b >> 42) - ((1023 - 15) << 10))
+    """f16_code(v) as the uint16 a float16 array's uint16 view stores."""
+    return np.uint16(f16_code(v))
 
 
 @njit(cache=True, error_model="numpy", inline="always")

@@ -55,6 +55,12 @@ at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway)
 Non-glossy pixels pass through with n = 0 (no history) and zeros in the normal, roughness and depth
 channels, which nothing reads where n = 0 (saves the packing of about half the frame).
 
+Layout: per row, the fetches and the choice (steps 1-3) and the 3x3 box run per pixel; steps 4-7
+for each run of reprojected pixels then run as lanes (the results of the pixel pass stored per
+row, the arithmetic without branches, float16 codes included), which LLVM vectorises: 145 -> 135
+ms single-threaded on the bench frame, bit-identical. Its fourteen divisions and six square roots
+per pixel were most of the scalar tail's 63 ms.
+
 History storage (24 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
 uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
 roughness 10 bits, +-5e-4), depth bfloat16 (2: float32's range, relative rounding <= 2^-8, 0.4 %,
@@ -79,7 +85,8 @@ from .buffers import TILE, Classification
 from .camera import Camera, unproject_point
 from .config import SSSRConfig
 from .denoise_common import (NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value, check_tiles, decode_bf16,
-                             decode_normal_roughness, exp_neg, f16_bits, f16_value, f32c, smoothstep)
+                             decode_normal_roughness, exp_neg, f16_bits, f16_code, f16_value, f32c,
+                             smoothstep)
 from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
@@ -90,6 +97,10 @@ TEXEL_EXPONENT = float(-np.log(TEXEL_THRESHOLD))
 NORMAL_SIMILARITY_THRESHOLD = 0.9999  # DN1.2 parallax choice
 ROUGHNESS_STOP = (0.01, 0.1)       # SSSR1.0 temporal roughness weight, on perceptual roughness
 INV_SAMPLE_SCALE = 1.0 / SAMPLE_SCALE
+# lane rows of the temporal tail (_temporal_kernel): inputs and results
+(_L_KR, _L_KG, _L_KB, _L_KN, _L_NU, _L_CAP, _L_F0, _L_F1, _L_F2, _L_M0, _L_M1, _L_M2, _L_T0, _L_T1,
+ _L_T2, _L_COUNT) = range(16)
+_RES_R, _RES_G, _RES_B, _RES_N, _RES_VAR, _RES_NU, _RES_COUNT = range(7)
 # per-band counters
 _C_TOUCHED, _C_HIT, _C_SURFACE, _C_REJECTED, _C_OFFSCREEN = range(5)
 
@@ -303,9 +314,20 @@ def _box3(rad, glossy, x, y, w, h):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def _lo(a, b):
+    return a if a < b else b  # ternaries, not min/max: Numba's min/max stop LLVM vectorising
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _hi(a, b):
+    return a if a > b else b
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def _clip_ratio(p0, p1, p2, e0, e1, e2):
-    """ClipAABB's scale: 1 / max |offset / extent| when > 1, else 1 (extents > 0)."""
-    ratio = max(abs(p0) / e0, max(abs(p1) / e1, abs(p2) / e2))
+    """ClipAABB's scale: 1 / max |offset / extent| when > 1, else 1 (extents > 0); branch-free
+    for the lane tail."""
+    ratio = _hi(abs(p0) / e0, _hi(abs(p1) / e1, abs(p2) / e2))
     return 1.0 / ratio if ratio > 1.0 else 1.0
 
 
@@ -330,8 +352,15 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
     f16_one = f16_bits(1.0)
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
+        # the tail of step 4-7 runs as lanes over each row's runs of reprojected pixels: per pixel
+        # the fetch's result, the current value and the 3x3 box (lane), then the arithmetic without
+        # branches, which LLVM vectorises (res); one 2D array each, so LLVM needs one overlap check
+        lane = np.empty((_L_COUNT, w))
+        res = np.empty((_RES_COUNT, w))
+        taken = np.empty(w, np.bool_)
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
             for x in range(w):
+                taken[x] = False
                 r0 = rad[y, x, 0]
                 g0 = rad[y, x, 1]
                 b0 = rad[y, x, 2]
@@ -419,59 +448,86 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                         counts[ty, _C_OFFSCREEN] += 1
                     continue
                 # clip boxes (step 4): DN1.0's 3x3 box for the change detector, widened by the
-                # history's noise estimate for the blend
+                # history's noise estimate for the blend; the rest in the lane tail below
                 m0, m1, m2, t0, t1, t2 = _box3(rad, glossy, x, y, w, h)
-                k_nu = min(max(k_nu, 0.0), NOISE_MAX)
-                p0 = k_r - m0
-                p1 = k_g - m1
-                p2 = k_b - m2
-                e0 = clip_scale * t0 + 1e-7 * (1.0 + m0)
-                e1 = clip_scale * t1 + 1e-7 * (1.0 + m1)
-                e2 = clip_scale * t2 + 1e-7 * (1.0 + m2)
-                if abs(p0) <= e0 and abs(p1) <= e1 and abs(p2) <= e2:
-                    # inside DN1.0's box, so inside the wider blend box too: no clip (saves the
-                    # ratios' six divisions and three square roots)
-                    s3 = 1.0
-                    sb_ = 1.0
-                else:
-                    s3 = _clip_ratio(p0, p1, p2, e0, e1, e2)
+                taken[x] = True
+                lane[_L_KR, x] = k_r
+                lane[_L_KG, x] = k_g
+                lane[_L_KB, x] = k_b
+                lane[_L_KN, x] = k_n * k_f
+                lane[_L_NU, x] = min(max(k_nu, 0.0), NOISE_MAX)
+                lane[_L_CAP, x] = min(max_samples, max(8.0, max_samples * (1.0 - exp_neg(100.0 * alpha[y, x]))))
+                lane[_L_F0, x] = r0
+                lane[_L_F1, x] = g0
+                lane[_L_F2, x] = b0
+                lane[_L_M0, x] = m0
+                lane[_L_M1, x] = m1
+                lane[_L_M2, x] = m2
+                lane[_L_T0, x] = t0
+                lane[_L_T1, x] = t1
+                lane[_L_T2, x] = t2
+            x = 0
+            while x < w:
+                if not taken[x]:
+                    x += 1
+                    continue
+                xe = x  # a run of reprojected pixels
+                while xe < w and taken[xe]:
+                    xe += 1
+                for i in range(np.uint64(x), np.uint64(xe)):  # unsigned: no negative-index wrap
+                    k_r = lane[_L_KR, i]
+                    k_g = lane[_L_KG, i]
+                    k_b = lane[_L_KB, i]
+                    k_nu = lane[_L_NU, i]
+                    m0 = lane[_L_M0, i]
+                    m1 = lane[_L_M1, i]
+                    m2 = lane[_L_M2, i]
+                    t0 = lane[_L_T0, i]
+                    t1 = lane[_L_T1, i]
+                    t2 = lane[_L_T2, i]
+                    p0 = k_r - m0
+                    p1 = k_g - m1
+                    p2 = k_b - m2
+                    s3 = _clip_ratio(p0, p1, p2, clip_scale * t0 + 1e-7 * (1.0 + m0),
+                                      clip_scale * t1 + 1e-7 * (1.0 + m1), clip_scale * t2 + 1e-7 * (1.0 + m2))
                     sb_ = _clip_ratio(p0, p1, p2, clip_scale * np.sqrt(t0 * t0 + k_nu * m0 * m0) + 1e-7 * (1.0 + m0),
-                                      clip_scale * np.sqrt(t1 * t1 + k_nu * m1 * m1) + 1e-7 * (1.0 + m1),
-                                      clip_scale * np.sqrt(t2 * t2 + k_nu * m2 * m2) + 1e-7 * (1.0 + m2))
-                c0 = m0 + p0 * sb_
-                c1 = m1 + p1 * sb_
-                c2 = m2 + p2 * sb_
-                # accumulate
-                cap = min(max_samples, max(8.0, max_samples * (1.0 - exp_neg(100.0 * alpha[y, x]))))
-                n = min(cap, k_n * k_f + 1.0)
-                inv_n = 1.0 / n  # n >= 1
-                hw_ = min(1.0 - inv_n, stability)
-                f0 = float(r0)
-                f1 = float(g0)
-                f2 = float(b0)
-                out0 = f0 + hw_ * (c0 - f0)
-                out1 = f1 + hw_ * (c1 - f1)
-                out2 = f2 + hw_ * (c2 - f2)
-                # rounding guard: stay between the current value and the clipped history
-                out0 = min(max(out0, min(f0, c0)), max(f0, c0))
-                out1 = min(max(out1, min(f1, c1)), max(f1, c1))
-                out2 = min(max(out2, min(f2, c2)), max(f2, c2))
-                o_rad[y, x, 0] = np.float32(out0)
-                o_rad[y, x, 1] = np.float32(out1)
-                o_rad[y, x, 2] = np.float32(out2)
-                o_samp[y, x] = np.uint16(n * SAMPLE_SCALE + 0.5)
-                # temporal variance (step 6) from the blend with the 3x3-clipped history
-                ls = 0.299 * f0 + 0.587 * f1 + 0.114 * f2
-                l3 = 0.299 * (m0 + p0 * s3) + 0.587 * (m1 + p1 * s3) + 0.114 * (m2 + p2 * s3)
-                lo = ls + hw_ * (l3 - ls)
-                lh = 0.299 * k_r + 0.587 * k_g + 0.114 * k_b
-                rel = abs(lo - lh) / max(max(lo, lh), lum_floor)
-                o_var[y, x] = f16_bits(min(rel * rel, 1.0))
-                # noise estimate (step 7)
-                dd = max(abs(f0 - c0) / max(0.5 * (f0 + c0), lum_floor),
-                         max(abs(f1 - c1) / max(0.5 * (f1 + c1), lum_floor),
-                             abs(f2 - c2) / max(0.5 * (f2 + c2), lum_floor)))
-                o_nu[y, x] = f16_bits(min(k_nu + (min(dd * dd, NOISE_MAX) - k_nu) * inv_n, NOISE_MAX))
+                                       clip_scale * np.sqrt(t1 * t1 + k_nu * m1 * m1) + 1e-7 * (1.0 + m1),
+                                       clip_scale * np.sqrt(t2 * t2 + k_nu * m2 * m2) + 1e-7 * (1.0 + m2))
+                    c0 = m0 + p0 * sb_
+                    c1 = m1 + p1 * sb_
+                    c2 = m2 + p2 * sb_
+                    # accumulate (step 5)
+                    n = _lo(lane[_L_CAP, i], lane[_L_KN, i] + 1.0)
+                    inv_n = 1.0 / n  # n >= 1
+                    hw_ = _lo(1.0 - inv_n, stability)
+                    f0 = lane[_L_F0, i]
+                    f1 = lane[_L_F1, i]
+                    f2 = lane[_L_F2, i]
+                    # rounding guard: stay between the current value and the clipped history
+                    res[_RES_R, i] = _lo(_hi(f0 + hw_ * (c0 - f0), _lo(f0, c0)), _hi(f0, c0))
+                    res[_RES_G, i] = _lo(_hi(f1 + hw_ * (c1 - f1), _lo(f1, c1)), _hi(f1, c1))
+                    res[_RES_B, i] = _lo(_hi(f2 + hw_ * (c2 - f2), _lo(f2, c2)), _hi(f2, c2))
+                    res[_RES_N, i] = n
+                    # temporal variance (step 6) from the blend with the 3x3-clipped history
+                    ls = 0.299 * f0 + 0.587 * f1 + 0.114 * f2
+                    l3 = 0.299 * (m0 + p0 * s3) + 0.587 * (m1 + p1 * s3) + 0.114 * (m2 + p2 * s3)
+                    lo = ls + hw_ * (l3 - ls)
+                    lh = 0.299 * k_r + 0.587 * k_g + 0.114 * k_b
+                    rel = abs(lo - lh) / _hi(_hi(lo, lh), lum_floor)
+                    res[_RES_VAR, i] = f16_code(_lo(rel * rel, 1.0))
+                    # noise estimate (step 7)
+                    dd = _hi(abs(f0 - c0) / _hi(0.5 * (f0 + c0), lum_floor),
+                             _hi(abs(f1 - c1) / _hi(0.5 * (f1 + c1), lum_floor),
+                                 abs(f2 - c2) / _hi(0.5 * (f2 + c2), lum_floor)))
+                    res[_RES_NU, i] = f16_code(_lo(k_nu + (_lo(dd * dd, NOISE_MAX) - k_nu) * inv_n, NOISE_MAX))
+                for xx in range(x, xe):
+                    o_rad[y, xx, 0] = np.float32(res[_RES_R, xx])
+                    o_rad[y, xx, 1] = np.float32(res[_RES_G, xx])
+                    o_rad[y, xx, 2] = np.float32(res[_RES_B, xx])
+                    o_samp[y, xx] = np.uint16(res[_RES_N, xx] * SAMPLE_SCALE + 0.5)
+                    o_var[y, xx] = np.uint16(res[_RES_VAR, xx])  # float16 codes, exact in float64
+                    o_nu[y, xx] = np.uint16(res[_RES_NU, xx])
+                x = xe
     return counts.sum(axis=0)
 
 

@@ -261,3 +261,39 @@ def test_float16_decoder_matches_numpy_on_every_pattern():
     ref = bits.view(np.float16).astype(np.float32)
     assert np.array_equal(out, ref, equal_nan=True)
     assert np.array_equal(np.signbit(out[~np.isnan(ref)]), np.signbit(ref[~np.isnan(ref)]))
+
+
+def test_float16_encoder_matches_numpy():
+    """f16_code (the branch-free float16 encode of the history's variance and noise, from the
+    float64's bits) against NumPy's float16 cast: every finite non-negative pattern's value and the
+    midpoints between neighbours (NumPy rounds those to even, f16_code halfway up: one of the two
+    neighbours either way), random values over the whole range, and the clamps (NaN and v <= 0 -> 0,
+    v >= 65504 -> the largest finite half)."""
+    from numba import njit
+    from core.denoise_common import f16_code
+
+    @njit(cache=False)
+    def encode(vs, out):
+        for i in range(vs.size):
+            out[i] = f16_code(vs[i])
+
+    def codes(vs):
+        out = np.empty(vs.size, np.int64)
+        encode(np.ascontiguousarray(vs, np.float64), out)
+        return out
+
+    patterns = np.arange(0x7C00, dtype=np.uint16)  # +0 .. 65504, subnormals included
+    values = patterns.view(np.float16).astype(np.float64)
+    assert np.array_equal(codes(values), patterns.astype(np.int64))
+    mids = (values[:-1] + values[1:]) / 2
+    got = codes(mids)
+    assert np.all((got == patterns[:-1]) | (got == patterns[1:]))
+    assert np.array_equal(got, patterns[1:].astype(np.int64))  # halfway up
+    rng = np.random.default_rng(3)
+    vs = np.exp(rng.uniform(np.log(1e-9), np.log(65000.0), 200_000))
+    ref = vs.astype(np.float16).view(np.uint16).astype(np.int64)
+    got = codes(vs)
+    off = got != ref  # only where vs is exactly halfway, which random draws almost never are
+    assert np.count_nonzero(off) == 0
+    special = np.array([np.nan, -1.0, -0.0, 0.0, -np.inf, 65504.0, 65519.0, 1e300, np.inf])
+    assert codes(special).tolist() == [0, 0, 0, 0, 0, 0x7BFF, 0x7BFF, 0x7BFF, 0x7BFF]

@@ -93,8 +93,8 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                 p_g[yy * w + xx] = b
                 p_b[yy * w + xx] = c
                 p_l[yy * w + xx] = luminance(float(a), float(b), float(c))
-        # lane state of one row of LANES pixels, one 2D array per kind: LLVM then needs no
-        # run-time overlap checks between them, which beyond 8 stop it vectorising
+        # lane state of one row of LANES pixels, one 2D array per kind: LLVM then needs few
+        # run-time overlap checks between them (beyond 8 it does not vectorise)
         cen = np.empty((4, LANES), np.float32)  # centre roughness, lobe scale, luminance, 1 / stop width
         acc = np.empty((4, LANES), np.float32)  # weighted sums r, g, b and the weight sum
         rng = np.empty((6, LANES), np.float32)  # range of the contributing taps: the clamp below

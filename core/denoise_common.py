@@ -7,7 +7,6 @@ kernels read and write through uint16 views (f16_bits, f16_value).
 """
 from __future__ import annotations
 
-
 import math
 
 import numpy as np

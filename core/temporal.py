@@ -86,7 +86,7 @@ from .camera import Camera, unproject_point
 from .config import SSSRConfig
 from .denoise_common import (NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value, check_tiles, decode_bf16,
                              decode_normal_roughness, exp_neg, f16_bits, f16_code, f16_value, f32c,
-                             smoothstep)
+                             luminance, smoothstep)
 from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
@@ -335,7 +335,7 @@ def _clip_ratio(p0, p1, p2, e0, e1, e2):
 def _nu_start(rad, glossy, x, y, w, h, lum_floor):
     """Noise estimate of a pixel without history: relative variance of its 3x3 luminance."""
     m0, m1, m2, e0, e1, e2 = _box3(rad, glossy, x, y, w, h)
-    r = (0.299 * e0 + 0.587 * e1 + 0.114 * e2) / max(0.299 * m0 + 0.587 * m1 + 0.114 * m2, lum_floor)
+    r = luminance(e0, e1, e2) / max(luminance(m0, m1, m2), lum_floor)
     return min(r * r, NOISE_MAX)
 
 
@@ -509,10 +509,10 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                     res[_RES_B, i] = _lo(_hi(f2 + hw_ * (c2 - f2), _lo(f2, c2)), _hi(f2, c2))
                     res[_RES_N, i] = n
                     # temporal variance (step 6) from the blend with the 3x3-clipped history
-                    ls = 0.299 * f0 + 0.587 * f1 + 0.114 * f2
-                    l3 = 0.299 * (m0 + p0 * s3) + 0.587 * (m1 + p1 * s3) + 0.114 * (m2 + p2 * s3)
+                    ls = luminance(f0, f1, f2)
+                    l3 = luminance(m0 + p0 * s3, m1 + p1 * s3, m2 + p2 * s3)
                     lo = ls + hw_ * (l3 - ls)
-                    lh = 0.299 * k_r + 0.587 * k_g + 0.114 * k_b
+                    lh = luminance(k_r, k_g, k_b)
                     rel = abs(lo - lh) / _hi(_hi(lo, lh), lum_floor)
                     res[_RES_VAR, i] = f16_code(_lo(rel * rel, 1.0))
                     # noise estimate (step 7)

@@ -52,31 +52,6 @@ def luminance(r, g, b):
     return 0.299 * r + 0.587 * g + 0.114 * b
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def int_pow(x, n):
-    """x**n for a non-negative integer n by squaring: much cheaper than pow() per tap."""
-    result = 1.0
-    base = x
-    while n > 0:
-        if n & 1:
-            result *= base
-        base *= base
-        n >>= 1
-    return result
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def normal_pow(x, sigma, sigma_int):
-    """pow(max(x, 0), sigma); sigma_int >= 0 selects the integer fast path."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    if sigma_int >= 0:
-        return int_pow(x, sigma_int)
-    return x ** sigma
-
-
 # exp(-e) for e in [0, EXP_RANGE) by linear interpolation of a table: about 4x cheaper than exp()
 # per tap, relative error < 2e-5 (weights only; every result is still normalised by the weight sum).
 EXP_RANGE = 40.0
@@ -121,6 +96,28 @@ def f64_bits(typingctx, v):
     def codegen(context, builder, signature, args):
         return builder.bitcast(args[0], context.get_value_type(types.int64))
     return types.int64(types.float64), codegen
+
+
+@intrinsic
+def f32_bits(typingctx, v):
+    """The IEEE bit pattern of a float32 as an int32 (a register move, so lane loops vectorise)."""
+    if not isinstance(v, types.Float) or v.bitwidth != 32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.int32))
+    return types.int32(types.float32), codegen
+
+
+@intrinsic
+def f32_from_bits(typingctx, b):
+    """The float32 whose IEEE bit pattern is the int32 b (f32_bits' inverse)."""
+    if not isinstance(b, types.Integer) or b.bitwidth != 32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], context.get_value_type(types.float32))
+    return types.float32(types.int32), codegen
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -215,11 +212,6 @@ def decode_normal_roughness(packed: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return n.astype(np.float32), r.astype(np.float32)
 
 
-def sigma_as_int(sigma: float) -> int:
-    """sigma as an int for the pow-by-squaring path when it is a whole number (<= 2^20), else -1."""
-    return int(sigma) if float(sigma).is_integer() and sigma <= 1 << 20 else -1
-
-
 def tiles_shape(h: int, w: int) -> tuple[int, int]:
     return (h + TILE - 1) // TILE, (w + TILE - 1) // TILE
 
@@ -266,3 +258,53 @@ def exp_neg_poly(e):
     p *= p
     p *= p
     return p if e < _F32_RANGE else _F32_ZERO
+
+
+_F32_ONE = np.float32(1.0)
+_F32_HALF = np.float32(0.5)
+_F32_TINY = np.float32(1e-30)
+_F32_SQRT2 = np.float32(math.sqrt(2.0))
+_F32_LOG2E = np.float32(1.0 / math.log(2.0))
+# log2(m) = (2 / ln 2) atanh(u): the series 2/(2k+1) u^(2k+1), k = 0 .. 4, over ln 2
+_F32_LOG2_SERIES = tuple(np.float32(2.0 / (2 * k + 1) / math.log(2.0)) for k in range(5))
+# 2^-f = exp(-f ln 2) for f in [-1/2, 1/2]: Taylor coefficients (-ln 2)^k / k!, k = 0 .. 7
+_F32_EXP2_SERIES = tuple(np.float32((-math.log(2.0)) ** k / math.factorial(k)) for k in range(8))
+EXP2_RANGE = EXP_RANGE / math.log(2.0)  # exp2_neg's cut-off: 2^-t = exp(-EXP_RANGE)
+_F32_EXP2_RANGE = np.float32(EXP2_RANGE)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def neg_log2_unit(x):
+    """-log2(x) for float32 x in (0, 1] in float32, without a libm call, so lane loops vectorise;
+    x is clamped to [1e-30, 1] (NaN and x <= 0 -> 1e-30, i.e. about 99.7). x = m 2^k with m in
+    [sqrt(1/2), sqrt(2)) from the bits; log2 m = (2 / ln 2) atanh(u), u = (m - 1) / (m + 1),
+    |u| <= 0.172, by its series to u^9: relative error about 2e-7, so pow(x, s) = 2^-(s neg_log2_unit(x))
+    is off by about 2e-7 |log2 pow| relative."""
+    y = x if x > _F32_TINY else _F32_TINY  # NaN -> tiny (the comparison is False)
+    y = y if y < _F32_ONE else _F32_ONE
+    b = f32_bits(y)
+    k = (b >> 23) - 127
+    m = f32_from_bits(np.int32((b & 0x7FFFFF) | 0x3F800000))  # [1, 2)
+    big = m > _F32_SQRT2
+    m = m * _F32_HALF if big else m
+    k = k + 1 if big else k
+    u = (m - _F32_ONE) / (m + _F32_ONE)
+    u2 = u * u
+    c1, c3, c5, c7, c9 = _F32_LOG2_SERIES
+    return -(np.float32(k) + u * (c1 + u2 * (c3 + u2 * (c5 + u2 * (c7 + u2 * c9)))))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def exp2_neg(t):
+    """2^-t for float32 t >= 0 in float32, without a table or libm call, so lane loops vectorise:
+    t = k + f with k = round(t), 2^-k built from its bits and 2^-f (|f| <= 1/2) by a degree-7 Taylor
+    polynomial: relative error < 3e-7. 1 for t <= 0; 0 at and beyond EXP2_RANGE (exp(-EXP_RANGE),
+    the cut-off of exp_neg) and for NaN."""
+    y = t if t > _F32_ZERO else _F32_ZERO  # NaN -> 0, then 0 by the last select
+    y = y if y < _F32_EXP2_RANGE else _F32_EXP2_RANGE
+    k = np.int32(y + _F32_HALF)  # y >= 0: truncation rounds
+    f = y - np.float32(k)
+    c0, c1, c2, c3, c4, c5, c6, c7 = _F32_EXP2_SERIES
+    p = c0 + f * (c1 + f * (c2 + f * (c3 + f * (c4 + f * (c5 + f * (c6 + f * c7))))))
+    p = p * f32_from_bits(np.int32((127 - k) << 23))  # 2^-k: k <= 58, a normal float32
+    return p if t < _F32_EXP2_RANGE else _F32_ZERO

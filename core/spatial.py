@@ -29,23 +29,28 @@ frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This
 max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike.
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
-for non-finite weights) falls back to the centre. pow by squaring for an integer sigma; the two
-exponential stops share one exp from a table (denoise_common.exp_neg). The offsets are the module's
-constant table with a constant count, so LLVM unrolls the tap loop (122 vs 135 ms single-threaded).
+for non-finite weights) falls back to the centre.
 
-Layout: per band of tile rows, every pixel a tap can reach (rows and columns +-3 of the band's
-flagged tiles) is copied once into a float32 record (normal, depth, guide luminance, radiance),
-with empty records (zero normal: weight 0) outside the image and at non-glossy pixels. A tap is then
-one 32-byte record at a per-quad-position offset, with no bounds, glossy or n.n' <= 0 test: 123 ->
-101 ms single-threaded on the bench frame (core/bench_denoise.py) with the same results; the stop
-arguments are float32, as the records (within 2e-7 of the float64 form). The records are band-sized
+Layout (the lane pattern of core/blur.py and core/intersect.py): per band of tile rows, every pixel
+a tap can reach (rows and columns +-3 of the band's flagged tiles) is copied once into float32
+planes (normal, depth, guide luminance, radiance), split into even and odd columns, with empty
+entries (zero normal: weight 0) outside the image and at non-glossy pixels. Each row of a run of
+flagged tiles is done one column parity at a time (one mirror pattern), in chunks of LANES pixels,
+taps outer and pixels inner: every tap then loads with unit stride and no bounds, glossy or
+n.n' <= 0 test, and the pixel loop vectorises. The three stops are one power of two,
+    w(q) = lobe * 2^-(rel'^2 + g' + sigma * -log2(n . n'))
+with float32 log2 and exp2 built from the bits (denoise_common.neg_log2_unit, exp2_neg; relative
+error about 3e-7): pow by squaring, besides needing a loop per pixel, goes subnormal for small
+powers, which stalls vector lanes. The weights are float32 (8 lanes); the sums float64, so the
+weighted mean of float32 values cannot round past them. 112 -> 69 ms single-threaded on the bench
+frame (core/bench_denoise.py), within 2e-5 of the scalar form (which used a table exp and float64
+pow). The lane state lives in flat arrays of constant channel stride: as 2D rows LLVM counted
+about 300 run-time overlap checks and did not vectorise at all. The planes are band-sized
 (14 rows), so the frame's peak memory does not grow.
-A pixels-inner SIMD form (taps outer, 64-pixel lanes, as core/intersect.py's traversal) vectorised
-but ran at 11 ns per lane and tap against 8 here: the stride-3 normal and radiance loads, the
-two mirror parities and the non-denoised pixels of a tile make it do 2.6x the taps.
 """
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -53,8 +58,8 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (HALTON_OFFSETS, SAMPLE_SCALE, check_tiles, copy_rows, exp_neg, f16_value, f32c,
-                             lobe_scale, luminance, normal_pow, sigma_as_int)
+from .denoise_common import (HALTON_OFFSETS, LANES, SAMPLE_SCALE, check_tiles, copy_rows, exp2_neg, f16_value, f32c,
+                             lobe_scale, luminance, neg_log2_unit)
 from .schedule import balanced_order
 from .temporal import history_usable
 
@@ -96,46 +101,61 @@ def _guide_planes(g_rad, g_nu, g_samp, glossy, needs, motion, has_motion, k_guid
                     inv_sigma_out[y, x] = 1.0 / sg
 
 
-# Neighbour records: per band, the rows y0 - 3 .. y1 + 3 of every pixel a tap can read, as one
-# float32 record each, with a 3-pixel border of empty records around the image.
+# Neighbour planes: per band, the rows y0 - 3 .. y1 + 3 of every pixel a tap can read, split into
+# even and odd columns, one float32 plane per channel, with a border of empty entries around the
+# image. Column x of a row lives at half-column (x - parity) / 2 + HP of its parity's plane, so the
+# taps of a run of same-parity pixels (one mirror pattern) load with unit stride.
 PAD = 3
+HP = 2  # half-columns of border: x = -3 is half-column -2
 REC = 8
 _R_NX, _R_NY, _R_NZ, _R_DEPTH, _R_GUIDE, _R_R, _R_G, _R_B = range(REC)
+# Lane state in flat arrays, channel c of lane i at c * LANES + i: with a constant channel stride
+# LLVM sees one array each and needs run-time overlap checks only against the 8 plane rows; as 2D
+# rows (run-time stride) it counted about 300 checks and did not vectorise. float32: the centre's
+# normal, depth, sqrt(log2(e) / 2) / (depth sigma depth), guide luminance, log2(e) / guide width,
+# lobe scale. float64: the sums r, g, b and the weight sum. Offsets as uint64: the lane index is
+# unsigned (see the tap loop).
+(_O_NX, _O_NY, _O_NZ, _O_DEPTH, _O_INV_D, _O_GUIDE, _O_INV_G, _O_LOBE) = (np.uint64(c * LANES) for c in range(8))
+(_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
+_DEPTH_STOP2 = math.sqrt(0.5 / math.log(2.0))  # exp(-rel^2 / 2) = 2^-(rel * this)^2
+_LOG2E = 1.0 / math.log(2.0)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _fill_records(recs, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow, xa, xb, stride):
-    """recs[(row - ry0) * stride + col + PAD] for rows ry0 .. ry0 + nrow and cols xa .. xb
-    (PAD outside the image allowed): normal, depth, guide luminance and radiance of glossy pixels;
-    empty records (zero normal, guide -1) elsewhere, which every tap weights 0 (n . n_q = 0)."""
+def _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow, xa, xb, hw):
+    """planes[c, (parity * nrow + row - ry0) * hw + (x - parity) // 2 + HP] for rows ry0 .. ry0 + nrow
+    and cols xa .. xb (PAD outside the image allowed): normal, depth, guide luminance and radiance
+    of glossy pixels; empty entries (zero normal, guide -1) elsewhere, which every tap weights 0."""
     h, w = depth.shape
     for yy in range(nrow):
         y = ry0 + yy
-        base = yy * stride + PAD
         for x in range(xa, xb):
-            k = base + x
+            par = x & 1
+            k = (par * nrow + yy) * hw + ((x - par) >> 1) + HP
             if y >= 0 and y < h and x >= 0 and x < w and glossy[y, x]:
-                recs[k, _R_NX] = normal[y, x, 0]
-                recs[k, _R_NY] = normal[y, x, 1]
-                recs[k, _R_NZ] = normal[y, x, 2]
-                recs[k, _R_DEPTH] = depth[y, x]
-                recs[k, _R_GUIDE] = g_lum[y, x] if use_guide else np.float32(-1.0)
-                recs[k, _R_R] = rad[y, x, 0]
-                recs[k, _R_G] = rad[y, x, 1]
-                recs[k, _R_B] = rad[y, x, 2]
+                planes[_R_NX, k] = normal[y, x, 0]
+                planes[_R_NY, k] = normal[y, x, 1]
+                planes[_R_NZ, k] = normal[y, x, 2]
+                planes[_R_DEPTH, k] = depth[y, x]
+                planes[_R_GUIDE, k] = g_lum[y, x] if use_guide else np.float32(-1.0)
+                planes[_R_R, k] = rad[y, x, 0]
+                planes[_R_G, k] = rad[y, x, 1]
+                planes[_R_B, k] = rad[y, x, 2]
             else:
                 for c in range(REC):
-                    recs[k, c] = np.float32(0.0)
-                recs[k, _R_GUIDE] = np.float32(-1.0)
+                    planes[c, k] = np.float32(0.0)
+                planes[_R_GUIDE, k] = np.float32(-1.0)
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, nsig_int, inv_dsig, r_full,
+def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_dsig, r_full,
                     out, bands, g_lum, g_isg, use_guide):
     h, w = depth.shape
     th, tw = tiles.shape
     touched = np.zeros(th, np.int64)
-    stride = w + 2 * PAD
+    hw = w // 2 + 2 * HP + 2  # half-columns per plane row: -HP .. (w + PAD) // 2
+    zero = np.float32(0.0)
+    nsig32 = np.float32(nsig)
     for band in prange(th):
         ty = bands[band]  # bands dealt evenly to the threads (core/schedule.py)
         y0 = ty * TILE
@@ -150,72 +170,99 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, nsig_
         if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
             touched[ty] = 0
             continue
-        # the records the band's taps can reach: one contiguous 32-byte record per tap, no bounds
-        # or glossy test (empty records weigh 0)
         ry0 = y0 - PAD
         nrow = y1 - y0 + 2 * PAD
-        xa = tx_lo * TILE - PAD
-        xb = min((tx_hi + 1) * TILE, w) + PAD
-        recs = np.empty((nrow * stride, REC), np.float32)
-        _fill_records(recs, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow, xa, xb, stride)
-        offs = np.empty((4, N_TAPS), np.int64)  # per quad position (y & 1, x & 1): record offsets
-        for p in range(4):
-            sx = 2 * (p & 1) - 1
-            sy = 2 * (p >> 1) - 1
-            for k in range(N_TAPS):
-                offs[p, k] = sy * HALTON_OFFSETS[k, 1] * stride + sx * HALTON_OFFSETS[k, 0]
+        planes = np.empty((REC, 2 * nrow * hw), np.float32)
+        _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow,
+                     tx_lo * TILE - PAD, min((tx_hi + 1) * TILE, w) + PAD, hw)
+        st = np.empty(8 * LANES, np.float32)
+        acc = np.empty(4 * LANES, np.float64)
+        wts = np.empty(LANES, np.float32)
         cnt = 0
-        for tx in range(tx_lo, tx_hi + 1):
+        tx = tx_lo
+        while tx <= tx_hi:
             if not tiles[ty, tx]:
+                tx += 1
                 continue
-            x0 = tx * TILE
-            x1 = min(x0 + TILE, w)
+            te = tx  # a run of flagged tiles
+            while te < tw and tiles[ty, te]:
+                te += 1
+            run0 = tx * TILE
+            run1 = min(te * TILE, w)
+            tx = te
             for y in range(y0, y1):
-                crow = (y - ry0) * stride + PAD
-                for x in range(x0, x1):
-                    if not needs[y, x]:
-                        continue
-                    cnt += 1
-                    c = crow + x
-                    par = ((y & 1) << 1) | (x & 1)
-                    nx = recs[c, _R_NX]
-                    ny = recs[c, _R_NY]
-                    nz = recs[c, _R_NZ]
-                    dc = recs[c, _R_DEPTH]
-                    ar = float(recs[c, _R_R])
-                    ag = float(recs[c, _R_G])
-                    ab = float(recs[c, _R_B])
-                    ws = 1.0
-                    inv_dc = np.float32((1.0 / float(dc) if dc > 1e-30 else 0.0) * inv_dsig)
-                    lobe = lobe_scale(float(rough[y, x]), r_full)
-                    # history guide (module docstring): on when the centre has a width for it
-                    lgc = recs[c, _R_GUIDE]
-                    isg = g_isg[y, x] if use_guide else np.float32(0.0)
-                    if not (isg > 0.0):
-                        isg = np.float32(0.0)
-                    for k in range(N_TAPS):  # the global table and a constant count: unrolled
-                        q = c + offs[par, k]
-                        nd = nx * recs[q, _R_NX] + ny * recs[q, _R_NY] + nz * recs[q, _R_NZ]
-                        # float32 stop arguments: the records are float32 already
-                        rel = (dc - recs[q, _R_DEPTH]) * inv_dc
-                        lq = recs[q, _R_GUIDE]
-                        e = np.float32(0.5) * rel * rel + (abs(lq - lgc) * isg if lq >= np.float32(0.0)
-                                                           else np.float32(0.0))
-                        # both exponential stops in one exp; nd <= 0 (and empty records) -> 0
-                        wq = lobe * normal_pow(float(nd), nsig, nsig_int) * exp_neg(float(e))
-                        ar += wq * recs[q, _R_R]
-                        ag += wq * recs[q, _R_G]
-                        ab += wq * recs[q, _R_B]
-                        ws += wq
-                    # ws >= 1 (centre). Accumulating in float64 keeps the weighted mean within
-                    # float64 rounding of [min, max] of the taps, and rounding to the nearest
-                    # float32 cannot cross a float32 bound: the output stays in the input range.
-                    if ws > 1e-6:
-                        inv = 1.0 / ws
-                        out[y, x, 0] = np.float32(ar * inv)
-                        out[y, x, 1] = np.float32(ag * inv)
-                        out[y, x, 2] = np.float32(ab * inv)
-                    # else: the centre stays (already copied)
+                sy = 2 * (y & 1) - 1
+                for px in range(2):  # one mirror parity at a time: unit-stride taps
+                    sx = 2 * px - 1
+                    j_lo = (run0 - px + 1) >> 1  # the run's pixels x = 2 j + px
+                    j_hi = (run1 - px + 1) >> 1
+                    for ja in range(j_lo, j_hi, LANES):
+                        n = min(LANES, j_hi - ja)
+                        nneed = 0
+                        for i in range(n):
+                            nneed += needs[y, 2 * (ja + i) + px]
+                        if nneed == 0:
+                            continue
+                        cnt += nneed
+                        cb = (px * nrow + y - ry0) * hw + ja + HP
+                        for i in range(np.uint64(n)):
+                            x = 2 * (ja + int(i)) + px
+                            c = cb + int(i)
+                            dc = planes[_R_DEPTH, c]
+                            st[_O_NX + i] = planes[_R_NX, c]
+                            st[_O_NY + i] = planes[_R_NY, c]
+                            st[_O_NZ + i] = planes[_R_NZ, c]
+                            st[_O_DEPTH + i] = dc
+                            st[_O_INV_D + i] = np.float32((1.0 / float(dc) if dc > 1e-30 else 0.0) * inv_dsig * _DEPTH_STOP2)
+                            st[_O_GUIDE + i] = planes[_R_GUIDE, c]
+                            # history guide (module docstring): on when the centre has a width for it
+                            isg = g_isg[y, x] if use_guide else zero
+                            st[_O_INV_G + i] = np.float32(float(isg) * _LOG2E) if isg > zero else zero
+                            st[_O_LOBE + i] = lobe_scale(float(rough[y, x]), r_full)
+                            acc[_O_R + i] = planes[_R_R, c]  # the centre, weight 1
+                            acc[_O_G + i] = planes[_R_G, c]
+                            acc[_O_B + i] = planes[_R_B, c]
+                            acc[_O_W + i] = 1.0
+                        for k in range(N_TAPS):
+                            dx = HALTON_OFFSETS[k, 0]
+                            dy = HALTON_OFFSETS[k, 1]
+                            qpar = (px + dx) & 1
+                            # tap x + sx dx = 2 (j + sj) + qpar
+                            sj = (px + sx * dx - qpar) >> 1
+                            # unsigned indices: Numba wraps negative signed ones, and that select
+                            # hides the unit stride from LLVM's vectoriser
+                            qb = np.uint64((qpar * nrow + y - ry0 + sy * dy) * hw + ja + HP + sj)
+                            for i in range(np.uint64(n)):  # float32 weights: 8 vector lanes
+                                q = qb + i
+                                nd = (st[_O_NX + i] * planes[_R_NX, q] + st[_O_NY + i] * planes[_R_NY, q]
+                                      + st[_O_NZ + i] * planes[_R_NZ, q])
+                                rel = (st[_O_DEPTH + i] - planes[_R_DEPTH, q]) * st[_O_INV_D + i]
+                                lq = planes[_R_GUIDE, q]
+                                g = abs(lq - st[_O_GUIDE + i]) * st[_O_INV_G + i]
+                                g = g if lq >= zero else zero
+                                # the normal, depth and guide stops as one power of 2: n.n' <= 0
+                                # (empty entries too) gives -log2 >= 99.7, beyond exp2_neg's range: 0
+                                t = rel * rel + g + nsig32 * neg_log2_unit(nd)
+                                wts[i] = st[_O_LOBE + i] * exp2_neg(t)
+                            for i in range(np.uint64(n)):
+                                q = qb + i
+                                wq = float(wts[i])
+                                # float64 sums of float32 products (exact in float64): the weighted
+                                # mean stays within float64 rounding of the taps' [min, max], and
+                                # rounding it to float32 cannot cross a float32 bound
+                                acc[_O_R + i] += wq * float(planes[_R_R, q])
+                                acc[_O_G + i] += wq * float(planes[_R_G, q])
+                                acc[_O_B + i] += wq * float(planes[_R_B, q])
+                                acc[_O_W + i] += wq
+                        for i in range(np.uint64(n)):
+                            x = 2 * (ja + int(i)) + px
+                            ws = acc[_O_W + i]
+                            # ws >= 1 (centre); a NaN sum leaves the centre (already copied)
+                            if needs[y, x] and ws > 1e-6:
+                                inv = 1.0 / ws
+                                out[y, x, 0] = np.float32(acc[_O_R + i] * inv)
+                                out[y, x, 1] = np.float32(acc[_O_G + i] * inv)
+                                out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
         touched[ty] = cnt
     return touched.sum()
 
@@ -247,7 +294,6 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
         g_lum = g_isg = np.zeros((1, 1), np.float32)
     touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), glossy, needs,
                               tiles, float(cfg.spatial_normal_sigma),
-                              sigma_as_int(cfg.spatial_normal_sigma),
                               1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
                               out, balanced_order(tiles.shape[0]), g_lum, g_isg, use_guide)
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),

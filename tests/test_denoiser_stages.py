@@ -297,3 +297,42 @@ def test_float16_encoder_matches_numpy():
     assert np.count_nonzero(off) == 0
     special = np.array([np.nan, -1.0, -0.0, 0.0, -np.inf, 65504.0, 65519.0, 1e300, np.inf])
     assert codes(special).tolist() == [0, 0, 0, 0, 0, 0x7BFF, 0x7BFF, 0x7BFF, 0x7BFF]
+
+
+def test_lane_log2_and_exp2_match_numpy():
+    """neg_log2_unit and exp2_neg (the float32 log2 and exp2 from the bits that make the spatial
+    weights one power of two) against NumPy in float64: relative error below 5e-7 over the unit
+    interval (down to 1e-30, and next to 1 where -log2 is tiny) and over exp2_neg's whole range,
+    and the clamps: x <= 0, NaN and x < 1e-30 act as 1e-30, x >= 1 as 1; t <= 0 -> 1, NaN and
+    t >= EXP2_RANGE -> 0."""
+    from numba import njit
+    from core.denoise_common import EXP2_RANGE, exp2_neg, neg_log2_unit
+
+    @njit(cache=False)
+    def both(xs, nl, ex):
+        for i in range(xs.size):
+            nl[i] = neg_log2_unit(xs[i])
+            ex[i] = exp2_neg(xs[i])
+
+    def run(xs):
+        xs = np.ascontiguousarray(xs, np.float32)
+        nl, ex = np.empty_like(xs), np.empty_like(xs)
+        both(xs, nl, ex)
+        return nl, ex
+
+    rng = np.random.default_rng(4)
+    xs = np.concatenate([rng.random(300_000), np.exp(rng.uniform(np.log(1e-30), 0.0, 100_000)),
+                         1.0 - np.logspace(-7, -1, 2000)]).astype(np.float32)
+    xs = xs[(xs >= 1e-30) & (xs < 1.0)]
+    nl, _ = run(xs)
+    ref = -np.log2(xs.astype(np.float64))
+    assert np.max(np.abs(nl - ref) / ref) < 5e-7
+    ts = np.concatenate([rng.uniform(0.0, EXP2_RANGE, 300_000), rng.uniform(0.0, 2.0, 10_000)]).astype(np.float32)
+    ts = ts[ts < np.float32(EXP2_RANGE)]
+    _, ex = run(ts)
+    ref = np.exp2(-ts.astype(np.float64))
+    assert np.max(np.abs(ex - ref) / ref) < 5e-7
+    nl, ex = run(np.array([0.0, -1.0, np.nan, 1e-38, 1.0, 2.0], np.float32))
+    assert np.allclose(nl, [-np.log2(1e-30)] * 4 + [0.0, 0.0], rtol=1e-6)
+    nl, ex = run(np.array([0.0, -1.0, np.nan, EXP2_RANGE, 1e30, np.inf], np.float32))
+    assert ex.tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]

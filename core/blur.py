@@ -16,19 +16,21 @@ L_c is the expected error of the accumulated value, so the blur removes what is 
 without flattening detail the history has resolved. For n <= 1 (no temporal estimate yet) the stop
 is off: DN1.0's blur. This replaced a max(0.1, 1/n) shrink of all neighbour weights.
 
-The centre has weight 36/256, so the weight sum never vanishes. Weights and sums are float32; the
-sums' rounding could step a few ulps past the taps' values, so each lane also tracks [min, max] of
-its contributing taps (weight > 0) and the result is clamped to it: the output stays within the
-range of what it averages, exactly.
+The centre has weight 36/256, so the weight sum never vanishes. The weights are float32, their sums
+float64: a float64 sum of float32 products (each exact in float64) divided by the weight sum stays
+within float64 rounding of [min, max] of the taps, and rounding it to float32 cannot cross a float32
+bound, so the output stays within the range of what it averages, exactly.
 
 Layout (the traversal-lane pattern of core/intersect.py): per band, the radiance and luminance of its
-rows +-2 are copied into contiguous per-channel planes; each row of a run of flagged tiles is done
-in chunks of LANES pixels with the 24 taps outer and the pixels inner, every weight branch-free
-(exp by denoise_common.exp_neg_poly), so LLVM vectorises the pixel loop: 104 -> 71 ms
-single-threaded on the bench frame, same results within the weights' 5e-6. In float32 (8 lanes
-instead of 4) with the range clamp, 70 -> 50 ms, within 4e-6 of the float64 form. The lane state
-is one 2D array per kind (centre, sums, range): as 14 separate arrays LLVM needed more run-time
-overlap checks than it allows and did not vectorise at all (181 ms).
+rows +-2 over the columns its taps reach are copied into contiguous per-channel planes; each row of
+a run of flagged tiles is done in chunks of LANES pixels with the 24 taps outer and the pixels
+inner, every weight branch-free (exp by denoise_common.exp2_neg), so LLVM vectorises the pixel loop:
+104 -> 71 ms single-threaded on the bench frame. Per tap a float32 pass computes the weights
+(8 vector lanes), a float64 pass adds them up (4 lanes); the lane state sits in flat arrays of
+constant channel stride, so LLVM needs run-time overlap checks only against the planes it reads:
+as 2D rows of run-time stride it counted more than it allows and did not vectorise the tap loop
+(the form of the last session, float32 sums with a per-lane range clamp, ran 50 ms that way).
+51 -> 41 ms, within 4e-6 of that form.
 """
 from __future__ import annotations
 
@@ -39,8 +41,8 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (LANES, SAMPLE_SCALE, check_tiles, copy_rows, exp_neg_poly, f16_value, f32c, lobe_scale,
-                             luminance)
+from .denoise_common import (LANES, LOG2E, SAMPLE_SCALE, check_tiles, copy_rows, exp2_neg, f16_value, f32c,
+                             lobe_scale, luminance)
 from .schedule import balanced_order
 from .temporal import history_usable
 
@@ -48,6 +50,12 @@ BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 # Width of the luminance edge stop in expected errors of the accumulated value (SVGF uses 4 on a
 # per-frame variance; measured here on tests/test_denoiser_sequences.py's static sequence: 1-2 best).
 BLUR_LUMINANCE_K = 1.0
+
+# Lane state channels (offsets into the flat state array, uint64 as the lane index): the centre's
+# roughness, lobe scale, luminance, log2(e) / stop width; the weighted sums r, g, b and the weight
+# sum; the contributing taps' min r, g, b and max r, g, b (the clamp).
+(_O_ROUGH, _O_LOBE, _O_LUM, _O_INV_L) = (np.uint64(c * LANES) for c in range(4))
+(_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -69,15 +77,19 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        band_used = False  # bands without a flagged tile (sky, rough surfaces) need no planes
+        tx_lo = tw
+        tx_hi = -1
         for tx in range(tw):
-            band_used = band_used or tiles[ty, tx]
-        if not band_used:
+            if tiles[ty, tx]:
+                tx_lo = min(tx_lo, tx)
+                tx_hi = tx
+        if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces): no planes
             touched[ty] = 0
             continue
-        # the band's rows y0 - 2 .. y1 + 2 as contiguous planes (radiance per channel, luminance):
-        # the taps then load with unit stride, which LLVM vectorises; (H, W, 3) loads of stride 3
-        # measured 3x slower. Band-sized, so the frame's peak memory does not grow.
+        # the band's rows y0 - 2 .. y1 + 2 as contiguous planes (radiance per channel, luminance),
+        # filled over the columns its taps reach: the taps then load with unit stride, which LLVM
+        # vectorises; (H, W, 3) loads of stride 3 measured 3x slower. Band-sized, so the frame's
+        # peak memory does not grow.
         ly0 = max(y0 - 2, 0)
         nrow = min(y1 + 2, h) - ly0
         p_r = np.empty(nrow * w, np.float32)
@@ -85,7 +97,7 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
         p_b = np.empty(nrow * w, np.float32)
         p_l = np.empty(nrow * w, np.float32)
         for yy in range(nrow):
-            for xx in range(w):
+            for xx in range(max(tx_lo * TILE - 2, 0), min((tx_hi + 1) * TILE + 2, w)):
                 a = rad[ly0 + yy, xx, 0]
                 b = rad[ly0 + yy, xx, 1]
                 c = rad[ly0 + yy, xx, 2]
@@ -93,14 +105,15 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                 p_g[yy * w + xx] = b
                 p_b[yy * w + xx] = c
                 p_l[yy * w + xx] = luminance(float(a), float(b), float(c))
-        # lane state of one row of LANES pixels, one 2D array per kind: LLVM then needs few
-        # run-time overlap checks between them (beyond 8 it does not vectorise)
-        cen = np.empty((4, LANES), np.float32)  # centre roughness, lobe scale, luminance, 1 / stop width
-        acc = np.empty((4, LANES), np.float32)  # weighted sums r, g, b and the weight sum
-        rng = np.empty((6, LANES), np.float32)  # range of the contributing taps: the clamp below
+        # lane state of one row of LANES pixels in one flat array, channel c of lane i at
+        # c * LANES + i: a constant channel stride, so LLVM sees one array and needs run-time
+        # overlap checks only against the 6 planes it reads (as 2D rows it counted too many)
+        st = np.empty(4 * LANES, np.float32)
+        acc = np.empty(4 * LANES, np.float64)
+        wts = np.empty(LANES, np.float32)
         cnt = 0
-        tx = 0
-        while tx < tw:
+        tx = tx_lo
+        while tx <= tx_hi:
             if not tiles[ty, tx]:
                 tx += 1
                 continue
@@ -119,27 +132,27 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                     if nneed == 0:
                         continue
                     cnt += nneed
-                    wc = np.float32(BINOMIAL5[2] * BINOMIAL5[2])  # the centre always counts fully
+                    wc = BINOMIAL5[2] * BINOMIAL5[2]  # the centre always counts fully
                     crow = np.uint64((y - ly0) * w + xa)
                     for i in range(np.uint64(n)):
                         x = np.uint64(xa) + i
                         rc = float(rough[y, x])
-                        cen[0, i] = rough[y, x]
-                        cen[1, i] = lobe_scale(rc, r_full)
+                        st[_O_ROUGH + i] = rough[y, x]
+                        st[_O_LOBE + i] = lobe_scale(rc, r_full)
                         lc = float(p_l[crow + i])
-                        cen[2, i] = p_l[crow + i]
-                        isl = 0.0  # 0: luminance stop off (exp(-0) = 1)
+                        st[_O_LUM + i] = p_l[crow + i]
+                        isl = 0.0  # 0: luminance stop off (2^-0 = 1)
                         if use_lum and samp[y, x] > SAMPLE_SCALE:
                             sl = k_lum * np.sqrt(f16_value(nu[y, x]) / (samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
-                            isl = 1.0 / sl if sl > 1e-30 else 0.0
-                        cen[3, i] = isl
-                        acc[0, i] = wc * p_r[crow + i]
-                        acc[1, i] = wc * p_g[crow + i]
-                        acc[2, i] = wc * p_b[crow + i]
-                        acc[3, i] = wc
-                        rng[0, i] = rng[3, i] = p_r[crow + i]
-                        rng[1, i] = rng[4, i] = p_g[crow + i]
-                        rng[2, i] = rng[5, i] = p_b[crow + i]
+                            isl = LOG2E / sl if sl > 1e-30 else 0.0
+                        st[_O_INV_L + i] = isl
+                        vr = p_r[crow + i]
+                        vg = p_g[crow + i]
+                        vb = p_b[crow + i]
+                        acc[_O_R + i] = wc * float(vr)
+                        acc[_O_G + i] = wc * float(vg)
+                        acc[_O_B + i] = wc * float(vb)
+                        acc[_O_W + i] = wc
                     for j in range(-2, 3):
                         qy = y + j
                         if qy < 0 or qy >= h:
@@ -160,7 +173,7 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                             for jj in range(np.uint64(i1 - i0)):
                                 i = u0 + jj
                                 q = qb + jj
-                                dr = abs(rough[qy, q] - cen[0, i])
+                                dr = abs(rough[qy, q] - st[_O_ROUGH + i])
                                 if step:
                                     t = (dr - s_min32) * inv_range
                                     t = t if t > zero else zero  # ternaries: Numba's min/max do not vectorise
@@ -168,44 +181,26 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                                     stop = one - t * t * (three - two * t)
                                 else:
                                     stop = zero if dr >= s_max32 else one
-                                e = abs(p_l[prow + jj] - cen[2, i]) * cen[3, i]
-                                wq = kq * cen[1, i] * stop * exp_neg_poly(e) if needs[qy, q] else zero
-                                vr = p_r[prow + jj]
-                                vg = p_g[prow + jj]
-                                vb = p_b[prow + jj]
-                                acc[0, i] += wq * vr
-                                acc[1, i] += wq * vg
-                                acc[2, i] += wq * vb
-                                acc[3, i] += wq
-                                # selects of loaded values (a load inside a branch, or `and`,
-                                # stops LLVM's vectoriser): the taps' range for the clamp below
-                                take = wq > zero
-                                l0 = rng[0, i]
-                                l1 = rng[1, i]
-                                l2 = rng[2, i]
-                                h0 = rng[3, i]
-                                h1 = rng[4, i]
-                                h2 = rng[5, i]
-                                m = vr if take else l0
-                                rng[0, i] = m if m < l0 else l0
-                                m = vg if take else l1
-                                rng[1, i] = m if m < l1 else l1
-                                m = vb if take else l2
-                                rng[2, i] = m if m < l2 else l2
-                                m = vr if take else h0
-                                rng[3, i] = m if m > h0 else h0
-                                m = vg if take else h1
-                                rng[4, i] = m if m > h1 else h1
-                                m = vb if take else h2
-                                rng[5, i] = m if m > h2 else h2
-                    for i in range(n):
-                        x = xa + i
+                                e = abs(p_l[prow + jj] - st[_O_LUM + i]) * st[_O_INV_L + i]
+                                wq = kq * st[_O_LOBE + i] * stop * exp2_neg(e)
+                                wts[i] = wq if needs[qy, q] else zero
+                            for jj in range(np.uint64(i1 - i0)):
+                                i = u0 + jj
+                                wq = float(wts[i])
+                                # float64 sums of float32 products (exact in float64): the weighted
+                                # mean stays within float64 rounding of the taps' [min, max], and
+                                # rounding it to float32 cannot cross a float32 bound
+                                acc[_O_R + i] += wq * float(p_r[prow + jj])
+                                acc[_O_G + i] += wq * float(p_g[prow + jj])
+                                acc[_O_B + i] += wq * float(p_b[prow + jj])
+                                acc[_O_W + i] += wq
+                    for i in range(np.uint64(n)):
+                        x = np.uint64(xa) + i
                         if needs[y, x]:
-                            inv = 1.0 / float(acc[3, i])  # >= the centre's 36/256
-                            # float32 sums can round a few ulps past the taps' range: clamp
-                            out[y, x, 0] = np.float32(min(max(float(acc[0, i]) * inv, float(rng[0, i])), float(rng[3, i])))
-                            out[y, x, 1] = np.float32(min(max(float(acc[1, i]) * inv, float(rng[1, i])), float(rng[4, i])))
-                            out[y, x, 2] = np.float32(min(max(float(acc[2, i]) * inv, float(rng[2, i])), float(rng[5, i])))
+                            inv = 1.0 / acc[_O_W + i]  # >= the centre's 36/256
+                            out[y, x, 0] = np.float32(acc[_O_R + i] * inv)
+                            out[y, x, 1] = np.float32(acc[_O_G + i] * inv)
+                            out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
         touched[ty] = cnt
     return touched.sum()
 

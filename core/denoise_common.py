@@ -229,42 +229,18 @@ def f32c(a) -> np.ndarray:
 
 
 # ---- lane (SIMD) helpers ------------------------------------------------------------------------
-# core/blur.py processes a row of a run of flagged tiles in chunks of LANES pixels: taps outer,
-# pixels inner, every weight branch-free so LLVM vectorises the pixel loop (the pattern of
-# core/intersect.py's traversal lanes).
+# core/spatial.py and core/blur.py process a row of a run of flagged tiles in chunks of LANES
+# pixels: taps outer, pixels inner, every weight branch-free so LLVM vectorises the pixel loop (the
+# pattern of core/intersect.py's traversal lanes).
 LANES = 64
 
 
-_F32_RANGE = np.float32(EXP_RANGE)
-_F32_TAYLOR = tuple(np.float32(1.0 / math.factorial(k)) for k in range(9))  # 1/k!, k = 0 .. 8
 _F32_ZERO = np.float32(0.0)
-_F32_SCALE = np.float32(1.0 / 64.0)
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def exp_neg_poly(e):
-    """exp(-e) for float32 e >= 0 in float32, without a table or libm call, so loops calling it
-    vectorise (8 float32 lanes where float64 gives 4): a degree-8 Taylor polynomial of exp(-e/64),
-    squared six times (relative error < 7e-6 for e <= 20, 1.5e-5 up to EXP_RANGE, mostly the
-    squarings' float32 rounding); exactly 1 at 0, 0 at and beyond EXP_RANGE (as exp_neg) and for NaN."""
-    c0, c1, c2, c3, c4, c5, c6, c7, c8 = _F32_TAYLOR
-    y = e if e > _F32_ZERO else _F32_ZERO  # NaN -> 0; ternaries, not min/max: Numba's min/max stop LLVM vectorising
-    y = (y if y < _F32_RANGE else _F32_RANGE) * _F32_SCALE
-    p = c0 - y * (c1 - y * (c2 - y * (c3 - y * (c4 - y * (c5 - y * (c6 - y * (c7 - y * c8)))))))
-    p *= p
-    p *= p
-    p *= p
-    p *= p
-    p *= p
-    p *= p
-    return p if e < _F32_RANGE else _F32_ZERO
-
-
 _F32_ONE = np.float32(1.0)
 _F32_HALF = np.float32(0.5)
 _F32_TINY = np.float32(1e-30)
 _F32_SQRT2 = np.float32(math.sqrt(2.0))
-_F32_LOG2E = np.float32(1.0 / math.log(2.0))
+LOG2E = 1.0 / math.log(2.0)  # exp(-e) = 2^-(e LOG2E)
 # log2(m) = (2 / ln 2) atanh(u): the series 2/(2k+1) u^(2k+1), k = 0 .. 4, over ln 2
 _F32_LOG2_SERIES = tuple(np.float32(2.0 / (2 * k + 1) / math.log(2.0)) for k in range(5))
 # 2^-f = exp(-f ln 2) for f in [-1/2, 1/2]: Taylor coefficients (-ln 2)^k / k!, k = 0 .. 7

@@ -58,7 +58,7 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (HALTON_OFFSETS, LANES, SAMPLE_SCALE, check_tiles, copy_rows, exp2_neg, f16_value, f32c,
+from .denoise_common import (HALTON_OFFSETS, LANES, LOG2E, SAMPLE_SCALE, check_tiles, copy_rows, exp2_neg, f16_value, f32c,
                              lobe_scale, luminance, neg_log2_unit)
 from .schedule import balanced_order
 from .temporal import history_usable
@@ -117,8 +117,7 @@ _R_NX, _R_NY, _R_NZ, _R_DEPTH, _R_GUIDE, _R_R, _R_G, _R_B = range(REC)
 # unsigned (see the tap loop).
 (_O_NX, _O_NY, _O_NZ, _O_DEPTH, _O_INV_D, _O_GUIDE, _O_INV_G, _O_LOBE) = (np.uint64(c * LANES) for c in range(8))
 (_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
-_DEPTH_STOP2 = math.sqrt(0.5 / math.log(2.0))  # exp(-rel^2 / 2) = 2^-(rel * this)^2
-_LOG2E = 1.0 / math.log(2.0)
+_DEPTH_STOP2 = math.sqrt(0.5 * LOG2E)  # exp(-rel^2 / 2) = 2^-(rel * this)^2
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -217,7 +216,7 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_d
                             st[_O_GUIDE + i] = planes[_R_GUIDE, c]
                             # history guide (module docstring): on when the centre has a width for it
                             isg = g_isg[y, x] if use_guide else zero
-                            st[_O_INV_G + i] = np.float32(float(isg) * _LOG2E) if isg > zero else zero
+                            st[_O_INV_G + i] = np.float32(float(isg) * LOG2E) if isg > zero else zero
                             st[_O_LOBE + i] = lobe_scale(float(rough[y, x]), r_full)
                             acc[_O_R + i] = planes[_R_R, c]  # the centre, weight 1
                             acc[_O_G + i] = planes[_R_G, c]

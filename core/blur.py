@@ -149,9 +149,9 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                         vr = p_r[crow + i]
                         vg = p_g[crow + i]
                         vb = p_b[crow + i]
-                        acc[_O_R + i] = wc * float(vr)
-                        acc[_O_G + i] = wc * float(vg)
-                        acc[_O_B + i] = wc * float(vb)
+                        acc[_O_R + i] = wc * np.float64(vr)
+                        acc[_O_G + i] = wc * np.float64(vg)
+                        acc[_O_B + i] = wc * np.float64(vb)
                         acc[_O_W + i] = wc
                     for j in range(-2, 3):
                         qy = y + j
@@ -186,13 +186,13 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                                 wts[i] = wq if needs[qy, q] else zero
                             for jj in range(np.uint64(i1 - i0)):
                                 i = u0 + jj
-                                wq = float(wts[i])
+                                wq = np.float64(wts[i])  # np.float64: Numba's float() of a float32 stays float32
                                 # float64 sums of float32 products (exact in float64): the weighted
                                 # mean stays within float64 rounding of the taps' [min, max], and
                                 # rounding it to float32 cannot cross a float32 bound
-                                acc[_O_R + i] += wq * float(p_r[prow + jj])
-                                acc[_O_G + i] += wq * float(p_g[prow + jj])
-                                acc[_O_B + i] += wq * float(p_b[prow + jj])
+                                acc[_O_R + i] += wq * np.float64(p_r[prow + jj])
+                                acc[_O_G + i] += wq * np.float64(p_g[prow + jj])
+                                acc[_O_B + i] += wq * np.float64(p_b[prow + jj])
                                 acc[_O_W + i] += wq
                     for i in range(np.uint64(n)):
                         x = np.uint64(xa) + i

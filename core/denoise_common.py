@@ -153,7 +153,6 @@ def f16_value(b):
 # bfloat16 (the top 16 bits of a float32: its 8 exponent bits, 7 mantissa bits) keeps the history's
 # depth in 2 bytes with float32's range; relative rounding <= 2^-8 (0.4 %), against the ~10 % depth
 # difference the disocclusion test (core/temporal.py, F >= 0.9) tolerates.
-BF16_SCALE = np.array([2.0 ** (max(e, 1) - 127 - 7) for e in range(256)])
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -167,11 +166,9 @@ def bf16_bits(b):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def bf16_value(b):
-    """Value of a finite bfloat16 bit pattern (bf16_bits), as float64, without a libm call."""
-    e = (int(b) >> 7) & 0xFF
-    m = int(b) & 0x7F
-    v = (m if e == 0 else 128 + m) * BF16_SCALE[e]
-    return -v if int(b) & 0x8000 else v
+    """Value of a bfloat16 bit pattern (bf16_bits) as float64: its bits are the top half of a
+    float32's, so a shift and a bitcast (exact for every pattern; no table or branch)."""
+    return np.float64(f32_from_bits(np.int32(np.uint32(b) << np.uint32(16))))
 
 
 def decode_bf16(bits: np.ndarray) -> np.ndarray:
@@ -231,8 +228,9 @@ def f32c(a) -> np.ndarray:
 # ---- lane (SIMD) helpers ------------------------------------------------------------------------
 # core/spatial.py and core/blur.py process a row of a run of flagged tiles in chunks of LANES
 # pixels: taps outer, pixels inner, every weight branch-free so LLVM vectorises the pixel loop (the
-# pattern of core/intersect.py's traversal lanes).
-LANES = 64
+# pattern of core/intersect.py's traversal lanes). 128 rather than 64: fewer loop entries per tap,
+# 3-5 % faster on the bench frame; the lane state stays in L1 (about 10 KB).
+LANES = 128
 
 
 _F32_ZERO = np.float32(0.0)

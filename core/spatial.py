@@ -245,13 +245,13 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_d
                                 wts[i] = st[_O_LOBE + i] * exp2_neg(t)
                             for i in range(np.uint64(n)):
                                 q = qb + i
-                                wq = float(wts[i])
+                                wq = np.float64(wts[i])  # np.float64: Numba's float() of a float32 stays float32
                                 # float64 sums of float32 products (exact in float64): the weighted
                                 # mean stays within float64 rounding of the taps' [min, max], and
                                 # rounding it to float32 cannot cross a float32 bound
-                                acc[_O_R + i] += wq * float(planes[_R_R, q])
-                                acc[_O_G + i] += wq * float(planes[_R_G, q])
-                                acc[_O_B + i] += wq * float(planes[_R_B, q])
+                                acc[_O_R + i] += wq * np.float64(planes[_R_R, q])
+                                acc[_O_G + i] += wq * np.float64(planes[_R_G, q])
+                                acc[_O_B + i] += wq * np.float64(planes[_R_B, q])
                                 acc[_O_W + i] += wq
                         for i in range(np.uint64(n)):
                             x = 2 * (ja + int(i)) + px

@@ -55,11 +55,14 @@ at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway)
 Non-glossy pixels pass through with n = 0 (no history) and zeros in the normal, roughness and depth
 channels, which nothing reads where n = 0 (saves the packing of about half the frame).
 
-Layout: per row, the fetches and the choice (steps 1-3) and the 3x3 box run per pixel; steps 4-7
-for each run of reprojected pixels then run as lanes (the results of the pixel pass stored per
-row, the arithmetic without branches, float16 codes included), which LLVM vectorises: 145 -> 135
-ms single-threaded on the bench frame, bit-identical. Its fourteen divisions and six square roots
-per pixel were most of the scalar tail's 63 ms.
+Layout: per row, the fetches and the choice (steps 1-3) run per pixel; the 3x3 boxes of the row's
+reprojected pixels then come from per-column sums over the three rows (_row_box3: each column
+serves three pixels, loads selected rather than branched over; 136 -> 126 ms single-threaded);
+steps 4-7 for each run of reprojected pixels then run as lanes (the results of the pixel pass
+stored per row, the arithmetic without branches, float16 codes included), which LLVM vectorises:
+145 -> 135 ms single-threaded on the bench frame, bit-identical. Its fourteen divisions and six
+square roots per pixel were most of the scalar tail's 63 ms. The box sums are float64: Numba's
+float() of a float32 stays float32, and float32 squares had lost the std of smooth areas.
 
 History storage (24 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
 uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
@@ -279,7 +282,9 @@ def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _box3(rad, glossy, x, y, w, h):
-    """Mean and std per channel over the glossy pixels of the 3x3 neighbourhood (centre glossy)."""
+    """Mean and std per channel over the glossy pixels of the 3x3 neighbourhood (centre glossy).
+    Sums in float64 (np.float64: Numba's float() of a float32 stays float32, whose squares lose
+    the variance of a smooth area to cancellation: it read 0 where NumPy gives 2.4e-5 on 0.3)."""
     m0 = 0.0
     m1 = 0.0
     m2 = 0.0
@@ -295,9 +300,9 @@ def _box3(rad, glossy, x, y, w, h):
             qx = x + i
             if qx < 0 or qx >= w or not glossy[qy, qx]:
                 continue
-            a = float(rad[qy, qx, 0])
-            b = float(rad[qy, qx, 1])
-            e = float(rad[qy, qx, 2])
+            a = np.float64(rad[qy, qx, 0])
+            b = np.float64(rad[qy, qx, 1])
+            e = np.float64(rad[qy, qx, 2])
             m0 += a
             m1 += b
             m2 += e
@@ -311,6 +316,67 @@ def _box3(rad, glossy, x, y, w, h):
     m2 *= inv_c
     return (m0, m1, m2, np.sqrt(max(q0 * inv_c - m0 * m0, 0.0)), np.sqrt(max(q1 * inv_c - m1 * m1, 0.0)),
             np.sqrt(max(q2 * inv_c - m2 * m2, 0.0)))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _row_box3(rad, glossy, y, xa, xb, col, lane, taken):
+    """_box3 of every taken pixel of row y (all within xa .. xb - 1, xa - 1 and xb included where in
+    the image), into its lane rows: the glossy pixels' sums (r, g, b, their squares, count) over
+    rows y - 1 .. y + 1 per column, then over three columns. Each column's sums serve three pixels
+    and the loads are selected, not branched over: 9 loads per pixel instead of 27 checked ones
+    (the same sums up to the order of the additions)."""
+    h, w = glossy.shape
+    ya = max(y - 1, 0)
+    yb = min(y + 2, h)
+    ca = max(xa - 1, 0)
+    cb = min(xb + 1, w)
+    for x in range(ca, cb):
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        q0 = 0.0
+        q1 = 0.0
+        q2 = 0.0
+        cnt = 0.0
+        for qy in range(ya, yb):
+            g = glossy[qy, x]
+            a = np.float64(rad[qy, x, 0])
+            b = np.float64(rad[qy, x, 1])
+            c = np.float64(rad[qy, x, 2])
+            a = a if g else 0.0
+            b = b if g else 0.0
+            c = c if g else 0.0
+            s0 += a
+            s1 += b
+            s2 += c
+            q0 += a * a
+            q1 += b * b
+            q2 += c * c
+            cnt += 1.0 if g else 0.0
+        col[0, x] = s0
+        col[1, x] = s1
+        col[2, x] = s2
+        col[3, x] = q0
+        col[4, x] = q1
+        col[5, x] = q2
+        col[6, x] = cnt
+    for x in range(xa, xb):
+        if not taken[x]:
+            continue
+        xl = x - 1 if x > 0 else x  # at the image's edge the missing column adds nothing:
+        xr = x + 1 if x < w - 1 else x  # a flag f takes it out
+        fl = 1.0 if x > 0 else 0.0
+        fr = 1.0 if x < w - 1 else 0.0
+        inv_c = 1.0 / max(col[6, xl] * fl + col[6, x] + col[6, xr] * fr, 1.0)
+        m0 = (col[0, xl] * fl + col[0, x] + col[0, xr] * fr) * inv_c
+        m1 = (col[1, xl] * fl + col[1, x] + col[1, xr] * fr) * inv_c
+        m2 = (col[2, xl] * fl + col[2, x] + col[2, xr] * fr) * inv_c
+        lane[_L_M0, x] = m0
+        lane[_L_M1, x] = m1
+        lane[_L_M2, x] = m2
+        lane[_L_T0, x] = np.sqrt(max((col[3, xl] * fl + col[3, x] + col[3, xr] * fr) * inv_c - m0 * m0, 0.0))
+        lane[_L_T1, x] = np.sqrt(max((col[4, xl] * fl + col[4, x] + col[4, xr] * fr) * inv_c - m1 * m1, 0.0))
+        lane[_L_T2, x] = np.sqrt(max((col[5, xl] * fl + col[5, x] + col[5, xr] * fr) * inv_c - m2 * m2, 0.0))
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -358,7 +424,10 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
         lane = np.empty((_L_COUNT, w))
         res = np.empty((_RES_COUNT, w))
         taken = np.empty(w, np.bool_)
+        col = np.empty((7, w))
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
+            x_lo = w
+            x_hi = -1
             for x in range(w):
                 taken[x] = False
                 r0 = rad[y, x, 0]
@@ -448,9 +517,10 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                         counts[ty, _C_OFFSCREEN] += 1
                     continue
                 # clip boxes (step 4): DN1.0's 3x3 box for the change detector, widened by the
-                # history's noise estimate for the blend; the rest in the lane tail below
-                m0, m1, m2, t0, t1, t2 = _box3(rad, glossy, x, y, w, h)
+                # history's noise estimate for the blend; the box below, the rest in the lane tail
                 taken[x] = True
+                x_lo = min(x_lo, x)
+                x_hi = x
                 lane[_L_KR, x] = k_r
                 lane[_L_KG, x] = k_g
                 lane[_L_KB, x] = k_b
@@ -460,12 +530,8 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                 lane[_L_F0, x] = r0
                 lane[_L_F1, x] = g0
                 lane[_L_F2, x] = b0
-                lane[_L_M0, x] = m0
-                lane[_L_M1, x] = m1
-                lane[_L_M2, x] = m2
-                lane[_L_T0, x] = t0
-                lane[_L_T1, x] = t1
-                lane[_L_T2, x] = t2
+            if x_hi >= 0:
+                _row_box3(rad, glossy, y, x_lo, x_hi + 1, col, lane, taken)
             x = 0
             while x < w:
                 if not taken[x]:

@@ -336,3 +336,38 @@ def test_lane_log2_and_exp2_match_numpy():
     assert np.allclose(nl, [-np.log2(1e-30)] * 4 + [0.0, 0.0], rtol=1e-6)
     nl, ex = run(np.array([0.0, -1.0, np.nan, EXP2_RANGE, 1e30, np.inf], np.float32))
     assert ex.tolist() == [1.0, 1.0, 0.0, 0.0, 0.0, 0.0]
+
+
+def test_clip_box_std_of_a_smooth_area_matches_numpy():
+    """The temporal clip box's 3x3 mean and std (_box3, and _row_box3 for a whole row) on a nearly
+    flat float32 area (0.3 +- 2.4e-5), where the variance E[x^2] - E[x]^2 cancels almost all of
+    E[x^2]: both match NumPy's float64 std to 1e-6. (With Numba's float() of a float32, which stays
+    float32, the squares were rounded in float32 and the std read 0.)"""
+    from numba import njit
+    from core import temporal
+
+    rng = np.random.default_rng(5)
+    rad = (0.3 + rng.normal(0.0, 2.4e-5, (3, 8, 3))).astype(np.float32)
+    glossy = np.ones((3, 8), bool)
+    glossy[0, 0] = False
+
+    @njit(cache=False)
+    def boxes(rad, glossy):
+        w = glossy.shape[1]
+        lane = np.zeros((16, w))
+        col = np.empty((7, w))
+        taken = np.ones(w, np.bool_)
+        temporal._row_box3(rad, glossy, 1, 0, w, col, lane, taken)
+        one = np.zeros((6, w))
+        for x in range(w):
+            one[:, x] = np.array(temporal._box3(rad, glossy, x, 1, w, 3))
+        return lane[temporal._L_M0:temporal._L_T2 + 1], one
+
+    row, one = boxes(rad, glossy)
+    for x in range(8):
+        blk = rad[:, max(x - 1, 0):x + 2].astype(np.float64)
+        vals = blk[glossy[:, max(x - 1, 0):x + 2]]
+        ref = np.concatenate([vals.mean(0), vals.std(0)])
+        assert ref[3:].min() > 1e-6  # a real spread, which the float32 squares lost
+        np.testing.assert_allclose(one[:, x], ref, rtol=1e-6)
+        np.testing.assert_allclose(row[:, x], ref, rtol=1e-6)

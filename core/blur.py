@@ -41,8 +41,8 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (LANES, LOG2E, SAMPLE_SCALE, check_tiles, copy_rows, exp2_neg, f16_value, f32c,
-                             lobe_scale, luminance)
+from .denoise_common import (LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles, copy_rows, exp2_neg,
+                             f16_value, f32c, lobe_scale, luminance, next_tile_run)
 from .schedule import balanced_order
 from .temporal import history_usable
 
@@ -77,12 +77,7 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        tx_lo = tw
-        tx_hi = -1
-        for tx in range(tw):
-            if tiles[ty, tx]:
-                tx_lo = min(tx_lo, tx)
-                tx_hi = tx
+        tx_lo, tx_hi = band_tile_span(tiles, ty)
         if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces): no planes
             touched[ty] = 0
             continue
@@ -114,12 +109,9 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
         cnt = 0
         tx = tx_lo
         while tx <= tx_hi:
-            if not tiles[ty, tx]:
-                tx += 1
-                continue
-            te = tx  # a run of flagged tiles
-            while te < tw and tiles[ty, te]:
-                te += 1
+            tx, te = next_tile_run(tiles, ty, tx, tx_hi)  # a run of flagged tiles
+            if tx > tx_hi:
+                break
             run0 = tx * TILE
             run1 = min(te * TILE, w)
             tx = te

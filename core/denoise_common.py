@@ -48,6 +48,30 @@ def copy_rows(src, dst, y0, y1):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def band_tile_span(tiles, ty):
+    """(first, last) flagged tile of tile row ty; last = -1 when none is flagged."""
+    lo = tiles.shape[1]
+    hi = -1
+    for tx in range(tiles.shape[1]):
+        if tiles[ty, tx]:
+            lo = min(lo, tx)
+            hi = tx
+    return lo, hi
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def next_tile_run(tiles, ty, tx, tx_hi):
+    """(start, end) of the first run of flagged tiles of row ty at or after tx, end exclusive;
+    start > tx_hi when there is none up to tx_hi."""
+    while tx <= tx_hi and not tiles[ty, tx]:
+        tx += 1
+    te = tx
+    while te <= tx_hi and tiles[ty, te]:
+        te += 1
+    return tx, te
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def luminance(r, g, b):
     return 0.299 * r + 0.587 * g + 0.114 * b
 

@@ -58,8 +58,8 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (HALTON_OFFSETS, LANES, LOG2E, SAMPLE_SCALE, check_tiles, copy_rows, exp2_neg, f16_value, f32c,
-                             lobe_scale, luminance, neg_log2_unit)
+from .denoise_common import (HALTON_OFFSETS, LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles, copy_rows,
+                             exp2_neg, f16_value, f32c, lobe_scale, luminance, neg_log2_unit, next_tile_run)
 from .schedule import balanced_order
 from .temporal import history_usable
 
@@ -160,12 +160,7 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_d
         y0 = ty * TILE
         y1 = min(y0 + TILE, h)
         copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        tx_lo = tw
-        tx_hi = -1
-        for tx in range(tw):
-            if tiles[ty, tx]:
-                tx_lo = min(tx_lo, tx)
-                tx_hi = tx
+        tx_lo, tx_hi = band_tile_span(tiles, ty)
         if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
             touched[ty] = 0
             continue
@@ -180,12 +175,9 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_d
         cnt = 0
         tx = tx_lo
         while tx <= tx_hi:
-            if not tiles[ty, tx]:
-                tx += 1
-                continue
-            te = tx  # a run of flagged tiles
-            while te < tw and tiles[ty, te]:
-                te += 1
+            tx, te = next_tile_run(tiles, ty, tx, tx_hi)  # a run of flagged tiles
+            if tx > tx_hi:
+                break
             run0 = tx * TILE
             run1 = min(te * TILE, w)
             tx = te

@@ -51,9 +51,9 @@ BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
 # per-frame variance; measured here on tests/test_denoiser_sequences.py's static sequence: 1-2 best).
 BLUR_LUMINANCE_K = 1.0
 
-# Lane state channels (offsets into the flat state array, uint64 as the lane index): the centre's
-# roughness, lobe scale, luminance, log2(e) / stop width; the weighted sums r, g, b and the weight
-# sum; the contributing taps' min r, g, b and max r, g, b (the clamp).
+# Lane state channels (offsets into the flat state arrays, uint64 as the lane index): float32, the
+# centre's roughness, lobe scale, luminance, log2(e) / stop width; float64, the weighted sums r, g, b
+# and the weight sum.
 (_O_ROUGH, _O_LOBE, _O_LUM, _O_INV_L) = (np.uint64(c * LANES) for c in range(4))
 (_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
 
@@ -61,7 +61,7 @@ BLUR_LUMINANCE_K = 1.0
 @njit(cache=True, parallel=True, error_model="numpy")
 def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
     h, w = rough.shape
-    th, tw = tiles.shape
+    th = tiles.shape[0]
     touched = np.zeros(th, np.int64)
     step = s_max > s_min  # else the roughness stop is a step at s_max (smoothstep's degenerate case)
     # float32 lane math: 8 vector lanes where float64 gives 4 (module docstring)
@@ -100,9 +100,10 @@ def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu,
                 p_g[yy * w + xx] = b
                 p_b[yy * w + xx] = c
                 p_l[yy * w + xx] = luminance(float(a), float(b), float(c))
-        # lane state of one row of LANES pixels in one flat array, channel c of lane i at
-        # c * LANES + i: a constant channel stride, so LLVM sees one array and needs run-time
-        # overlap checks only against the 6 planes it reads (as 2D rows it counted too many)
+        # lane state of one row of LANES pixels in flat arrays, channel c of lane i at c * LANES + i:
+        # a constant channel stride, so LLVM sees one pointer group per array and needs run-time
+        # overlap checks only against what it reads (as 2D rows it counted too many); wts holds
+        # one tap's float32 weights between the weight pass and the float64 sum pass
         st = np.empty(4 * LANES, np.float32)
         acc = np.empty(4 * LANES, np.float64)
         wts = np.empty(LANES, np.float32)

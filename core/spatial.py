@@ -150,7 +150,7 @@ def _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow
 def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_dsig, r_full,
                     out, bands, g_lum, g_isg, use_guide):
     h, w = depth.shape
-    th, tw = tiles.shape
+    th = tiles.shape[0]
     touched = np.zeros(th, np.int64)
     hw = w // 2 + 2 * HP + 2  # half-columns per plane row: -HP .. (w + PAD) // 2
     zero = np.float32(0.0)

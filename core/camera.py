@@ -39,6 +39,31 @@ def unproject_point(p, px, py, d, w, h):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def pixel_ray(p, px, py, w, h):
+    """The view ray through continuous pixel coords (px, py) as (ox, oy, oz, ex, ey, ez): its point
+    at depth 0 and its change per unit of view depth, so unproject_point(p, px, py, d) =
+    o + d e for perspective and orthographic projections alike (the 2x2 solve is linear in the
+    depth). One division for every depth, where unproject_point takes one per call; without branches,
+    so lane loops vectorise. A singular projection gives (0, 0, 0, 0, 0, -1), as unproject_point."""
+    nx = px * (2.0 / w) - 1.0
+    ny = 1.0 - py * (2.0 / h)
+    a00 = p[0, 0] - nx * p[3, 0]
+    a01 = p[0, 1] - nx * p[3, 1]
+    a10 = p[1, 0] - ny * p[3, 0]
+    a11 = p[1, 1] - ny * p[3, 1]
+    b0 = nx * p[3, 3] - p[0, 3]   # right-hand side at z = 0 ...
+    b1 = ny * p[3, 3] - p[1, 3]
+    c0 = p[0, 2] - nx * p[3, 2]   # ... and its change per unit depth (z = -d)
+    c1 = p[1, 2] - ny * p[3, 2]
+    det = a00 * a11 - a01 * a10
+    ok = abs(det) > 1e-30
+    r = 1.0 / (det if ok else 1.0)
+    r = r if ok else 0.0
+    return ((b0 * a11 - a01 * b1) * r, (a00 * b1 - b0 * a10) * r, 0.0,
+            (c0 * a11 - a01 * c1) * r, (a00 * c1 - c0 * a10) * r, -1.0)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def rotate3(m, x, y, z):
     """The 3x3 part of m applied to (x, y, z), for Numba kernels (directions, normals)."""
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z,

@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 from numba import njit, prange, types
+from numba.core import cgutils
 from numba.extending import intrinsic
 
 from .buffers import TILE
@@ -165,13 +166,14 @@ def f16_bits(v):
 
 @njit(cache=True, error_model="numpy", inline="always")
 def f16_value(b):
-    """Value of a float16 bit pattern (finite, non-negative patterns as f16_bits writes them)."""
-    ex = (int(b) >> 10) & 0x1F
-    mant = int(b) & 0x3FF
-    if ex == 0:
-        return mant * 5.9604644775390625e-08  # 2^-24
-    # (1 + mant / 1024) 2^(ex - 15) = (1024 + mant) 2^ex 2^-25: exact, without a libm call
-    return float((1024 + mant) << ex) * 2.9802322387695312e-08
+    """Value of a float16 bit pattern as float64 (finite patterns as f16_bits writes them; the sign
+    bit is ignored). Normal patterns by moving the exponent and mantissa into a float32's bits (a
+    shift, an add and a bitcast: exact), subnormal ones as mantissa * 2^-24; both computed and one
+    selected, so lane loops that gather float16 channels vectorise."""
+    x = np.int64(b) & 0x7FFF
+    nrm = np.float64(f32_from_bits(np.int32((x << 13) + ((127 - 15) << 23))))
+    sub = (x & 0x3FF) * 5.9604644775390625e-08  # 2^-24
+    return nrm if x >= 0x400 else sub
 
 
 # bfloat16 (the top 16 bits of a float32: its 8 exponent bits, 7 mantissa bits) keeps the history's
@@ -183,9 +185,9 @@ def f16_value(b):
 def bf16_bits(b):
     """bfloat16 bits (uint16) of a float32 given by its uint32 bit pattern b, rounded to nearest even
     (Inf and NaN patterns are truncated, so they stay Inf and NaN)."""
-    if (b & np.uint32(0x7F800000)) == np.uint32(0x7F800000):
-        return np.uint16(b >> np.uint32(16))
-    return np.uint16((b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+    special = (b & np.uint32(0x7F800000)) == np.uint32(0x7F800000)
+    rounded = (b + np.uint32(0x7FFF) + ((b >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16)
+    return np.uint16((b >> np.uint32(16)) if special else rounded)  # selected: loops vectorise
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -255,6 +257,22 @@ def f32c(a) -> np.ndarray:
 # pattern of core/intersect.py's traversal lanes). 128 rather than 64: fewer loop entries per tap,
 # 3-5 % faster on the bench frame; the lane state stays in L1 (about 10 KB).
 LANES = 128
+
+
+@intrinsic
+def stack_f64(typingctx, n):
+    """Pointer to n float64 on the stack of the calling kernel (allocated once, in its entry block;
+    wrap with numba.carray). Why: a lane loop that gathers (loads at data-dependent indices) and
+    stores into a heap scratch array is not vectorised, because LLVM cannot bound the gathers to
+    prove the stores do not overwrite them ("cannot identify array bounds"); a stack array that
+    never escapes cannot alias anything else, so no check is needed. n must be a compile-time
+    constant (a static allocation); keep it to a few tens of KB, within a worker thread's stack."""
+    if not isinstance(n, types.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return cgutils.alloca_once(builder, context.get_value_type(types.float64), size=args[0])
+    return types.CPointer(types.float64)(n), codegen
 
 
 _F32_ZERO = np.float32(0.0)

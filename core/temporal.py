@@ -55,14 +55,20 @@ at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway)
 Non-glossy pixels pass through with n = 0 (no history) and zeros in the normal, roughness and depth
 channels, which nothing reads where n = 0 (saves the packing of about half the frame).
 
-Layout: per row, the fetches and the choice (steps 1-3) run per pixel; the 3x3 boxes of the row's
-reprojected pixels then come from per-column sums over the three rows (_row_box3: each column
-serves three pixels, loads selected rather than branched over; 136 -> 126 ms single-threaded);
-steps 4-7 for each run of reprojected pixels then run as lanes (the results of the pixel pass
-stored per row, the arithmetic without branches, float16 codes included), which LLVM vectorises:
-145 -> 135 ms single-threaded on the bench frame, bit-identical. Its fourteen divisions and six
-square roots per pixel were most of the scalar tail's 63 ms. The box sums are float64: Numba's
-float() of a float32 stays float32, and float32 squares had lost the std of smooth areas.
+Layout (per row; single-threaded times on the bench frame, core/bench_denoise.py): a per-pixel
+pass writes the pass-through and the new history's guide channels and lists the row's candidates.
+Steps 1-3 then run as lanes, LANES candidates at a time: their inputs gathered into stack lanes,
+both history positions and expected depths (_reproject_lanes), the surface fetch of every candidate
+and the hit fetch of those that may take it (_fetch_lanes: the four texels written out, every test
+a select), then the choice per pixel. The 3x3 boxes of the row's reprojected pixels come from
+per-column sums over the three rows (_row_box3), and steps 4-7 for each run of reprojected pixels
+run as lanes too (no branches, float16 codes included). LLVM vectorises all of these loops. What
+it took: the per-pixel fetch (a branchy texel loop, a division per unproject, about 100 ns a
+pixel) became lanes; a gathering lane loop writes only to stack scratch (denoise_common.stack_f64:
+LLVM cannot bound gathers, so heap scratch kept it scalar); loops of three or four are written
+out. 126-141 -> 106-112 ms single-threaded, measured as an A/B in one process. The box sums are
+float64: Numba's float() of a float32 stays float32, and float32 squares had lost the std of
+smooth areas.
 
 History storage (24 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
 uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
@@ -82,14 +88,14 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-from numba import njit, prange
+from numba import carray, njit, prange
 
 from .buffers import TILE, Classification
-from .camera import Camera, unproject_point
+from .camera import Camera, pixel_ray, rotate3
 from .config import SSSRConfig
-from .denoise_common import (NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value, check_tiles, decode_bf16,
-                             decode_normal_roughness, exp_neg, f16_bits, f16_code, f16_value, f32c,
-                             luminance, smoothstep)
+from .denoise_common import (LANES, LOG2E, NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value, check_tiles,
+                             decode_bf16, decode_normal_roughness, exp2_neg, exp_neg, f16_bits, f16_code,
+                             f16_value, f32c, luminance, stack_f64)
 from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
@@ -142,9 +148,6 @@ class TemporalHistory:
                                       self.variance, self.noise))
 
 
-_unproject = unproject_point  # one scalar unproject for every kernel (core/camera.py)
-
-
 # ---- small matrix helpers (float64 scalars) ---------------------------------------------------
 @njit(cache=True, error_model="numpy", inline="always")
 def _xform(m, x, y, z):
@@ -154,130 +157,209 @@ def _xform(m, x, y, z):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _to_pixel(m, x, y, z, w, h):
-    """World point -> previous frame's continuous pixel coords; NaN when behind the camera."""
-    cx = m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3]
-    cy = m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3]
-    cw = m[3, 0] * x + m[3, 1] * y + m[3, 2] * z + m[3, 3]
-    if not (cw > 1e-12):
-        return np.nan, np.nan
-    return (cx / cw + 1.0) * 0.5 * w, (1.0 - cy / cw) * 0.5 * h
-
-
-@njit(cache=True, error_model="numpy", inline="always")
 def _unpack_nr(b):
-    """uint32 -> (nx, ny, nz, roughness) (_pack_nr; NumPy twin: denoise_common.decode_normal_roughness)."""
+    """uint32 -> (nx, ny, nz, roughness) (_pack_nr; NumPy twin: denoise_common.decode_normal_roughness).
+    The octahedral fold is selected, not branched to, so the fetch lanes vectorise."""
     u = (b & 0x7FF) * (2.0 / 2047.0) - 1.0
     v = ((b >> 11) & 0x7FF) * (2.0 / 2047.0) - 1.0
     r = ((b >> 22) & 0x3FF) * (1.0 / 1023.0)
     z = 1.0 - abs(u) - abs(v)
-    if z < 0.0:
-        uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
-        v = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
-        u = uu
+    fold = z < 0.0
+    uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
+    vv = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+    u = uu if fold else u
+    v = vv if fold else v
     # |(u, v, z)| >= 1/sqrt(3) on the octahedron; float32 square root and division (relative error
-    # ~1e-7, far below the 11-bit quantisation): 4 or 8 per pixel, the fetch's costliest part
-    inv = float(np.float32(1.0) / np.sqrt(np.float32(u * u + v * v + z * z)))
+    # ~1e-7, far below the 11-bit quantisation)
+    inv = np.float64(np.float32(1.0) / np.sqrt(np.float32(u * u + v * v + z * z)))
     return u * inv, v * inv, z * inv, r
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _pack_nr(nx, ny, nz, r):
+    """(normal, roughness) -> uint32: octahedral normal 11 + 11 bits, roughness 10 bits (_unpack_nr).
+    Branch-free (selects), so the guide pass vectorises; no normal (sky, sanitised) stores +z."""
     l1 = abs(nx) + abs(ny) + abs(nz)
-    if not (l1 > 1e-20):  # no normal (sky / sanitised): store +z
-        nx, ny, nz, l1 = 0.0, 0.0, 1.0, 1.0
-    il = 1.0 / l1
-    u = nx * il
-    v = ny * il
-    if nz < 0.0:
-        uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
-        v = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
-        u = uu
-    ui = np.uint32(min(max(u * 0.5 + 0.5, 0.0), 1.0) * 2047.0 + 0.5)
-    vi = np.uint32(min(max(v * 0.5 + 0.5, 0.0), 1.0) * 2047.0 + 0.5)
-    ri = np.uint32(min(max(r, 0.0), 1.0) * 1023.0 + 0.5)
+    none = not (l1 > 1e-20)
+    il = 1.0 / (1.0 if none else l1)
+    u = 0.0 if none else nx * il
+    v = 0.0 if none else ny * il
+    fold = (nz < 0.0) & (not none)
+    uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
+    vv = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+    u = uu if fold else u
+    v = vv if fold else v
+    ui = np.uint32(_lo(_hi(u * 0.5 + 0.5, 0.0), 1.0) * 2047.0 + 0.5)
+    vi = np.uint32(_lo(_hi(v * 0.5 + 0.5, 0.0), 1.0) * 2047.0 + 0.5)
+    ri = np.uint32(_lo(_hi(r, 0.0), 1.0) * 1023.0 + 0.5)  # NaN roughness: _hi gives 0.0
     return ui | (vi << np.uint32(11)) | (ri << np.uint32(22))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _sample_history(px, py, wx, wy, wz, nwx, nwy, nwz, r,
-                    pproj, pw2c, hw, hh, h_rad, h_nr, h_depth, h_samp, h_nu):
-    """Bilinear, disocclusion-weighted history fetch at prev pixel (px, py).
+# ---- the reprojection lanes (steps 1-3) ---------------------------------------------------------
+# A row's candidate pixels are done in chunks of LANES: one lane loop computes both history
+# positions of every pixel and the depth each should find there (_reproject_lanes), a second one
+# the bilinear disocclusion-weighted fetch of each position (_fetch_lanes); the choice between them
+# is then a few selects per pixel. Every step is computed for every lane and selected, so LLVM
+# vectorises the loops: the per-pixel form, with its branchy texel loop and a division per unproject,
+# took about 100 ns a pixel. Chunk state is flat, indexed channel * SLOTS + slot with module-constant
+# offsets (one pointer group per array, see core/spatial.py): slot i is pixel i's surface fetch,
+# slot LANES + i its hit fetch.
+SLOTS = 2 * LANES
+_I_X, _I_D, _I_NX, _I_NY, _I_NZ, _I_R, _I_RL, _I_MX, _I_MY = (np.uint64(c * LANES) for c in range(9))
+_I_SIZE = 9 * LANES  # per pixel: column, depth, normal, roughness, ray length, motion
+_P_CHANNELS = 9
+_P_X, _P_Y, _P_ZE, _P_IZE, _P_OK, _P_NX, _P_NY, _P_NZ, _P_R = (np.uint64(c * SLOTS) for c in range(_P_CHANNELS))
+_P_SIZE = _P_CHANNELS * SLOTS
+_Q_OK, _Q_F, _Q_R, _Q_G, _Q_B, _Q_N, _Q_NU, _Q_SIM, _Q_RR = (np.uint64(c * SLOTS) for c in range(9))
+_Q_SIZE = 9 * SLOTS
+_HIT = np.uint64(LANES)
 
-    Returns (ok, F, R, G, B, samples, noise, normal similarity, roughness)."""
-    fail = (False, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0)
-    if not (px >= 0.0 and py >= 0.0 and px < hw and py < hh):  # also False for NaN
-        return fail
-    # expected history depth: previous camera ray through (px, py) meets the tangent plane of c
-    pvx, pvy, pvz = _xform(pw2c, wx, wy, wz)
-    nvx = pw2c[0, 0] * nwx + pw2c[0, 1] * nwy + pw2c[0, 2] * nwz
-    nvy = pw2c[1, 0] * nwx + pw2c[1, 1] * nwy + pw2c[1, 2] * nwz
-    nvz = pw2c[2, 0] * nwx + pw2c[2, 1] * nwy + pw2c[2, 2] * nwz
-    ax, ay, az = _unproject(pproj, px, py, 0.0, hw, hh)
-    bx, by, bz = _unproject(pproj, px, py, 1.0, hw, hh)
-    den = nvx * (bx - ax) + nvy * (by - ay) + nvz * (bz - az)
-    z_e = -pvz
-    if abs(den) > 1e-4:
-        t = (nvx * (pvx - ax) + nvy * (pvy - ay) + nvz * (pvz - az)) / den
-        if t > 0.0 and t < 4.0 * z_e + 1.0:  # a grazing plane would send it to infinity
-            z_e = t
-    if not (z_e > 1e-6):
-        return fail
-    fx = px - 0.5
-    fy = py - 0.5
-    x0 = int(np.floor(fx))
-    y0 = int(np.floor(fy))
-    tx = fx - x0
-    ty = fy - y0
-    inv_ze = 1.0 / z_e
-    sw = 0.0
-    se = 0.0
-    sgr = 0.0
-    sr = 0.0
-    sg = 0.0
-    sb = 0.0
-    sn = 0.0
-    ss = 0.0
-    srr = 0.0
-    snu = 0.0
-    for k in range(4):
-        qx = x0 + (k & 1)
-        qy = y0 + (k >> 1)
-        if qx < 0 or qy < 0 or qx >= hw or qy >= hh:
-            continue
-        if h_samp[qy, qx] == 0:
-            continue
-        bw = (tx if (k & 1) else 1.0 - tx) * (ty if (k >> 1) else 1.0 - ty)
-        if bw <= 0.0:
-            continue
-        hnx, hny, hnz, rq = _unpack_nr(h_nr[qy, qx])
-        sim = nwx * hnx + nwy * hny + nwz * hnz
-        e = (DISOCCLUSION_NORMAL_WEIGHT * abs(1.0 - max(0.0, sim))
-             + DISOCCLUSION_DEPTH_WEIGHT * min(abs(bf16_value(h_depth[qy, qx]) - z_e) * inv_ze, 100.0))
-        dr = abs(rq - r)
-        g = 1.0
-        if dr > ROUGHNESS_STOP[0]:
-            g = 1.0 - smoothstep(ROUGHNESS_STOP[0], ROUGHNESS_STOP[1], dr)
-            if g * exp_neg(e) <= TEXEL_THRESHOLD:
-                continue
-        elif e >= TEXEL_EXPONENT:  # exp(-e) <= TEXEL_THRESHOLD without the exp
-            continue
-        sw += bw
-        se += bw * e
-        sgr += bw * g
-        sr += bw * h_rad[qy, qx, 0]
-        sg += bw * h_rad[qy, qx, 1]
-        sb += bw * h_rad[qy, qx, 2]
-        sn += bw * (h_samp[qy, qx] * INV_SAMPLE_SCALE)
-        ss += bw * sim
-        srr += bw * rq
-        snu += bw * f16_value(h_nu[qy, qx])
-    if sw < 1e-3:
-        return fail
-    inv = 1.0 / sw
-    # F: weighted geometric mean of the texels' factors (one exp per fetch instead of four)
-    f = exp_neg(se * inv) * (sgr * inv)
-    return (True, f, sr * inv, sg * inv, sb * inv, sn * inv, snu * inv, ss * inv, srr * inv)
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _expected_depth(pproj, px, py, ok, pvx, pvy, pvz, nvx, nvy, nvz, w, h, fin, j):
+    """Fetch slot j's inputs for history position (px, py): the position (0.5, 0.5 where not ok, so
+    the texel indices stay defined), the depth z_e the history should have there (the previous
+    camera's ray through it meets the tangent plane of the pixel, (pv, nv) in previous view space)
+    and whether it can be fetched at all."""
+    inside = ok & (px >= 0.0) & (py >= 0.0) & (px < w) & (py < h)  # False for NaN
+    qx = px if inside else 0.5
+    qy = py if inside else 0.5
+    ax, ay, az, ex, ey, ez = pixel_ray(pproj, qx, qy, w, h)
+    den = nvx * ex + nvy * ey + nvz * ez
+    z0 = -pvz
+    use_t = abs(den) > 1e-4
+    t = (nvx * (pvx - ax) + nvy * (pvy - ay) + nvz * (pvz - az)) / (den if use_t else 1.0)
+    use_t = use_t & (t > 0.0) & (t < 4.0 * z0 + 1.0)  # a grazing plane would send it to infinity
+    z_e = t if use_t else z0
+    good = inside & (z_e > 1e-6)
+    fin[_P_X + j] = qx
+    fin[_P_Y + j] = qy
+    fin[_P_ZE + j] = z_e
+    fin[_P_IZE + j] = 1.0 / (z_e if good else 1.0)
+    fin[_P_OK + j] = 1.0 if good else 0.0
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _reproject_lanes(kn, pin, y, hit_rough, cproj, c2w, pw2n, pw2c, pproj, w, h, fin):
+    """Steps 1 and 2's geometry for the chunk's kn pixels of row y (their inputs in pin)."""
+    pcy = y + 0.5
+    for i in range(np.uint64(kn)):
+        d = pin[_I_D + i]
+        pcx = pin[_I_X + i] + 0.5
+        ox, oy, oz, ex, ey, ez = pixel_ray(cproj, pcx, pcy, w, h)
+        vx = ox + d * ex
+        vy = oy + d * ey
+        vz = oz + d * ez
+        wx, wy, wz = _xform(c2w, vx, vy, vz)
+        nwx = pin[_I_NX + i]
+        nwy = pin[_I_NY + i]
+        nwz = pin[_I_NZ + i]
+        rc = pin[_I_R + i]
+        pvx, pvy, pvz = _xform(pw2c, wx, wy, wz)
+        nvx, nvy, nvz = rotate3(pw2c, nwx, nwy, nwz)
+        # surface reprojection: the Vector pass (0 for a static scene)
+        spx = pcx + pin[_I_MX + i]
+        spy = pcy + pin[_I_MY + i]
+        _expected_depth(pproj, spx, spy, True, pvx, pvy, pvz, nvx, nvy, nvz, w, h, fin, i)
+        # hit (parallax) reprojection: the camera ray extended by the ray length, a virtual point
+        # behind the reflector, in the previous camera
+        rl = pin[_I_RL + i]
+        ld = d * np.sqrt(ex * ex + ey * ey + ez * ez)  # |view point - ray origin|
+        good = (rc < hit_rough) & (rl > 0.0) & (ld > 1e-12)
+        t = 1.0 + rl / (ld if good else 1.0)
+        hx, hy, hz = _xform(c2w, ox + d * ex * t, oy + d * ey * t, oz + d * ez * t)
+        cx = pw2n[0, 0] * hx + pw2n[0, 1] * hy + pw2n[0, 2] * hz + pw2n[0, 3]
+        cy = pw2n[1, 0] * hx + pw2n[1, 1] * hy + pw2n[1, 2] * hz + pw2n[1, 3]
+        cw = pw2n[3, 0] * hx + pw2n[3, 1] * hy + pw2n[3, 2] * hz + pw2n[3, 3]
+        good = good & (cw > 1e-12)  # behind the previous camera: no position
+        icw = 1.0 / (cw if good else 1.0)
+        hpx = (cx * icw + 1.0) * 0.5 * w
+        hpy = (1.0 - cy * icw) * 0.5 * h
+        j = _HIT + i
+        _expected_depth(pproj, hpx, hpy, good, pvx, pvy, pvz, nvx, nvy, nvz, w, h, fin, j)
+        fin[_P_NX + i] = nwx
+        fin[_P_NY + i] = nwy
+        fin[_P_NZ + i] = nwz
+        fin[_P_R + i] = rc
+        fin[_P_NX + j] = nwx
+        fin[_P_NY + j] = nwy
+        fin[_P_NZ + j] = nwz
+        fin[_P_R + j] = rc
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _texel(qx, qy, bw, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h, h_rad, h_nr, h_depth, h_samp, h_nu):
+    """One bilinear texel of a fetch: its weight and the weighted (e, g, R, G, B, samples, noise,
+    similarity, roughness), weight 0 where the texel is outside, has no history or fails the DN1.2 edge test F_i > 0.45."""
+    inb = ok & (qx >= 0) & (qy >= 0) & (qx < w) & (qy < h)
+    q = np.uint64(qy * w + qx) if inb else np.uint64(0)  # flat history arrays; unsigned: no wrap check
+    s = h_samp[q]
+    hnx, hny, hnz, rq = _unpack_nr(h_nr[q])
+    sim = nwx * hnx + nwy * hny + nwz * hnz
+    e = (DISOCCLUSION_NORMAL_WEIGHT * abs(1.0 - _hi(0.0, sim))
+         + DISOCCLUSION_DEPTH_WEIGHT * _lo(abs(bf16_value(h_depth[q]) - z_e) * inv_ze, 100.0))
+    dr = abs(rq - r)
+    u = _lo(_hi((dr - ROUGHNESS_STOP[0]) * (1.0 / (ROUGHNESS_STOP[1] - ROUGHNESS_STOP[0])), 0.0), 1.0)
+    g = 1.0 - u * u * (3.0 - 2.0 * u)  # 1 - smoothstep(ROUGHNESS_STOP, dr); 1 for dr <= 0.01
+    # the exact exponent cut where g = 1 (as before), g exp(-e) where the roughness stop acts
+    keep = (g * np.float64(exp2_neg(np.float32(e * LOG2E))) > TEXEL_THRESHOLD) if dr > ROUGHNESS_STOP[0] \
+        else (e < TEXEL_EXPONENT)
+    a = bw if (inb & (s != 0) & (bw > 0.0) & keep) else 0.0
+    q3 = q * np.uint64(3)
+    # weighted: (weight, and weight times e, g, R, G, B, samples, noise, similarity, roughness)
+    return (a, a * e, a * g, a * h_rad[q3], a * h_rad[q3 + np.uint64(1)], a * h_rad[q3 + np.uint64(2)],
+            a * (s * INV_SAMPLE_SCALE), a * f16_value(h_nu[q]), a * sim, a * rq)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _add_texel(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5], a[6] + b[6],
+            a[7] + b[7], a[8] + b[8], a[9] + b[9])
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _fetch_lanes(base, kn, fin, fout, w, h, h_rad, h_nr, h_depth, h_samp, h_nu):
+    """Step 2 for fetch slots base .. base + kn - 1: the bilinear, disocclusion-weighted history
+    fetch, F the weighted geometric mean of the accepted texels' factors (one exp per fetch)."""
+    for i in range(np.uint64(kn)):
+        j = base + i
+        ok = fin[_P_OK + j] == 1.0
+        fx = fin[_P_X + j] - 0.5
+        fy = fin[_P_Y + j] - 0.5
+        x0f = np.floor(fx)
+        y0f = np.floor(fy)
+        tx = fx - x0f
+        ty = fy - y0f
+        x0 = np.int64(x0f)
+        y0 = np.int64(y0f)
+        nwx = fin[_P_NX + j]
+        nwy = fin[_P_NY + j]
+        nwz = fin[_P_NZ + j]
+        r = fin[_P_R + j]
+        z_e = fin[_P_ZE + j]
+        inv_ze = fin[_P_IZE + j]
+        # the four texels written out: a loop of four is not unrolled there, and its lane loop then
+        # stays scalar
+        a = _texel(x0, y0, (1.0 - tx) * (1.0 - ty), ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+                   h_rad, h_nr, h_depth, h_samp, h_nu)
+        a = _add_texel(a, _texel(x0 + 1, y0, tx * (1.0 - ty), ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+                                 h_rad, h_nr, h_depth, h_samp, h_nu))
+        a = _add_texel(a, _texel(x0, y0 + 1, (1.0 - tx) * ty, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+                                 h_rad, h_nr, h_depth, h_samp, h_nu))
+        a = _add_texel(a, _texel(x0 + 1, y0 + 1, tx * ty, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+                                 h_rad, h_nr, h_depth, h_samp, h_nu))
+        sw, se, sgr, sr, sg, sb, sn, snu, ss, srr = a
+        good = ok & (sw >= 1e-3)
+        inv = 1.0 / (sw if good else 1.0)
+        fout[_Q_OK + j] = 1.0 if good else 0.0
+        fout[_Q_F + j] = np.float64(exp2_neg(np.float32(se * inv * LOG2E))) * (sgr * inv)
+        fout[_Q_R + j] = sr * inv
+        fout[_Q_G + j] = sg * inv
+        fout[_Q_B + j] = sb * inv
+        fout[_Q_N + j] = sn * inv
+        fout[_Q_NU + j] = snu * inv
+        fout[_Q_SIM + j] = ss * inv if good else -1.0
+        fout[_Q_RR + j] = srr * inv
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -319,64 +401,54 @@ def _box3(rad, glossy, x, y, w, h):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _row_box3(rad, glossy, y, xa, xb, col, lane, taken):
-    """_box3 of every taken pixel of row y (all within xa .. xb - 1, xa - 1 and xb included where in
-    the image), into its lane rows: the glossy pixels' sums (r, g, b, their squares, count) over
-    rows y - 1 .. y + 1 per column, then over three columns. Each column's sums serve three pixels
-    and the loads are selected, not branched over: 9 loads per pixel instead of 27 checked ones
-    (the same sums up to the order of the additions)."""
+def _row_box3(rad, glossy, y, xa, xb, col, lane):
+    """_box3 of the pixels xa .. xb - 1 of row y (xa - 1 and xb included where in the image), into
+    their lane rows (the tail reads the reprojected ones): the glossy pixels' sums (r, g, b, their squares,
+    count) over rows y - 1 .. y + 1 per column, then over three columns. Each column's sums serve
+    three pixels; rows and columns outside the image and non-glossy pixels are selected out, not
+    branched over, and the three rows are written out (a loop of three is not unrolled, which
+    kept the column loop scalar), so both loops vectorise (the same sums up to their order)."""
     h, w = glossy.shape
-    ya = max(y - 1, 0)
-    yb = min(y + 2, h)
+    ya = y - 1 if y > 0 else y  # a missing row is read again and weighted 0
+    yb = y + 1 if y < h - 1 else y
     ca = max(xa - 1, 0)
     cb = min(xb + 1, w)
     for x in range(ca, cb):
-        s0 = 0.0
-        s1 = 0.0
-        s2 = 0.0
-        q0 = 0.0
-        q1 = 0.0
-        q2 = 0.0
-        cnt = 0.0
-        for qy in range(ya, yb):
-            g = glossy[qy, x]
-            a = np.float64(rad[qy, x, 0])
-            b = np.float64(rad[qy, x, 1])
-            c = np.float64(rad[qy, x, 2])
-            a = a if g else 0.0
-            b = b if g else 0.0
-            c = c if g else 0.0
-            s0 += a
-            s1 += b
-            s2 += c
-            q0 += a * a
-            q1 += b * b
-            q2 += c * c
-            cnt += 1.0 if g else 0.0
-        col[0, x] = s0
-        col[1, x] = s1
-        col[2, x] = s2
-        col[3, x] = q0
-        col[4, x] = q1
-        col[5, x] = q2
-        col[6, x] = cnt
+        ka = glossy[ya, x] & (y > 0)
+        km = glossy[y, x]
+        kb = glossy[yb, x] & (y < h - 1)
+        # selected, not multiplied by 0: a non-glossy pixel may hold Inf or NaN
+        a0 = np.float64(rad[ya, x, 0]) if ka else 0.0
+        a1 = np.float64(rad[ya, x, 1]) if ka else 0.0
+        a2 = np.float64(rad[ya, x, 2]) if ka else 0.0
+        m0 = np.float64(rad[y, x, 0]) if km else 0.0
+        m1 = np.float64(rad[y, x, 1]) if km else 0.0
+        m2 = np.float64(rad[y, x, 2]) if km else 0.0
+        b0 = np.float64(rad[yb, x, 0]) if kb else 0.0
+        b1 = np.float64(rad[yb, x, 1]) if kb else 0.0
+        b2 = np.float64(rad[yb, x, 2]) if kb else 0.0
+        col[0, x] = a0 + m0 + b0
+        col[1, x] = a1 + m1 + b1
+        col[2, x] = a2 + m2 + b2
+        col[3, x] = a0 * a0 + m0 * m0 + b0 * b0
+        col[4, x] = a1 * a1 + m1 * m1 + b1 * b1
+        col[5, x] = a2 * a2 + m2 * m2 + b2 * b2
+        col[6, x] = (1.0 if ka else 0.0) + (1.0 if km else 0.0) + (1.0 if kb else 0.0)
     for x in range(xa, xb):
-        if not taken[x]:
-            continue
         xl = x - 1 if x > 0 else x  # at the image's edge the missing column adds nothing:
         xr = x + 1 if x < w - 1 else x  # a flag f takes it out
         fl = 1.0 if x > 0 else 0.0
         fr = 1.0 if x < w - 1 else 0.0
-        inv_c = 1.0 / max(col[6, xl] * fl + col[6, x] + col[6, xr] * fr, 1.0)
+        inv_c = 1.0 / _hi(col[6, xl] * fl + col[6, x] + col[6, xr] * fr, 1.0)
         m0 = (col[0, xl] * fl + col[0, x] + col[0, xr] * fr) * inv_c
         m1 = (col[1, xl] * fl + col[1, x] + col[1, xr] * fr) * inv_c
         m2 = (col[2, xl] * fl + col[2, x] + col[2, xr] * fr) * inv_c
         lane[_L_M0, x] = m0
         lane[_L_M1, x] = m1
         lane[_L_M2, x] = m2
-        lane[_L_T0, x] = np.sqrt(max((col[3, xl] * fl + col[3, x] + col[3, xr] * fr) * inv_c - m0 * m0, 0.0))
-        lane[_L_T1, x] = np.sqrt(max((col[4, xl] * fl + col[4, x] + col[4, xr] * fr) * inv_c - m1 * m1, 0.0))
-        lane[_L_T2, x] = np.sqrt(max((col[5, xl] * fl + col[5, x] + col[5, xr] * fr) * inv_c - m2 * m2, 0.0))
+        lane[_L_T0, x] = np.sqrt(_hi((col[3, xl] * fl + col[3, x] + col[3, xr] * fr) * inv_c - m0 * m0, 0.0))
+        lane[_L_T1, x] = np.sqrt(_hi((col[4, xl] * fl + col[4, x] + col[4, xr] * fr) * inv_c - m1 * m1, 0.0))
+        lane[_L_T2, x] = np.sqrt(_hi((col[5, xl] * fl + col[5, x] + col[5, xr] * fr) * inv_c - m2 * m2, 0.0))
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -425,9 +497,15 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
         res = np.empty((_RES_COUNT, w))
         taken = np.empty(w, np.bool_)
         col = np.empty((7, w))
+        cand = np.empty(w, np.int64)
+        hit_of = np.empty(LANES, np.uint64)
+        fin = carray(stack_f64(_P_SIZE), _P_SIZE)  # on the stack: the fetch lanes gather (stack_f64)
+        fout = carray(stack_f64(_Q_SIZE), _Q_SIZE)
+        pin = carray(stack_f64(_I_SIZE), _I_SIZE)
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
             x_lo = w
             x_hi = -1
+            nc = 0
             for x in range(w):
                 taken[x] = False
                 r0 = rad[y, x, 0]
@@ -445,8 +523,8 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                     o_depth[y, x] = 0
                     continue
                 # guide channels of the new history
-                o_nr[y, x] = _pack_nr(float(normal[y, x, 0]), float(normal[y, x, 1]), float(normal[y, x, 2]),
-                                      float(rough[y, x]))
+                o_nr[y, x] = _pack_nr(np.float64(normal[y, x, 0]), np.float64(normal[y, x, 1]),
+                                      np.float64(normal[y, x, 2]), np.float64(rough[y, x]))
                 o_depth[y, x] = bf16_bits(depth_bits[y, x])
                 o_samp[y, x] = one
                 if not (needs[y, x] and tiles[ty, x >> 3]) or mirror[y, x]:
@@ -457,81 +535,80 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                     o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
                     counts[ty, _C_REJECTED] += 1
                     continue
-                d = float(depth[y, x])
-                pcx = x + 0.5
-                pcy = y + 0.5
-                vx, vy, vz = _unproject(cproj, pcx, pcy, d, w, h)
-                wx, wy, wz = _xform(c2w, vx, vy, vz)
-                nwx = float(normal[y, x, 0])
-                nwy = float(normal[y, x, 1])
-                nwz = float(normal[y, x, 2])
-                rc = float(rough[y, x])
-                # surface reprojection
-                if has_motion:
-                    spx = pcx + motion[y, x, 0]
-                    spy = pcy + motion[y, x, 1]
-                else:
-                    spx = pcx
-                    spy = pcy
-                s_ok, s_f, s_r, s_g, s_b, s_n, s_v, s_sim, s_rr = _sample_history(
-                    spx, spy, wx, wy, wz, nwx, nwy, nwz, rc, pproj, pw2c, w, h,
-                    h_rad, h_nr, h_depth, h_samp, h_nu)
-                s_ok = s_ok and s_f >= DISOCCLUSION_THRESHOLD
-                use_hit = False
-                k_f = 0.0
-                k_r = 0.0
-                k_g = 0.0
-                k_b = 0.0
-                k_n = 0.0
-                k_nu = 0.0
-                if rc < hit_rough and ray_len[y, x] > 0.0:
-                    # hit (parallax) reprojection: virtual point ray_length behind the surface
-                    ox, oy, oz = _unproject(cproj, pcx, pcy, 0.0, w, h)
-                    dx = vx - ox
-                    dy = vy - oy
-                    dz = vz - oz
-                    ld = np.sqrt(dx * dx + dy * dy + dz * dz)
-                    if ld > 1e-12:
-                        t = float(ray_len[y, x]) / ld
-                        hx, hy, hz = _xform(c2w, vx + dx * t, vy + dy * t, vz + dz * t)
-                        hpx, hpy = _to_pixel(pw2n, hx, hy, hz, w, h)
-                        h_ok, h_f, h_r, h_g, h_b, h_n, h_v, h_sim, h_rr = _sample_history(
-                            hpx, hpy, wx, wy, wz, nwx, nwy, nwz, rc, pproj, pw2c, w, h,
-                            h_rad, h_nr, h_depth, h_samp, h_nu)
-                        if h_ok and h_f >= DISOCCLUSION_THRESHOLD and h_sim > NORMAL_SIMILARITY_THRESHOLD:
-                            s_sim_c = s_sim if s_ok else -1.0
-                            s_dr = abs(s_rr - rc) if s_ok else 1e30
-                            if h_sim + 1e-3 > s_sim_c and abs(h_rr - rc) < s_dr + 1e-3:
-                                use_hit = True
-                                k_f, k_r, k_g, k_b, k_n, k_nu = h_f, h_r, h_g, h_b, h_n, h_v
-                if use_hit:
-                    counts[ty, _C_HIT] += 1
-                elif s_ok:
-                    counts[ty, _C_SURFACE] += 1
-                    k_f, k_r, k_g, k_b, k_n, k_nu = s_f, s_r, s_g, s_b, s_n, s_v
-                else:
-                    o_var[y, x] = f16_one
-                    o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
-                    counts[ty, _C_REJECTED] += 1
-                    if not (spx >= 0.0 and spy >= 0.0 and spx < w and spy < h):
-                        counts[ty, _C_OFFSCREEN] += 1
-                    continue
-                # clip boxes (step 4): DN1.0's 3x3 box for the change detector, widened by the
-                # history's noise estimate for the blend; the box below, the rest in the lane tail
-                taken[x] = True
-                x_lo = min(x_lo, x)
-                x_hi = x
-                lane[_L_KR, x] = k_r
-                lane[_L_KG, x] = k_g
-                lane[_L_KB, x] = k_b
-                lane[_L_KN, x] = k_n * k_f
-                lane[_L_NU, x] = min(max(k_nu, 0.0), NOISE_MAX)
-                lane[_L_CAP, x] = min(max_samples, max(8.0, max_samples * (1.0 - exp_neg(100.0 * alpha[y, x]))))
-                lane[_L_F0, x] = r0
-                lane[_L_F1, x] = g0
-                lane[_L_F2, x] = b0
+                cand[nc] = x  # reprojected below
+                nc += 1
+            # steps 1-3 for the row's candidates, LANES at a time
+            for k0 in range(0, nc, LANES):
+                kn = min(LANES, nc - k0)
+                for i in range(np.uint64(kn)):  # the chunk's inputs into lanes (stack: see stack_f64)
+                    x = cand[np.uint64(k0) + i]
+                    pin[_I_X + i] = x
+                    pin[_I_D + i] = depth[y, x]
+                    pin[_I_NX + i] = normal[y, x, 0]
+                    pin[_I_NY + i] = normal[y, x, 1]
+                    pin[_I_NZ + i] = normal[y, x, 2]
+                    pin[_I_R + i] = rough[y, x]
+                    pin[_I_RL + i] = ray_len[y, x]
+                    pin[_I_MX + i] = motion[y, x, 0] if has_motion else 0.0
+                    pin[_I_MY + i] = motion[y, x, 1] if has_motion else 0.0
+                _reproject_lanes(kn, pin, y, hit_rough, cproj, c2w, pw2n, pw2c, pproj, w, h, fin)
+                _fetch_lanes(np.uint64(0), kn, fin, fout, w, h, h_rad, h_nr, h_depth, h_samp, h_nu)
+                # only the hit positions that can be fetched (a third of the pixels on the bench
+                # frame) go to the hit fetch: slot _HIT + m gets pixel hit_of[m]'s (m <= i)
+                nh = 0
+                for i in range(np.uint64(kn)):
+                    if fin[_P_OK + _HIT + i] == 1.0:
+                        for c in range(np.uint64(_P_CHANNELS)):
+                            fin[c * np.uint64(SLOTS) + _HIT + np.uint64(nh)] = fin[c * np.uint64(SLOTS) + _HIT + i]
+                        hit_of[nh] = i
+                        nh += 1
+                _fetch_lanes(_HIT, nh, fin, fout, w, h, h_rad, h_nr, h_depth, h_samp, h_nu)
+                m = 0
+                for i in range(np.uint64(kn)):  # the choice (step 3), per pixel
+                    x = cand[np.uint64(k0) + i]
+                    rc = fin[_P_R + i]
+                    s_ok = fout[_Q_OK + i] == 1.0 and fout[_Q_F + i] >= DISOCCLUSION_THRESHOLD
+                    use_hit = False
+                    j = _HIT + np.uint64(m)
+                    has_hit = m < nh and hit_of[m] == i
+                    if has_hit:
+                        m += 1
+                    if (has_hit and fout[_Q_OK + j] == 1.0 and fout[_Q_F + j] >= DISOCCLUSION_THRESHOLD
+                            and fout[_Q_SIM + j] > NORMAL_SIMILARITY_THRESHOLD):
+                        s_sim_c = fout[_Q_SIM + i] if s_ok else -1.0
+                        s_dr = abs(fout[_Q_RR + i] - rc) if s_ok else 1e30
+                        use_hit = fout[_Q_SIM + j] + 1e-3 > s_sim_c and abs(fout[_Q_RR + j] - rc) < s_dr + 1e-3
+                    if use_hit:
+                        counts[ty, _C_HIT] += 1
+                        src = j
+                    elif s_ok:
+                        counts[ty, _C_SURFACE] += 1
+                        src = i
+                    else:
+                        o_var[y, x] = f16_one
+                        o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
+                        counts[ty, _C_REJECTED] += 1
+                        spx = x + 0.5 + (motion[y, x, 0] if has_motion else 0.0)
+                        spy = y + 0.5 + (motion[y, x, 1] if has_motion else 0.0)
+                        if not (spx >= 0.0 and spy >= 0.0 and spx < w and spy < h):
+                            counts[ty, _C_OFFSCREEN] += 1
+                        continue
+                    # clip boxes (step 4): DN1.0's 3x3 box for the change detector, widened by the
+                    # history's noise estimate for the blend; the box below, the rest in the lane tail
+                    taken[x] = True
+                    x_lo = min(x_lo, x)
+                    x_hi = max(x_hi, x)
+                    lane[_L_KR, x] = fout[_Q_R + src]
+                    lane[_L_KG, x] = fout[_Q_G + src]
+                    lane[_L_KB, x] = fout[_Q_B + src]
+                    lane[_L_KN, x] = fout[_Q_N + src] * fout[_Q_F + src]
+                    lane[_L_NU, x] = min(max(fout[_Q_NU + src], 0.0), NOISE_MAX)
+                    lane[_L_CAP, x] = min(max_samples, max(8.0, max_samples * (1.0 - exp_neg(100.0 * alpha[y, x]))))
+                    lane[_L_F0, x] = rad[y, x, 0]
+                    lane[_L_F1, x] = rad[y, x, 1]
+                    lane[_L_F2, x] = rad[y, x, 2]
             if x_hi >= 0:
-                _row_box3(rad, glossy, y, x_lo, x_hi + 1, col, lane, taken)
+                _row_box3(rad, glossy, y, x_lo, x_hi + 1, col, lane)
             x = 0
             while x < w:
                 if not taken[x]:
@@ -654,7 +731,7 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
         np.ascontiguousarray(classification.needs_denoiser, np.bool_), tiles, motion_arr, has_motion,
         why_not is None, np.ascontiguousarray(cam.projection), np.ascontiguousarray(cam.camera_to_world),
         np.ascontiguousarray(pw2n, np.float64), np.ascontiguousarray(pw2c, np.float64),
-        np.ascontiguousarray(pproj, np.float64), *hist,
+        np.ascontiguousarray(pproj, np.float64), *(a.reshape(-1) for a in hist),
         float(cfg.hit_reprojection_roughness), float(cfg.clip_box_scale), float(cfg.temporal_stability),
         float(cfg.max_history_samples), float(cfg.temporal_variance_luminance_floor),
         o_rad, o_nr, o_depth, o_samp, o_var.view(np.uint16), o_nu.view(np.uint16), balanced_order(tiles.shape[0]))

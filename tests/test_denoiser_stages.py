@@ -341,33 +341,39 @@ def test_lane_log2_and_exp2_match_numpy():
 def test_clip_box_std_of_a_smooth_area_matches_numpy():
     """The temporal clip box's 3x3 mean and std (_box3, and _row_box3 for a whole row) on a nearly
     flat float32 area (0.3 +- 2.4e-5), where the variance E[x^2] - E[x]^2 cancels almost all of
-    E[x^2]: both match NumPy's float64 std to 1e-6. (With Numba's float() of a float32, which stays
-    float32, the squares were rounded in float32 and the std read 0.)"""
+    E[x^2]: both match NumPy's float64 std to 1e-6, on the top, middle and bottom rows (where
+    _row_box3 selects the missing row out) and at the left and right edges. Non-glossy pixels hold
+    Inf and NaN, which must not leak in. (With Numba's float() of a float32, which stays float32,
+    the squares were rounded in float32 and the std read 0.)"""
     from numba import njit
     from core import temporal
 
     rng = np.random.default_rng(5)
     rad = (0.3 + rng.normal(0.0, 2.4e-5, (3, 8, 3))).astype(np.float32)
     glossy = np.ones((3, 8), bool)
-    glossy[0, 0] = False
+    glossy[0, 0] = glossy[2, 5] = False
+    rad[0, 0] = np.inf
+    rad[2, 5] = np.nan
 
     @njit(cache=False)
-    def boxes(rad, glossy):
+    def boxes(rad, glossy, y):
         w = glossy.shape[1]
         lane = np.zeros((16, w))
         col = np.empty((7, w))
-        taken = np.ones(w, np.bool_)
-        temporal._row_box3(rad, glossy, 1, 0, w, col, lane, taken)
+        temporal._row_box3(rad, glossy, y, 0, w, col, lane)
         one = np.zeros((6, w))
         for x in range(w):
-            one[:, x] = np.array(temporal._box3(rad, glossy, x, 1, w, 3))
+            one[:, x] = np.array(temporal._box3(rad, glossy, x, y, w, 3))
         return lane[temporal._L_M0:temporal._L_T2 + 1], one
 
-    row, one = boxes(rad, glossy)
-    for x in range(8):
-        blk = rad[:, max(x - 1, 0):x + 2].astype(np.float64)
-        vals = blk[glossy[:, max(x - 1, 0):x + 2]]
-        ref = np.concatenate([vals.mean(0), vals.std(0)])
-        assert ref[3:].min() > 1e-6  # a real spread, which the float32 squares lost
-        np.testing.assert_allclose(one[:, x], ref, rtol=1e-6)
-        np.testing.assert_allclose(row[:, x], ref, rtol=1e-6)
+    for y in range(3):
+        row, one = boxes(rad, glossy, y)
+        for x in range(8):
+            if not glossy[y, x]:
+                continue
+            sl = (slice(max(y - 1, 0), y + 2), slice(max(x - 1, 0), x + 2))
+            vals = rad[sl].astype(np.float64)[glossy[sl]]
+            ref = np.concatenate([vals.mean(0), vals.std(0)])
+            assert ref[3:].min() > 1e-6  # a real spread, which the float32 squares lost
+            np.testing.assert_allclose(one[:, x], ref, rtol=1e-6)
+            np.testing.assert_allclose(row[:, x], ref, rtol=1e-6)

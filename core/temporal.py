@@ -55,18 +55,22 @@ at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway)
 Non-glossy pixels pass through with n = 0 (no history) and zeros in the normal, roughness and depth
 channels, which nothing reads where n = 0 (saves the packing of about half the frame).
 
-Layout (per row; single-threaded times on the bench frame, core/bench_denoise.py): a per-pixel
-pass writes the pass-through and the new history's guide channels and lists the row's candidates.
-Steps 1-3 then run as lanes, LANES candidates at a time: their inputs gathered into stack lanes,
-both history positions and expected depths (_reproject_lanes), the surface fetch of every candidate
-and the hit fetch of those that may take it (_fetch_lanes: the four texels written out, every test
-a select), then the choice per pixel. The 3x3 boxes of the row's reprojected pixels come from
-per-column sums over the three rows (_row_box3), and steps 4-7 for each run of reprojected pixels
-run as lanes too (no branches, float16 codes included). LLVM vectorises all of these loops. What
-it took: the per-pixel fetch (a branchy texel loop, a division per unproject, about 100 ns a
-pixel) became lanes; a gathering lane loop writes only to stack scratch (denoise_common.stack_f64:
-LLVM cannot bound gathers, so heap scratch kept it scalar); loops of three or four are written
-out. 126-141 -> 106-112 ms single-threaded, measured as an A/B in one process. The box sums are
+Layout (per row): a scalar per-pixel pass writes the pass-through and the new history's guide
+channels and lists the row's candidates. Steps 1-3 then run as lanes, LANES candidates at a time:
+their inputs gathered into stack lanes, both history positions and expected depths
+(_reproject_lanes), the surface fetch of every candidate and the hit fetch of those that may take
+it (_fetch_lanes: the four texels written out, every test a select), then the choice per pixel
+(scalar). The 3x3 boxes of the row's reprojected pixels come from per-column sums over the three
+rows (_row_box3), and steps 4-7 for each run of reprojected pixels run as lanes (no branches,
+float16 codes included). LLVM vectorises the lane loops and both box loops. What it took: the
+per-pixel fetch (a branchy texel loop, a division per unproject, about 100 ns a pixel) became
+lanes; a gathering lane loop writes only to stack scratch (denoise_common.stack_f64: LLVM cannot
+bound gathers, so with heap scratch the loop stayed scalar); loops of three or four are written
+out (they were not unrolled, and the loop around them then stays scalar). On the bench frame
+(core/bench_denoise.py), single-threaded, as an A/B in one process: 130-149 -> 97-101 ms; of the
+96 ms now the per-pixel pass takes about 19, the reprojection lanes 10, the fetches 34, the choice
+9, the boxes 11 and the tail 11 (cycle counters per section). Tried and reverted: the per-pixel
+pass as two lane loops through stack lanes (not vectorised; 19 -> 33 ms). The box sums are
 float64: Numba's float() of a float32 stays float32, and float32 squares had lost the std of
 smooth areas.
 

@@ -130,8 +130,8 @@ def test_temporal_matches_reference(pair):
     out, var, new_hist, stats = resolve_temporal(rad1, rl1, f1, c1, hist, CFG)
     ref, ref_var, ref_n, choice = temporal_reference(rad1, rl1, f1, c1, hist, CFG)
     act = c1.needs_denoiser
-    # threshold decisions (F >= 0.9, texel cuts) may flip on a handful of pixels: the kernel uses a
-    # table for exp(); everything else must agree
+    # threshold decisions (F >= 0.9, texel cuts) may flip on a handful of pixels: the kernel's exp()
+    # is a float32 polynomial (denoise_common.exp2_neg); everything else must agree
     # the variance is stored as float16 (relative rounding <= 2^-11): compare within that too
     var_tol = 2e-4 + np.abs(ref_var) * 2.0 ** -11
     close = np.all(np.abs(out - ref) <= 2e-4 * (1 + np.abs(ref)), axis=-1) & (np.abs(var.astype(np.float32) - ref_var) <= var_tol)

@@ -41,7 +41,7 @@ from numba import njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles, copy_rows, exp2_neg,
+from .denoise_common import (FMA_ONLY, LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles, copy_rows, exp2_neg,
                              f16_value, f32c, lobe_scale, luminance, next_tile_run)
 from .schedule import balanced_order
 from .temporal import history_usable
@@ -58,7 +58,7 @@ BLUR_LUMINANCE_K = 1.0
 (_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
 def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
     h, w = rough.shape
     th = tiles.shape[0]

@@ -16,6 +16,13 @@ from numba.extending import intrinsic
 
 from .buffers import TILE
 
+# Fast-math flags of the denoiser kernels: only 'contract', which lets LLVM fuse a * b + c into one
+# fused multiply-add (a single rounding, so never less accurate, and it cannot turn finite values
+# into NaN or Inf). The polynomials of neg_log2_unit and exp2_neg and the weighted sums are chains of
+# them: 11 % off the spatial and blur stages, 4 % off temporal, single-threaded on the bench frame.
+# No other flag: 'nnan' / 'ninf' would let LLVM drop the NaN guards the kernels rely on.
+FMA_ONLY = {"contract"}
+
 # The 15 Halton(2,3) points stretched to [-3, 3] (DN1.0/DN1.2 resolve_spatial / prefilter), as
 # (dx, dy); the centre tap is added separately: 16 taps inside a 7x7 region.
 HALTON_OFFSETS = np.array(
@@ -25,6 +32,7 @@ HALTON_OFFSETS = np.array(
 # Rec.601 luma as FidelityFX uses it.
 LUMA = (0.299, 0.587, 0.114)
 
+_F32_F16_SUB = np.float32(2.0 ** -24)  # float16's subnormal step
 SAMPLE_SCALE = 64.0  # sample count fixed point: n * 64 in uint16 (max 1023 samples > cfg cap 256)
 
 
@@ -165,15 +173,22 @@ def f16_bits(v):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
+def f16_value32(b):
+    """Value of a float16 bit pattern as float32 (finite patterns as f16_bits writes them; the sign
+    bit is ignored; every float16 is exact in float32). Normal patterns by moving the exponent and
+    mantissa into a float32's bits (a shift, an add and a bitcast), subnormal ones as
+    mantissa * 2^-24; both computed and one selected, so lane loops that gather float16 channels
+    vectorise."""
+    x = np.int32(b) & np.int32(0x7FFF)
+    nrm = f32_from_bits(np.int32((x << 13) + ((127 - 15) << 23)))
+    sub = np.float32(x & np.int32(0x3FF)) * _F32_F16_SUB
+    return nrm if x >= np.int32(0x400) else sub
+
+
+@njit(cache=True, error_model="numpy", inline="always")
 def f16_value(b):
-    """Value of a float16 bit pattern as float64 (finite patterns as f16_bits writes them; the sign
-    bit is ignored). Normal patterns by moving the exponent and mantissa into a float32's bits (a
-    shift, an add and a bitcast: exact), subnormal ones as mantissa * 2^-24; both computed and one
-    selected, so lane loops that gather float16 channels vectorise."""
-    x = np.int64(b) & 0x7FFF
-    nrm = np.float64(f32_from_bits(np.int32((x << 13) + ((127 - 15) << 23))))
-    sub = (x & 0x3FF) * 5.9604644775390625e-08  # 2^-24
-    return nrm if x >= 0x400 else sub
+    """f16_value32(b) as float64 (exact)."""
+    return np.float64(f16_value32(b))
 
 
 # bfloat16 (the top 16 bits of a float32: its 8 exponent bits, 7 mantissa bits) keeps the history's
@@ -191,10 +206,16 @@ def bf16_bits(b):
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def bf16_value(b):
-    """Value of a bfloat16 bit pattern (bf16_bits) as float64: its bits are the top half of a
+def bf16_value32(b):
+    """Value of a bfloat16 bit pattern (bf16_bits) as float32: its bits are the top half of a
     float32's, so a shift and a bitcast (exact for every pattern; no table or branch)."""
-    return np.float64(f32_from_bits(np.int32(np.uint32(b) << np.uint32(16))))
+    return f32_from_bits(np.int32(np.uint32(b) << np.uint32(16)))
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def bf16_value(b):
+    """bf16_value32(b) as float64 (exact)."""
+    return np.float64(bf16_value32(b))
 
 
 def decode_bf16(bits: np.ndarray) -> np.ndarray:
@@ -259,20 +280,36 @@ def f32c(a) -> np.ndarray:
 LANES = 128
 
 
+def _stack_signature(n, dtype):
+    """Signature and code of an n-element stack array of dtype (stack_f64, stack_f32)."""
+    if not isinstance(n, types.IntegerLiteral):
+        return None
+    size = n.literal_value  # the typed constant, not the argument: in a parfor body the argument
+    # is a variable loaded after the entry block, where the allocation must be
+
+    def codegen(context, builder, signature, args):
+        return cgutils.alloca_once(builder, context.get_value_type(dtype),
+                                   size=context.get_constant(types.intp, size))
+    return types.CPointer(dtype)(n), codegen
+
+
 @intrinsic
 def stack_f64(typingctx, n):
     """Pointer to n float64 on the stack of the calling kernel (allocated once, in its entry block;
     wrap with numba.carray). Why: a lane loop that gathers (loads at data-dependent indices) and
     stores into a heap scratch array is not vectorised, because LLVM cannot bound the gathers to
-    prove the stores do not overwrite them ("cannot identify array bounds"); a stack array that
-    never escapes cannot alias anything else, so no check is needed. n must be a compile-time
-    constant (a static allocation); keep it to a few tens of KB, within a worker thread's stack."""
-    if not isinstance(n, types.Integer):
-        return None
+    prove the stores do not overwrite them ("cannot identify array bounds"); and a lane loop that
+    stores several heap arrays while reading several others needs more run-time overlap checks than
+    LLVM allows. A stack array that never escapes cannot alias anything else, so no check is needed.
+    n must be a compile-time constant (a static allocation, enforced: a run-time size does not
+    type); keep it to a few tens of KB, within a worker thread's stack."""
+    return _stack_signature(n, types.float64)
 
-    def codegen(context, builder, signature, args):
-        return cgutils.alloca_once(builder, context.get_value_type(types.float64), size=args[0])
-    return types.CPointer(types.float64)(n), codegen
+
+@intrinsic
+def stack_f32(typingctx, n):
+    """stack_f64 for n float32."""
+    return _stack_signature(n, types.float32)
 
 
 _F32_ZERO = np.float32(0.0)

@@ -25,7 +25,9 @@ planes (_guide_planes) that the taps read in place; taking the centre's shift fo
 this did before, was a scattered read per tap that cost more than the rest of the guide. A single
 frame cannot tell texture from noise; the accumulated history can, and taps across a real edge of
 the history stop while taps within its noise keep full weight. Without a history there (first
-frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This replaced the earlier
+frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. The planes' rows are
+dealt to the threads in interleaved blocks (schedule.balanced_order): in contiguous halves the
+bottom one, the glossy floor, did six times the work of the top (10.8 -> 7.7 ms on 2 threads). This replaced the earlier
 max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike.
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
@@ -45,8 +47,9 @@ powers, which stalls vector lanes. The weights are float32 (8 lanes); the sums f
 weighted mean of float32 values cannot round past them. 112 -> 69 ms single-threaded on the bench
 frame (core/bench_denoise.py), within 2e-5 of the scalar form (which used a table exp and float64
 pow). The lane state lives in flat arrays of constant channel stride: as 2D rows LLVM counted
-about 300 run-time overlap checks and did not vectorise at all. The planes are band-sized
-(14 rows), so the frame's peak memory does not grow.
+about 300 run-time overlap checks and did not vectorise at all; on the stack (denoise_common.
+stack_f32) it needs none. The planes are band-sized (14 rows), so the frame's peak memory does not
+grow.
 """
 from __future__ import annotations
 
@@ -54,12 +57,13 @@ import math
 import time
 
 import numpy as np
-from numba import njit, prange
+from numba import carray, njit, prange
 
 from .buffers import TILE, Classification
 from .config import SSSRConfig
-from .denoise_common import (HALTON_OFFSETS, LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles, copy_rows,
-                             exp2_neg, f16_value, f32c, lobe_scale, luminance, neg_log2_unit, next_tile_run)
+from .denoise_common import (FMA_ONLY, HALTON_OFFSETS, LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles,
+                             copy_rows, exp2_neg, f16_value, f32c, lobe_scale, luminance, neg_log2_unit,
+                             next_tile_run, stack_f32, stack_f64)
 from .schedule import balanced_order
 from .temporal import history_usable
 
@@ -69,13 +73,14 @@ N_TAPS = HALTON_OFFSETS.shape[0]
 SPATIAL_GUIDE_K = 0.7
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _guide_planes(g_rad, g_nu, g_samp, glossy, needs, motion, has_motion, k_guide, lum_out, inv_sigma_out):
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
+def _guide_planes(g_rad, g_nu, g_samp, glossy, needs, motion, has_motion, k_guide, lum_out, inv_sigma_out, rows):
     """Per pixel q of this frame: the history's luminance at the pixel q's motion vector points to
     (rounded), -1 where there is none, and at denoised pixels the inverse width of the edge stop
     1 / (k sqrt(nu / n) L_h), 0 where the stop is off. Read by the taps as one plane each."""
     h, w = glossy.shape
-    for y in prange(h):
+    for k in prange(h):
+        y = rows[k]  # rows dealt evenly to the threads: the glossy floor is at the bottom
         for x in range(w):
             lum_out[y, x] = -1.0
             inv_sigma_out[y, x] = 0.0
@@ -117,6 +122,8 @@ _R_NX, _R_NY, _R_NZ, _R_DEPTH, _R_GUIDE, _R_R, _R_G, _R_B = range(REC)
 # unsigned (see the tap loop).
 (_O_NX, _O_NY, _O_NZ, _O_DEPTH, _O_INV_D, _O_GUIDE, _O_INV_G, _O_LOBE) = (np.uint64(c * LANES) for c in range(8))
 (_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
+_ST_SIZE = 8 * LANES
+_ACC_SIZE = 4 * LANES
 _DEPTH_STOP2 = math.sqrt(0.5 * LOG2E)  # exp(-rel^2 / 2) = 2^-(rel * this)^2
 
 
@@ -146,7 +153,7 @@ def _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow
                 planes[_R_GUIDE, k] = np.float32(-1.0)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
 def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_dsig, r_full,
                     out, bands, g_lum, g_isg, use_guide):
     h, w = depth.shape
@@ -169,9 +176,11 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_d
         planes = np.empty((REC, 2 * nrow * hw), np.float32)
         _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow,
                      tx_lo * TILE - PAD, min((tx_hi + 1) * TILE, w) + PAD, hw)
-        st = np.empty(8 * LANES, np.float32)
-        acc = np.empty(4 * LANES, np.float64)
-        wts = np.empty(LANES, np.float32)
+        # on the stack (denoise_common.stack_f64), where nothing can alias it: no run-time overlap
+        # checks against the planes' rows (4-7 % faster single-threaded than heap scratch, identical)
+        st = carray(stack_f32(_ST_SIZE), _ST_SIZE)
+        acc = carray(stack_f64(_ACC_SIZE), _ACC_SIZE)
+        wts = carray(stack_f32(LANES), LANES)
         cnt = 0
         tx = tx_lo
         while tx <= tx_hi:
@@ -195,21 +204,25 @@ def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_d
                         if nneed == 0:
                             continue
                         cnt += nneed
-                        cb = (px * nrow + y - ry0) * hw + ja + HP
-                        for i in range(np.uint64(n)):
-                            x = 2 * (ja + int(i)) + px
-                            c = cb + int(i)
+                        cb = np.uint64((px * nrow + y - ry0) * hw + ja + HP)
+                        gy = y if use_guide else 0  # g_isg is (1, 1) without the guide
+                        for i in range(np.uint64(n)):  # unsigned indices and selects: vectorised
+                            x = np.uint64(2) * (np.uint64(ja) + i) + np.uint64(px)
+                            c = cb + i
                             dc = planes[_R_DEPTH, c]
                             st[_O_NX + i] = planes[_R_NX, c]
                             st[_O_NY + i] = planes[_R_NY, c]
                             st[_O_NZ + i] = planes[_R_NZ, c]
                             st[_O_DEPTH + i] = dc
-                            st[_O_INV_D + i] = np.float32((1.0 / float(dc) if dc > 1e-30 else 0.0) * inv_dsig * _DEPTH_STOP2)
+                            okd = dc > 1e-30
+                            inv_d = 1.0 / (np.float64(dc) if okd else 1.0)
+                            st[_O_INV_D + i] = np.float32((inv_d if okd else 0.0) * inv_dsig * _DEPTH_STOP2)
                             st[_O_GUIDE + i] = planes[_R_GUIDE, c]
                             # history guide (module docstring): on when the centre has a width for it
-                            isg = g_isg[y, x] if use_guide else zero
-                            st[_O_INV_G + i] = np.float32(float(isg) * LOG2E) if isg > zero else zero
-                            st[_O_LOBE + i] = lobe_scale(float(rough[y, x]), r_full)
+                            isg = g_isg[gy, x if use_guide else np.uint64(0)]
+                            on = use_guide & (isg > zero)
+                            st[_O_INV_G + i] = np.float32(np.float64(isg) * LOG2E) if on else zero
+                            st[_O_LOBE + i] = lobe_scale(np.float64(rough[y, x]), r_full)
                             acc[_O_R + i] = planes[_R_R, c]  # the centre, weight 1
                             acc[_O_G + i] = planes[_R_G, c]
                             acc[_O_B + i] = planes[_R_B, c]
@@ -280,7 +293,7 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
         has_motion = frame.motion is not None
         motion = f32c(frame.motion) if has_motion else np.zeros((1, 1, 2), np.float32)
         _guide_planes(history.radiance, history.noise.view(np.uint16), history.sample_count, glossy, needs,
-                      motion, has_motion, SPATIAL_GUIDE_K, g_lum, g_isg)
+                      motion, has_motion, SPATIAL_GUIDE_K, g_lum, g_isg, balanced_order(h, chunk=TILE))
     else:
         g_lum = g_isg = np.zeros((1, 1), np.float32)
     touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), glossy, needs,

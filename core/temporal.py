@@ -69,10 +69,14 @@ bound gathers, so with heap scratch the loop stayed scalar); loops of three or f
 out (they were not unrolled, and the loop around them then stays scalar). On the bench frame
 (core/bench_denoise.py), single-threaded, as an A/B in one process: 130-149 -> 97-101 ms; of the
 96 ms now the per-pixel pass takes about 19, the reprojection lanes 10, the fetches 34, the choice
-9, the boxes 11 and the tail 11 (cycle counters per section). Tried and reverted: the per-pixel
-pass as two lane loops through stack lanes (not vectorised; 19 -> 33 ms). The box sums are
-float64: Numba's float() of a float32 stays float32, and float32 squares had lost the std of
-smooth areas.
+9, the boxes 11 and the tail 11 (cycle counters per section). The fetch then went to float32
+(the history is float32 or narrower; the position's fraction is still taken in float64): 95 -> 87
+ms in the same A/B, with the choice counts unchanged; LLVM gives it 4 lanes, not 8, because of the
+float64 positions and the 64-bit texel indices. Tried and reverted: the per-pixel pass as two lane
+loops through stack lanes (not vectorised; 19 -> 33 ms), and, in the seventh session, as a flat row
+copy plus the packing through stack lanes (vectorised, but it packs every pixel where the scalar
+pass skips the non-glossy half: 95 -> 102 ms). The box sums are float64: Numba's float() of a
+float32 stays float32, and float32 squares had lost the std of smooth areas.
 
 History storage (24 bytes/pixel): radiance float32 RGB (12), normal and roughness packed in one
 uint32 (4: octahedral normal 11 + 11 bits, measured at most 1.9e-3 rad off, n.n' > 0.999998;
@@ -97,9 +101,9 @@ from numba import carray, njit, prange
 from .buffers import TILE, Classification
 from .camera import Camera, pixel_ray, rotate3
 from .config import SSSRConfig
-from .denoise_common import (LANES, LOG2E, NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value, check_tiles,
+from .denoise_common import (FMA_ONLY, LANES, LOG2E, NOISE_MAX, SAMPLE_SCALE, bf16_bits, bf16_value32, check_tiles,
                              decode_bf16, decode_normal_roughness, exp2_neg, exp_neg, f16_bits, f16_code,
-                             f16_value, f32c, luminance, stack_f64)
+                             f16_value32, f32c, luminance, stack_f64)
 from .schedule import balanced_order
 
 DISOCCLUSION_NORMAL_WEIGHT = 1.4   # DN1.2
@@ -160,22 +164,36 @@ def _xform(m, x, y, z):
             m[2, 0] * x + m[2, 1] * y + m[2, 2] * z + m[2, 3])
 
 
+# float32 constants of the fetch lanes: a float32 times a Python float is float64 in Numba, which
+# halves the vector lanes
+_Z32 = np.float32(0.0)
+_ONE32 = np.float32(1.0)
+_TWO32 = np.float32(2.0)
+_THREE32 = np.float32(3.0)
+_UNIT11 = np.float32(2.0 / 2047.0)
+_UNIT10 = np.float32(1.0 / 1023.0)
+_M11 = np.uint32(0x7FF)
+_M10 = np.uint32(0x3FF)
+_S11 = np.uint32(11)
+_S22 = np.uint32(22)
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _unpack_nr(b):
-    """uint32 -> (nx, ny, nz, roughness) (_pack_nr; NumPy twin: denoise_common.decode_normal_roughness).
-    The octahedral fold is selected, not branched to, so the fetch lanes vectorise."""
-    u = (b & 0x7FF) * (2.0 / 2047.0) - 1.0
-    v = ((b >> 11) & 0x7FF) * (2.0 / 2047.0) - 1.0
-    r = ((b >> 22) & 0x3FF) * (1.0 / 1023.0)
-    z = 1.0 - abs(u) - abs(v)
-    fold = z < 0.0
-    uu = (1.0 - abs(v)) * (1.0 if u >= 0.0 else -1.0)
-    vv = (1.0 - abs(u)) * (1.0 if v >= 0.0 else -1.0)
+    """uint32 -> (nx, ny, nz, roughness) in float32 (_pack_nr; NumPy twin:
+    denoise_common.decode_normal_roughness). The octahedral fold is selected, not branched to, so the
+    fetch lanes vectorise."""
+    u = np.float32(b & _M11) * _UNIT11 - _ONE32
+    v = np.float32((b >> _S11) & _M11) * _UNIT11 - _ONE32
+    r = np.float32((b >> _S22) & _M10) * _UNIT10
+    z = _ONE32 - abs(u) - abs(v)
+    fold = z < _Z32
+    uu = (_ONE32 - abs(v)) * (_ONE32 if u >= _Z32 else -_ONE32)
+    vv = (_ONE32 - abs(u)) * (_ONE32 if v >= _Z32 else -_ONE32)
     u = uu if fold else u
     v = vv if fold else v
-    # |(u, v, z)| >= 1/sqrt(3) on the octahedron; float32 square root and division (relative error
-    # ~1e-7, far below the 11-bit quantisation)
-    inv = np.float64(np.float32(1.0) / np.sqrt(np.float32(u * u + v * v + z * z)))
+    # |(u, v, z)| >= 1/sqrt(3) on the octahedron; relative error ~1e-7, far below the 11-bit steps
+    inv = _ONE32 / np.sqrt(u * u + v * v + z * z)
     return u * inv, v * inv, z * inv, r
 
 
@@ -203,19 +221,32 @@ def _pack_nr(nx, ny, nz, r):
 # A row's candidate pixels are done in chunks of LANES: one lane loop computes both history
 # positions of every pixel and the depth each should find there (_reproject_lanes), a second one
 # the bilinear disocclusion-weighted fetch of each position (_fetch_lanes); the choice between them
-# is then a few selects per pixel. Every step is computed for every lane and selected, so LLVM
-# vectorises the loops: the per-pixel form, with its branchy texel loop and a division per unproject,
-# took about 100 ns a pixel. Chunk state is flat, indexed channel * SLOTS + slot with module-constant
-# offsets (one pointer group per array, see core/spatial.py): slot i is pixel i's surface fetch,
-# slot LANES + i its hit fetch.
+# is then a scalar loop per pixel. Every step of the lanes is computed for every lane and selected,
+# so LLVM vectorises their loops: the per-pixel form, with its branchy texel loop and a division per
+# unproject, took about 100 ns a pixel. Chunk state is flat, indexed channel * SLOTS + slot with
+# module-constant offsets (one pointer group per array, see core/spatial.py): slot i is pixel i's
+# surface fetch; slot LANES + m the m-th fetchable hit position, that of pixel hit_of[m] (compacted
+# before the hit fetch).
 SLOTS = 2 * LANES
-_I_X, _I_D, _I_NX, _I_NY, _I_NZ, _I_R, _I_RL, _I_MX, _I_MY = (np.uint64(c * LANES) for c in range(9))
-_I_SIZE = 9 * LANES  # per pixel: column, depth, normal, roughness, ray length, motion
+
+
+def _offsets(channels: int, stride: int) -> tuple:
+    """Offsets c * stride of a flat chunk layout's channels (uint64, as the lane index)."""
+    return tuple(np.uint64(c * stride) for c in range(channels))
+
+
+# per pixel: column, depth, normal, roughness, ray length, motion
+_I_CHANNELS = 9
+_I_X, _I_D, _I_NX, _I_NY, _I_NZ, _I_R, _I_RL, _I_MX, _I_MY = _offsets(_I_CHANNELS, LANES)
+_I_SIZE = _I_CHANNELS * LANES
+# per fetch slot: position, expected depth and its inverse, fetchable, normal, roughness
 _P_CHANNELS = 9
-_P_X, _P_Y, _P_ZE, _P_IZE, _P_OK, _P_NX, _P_NY, _P_NZ, _P_R = (np.uint64(c * SLOTS) for c in range(_P_CHANNELS))
+_P_X, _P_Y, _P_ZE, _P_IZE, _P_OK, _P_NX, _P_NY, _P_NZ, _P_R = _offsets(_P_CHANNELS, SLOTS)
 _P_SIZE = _P_CHANNELS * SLOTS
-_Q_OK, _Q_F, _Q_R, _Q_G, _Q_B, _Q_N, _Q_NU, _Q_SIM, _Q_RR = (np.uint64(c * SLOTS) for c in range(9))
-_Q_SIZE = 9 * SLOTS
+# per fetch slot, the fetch's result: valid, F, radiance, samples, noise, similarity, roughness
+_Q_CHANNELS = 9
+_Q_OK, _Q_F, _Q_R, _Q_G, _Q_B, _Q_N, _Q_NU, _Q_SIM, _Q_RR = _offsets(_Q_CHANNELS, SLOTS)
+_Q_SIZE = _Q_CHANNELS * SLOTS
 _HIT = np.uint64(LANES)
 
 
@@ -291,28 +322,40 @@ def _reproject_lanes(kn, pin, y, hit_rough, cproj, c2w, pw2n, pw2c, pproj, w, h,
         fin[_P_R + j] = rc
 
 
+_DN_W32 = np.float32(DISOCCLUSION_NORMAL_WEIGHT)
+_DD_W32 = np.float32(DISOCCLUSION_DEPTH_WEIGHT)
+_E_CAP32 = np.float32(100.0)
+_RS0_32 = np.float32(ROUGHNESS_STOP[0])
+_RS_INV32 = np.float32(1.0 / (ROUGHNESS_STOP[1] - ROUGHNESS_STOP[0]))
+_TEX_T32 = np.float32(TEXEL_THRESHOLD)
+_TEX_E32 = np.float32(TEXEL_EXPONENT)
+_LOG2E32 = np.float32(LOG2E)
+_INV_SS32 = np.float32(INV_SAMPLE_SCALE)
+_MIN_W32 = np.float32(1e-3)
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _texel(qx, qy, bw, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h, h_rad, h_nr, h_depth, h_samp, h_nu):
-    """One bilinear texel of a fetch: its weight and the weighted (e, g, R, G, B, samples, noise,
-    similarity, roughness), weight 0 where the texel is outside, has no history or fails the DN1.2 edge test F_i > 0.45."""
+    """One bilinear texel of a fetch, in float32: its weight and the weighted (e, g, R, G, B, samples,
+    noise, similarity, roughness), weight 0 where the texel is outside, has no history or fails the
+    DN1.2 edge test F_i > 0.45."""
     inb = ok & (qx >= 0) & (qy >= 0) & (qx < w) & (qy < h)
     q = np.uint64(qy * w + qx) if inb else np.uint64(0)  # flat history arrays; unsigned: no wrap check
     s = h_samp[q]
     hnx, hny, hnz, rq = _unpack_nr(h_nr[q])
     sim = nwx * hnx + nwy * hny + nwz * hnz
-    e = (DISOCCLUSION_NORMAL_WEIGHT * abs(1.0 - _hi(0.0, sim))
-         + DISOCCLUSION_DEPTH_WEIGHT * _lo(abs(bf16_value(h_depth[q]) - z_e) * inv_ze, 100.0))
+    zq = bf16_value32(h_depth[q])
+    e = (_DN_W32 * abs(_ONE32 - _hi(_Z32, sim)) + _DD_W32 * _lo(abs(zq - z_e) * inv_ze, _E_CAP32))
     dr = abs(rq - r)
-    u = _lo(_hi((dr - ROUGHNESS_STOP[0]) * (1.0 / (ROUGHNESS_STOP[1] - ROUGHNESS_STOP[0])), 0.0), 1.0)
-    g = 1.0 - u * u * (3.0 - 2.0 * u)  # 1 - smoothstep(ROUGHNESS_STOP, dr); 1 for dr <= 0.01
+    u = _lo(_hi((dr - _RS0_32) * _RS_INV32, _Z32), _ONE32)
+    g = _ONE32 - u * u * (_THREE32 - _TWO32 * u)  # 1 - smoothstep(ROUGHNESS_STOP, dr); 1 for dr <= 0.01
     # the exact exponent cut where g = 1 (as before), g exp(-e) where the roughness stop acts
-    keep = (g * np.float64(exp2_neg(np.float32(e * LOG2E))) > TEXEL_THRESHOLD) if dr > ROUGHNESS_STOP[0] \
-        else (e < TEXEL_EXPONENT)
-    a = bw if (inb & (s != 0) & (bw > 0.0) & keep) else 0.0
+    keep = (g * exp2_neg(e * _LOG2E32) > _TEX_T32) if dr > _RS0_32 else (e < _TEX_E32)
+    a = bw if (inb & (s != 0) & (bw > _Z32) & keep) else _Z32
     q3 = q * np.uint64(3)
     # weighted: (weight, and weight times e, g, R, G, B, samples, noise, similarity, roughness)
     return (a, a * e, a * g, a * h_rad[q3], a * h_rad[q3 + np.uint64(1)], a * h_rad[q3 + np.uint64(2)],
-            a * (s * INV_SAMPLE_SCALE), a * f16_value(h_nu[q]), a * sim, a * rq)
+            a * (np.float32(s) * _INV_SS32), a * f16_value32(h_nu[q]), a * sim, a * rq)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -324,7 +367,9 @@ def _add_texel(a, b):
 @njit(cache=True, error_model="numpy", inline="always")
 def _fetch_lanes(base, kn, fin, fout, w, h, h_rad, h_nr, h_depth, h_samp, h_nu):
     """Step 2 for fetch slots base .. base + kn - 1: the bilinear, disocclusion-weighted history
-    fetch, F the weighted geometric mean of the accepted texels' factors (one exp per fetch)."""
+    fetch, F the weighted geometric mean of the accepted texels' factors (one exp per fetch).
+    float32 (8 vector lanes, where float64 gives 4): the history is float32 or narrower, and the
+    position's fraction is taken in float64 first."""
     for i in range(np.uint64(kn)):
         j = base + i
         ok = fin[_P_OK + j] == 1.0
@@ -332,38 +377,38 @@ def _fetch_lanes(base, kn, fin, fout, w, h, h_rad, h_nr, h_depth, h_samp, h_nu):
         fy = fin[_P_Y + j] - 0.5
         x0f = np.floor(fx)
         y0f = np.floor(fy)
-        tx = fx - x0f
-        ty = fy - y0f
+        tx = np.float32(fx - x0f)
+        ty = np.float32(fy - y0f)
         x0 = np.int64(x0f)
         y0 = np.int64(y0f)
-        nwx = fin[_P_NX + j]
-        nwy = fin[_P_NY + j]
-        nwz = fin[_P_NZ + j]
-        r = fin[_P_R + j]
-        z_e = fin[_P_ZE + j]
-        inv_ze = fin[_P_IZE + j]
+        nwx = np.float32(fin[_P_NX + j])
+        nwy = np.float32(fin[_P_NY + j])
+        nwz = np.float32(fin[_P_NZ + j])
+        r = np.float32(fin[_P_R + j])
+        z_e = np.float32(fin[_P_ZE + j])
+        inv_ze = np.float32(fin[_P_IZE + j])
         # the four texels written out: a loop of four is not unrolled there, and its lane loop then
         # stays scalar
-        a = _texel(x0, y0, (1.0 - tx) * (1.0 - ty), ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+        a = _texel(x0, y0, (_ONE32 - tx) * (_ONE32 - ty), ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
                    h_rad, h_nr, h_depth, h_samp, h_nu)
-        a = _add_texel(a, _texel(x0 + 1, y0, tx * (1.0 - ty), ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+        a = _add_texel(a, _texel(x0 + 1, y0, tx * (_ONE32 - ty), ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
                                  h_rad, h_nr, h_depth, h_samp, h_nu))
-        a = _add_texel(a, _texel(x0, y0 + 1, (1.0 - tx) * ty, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
+        a = _add_texel(a, _texel(x0, y0 + 1, (_ONE32 - tx) * ty, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
                                  h_rad, h_nr, h_depth, h_samp, h_nu))
         a = _add_texel(a, _texel(x0 + 1, y0 + 1, tx * ty, ok, nwx, nwy, nwz, r, z_e, inv_ze, w, h,
                                  h_rad, h_nr, h_depth, h_samp, h_nu))
         sw, se, sgr, sr, sg, sb, sn, snu, ss, srr = a
-        good = ok & (sw >= 1e-3)
-        inv = 1.0 / (sw if good else 1.0)
+        good = ok & (sw >= _MIN_W32)
+        inv = _ONE32 / (sw if good else _ONE32)
         fout[_Q_OK + j] = 1.0 if good else 0.0
-        fout[_Q_F + j] = np.float64(exp2_neg(np.float32(se * inv * LOG2E))) * (sgr * inv)
-        fout[_Q_R + j] = sr * inv
-        fout[_Q_G + j] = sg * inv
-        fout[_Q_B + j] = sb * inv
-        fout[_Q_N + j] = sn * inv
-        fout[_Q_NU + j] = snu * inv
-        fout[_Q_SIM + j] = ss * inv if good else -1.0
-        fout[_Q_RR + j] = srr * inv
+        fout[_Q_F + j] = np.float64(exp2_neg(se * inv * _LOG2E32) * (sgr * inv))
+        fout[_Q_R + j] = np.float64(sr * inv)
+        fout[_Q_G + j] = np.float64(sg * inv)
+        fout[_Q_B + j] = np.float64(sb * inv)
+        fout[_Q_N + j] = np.float64(sn * inv)
+        fout[_Q_NU + j] = np.float64(snu * inv)
+        fout[_Q_SIM + j] = np.float64(ss * inv) if good else -1.0
+        fout[_Q_RR + j] = np.float64(srr * inv)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -481,7 +526,7 @@ def _nu_start(rad, glossy, x, y, w, h, lum_floor):
     return min(r * r, NOISE_MAX)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
+@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
 def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glossy, mirror, needs, tiles,
                      motion, has_motion, has_hist, cproj, c2w, pw2n, pw2c, pproj,
                      h_rad, h_nr, h_depth, h_samp, h_nu,
@@ -506,6 +551,12 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
         fin = carray(stack_f64(_P_SIZE), _P_SIZE)  # on the stack: the fetch lanes gather (stack_f64)
         fout = carray(stack_f64(_Q_SIZE), _Q_SIZE)
         pin = carray(stack_f64(_I_SIZE), _I_SIZE)
+        # the band's counters in registers (an increment of counts per pixel was a chain of stores)
+        n_touched = 0
+        n_hit = 0
+        n_surface = 0
+        n_rejected = 0
+        n_offscreen = 0
         for y in range(ty * TILE, min(ty * TILE + TILE, h)):
             x_lo = w
             x_hi = -1
@@ -533,11 +584,11 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                 o_samp[y, x] = one
                 if not (needs[y, x] and tiles[ty, x >> 3]) or mirror[y, x]:
                     continue
-                counts[ty, _C_TOUCHED] += 1
+                n_touched += 1
                 if not has_hist:
                     o_var[y, x] = f16_one
                     o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
-                    counts[ty, _C_REJECTED] += 1
+                    n_rejected += 1
                     continue
                 cand[nc] = x  # reprojected below
                 nc += 1
@@ -583,19 +634,19 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                         s_dr = abs(fout[_Q_RR + i] - rc) if s_ok else 1e30
                         use_hit = fout[_Q_SIM + j] + 1e-3 > s_sim_c and abs(fout[_Q_RR + j] - rc) < s_dr + 1e-3
                     if use_hit:
-                        counts[ty, _C_HIT] += 1
+                        n_hit += 1
                         src = j
                     elif s_ok:
-                        counts[ty, _C_SURFACE] += 1
+                        n_surface += 1
                         src = i
                     else:
                         o_var[y, x] = f16_one
                         o_nu[y, x] = f16_bits(_nu_start(rad, glossy, x, y, w, h, lum_floor))
-                        counts[ty, _C_REJECTED] += 1
-                        spx = x + 0.5 + (motion[y, x, 0] if has_motion else 0.0)
-                        spy = y + 0.5 + (motion[y, x, 1] if has_motion else 0.0)
+                        n_rejected += 1
+                        spx = pin[_I_X + i] + 0.5 + pin[_I_MX + i]  # the surface position
+                        spy = y + 0.5 + pin[_I_MY + i]
                         if not (spx >= 0.0 and spy >= 0.0 and spx < w and spy < h):
-                            counts[ty, _C_OFFSCREEN] += 1
+                            n_offscreen += 1
                         continue
                     # clip boxes (step 4): DN1.0's 3x3 box for the change detector, widened by the
                     # history's noise estimate for the blend; the box below, the rest in the lane tail
@@ -675,6 +726,11 @@ def _temporal_kernel(rad, ray_len, depth, depth_bits, normal, rough, alpha, glos
                     o_var[y, xx] = np.uint16(res[_RES_VAR, xx])  # float16 codes, exact in float64
                     o_nu[y, xx] = np.uint16(res[_RES_NU, xx])
                 x = xe
+        counts[ty, _C_TOUCHED] = n_touched
+        counts[ty, _C_HIT] = n_hit
+        counts[ty, _C_SURFACE] = n_surface
+        counts[ty, _C_REJECTED] = n_rejected
+        counts[ty, _C_OFFSCREEN] = n_offscreen
     return counts.sum(axis=0)
 
 

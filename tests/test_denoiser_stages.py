@@ -377,3 +377,33 @@ def test_clip_box_std_of_a_smooth_area_matches_numpy():
             assert ref[3:].min() > 1e-6  # a real spread, which the float32 squares lost
             np.testing.assert_allclose(one[:, x], ref, rtol=1e-6)
             np.testing.assert_allclose(row[:, x], ref, rtol=1e-6)
+
+
+_STACK_N = 16
+
+
+def test_stack_arrays_take_only_compile_time_sizes():
+    """stack_f64 / stack_f32 allocate in the kernel's entry block: a constant size works and holds
+    values; a run-time size must not type (it would be a dynamic allocation)."""
+    from numba import carray, njit
+    from numba.core.errors import TypingError
+    from core.denoise_common import stack_f32, stack_f64
+
+    @njit
+    def fixed(v):
+        a = carray(stack_f64(_STACK_N), _STACK_N)
+        b = carray(stack_f32(_STACK_N), _STACK_N)
+        for i in range(_STACK_N):
+            a[i] = v * i
+            b[i] = np.float32(v + i)
+        return a[_STACK_N - 1] + b[0]
+
+    assert fixed(2.0) == 2.0 * (_STACK_N - 1) + 2.0
+
+    @njit
+    def dynamic(n):
+        a = carray(stack_f64(n), n)
+        return a.shape[0]
+
+    with pytest.raises(TypingError):
+        dynamic(4)

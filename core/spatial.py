@@ -25,10 +25,11 @@ planes (_guide_planes) that the taps read in place; taking the centre's shift fo
 this did before, was a scattered read per tap that cost more than the rest of the guide. A single
 frame cannot tell texture from noise; the accumulated history can, and taps across a real edge of
 the history stop while taps within its noise keep full weight. Without a history there (first
-frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. The planes' rows are
-dealt to the threads in interleaved blocks (schedule.balanced_order): in contiguous halves the
-bottom one, the glossy floor, did six times the work of the top (10.8 -> 7.7 ms on 2 threads). This replaced the earlier
-max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike.
+frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This replaced the earlier
+max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike. The
+planes' rows are dealt to the threads in interleaved blocks (schedule.balanced_order): in
+contiguous halves the bottom one, the glossy floor, did six times the work of the top (10.8 -> 7.7
+ms on 2 threads).
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
 for non-finite weights) falls back to the centre.

@@ -368,8 +368,9 @@ def _add_texel(a, b):
 def _fetch_lanes(base, kn, fin, fout, w, h, h_rad, h_nr, h_depth, h_samp, h_nu):
     """Step 2 for fetch slots base .. base + kn - 1: the bilinear, disocclusion-weighted history
     fetch, F the weighted geometric mean of the accepted texels' factors (one exp per fetch).
-    float32 (8 vector lanes, where float64 gives 4): the history is float32 or narrower, and the
-    position's fraction is taken in float64 first."""
+    In float32 (the history is float32 or narrower; the position's fraction is taken in float64
+    first): LLVM still gives the loop 4 lanes, because of the float64 positions and the 64-bit
+    texel indices, but 95 -> 87 ms single-threaded on the bench frame against float64."""
     for i in range(np.uint64(kn)):
         j = base + i
         ok = fin[_P_OK + j] == 1.0

@@ -6,7 +6,7 @@ SHELL := /bin/bash
 PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt | cksum | cut -d' ' -f1)
+STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt pyproject.toml | cksum | cut -d' ' -f1)
 # Numba's JIT cache lives outside the repo so it survives clean clones.
 export NUMBA_CACHE_DIR ?= $(HOME)/.cache/blender-sssr/numba
 export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
@@ -20,13 +20,14 @@ help:
 	@echo "make extension - build the installable Blender extension zip in dist/"
 
 venv: $(STAMP)
-$(STAMP): requirements.txt requirements.lock
+$(STAMP): requirements.txt requirements.lock pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "Python 3.11 not found: install it (Debian: apt-get install python3.11 python3.11-venv) or run make PYTHON=/path/to/python3.11"; exit 1; }
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info[:2]==(3,11) else 1)' || { echo "$(PYTHON) is not Python 3.11 (bpy 5.0.1 wheels exist only for 3.11): install python3.11 or pass PYTHON=..."; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	@echo "Installing pinned packages into $(VENV) (bpy is a ~370 MB download the first time; cached in $(PIP_CACHE_DIR))"
 	@$(PY) -m pip install -q --upgrade pip==26.3
 	@$(PY) -m pip install -q -r requirements.lock
+	@$(PY) -m pip install -q --no-deps --no-build-isolation -e .  # core, sssr_addon, tools importable from anywhere
 	@rm -f $(VENV)/.installed-*; touch $@
 
 demo: venv
@@ -36,10 +37,10 @@ test: venv
 	$(PY) -m pytest -q tests
 
 bench: venv
-	$(PY) -m core bench
+	$(PY) -m tools.bench
 
 study: venv
-	$(PY) -m core study
+	$(PY) -m tools.study
 
 extension: venv
 	$(PY) tools/build_extension.py

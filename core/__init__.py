@@ -23,8 +23,11 @@ def _use_versioned_kernel_cache(keep: int = 8) -> None:
     if not base:
         return
     h = hashlib.sha1(numba.__version__.encode())
-    for p in sorted(Path(__file__).resolve().parent.glob("*.py")):
-        h.update(p.name.encode())
+    here = Path(__file__).resolve().parent
+    for p in sorted(here.rglob("*.py")):
+        if "__pycache__" in p.parts:
+            continue
+        h.update(p.relative_to(here).as_posix().encode())
         h.update(p.read_bytes())
     root = Path(base)
     target = root / f"core-{h.hexdigest()[:16]}"

@@ -1,4 +1,4 @@
-"""Command line of the SSSR core: `python -m core {info,run,settings,bench} ...`.
+"""Command line of the SSSR core: `python -m core {info,run,settings} ...`.
 
 Every user-facing error is one sentence on stderr and exit status 2; no tracebacks.
 """
@@ -19,7 +19,6 @@ examples:
   python -m core run render/frame_*.exr --out out/sssr --preset balanced
   python -m core run f1.exr f2.exr --out out --set samples_per_quad=4 --set blur_enabled=false
   python -m core settings            # every setting with default, range and meaning
-  python -m core bench               # per-stage timings on a 1920x1080 analytic frame
 
 input: multilayer EXRs rendered by the SSSR add-on (Render SSSR, or the batch command
   `python -m sssr_addon.batch scene.blend --out DIR`); each holds Combined, Depth, Normal,
@@ -58,22 +57,9 @@ def main(argv=None) -> int:
     p = sub.add_parser("settings", help="list every setting with its default, range and meaning")
     p.add_argument("--json", action="store_true")
 
-    p = sub.add_parser("bench", help="median per-stage timings on analytic frames")
-    p.add_argument("--width", type=int, default=1920)
-    p.add_argument("--height", type=int, default=1080)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--json", metavar="FILE", help="also write every figure to FILE")
-
-    p = sub.add_parser("study", help="accuracy-versus-time study: writes docs/accuracy.md, docs/accuracy.png "
-                       "and core/preset_expectations.json (2-9 minutes, shorter with its caches warm; --quick: under a minute)")
-    p.add_argument("--quick", action="store_true", help="reduced form (tiny resolution, two knobs) into out/study-quick/")
-    p.add_argument("--out", default=None, help="output folder (default docs/, or out/study-quick/ with --quick)")
-    p.add_argument("--no-cycles", action="store_true", help="analytic scenes only (no bpy renders)")
-
     args = ap.parse_args(argv)
     try:
-        return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings, "bench": cmd_bench,
-                "study": cmd_study}[args.cmd](args)
+        return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings}[args.cmd](args)
     except SSSRError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -83,7 +69,7 @@ def main(argv=None) -> int:
 
 
 def cmd_info(args) -> int:
-    from .frame import info
+    from .io.frame import info
     out = [info(p) for p in args.exr]
     print(json.dumps(out[0] if len(out) == 1 else out, indent=2))
     return 0
@@ -119,17 +105,6 @@ def cmd_settings(args) -> int:
         rng = f"one of {r['choices']}" if r["choices"] else f"[{r['range'][0]}, {r['range'][1]}]"
         print(f"{r['name']} = {r['default']}  ({r['type']}, {rng})\n    {r['doc']}")
     print("\npresets: " + "; ".join(f"{k}: {v or 'defaults'}" for k, v in PRESETS.items()))
-    return 0
-
-
-def cmd_bench(args) -> int:
-    from .bench import main as bench_main
-    return bench_main(args)
-
-
-def cmd_study(args) -> int:
-    from .study import run_study
-    run_study(quick=args.quick, out_dir=args.out, cycles=not args.no_cycles)
     return 0
 
 

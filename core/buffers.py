@@ -15,7 +15,7 @@ TILE = 8
 
 @dataclass
 class Classification:
-    """Output of ClassifyTiles (core/classify.py)."""
+    """Output of ClassifyTiles (core/passes/classify.py)."""
     glossy: np.ndarray            # (H, W) bool: reflective and roughness < threshold (SSSR is responsible)
     mirror: np.ndarray            # (H, W) bool: glossy and alpha < MIRROR_ALPHA (traced, never denoised)
     needs_ray: np.ndarray         # (H, W) bool: traces its own ray this frame
@@ -36,7 +36,7 @@ class Classification:
 
 @dataclass
 class TraceResult:
-    """Output of Intersect (core/intersect.py): per pixel, after quad copies."""
+    """Output of Intersect (core/passes/intersect.py): per pixel, after quad copies."""
     radiance: np.ndarray          # (H, W, 3) sampled reflected radiance (env-blended by confidence); 0 where not glossy
     ray_length: np.ndarray        # (H, W) world-space distance origin -> hit (or to where the march stopped); 0 untraced
     confidence: np.ndarray        # (H, W) [0, 1] hit confidence (0 = environment only)
@@ -44,5 +44,5 @@ class TraceResult:
     iterations: np.ndarray        # (N,) int32 Hi-Z steps of each ray in ray_list order
     stats: dict = field(default_factory=dict)
     # (N, 3) float32 raw traversal end (px, py, zm) per ray in ray_list order, before validation;
-    # zm is core/depth_pyramid.py's march depth (1/d for perspective)
+    # zm is core/passes/depth_pyramid.py's march depth (1/d for perspective)
     ray_hit: Optional[np.ndarray] = None

@@ -191,8 +191,8 @@ def describe() -> list[dict]:
 
 # Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 480x270,
 # candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261213-1158
-# (docs/accuracy.md; `python -m core study` re-derives them and writes their error band and time to
-# core/preset_expectations.json).
+# (docs/accuracy.md; `python -m tools.study` re-derives them and writes their error band and time to
+# core/data/preset_expectations.json).
 PRESETS: dict[str, dict[str, Any]] = {
     "fast": {"spatial_enabled": False},
     "balanced": {"blur_enabled": False},  # with the noise-guided stops the blur buys little here

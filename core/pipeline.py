@@ -16,12 +16,12 @@ from typing import Callable, Optional
 import numpy as np
 from numba import njit, prange
 
-from . import composite as compositing
+from .passes import composite as compositing
 from .buffers import Classification
 from .config import SSSRConfig
-from .denoise_common import f16_to_f32
+from .denoiser.denoise_common import f16_to_f32
 from .errors import SSSRInputError
-from .frame import Frame
+from .io.frame import Frame
 
 STAGES = ("depth_pyramid", "classify", "intersect", "spatial", "temporal", "blur", "composite")
 
@@ -91,7 +91,7 @@ def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
 
 
 def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceState()) -> FrameResult:
-    from . import classify, depth_pyramid, intersect
+    from .passes import classify, depth_pyramid, intersect
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape
@@ -125,7 +125,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
             for s in ("spatial", "temporal", "blur"):
                 timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")
         else:
-            from . import blur, spatial, temporal
+            from .denoiser import blur, spatial, temporal
             if cfg.spatial_enabled:
                 # Last frame's history lets the spatial kernel shrink as samples accumulate (DN1.2 idea).
                 radiance, ray_length, _ = timer.run("spatial", spatial.resolve_spatial, radiance, ray_length,
@@ -241,7 +241,7 @@ def warm_up(cfg: SSSRConfig) -> float:
     """Run every stage once on two tiny frames (the second with history and motion) so Numba has
     compiled, or loaded from its cache, every kernel before the real frames: their times are then
     the real cost, and the one-time compile is reported on its own. Returns seconds."""
-    from .camera import look_at_camera
+    from .io.camera import look_at_camera
     t0 = time.perf_counter()
     h, w = 16, 24
     cam = look_at_camera((0.0, -4.0, 1.5), (0.0, 0.0, 0.5), width=w, height=h)

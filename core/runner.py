@@ -9,8 +9,8 @@ import OpenEXR
 
 from .config import SSSRConfig
 from .errors import SSSRInputError
-from .exr import EXR_MAGIC, atomic_output, write_layers
-from .frame import read_frame
+from .io.exr import EXR_MAGIC, atomic_output, write_layers
+from .io.frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
 DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
@@ -56,7 +56,7 @@ def _json_default(o):
 
 def expected_summary(preset_name: str, width: int, height: int) -> dict | None:
     """What the accuracy study measured for this preset (docs/accuracy.md), scaled to this size."""
-    from .study import expected_for_preset
+    from .expectations import expected_for_preset
     e = expected_for_preset(preset_name)
     if e is None:
         return None

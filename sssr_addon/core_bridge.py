@@ -1,7 +1,7 @@
 """Find the SSSR core and its dependencies, with one clear message when something is missing.
 
 The built extension vendors the core as a subpackage (``<extension>/core``, imported relatively);
-in the repository the add-on uses the top-level ``core`` package next to ``sssr_addon/``.
+in the repository the add-on uses the top-level ``core`` package (installed beside it by ``make``).
 The core never imports bpy; this module does not either.
 """
 from __future__ import annotations
@@ -9,7 +9,6 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
-import sys
 from pathlib import Path
 
 # Python packages the core needs beyond the standard library, with the reason shown to the user.
@@ -55,12 +54,7 @@ def core_package():
     """The core package (vendored copy first, else the repository's), after checking dependencies."""
     _numba_cache_default()
     check_dependencies()
-    name = _vendored_name()
-    if name is None:
-        repo = Path(__file__).resolve().parents[1]
-        if (repo / "core" / "__init__.py").is_file() and str(repo) not in sys.path:
-            sys.path.insert(0, str(repo))
-        name = "core"
+    name = _vendored_name() or "core"  # the repository's core, installed beside the add-on
     try:
         return importlib.import_module(name)
     except ImportError as exc:
@@ -88,7 +82,7 @@ def expected_for_preset(name: str) -> dict | None:
     """The accuracy study's error band and time for a preset (cached: the panel redraws often)."""
     if name not in _EXPECTED_CACHE:
         try:
-            _EXPECTED_CACHE[name] = core_module("study").expected_for_preset(name)
+            _EXPECTED_CACHE[name] = core_module("expectations").expected_for_preset(name)
         except Exception:  # the panel must draw even without the study data
             _EXPECTED_CACHE[name] = None
     return _EXPECTED_CACHE[name]
@@ -98,10 +92,6 @@ def presets() -> dict:
     """Preset name -> overrides; importing core.config needs no third-party package."""
     try:
         name = _vendored_name() or "core"
-        if name == "core":
-            repo = Path(__file__).resolve().parents[1]
-            if (repo / "core" / "__init__.py").is_file() and str(repo) not in sys.path:
-                sys.path.insert(0, str(repo))
         return dict(importlib.import_module(f"{name}.config").PRESETS)
     except Exception:
         return {"fast": {}, "balanced": {}, "high": {}, "reference": {}}

@@ -97,10 +97,15 @@ def stage(staging: Path, manifest: dict) -> None:
         shutil.copy2(src, staging / src.name)
     if (addon / "core").exists():
         raise BuildError("sssr_addon/core exists in the repository; remove it (the build vendors core/).")
-    (staging / "core").mkdir()
-    # Python modules plus the study's data (preset expectations) the panel shows.
-    for src in sorted([*(ROOT / "core").glob("*.py"), *(ROOT / "core").glob("*.json")]):
-        shutil.copy2(src, staging / "core" / src.name)
+    # The core package with its subpackages: Python modules plus the study's data (preset
+    # expectations) the panel shows; no caches.
+    core = ROOT / "core"
+    for src in sorted([*core.rglob("*.py"), *core.rglob("*.json")]):
+        if "__pycache__" in src.parts:
+            continue
+        dst = staging / "core" / src.relative_to(core)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
     for extra in ("LICENSE", "README.md"):
         if (ROOT / extra).is_file():
             shutil.copy2(ROOT / extra, staging / extra)

@@ -1,0 +1,249 @@
+"""One rendered frame as the core sees it, read from the add-on's multilayer EXR.
+
+Sanitising rule (applied to every frame, analytic or read from disk; counts are reported):
+- depth: NaN, +-Inf, <= 0 or denormal (< 1.2e-38, whose reciprocal overflows float32), or >= 1e9
+  (Blender's background reads 1e10) -> sky (SKY_DEPTH, sky mask).
+- normal: a pixel with any non-finite component or length < 1e-6 -> (0, 0, 0), not reflective;
+  otherwise renormalised to unit length.
+- roughness: NaN -> 1 (not reflective); clipped to [0, 1].
+- radiance-like passes (Combined, Glossy *): NaN -> 0, negative -> 0, +Inf and anything above
+  radiance_clamp -> radiance_clamp.
+- motion: non-finite -> 1e9 px (off screen: that pixel's history is rejected); clipped to +-1e9.
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from .camera import Camera
+from ..config import SKY_DEPTH, SKY_DEPTH_TEST
+from ..errors import SSSRInputError
+from .exr import read_channels
+
+MOTION_INVALID = 1e9
+
+# pass key -> (names Blender has used for it, channels, how to get it)
+PASSES = {
+    "combined": (("Combined", "Image", "RenderLayer"), ("R", "G", "B"), "it is always rendered; the file may be from another tool"),
+    "depth": (("Depth", "Z"), ("Z",), "enable View Layer > Passes > Data > Z"),
+    "normal": (("Normal",), ("X", "Y", "Z"), "enable View Layer > Passes > Data > Normal"),
+    "roughness": (("Roughness",), ("X",), "render with the SSSR add-on, which adds the Roughness AOV (a value AOV named 'Roughness') to every material"),
+    "vector": (("Vector",), ("X", "Y", "Z", "W"), "enable View Layer > Passes > Data > Vector (with motion blur off)"),
+    "glossy_color": (("Glossy Color", "GlossCol"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Color"),
+    "glossy_direct": (("Glossy Direct", "GlossDir"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Direct"),
+    "glossy_indirect": (("Glossy Indirect", "GlossInd"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Indirect"),
+}
+REQUIRED = ("combined", "depth", "normal", "roughness")
+
+
+@dataclass
+class Frame:
+    depth: np.ndarray          # (H, W) view depth, sky = SKY_DEPTH
+    normal: np.ndarray         # (H, W, 3) world, unit or 0
+    roughness: np.ndarray      # (H, W) perceptual [0, 1]
+    radiance: np.ndarray       # (H, W, 3) Combined
+    camera: Camera
+    frame_number: int = 0
+    motion: Optional[np.ndarray] = None          # (H, W, 2) to previous frame, px, x right y down
+    glossy_color: Optional[np.ndarray] = None
+    glossy_direct: Optional[np.ndarray] = None
+    glossy_indirect: Optional[np.ndarray] = None
+    environment: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float32))  # world colour
+    path: str = ""
+    glossy_split: str = ""
+    sanitized: dict = field(default_factory=dict)  # pass -> {"nonfinite": n, "replaced": n}
+    sky: np.ndarray = None     # (H, W) bool, derived
+
+    @property
+    def height(self) -> int:
+        return int(self.depth.shape[0])
+
+    @property
+    def width(self) -> int:
+        return int(self.depth.shape[1])
+
+    @functools.cached_property
+    def reflective(self) -> np.ndarray:
+        """Pixels with a surface and a usable normal (FFX IsReflectiveSurface, plus the normal).
+        Computed once: a frame is not changed after construction."""
+        return ~self.sky & np.any(self.normal != 0, axis=-1)
+
+    def environment_light(self, intensity: float, radiance_clamp: float) -> np.ndarray:
+        """(3,) float32 world colour x environment_intensity, clamped to [0, radiance_clamp] like every
+        radiance input (the scaled colour could otherwise overflow float32). Every pass that falls
+        back to the environment uses this."""
+        env = np.asarray(self.environment, np.float64).reshape(3) * float(intensity)
+        return np.clip(np.nan_to_num(env, nan=0.0), 0.0, float(radiance_clamp)).astype(np.float32)
+
+    @classmethod
+    def from_arrays(cls, *, depth, normal, roughness, radiance, camera: Camera, radiance_clamp: float = 65504.0,
+                    **kw) -> "Frame":
+        """Build a frame from raw arrays, applying the sanitising rule in the module docstring."""
+        report: dict = {}
+        depth = np.asarray(depth)
+        if depth.ndim != 2 or depth.shape[0] < 1 or depth.shape[1] < 1:
+            raise SSSRInputError(f"{kw.get('path', 'frame')}: depth must be a non-empty (H, W) image, got shape {depth.shape}.")
+        shape = depth.shape
+        d, sky = _sanitize_depth(depth, report)
+        n = _sanitize_normal(_shaped(normal, shape, 3, "normal"), report)
+        r = _sanitize_roughness(_shaped(roughness, shape, None, "roughness"), report)
+        rad = _sanitize_radiance(_shaped(radiance, shape, 3, "combined"), radiance_clamp, report, "combined")
+        for key in ("glossy_color", "glossy_direct", "glossy_indirect"):
+            if kw.get(key) is not None:
+                kw[key] = _sanitize_radiance(_shaped(kw[key], shape, 3, key), radiance_clamp, report, key)
+        if kw.get("motion") is not None:
+            kw["motion"] = _sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
+        env = np.asarray(kw.pop("environment", np.zeros(3)), np.float64).reshape(-1)[:3]
+        env = np.clip(np.nan_to_num(env, nan=0.0, posinf=radiance_clamp, neginf=0.0), 0.0, radiance_clamp)
+        camera.check(kw.get('path') or 'frame')
+        if camera.width != shape[1] or camera.height != shape[0]:
+            raise SSSRInputError(
+                f"{kw.get('path', 'frame')}: the camera is for {camera.width}x{camera.height} but the passes are "
+                f"{shape[1]}x{shape[0]}.")
+        return cls(depth=d, normal=n, roughness=r, radiance=rad, camera=camera, environment=env.astype(np.float32),
+                   sanitized=report, sky=sky, **kw)
+
+
+def _shaped(a, shape, channels, name):
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32 -> +-Inf, sanitised below
+        a = np.asarray(a, dtype=np.float32)
+    want = shape if channels is None else (*shape, channels)
+    if a.shape != want:
+        if channels is not None and a.ndim == 3 and a.shape[:2] == shape and a.shape[2] > channels:
+            return np.ascontiguousarray(a[..., :channels])
+        raise SSSRInputError(f"pass '{name}' has shape {a.shape}, expected {want}.")
+    return a
+
+
+def _count(report, key, nonfinite, replaced):
+    if nonfinite or replaced:
+        report[key] = {"nonfinite": int(nonfinite), "replaced": int(replaced)}
+
+
+def _sanitize_depth(depth, report):
+    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32 -> +-Inf: sky
+        d = np.asarray(depth, np.float32)
+    finite = np.isfinite(d)
+    bad = ~finite | ~(d >= np.finfo(np.float32).tiny)  # 0, negative and denormal depths
+    sky = bad | (d >= SKY_DEPTH_TEST)
+    _count(report, "depth", np.count_nonzero(~finite), np.count_nonzero(bad))
+    return np.where(sky, np.float32(SKY_DEPTH), d).astype(np.float32), sky
+
+
+def _sanitize_normal(n, report):
+    finite = np.all(np.isfinite(n), axis=-1)
+    n64 = np.where(finite[..., None], n, 0.0).astype(np.float64)
+    length = np.sqrt(np.sum(n64 * n64, axis=-1))
+    ok = finite & (length > 1e-6)
+    out = np.where(ok[..., None], n64 / np.where(ok, length, 1.0)[..., None], 0.0).astype(np.float32)
+    _count(report, "normal", np.count_nonzero(~finite), np.count_nonzero(~ok & finite) + np.count_nonzero(~finite))
+    return out
+
+
+def _sanitize_roughness(r, report):
+    nan = np.isnan(r)
+    out = np.clip(np.where(nan, 1.0, r), 0.0, 1.0).astype(np.float32)
+    _count(report, "roughness", np.count_nonzero(~np.isfinite(r)), np.count_nonzero(nan | (r < 0) | (r > 1)))
+    return out
+
+
+def _sanitize_radiance(c, clamp, report, key):
+    finite = np.isfinite(c)
+    bad = ~finite | (c < 0) | (c > clamp)
+    out = np.clip(np.nan_to_num(c, nan=0.0, posinf=clamp, neginf=0.0), 0.0, clamp).astype(np.float32)
+    _count(report, key, np.count_nonzero(~finite), np.count_nonzero(bad))
+    return out
+
+
+def _sanitize_motion(m, report):
+    finite = np.isfinite(m)
+    out = np.clip(np.where(finite, m, MOTION_INVALID), -MOTION_INVALID, MOTION_INVALID).astype(np.float32)
+    _count(report, "motion", np.count_nonzero(~finite), np.count_nonzero(~finite))
+    return out
+
+
+# ---- reading the add-on's EXR ----------------------------------------------------------------
+def find_passes(channels: dict[str, np.ndarray]) -> dict[str, dict[str, str]]:
+    """Map pass key -> {channel letter: full channel name}, discovering the view layer from the file.
+
+    Channel names are '<layer>.<pass>.<c>' (multilayer) or '<pass>.<c>'. When several view layers
+    hold a pass, the one that has Depth wins (then the first in name order)."""
+    parsed = []
+    for full in channels:
+        bits = full.split(".")
+        if len(bits) < 2:
+            continue
+        parsed.append((".".join(bits[:-2]), bits[-2], bits[-1], full))
+    layers = sorted({p[0] for p in parsed})
+    depth_layers = [l for l in layers if any(p[0] == l and p[1] in PASSES["depth"][0] for p in parsed)]
+    layer = depth_layers[0] if depth_layers else (layers[0] if layers else "")
+    found: dict[str, dict[str, str]] = {}
+    for key, (names, chans, _) in PASSES.items():
+        for pname in names:
+            sel = {c: full for (l, p, c, full) in parsed if l == layer and p.lower() == pname.lower()}
+            if all(c in sel for c in chans):
+                found[key] = {c: sel[c] for c in chans}
+                break
+    return found
+
+
+def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False) -> Frame:
+    """Read one frame; raises SSSRInputError with one sentence on any problem."""
+    path = str(path)
+    channels, header = read_channels(path)
+    found = find_passes(channels)
+    for key in REQUIRED + (("vector",) if require_motion else ()):
+        if key not in found:
+            names, _, how = PASSES[key]
+            raise SSSRInputError(f"{path} has no {names[0]} pass; {how}.")
+
+    def stack(key):
+        if key not in found:
+            return None
+        return np.stack([channels[found[key][c]] for c in PASSES[key][1]], axis=-1).astype(np.float32)
+
+    camera = Camera.from_header(header, path)
+    motion = None
+    vec = stack("vector")
+    if vec is not None:
+        # Blender: X, Y = previous minus current position, raster y up -> our dy (y down) = -Y.
+        motion = np.stack([vec[..., 0], -vec[..., 1]], axis=-1)
+    frame_number = int(header.get("sssrFrame", header.get("Frame", 0)) or 0)
+    env = header.get("sssrWorldColor", (0.0, 0.0, 0.0))
+    return Frame.from_arrays(
+        depth=stack("depth")[..., 0], normal=stack("normal"), roughness=stack("roughness")[..., 0],
+        radiance=stack("combined"), camera=camera, radiance_clamp=radiance_clamp, frame_number=frame_number,
+        motion=motion, glossy_color=stack("glossy_color"), glossy_direct=stack("glossy_direct"),
+        glossy_indirect=stack("glossy_indirect"), environment=np.asarray(env, np.float32), path=path,
+        glossy_split=str(header.get("sssrGlossySplit", "")))
+
+
+def info(path) -> dict:
+    """What `python -m core info` prints: size, passes, camera, non-finite counts per pass."""
+    channels, header = read_channels(path)
+    found = find_passes(channels)
+    nonfinite = {}
+    for key, chans in found.items():
+        nonfinite[key] = int(sum(np.count_nonzero(~np.isfinite(channels[c])) for c in chans.values()))
+    any_ch = next(iter(channels.values()))
+    out = {"file": str(path), "width": int(any_ch.shape[1]), "height": int(any_ch.shape[0]),
+           "passes": {k: list(v.values()) for k, v in found.items()},
+           "missing_required": [PASSES[k][0][0] for k in REQUIRED if k not in found],
+           "nonfinite": nonfinite,
+           "frame": int(header.get("sssrFrame", header.get("Frame", 0)) or 0)}
+    try:
+        cam = Camera.from_header(header, str(path))
+        out["camera"] = {"worldToCamera": cam.world_to_camera.tolist(), "worldToNDC": cam.world_to_ndc.tolist(),
+                         "position": cam.position.tolist(), "clip_range": [cam.clip_start, cam.clip_end],
+                         "orthographic": bool(cam.is_orthographic)}
+    except SSSRInputError as e:
+        out["camera"] = None
+        out["camera_error"] = str(e)
+    for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType"):
+        if k in header:
+            v = header[k]
+            out[k] = v.tolist() if hasattr(v, "tolist") else v
+    return out

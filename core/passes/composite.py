@@ -1,0 +1,104 @@
+"""Composite the SSSR reflections into the frame, every light path counted once.
+
+The add-on renders with emissive meshes and the world invisible to glossy rays (docs/conventions.md),
+so Combined holds lamp highlights (Glossy Direct) and the reflected lit scene (Glossy Indirect), and
+misses the reflections of emitters and sky. SSSR's Reflection replaces Glossy Indirect and supplies
+the missing part:
+
+    Composite = Combined + GlossyColor * (Reflection - GlossyIndirect)
+
+- glossy pixels (roughness < threshold): Reflection = the traced, denoised result;
+- reflective pixels rougher than the threshold: Reflection = GlossyIndirect + environment, i.e.
+  Cycles keeps its indirect glossy light and the world adds what the invisible-to-glossy render
+  left out (FFX classify does the same environment fallback for non-glossy pixels);
+- sky and pixels without a surface: Reflection = 0, Composite = Combined.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+
+from ..buffers import Classification
+from ..io.frame import Frame
+
+
+def reflection_layer(frame: Frame, traced: np.ndarray | None, classification: Classification | None,
+                     environment: np.ndarray) -> np.ndarray:
+    """The Reflection layer over the whole frame (H, W, 3), in glossy-light units (before x Color)."""
+    h, w = frame.depth.shape
+    refl = np.zeros((h, w, 3), np.float32)
+    rough = frame.reflective
+    if classification is not None:
+        rough = rough & ~classification.glossy
+    gi = frame.glossy_indirect if frame.glossy_indirect is not None else 0.0
+    # float64 sum, kept within float32 (both terms may sit at a radiance_clamp near the float32 limit)
+    rough_light = np.broadcast_to(gi, (h, w, 3))[rough].astype(np.float64) + np.asarray(environment, np.float64)[None, :]
+    refl[rough] = np.minimum(rough_light, float(np.finfo(np.float32).max)).astype(np.float32)
+    if traced is not None and classification is not None:
+        g = classification.glossy
+        refl[g] = traced[g]
+    return refl
+
+
+def composite(frame: Frame, reflection: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """(Composite image or None, reason). Needs Glossy Color and Glossy Indirect."""
+    if frame.glossy_color is None or frame.glossy_indirect is None:
+        missing = "Glossy Color" if frame.glossy_color is None else "Glossy Indirect"
+        return None, f"no {missing} pass in the input, so the reflections cannot replace Cycles' own"
+    # Only surfaces SSSR is responsible for change: sky and pixels without a usable normal keep
+    # Combined as it is (their Glossy Indirect, if any, is not replaced by anything).
+    # float64: with radiance_clamp near the float32 limit the product overflows float32.
+    delta = frame.glossy_color.astype(np.float64) * (reflection.astype(np.float64) - frame.glossy_indirect)
+    out = frame.radiance + np.where(frame.reflective[..., None], delta, 0.0)
+    # Noise in Cycles' glossy passes can make the subtraction dip just below zero; a sum beyond
+    # float32 is stored as the largest float32, not as Inf (or 0).
+    out = np.clip(np.nan_to_num(out, nan=0.0), 0.0, float(np.finfo(np.float32).max))
+    return out.astype(np.float32), "ran"
+
+
+_F32_MAX = float(np.finfo(np.float32).max)
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _composite_kernel(radiance, gcol, gind, reflective, glossy, traced, has_traced, has_gind, has_comp, env,
+                      refl_out, comp_out):
+    h, w = reflective.shape
+    for y in prange(h):
+        for x in range(w):
+            refl_px = reflective[y, x]
+            g = glossy[y, x]
+            for c in range(3):
+                gi = gind[y, x, c] if has_gind else 0.0
+                if g:
+                    r = traced[y, x, c] if has_traced else 0.0
+                elif refl_px:
+                    r = min(float(gi) + env[c], _F32_MAX)  # float64 sum kept within float32
+                else:
+                    r = 0.0
+                refl_out[y, x, c] = r
+                if has_comp:
+                    out = float(radiance[y, x, c])
+                    if refl_px:
+                        out += float(gcol[y, x, c]) * (float(refl_out[y, x, c]) - gi)
+                    if not out >= 0.0:  # also NaN
+                        out = 0.0
+                    comp_out[y, x, c] = min(out, _F32_MAX)
+
+
+def reflection_and_composite(frame: Frame, traced: np.ndarray | None, classification: Classification,
+                             environment: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, str]:
+    """Both layers in one fused pass (the NumPy functions above are its oracle in the tests):
+    (Reflection, Composite or None, reason)."""
+    h, w = frame.depth.shape
+    dummy = np.zeros((1, 1, 3), np.float32)
+    has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
+    refl = np.empty((h, w, 3), np.float32)
+    comp = np.empty((h, w, 3), np.float32) if has_comp else dummy
+    _composite_kernel(frame.radiance, frame.glossy_color if has_comp else dummy,
+                      frame.glossy_indirect if frame.glossy_indirect is not None else dummy,
+                      frame.reflective, classification.glossy, traced if traced is not None else dummy,
+                      traced is not None, frame.glossy_indirect is not None, has_comp,
+                      np.asarray(environment, np.float64).reshape(3), refl, comp)
+    if not has_comp:
+        return refl, *composite(frame, refl)
+    return refl, comp, "ran"

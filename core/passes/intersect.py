@@ -1,0 +1,671 @@
+"""Intersect pass (SDK ffx_sssr_intersect.h; ffx_sssr.md sections 4, 5): per ray in the ray list,
+GGX VNDF direction from blue noise, Hi-Z traversal of the depth hierarchy, hit validation,
+environment fallback, then the quad copies. Three @njit(parallel) kernels, the SDK's one pass split
+where the work changes shape (a GPU backend keeps the one pass):
+- _ray_setup_kernel: origin, VNDF direction, screen-space direction, environment light, in
+  64-ray struct-of-arrays chunks so the arithmetic vectorises;
+- _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
+  (hiz_traverse is the readable one-ray form, tested identical ray by ray);
+- _validate_kernel: hit validation, environment blend, ray length and quad copies.
+
+Screen space here is (px, py, zm): continuous pixel coordinates (row 0 top) and the march depth of
+core/passes/depth_pyramid.py (1/d, inverted-depth comparisons). Cells of mip m are 2^m pixels wide, so
+FFX's uv boundary formula becomes (floor(p / 2^m) + floor_offset) 2^m + offset, offset = 0.005 2^md
+pixels (FFX's uv_offset in pixel units).
+
+Deviations from the SDK, each for robustness on arbitrary frames:
+- Near plane: FFX projects P + R even when it lies behind the camera. Here R is shortened so its
+  end stays at half the origin's clip w; the projected line is the same, and the part of the ray
+  reaching the camera plane runs off screen or toward zm -> inf (always "above"), i.e. a miss where
+  it leaves the screen.
+- A ray whose screen direction is below 1e-9 px (pointing straight along the view ray) is a miss
+  without marching (it can only re-hit its own pixel, which the 2-pixel guard rejects anyway).
+- The march stops as soon as the ray leaves the screen (FFX keeps looping on out-of-bounds loads).
+- Thickness distance uses the mip-0 depth at the hit texel (SDK: mip 1, the min of 2x2, which at
+  grazing 1080p floors differs from the hit surface by more than the thickness), and is measured
+  along the hit texel's normal, from its tangent plane (SDK: along the view ray, which at grazing
+  angles exceeds any thickness inside one pixel). The background test stays on mip 1 as in the SDK.
+- Ray length (world units) uses the stop point with its depth clamped to the clip end (misses that
+  reached the sky plane would otherwise report 1e10).
+- environment * environment_intensity is clamped to cfg.radiance_clamp (float32/half stay finite).
+
+Outputs (core/buffers.py TraceResult): radiance = lerp(environment, hit texel, confidence) on traced
+pixels and their quad copies, 0 elsewhere; ray_length likewise (0 untraced); hit_pixel = continuous
+(col, row) of the hit where confidence > 0, NaN elsewhere; iterations and ray_hit (raw traversal end
+px, py, zm) per ray in ray_list order. Misses and capped rays keep FFX's semantics: a ray at the
+iteration cap is validated where it stopped (SDK valid_hit is always true).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from numba import njit, prange
+
+from .blue_noise import blue_noise_for_frame
+from ..buffers import TraceResult
+from ..io.camera import rotate3, unproject_point
+from ..config import SSSRConfig
+from ..denoiser.denoise_common import smoothstep
+from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
+from ..kernels.schedule import balanced_block_starts, balanced_order
+from .vndf import disk_table, sample_reflection_disk
+
+_BIG = 1e30
+_SELF_HIT_PX = 2.0
+_VIGNETTE = 0.05
+_UV_OFFSET = 0.005
+_MIN_HORIZON_COS = 0.01  # reflected rays leave the surface at >= ~0.6 degrees
+
+
+@njit(cache=True, error_model="numpy")
+def environment_radiance(env, dx, dy, dz):
+    """World light along world direction d. Constant world colour for now (the one place an
+    equirectangular lookup slots in)."""
+    return env[0], env[1], env[2]
+
+
+@njit(cache=True, error_model="numpy")
+def _project(proj, ortho, x, y, z, width, height):
+    """View point -> (px, py, zm). Caller guarantees clip w > 0."""
+    cx = proj[0, 0] * x + proj[0, 1] * y + proj[0, 2] * z + proj[0, 3]
+    cy = proj[1, 0] * x + proj[1, 1] * y + proj[1, 2] * z + proj[1, 3]
+    cw = proj[3, 0] * x + proj[3, 1] * y + proj[3, 2] * z + proj[3, 3]
+    iw = 1.0 / cw
+    px = (cx * iw + 1.0) * 0.5 * width
+    py = (1.0 - cy * iw) * 0.5 * height
+    if ortho:
+        zm = z
+    else:
+        zm = 1.0 / max(-z, 1e-30)
+    return px, py, zm
+
+
+# Not inline="always": inlined at Numba's level inside the set-up's compute loop it stopped LLVM
+# vectorising that loop (measured); LLVM inlines it itself.
+@njit(cache=True, error_model="numpy")
+def _unproject(proj, ortho, px, py, zm, width, height):
+    """(px, py, zm) -> view point: march depth back to view depth, then the shared solve."""
+    d = -zm if ortho else 1.0 / max(zm, 1e-30)
+    return unproject_point(proj, px, py, d, width, height)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _on_screen(px, py, width, height):
+    """The march's screen test (False for NaN)."""
+    return px >= 0.0 and px < width and py >= 0.0 and py < height
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _march_start(ox, oy, dx, dy, md):
+    """FFX's set-up of a Hi-Z march at mip md: inverse direction, cell-boundary offsets, and the
+    initial advance t to the boundary of the origin's cell (avoids the self-hit).
+    Returns (ix, iy, offx, offy, fox, foy, t); shared by hiz_traverse and the lanes."""
+    ix = 1.0 / dx if dx != 0.0 else _BIG
+    iy = 1.0 / dy if dy != 0.0 else _BIG
+    cell = float(1 << md)
+    offx = _UV_OFFSET * cell if dx >= 0.0 else -_UV_OFFSET * cell
+    offy = _UV_OFFSET * cell if dy >= 0.0 else -_UV_OFFSET * cell
+    fox = 1.0 if dx >= 0.0 else 0.0
+    foy = 1.0 if dy >= 0.0 else 0.0
+    tx = ((math.floor(ox / cell) + fox) * cell + offx - ox) * ix
+    ty = ((math.floor(oy / cell) + foy) * cell + offy - oy) * iy
+    return ix, iy, offx, offy, fox, foy, min(tx, ty)
+
+
+@njit(cache=True, error_model="numpy")
+def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter, width, height):
+    """FFX Hi-Z march from o along d (px, py, zm). Returns (x, y, z, iterations, on_screen).
+    The readable one-ray form: the trace runs the same steps in _traverse_kernel's lanes (tested
+    identical, ray by ray)."""
+    ix, iy, offx, offy, fox, foy, t = _march_start(ox, oy, dx, dy, md)
+    iz = 1.0 / dz if dz != 0.0 else _BIG
+    px = ox + t * dx
+    py = oy + t * dy
+    pz = oz + t * dz
+    mip = md
+    i = 0
+    while mip >= md and i < max_iter:
+        if not _on_screen(px, py, width, height):
+            return px, py, pz, i, False
+        icx = int(px) >> mip  # px >= 0: truncation == floor
+        icy = int(py) >> mip
+        s = pyr[offs[mip] + icy * stride + icx]
+        cell = float(1 << mip)
+        tx = ((icx + fox) * cell + offx - ox) * ix
+        ty = ((icy + foy) * cell + offy - oy) * iy
+        tz = (s - oz) * iz if dz < 0.0 else _BIG
+        tmin = min(tx, ty, tz)
+        above = s < pz
+        t = tmin if above else t
+        px = ox + t * dx
+        py = oy + t * dy
+        pz = oz + t * dz
+        skipped = above and tmin != tz
+        mip = min(mip + 1, max_mip) if skipped else mip - 1
+        i += 1
+    return px, py, pz, i, _on_screen(px, py, width, height)
+
+
+@njit(cache=True, error_model="numpy")
+def _above_horizon(lx, ly, lz, nx, ny, nz):
+    """Fold a reflected direction that points into the surface back above it (mirror it in the
+    tangent plane). VNDF gives such directions for rough lobes at grazing views; FFX traces them
+    as they are, and they re-hit the surface itself a few pixels away: dark stripes on floors.
+    Their BRDF weight is zero (shadowing), so any above-horizon stand-in near the lobe is better."""
+    nl = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if nl < 1e-12 or lx * nx + ly * ny + lz * nz >= _MIN_HORIZON_COS * nl:
+        return lx, ly, lz  # the common case: already above the horizon
+    r = 1.0 / nl
+    nx *= r
+    ny *= r
+    nz *= r
+    d = lx * nx + ly * ny + lz * nz
+    if d < 0.0:  # mirror in the tangent plane: L.N becomes -d
+        lx -= 2.0 * d * nx
+        ly -= 2.0 * d * ny
+        lz -= 2.0 * d * nz
+        d = -d
+    if d < _MIN_HORIZON_COS:  # lift a tangent direction just clear of the surface
+        lx += (_MIN_HORIZON_COS - d) * nx
+        ly += (_MIN_HORIZON_COS - d) * ny
+        lz += (_MIN_HORIZON_COS - d) * nz
+    ll = math.sqrt(lx * lx + ly * ly + lz * lz)
+    if ll < 1e-12:
+        return nx, ny, nz
+    r = 1.0 / ll
+    return lx * r, ly * r, lz * r
+
+
+# Ray set-up works on chunks of rays in struct-of-arrays form (row r of the chunk buffer G is
+# G[r * _SETUP_CHUNK + j]): gather (scalar: the pixel loads), compute (no loads but G, so LLVM
+# vectorises the VNDF sample and projections), scatter. Per ray it is a long chain of square
+# roots and divisions; one ray at a time, the core waits on it.
+_SETUP_CHUNK = 64
+_C = _SETUP_CHUNK
+(_G_OX, _G_OY, _G_OZ, _G_NX, _G_NY, _G_NZ, _G_A, _G_P1, _G_P2, _G_DX, _G_DY, _G_DZ, _G_GX, _G_GY,
+ _G_GZ) = range(15)
+_SETUP_ROWS = 15
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _ray_setup_kernel(rays, pyr, offs, stride, alpha, normal, noise, proj, n_to_view, c2w, ortho, env,
+                      most_detailed, max_mip, width, height, mirror_alpha, ray_o, ray_d, ray_md, ray_env):
+    """Per ray: screen-space origin and direction (px, py, zm), start mip, and the environment light
+    along the sampled reflection (needed only on a miss, but its direction is known only here)."""
+    fw = float(width)
+    fh = float(height)
+    n = rays.shape[0]
+    for c in prange((n + _C - 1) // _C):
+        k0 = c * _C
+        m = min(n, k0 + _C) - k0
+        G = np.empty(_SETUP_ROWS * _C)
+        for j in range(m):  # gather
+            k = k0 + j
+            row = rays[k, 0]
+            col = rays[k, 1]
+            a = alpha[row, col]
+            md = 0 if a < mirror_alpha else most_detailed
+            if md > max_mip:
+                md = max_mip
+            ray_md[k] = md
+            G[_G_OX * _C + j] = col + 0.5
+            G[_G_OY * _C + j] = row + 0.5
+            G[_G_OZ * _C + j] = pyr[offs[md] + (row >> md) * stride + (col >> md)]
+            G[_G_NX * _C + j] = normal[row, col, 0]
+            G[_G_NY * _C + j] = normal[row, col, 1]
+            G[_G_NZ * _C + j] = normal[row, col, 2]
+            G[_G_A * _C + j] = a
+            G[_G_P1 * _C + j] = noise[row & 127, col & 127, 0]
+            G[_G_P2 * _C + j] = noise[row & 127, col & 127, 1]
+        for j in range(m):  # compute: every branch below is a select of arithmetic
+            ox = G[_G_OX * _C + j]
+            oy = G[_G_OY * _C + j]
+            oz = G[_G_OZ * _C + j]
+            vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
+            nx, ny, nz = rotate3(n_to_view, G[_G_NX * _C + j], G[_G_NY * _C + j], G[_G_NZ * _C + j])
+            # orthographic view rays are parallel to -Z
+            sx = 0.0 if ortho else vx
+            sy = 0.0 if ortho else vy
+            sz = -1.0 if ortho else vz
+            lx, ly, lz = sample_reflection_disk(sx, sy, sz, nx, ny, nz, G[_G_A * _C + j],
+                                                G[_G_P1 * _C + j], G[_G_P2 * _C + j])
+            lx, ly, lz = _above_horizon(lx, ly, lz, nx, ny, nz)
+            # screen-space direction, with the end point kept in front of the camera
+            w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
+            wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
+            s = min(1.0, 0.5 * w0 / (-wl)) if wl < 0.0 else 1.0
+            ex, ey, ez = _project(proj, ortho, vx + s * lx, vy + s * ly, vz + s * lz, fw, fh)
+            G[_G_DX * _C + j] = ex - ox
+            G[_G_DY * _C + j] = ey - oy
+            G[_G_DZ * _C + j] = ez - oz
+            gx, gy, gz = rotate3(c2w, lx, ly, lz)
+            G[_G_GX * _C + j] = gx
+            G[_G_GY * _C + j] = gy
+            G[_G_GZ * _C + j] = gz
+        for j in range(m):  # scatter
+            k = k0 + j
+            ray_o[k, 0] = G[_G_OX * _C + j]
+            ray_o[k, 1] = G[_G_OY * _C + j]
+            ray_o[k, 2] = G[_G_OZ * _C + j]
+            ray_d[k, 0] = G[_G_DX * _C + j]
+            ray_d[k, 1] = G[_G_DY * _C + j]
+            ray_d[k, 2] = G[_G_DZ * _C + j]
+            er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j])
+            ray_env[k, 0] = er
+            ray_env[k, 1] = eg
+            ray_env[k, 2] = eb
+
+
+# The traversal's lanes (struct of arrays: row r of the flat lane state S is S[r * LANES + lane]).
+# 32 rays per thread: enough independent work to hide the texel loads, and the rows still fit L1.
+TRAVERSAL_LANES = 32
+_L = TRAVERSAL_LANES
+(_OX, _OY, _OZ, _DX, _DY, _DZ, _IX, _IY, _IZ, _ZB, _FOX, _FOY, _OFFX, _OFFY, _T, _PX, _PY, _PZ, _MIP, _MD,
+ _CELL, _ICELL, _IT, _LIVE, _SV) = range(25)
+_LANE_ROWS = 25
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_start(S, j, k, ray_o, ray_d, ray_md):
+    """Load ray k into lane j: hiz_traverse's set-up up to its first loop test. False when the ray
+    has no screen direction (it then ends where it starts, as in _intersect's zero-length rule)."""
+    ox = ray_o[k, 0]
+    oy = ray_o[k, 1]
+    oz = ray_o[k, 2]
+    dx = ray_d[k, 0]
+    dy = ray_d[k, 1]
+    dz = ray_d[k, 2]
+    md = ray_md[k]
+    S[_OX * _L + j] = ox
+    S[_OY * _L + j] = oy
+    S[_OZ * _L + j] = oz
+    if abs(dx) < 1e-9 and abs(dy) < 1e-9:
+        S[_PX * _L + j] = ox
+        S[_PY * _L + j] = oy
+        S[_PZ * _L + j] = oz
+        return False
+    ix, iy, offx, offy, fox, foy, t = _march_start(ox, oy, dx, dy, md)
+    cell = float(1 << md)
+    S[_DX * _L + j] = dx
+    S[_DY * _L + j] = dy
+    S[_DZ * _L + j] = dz
+    S[_IX * _L + j] = ix
+    S[_IY * _L + j] = iy
+    # tz = (s - oz) iz + zb: the descent plane when dz < 0, else _BIG (adding 0 is exact)
+    S[_IZ * _L + j] = 1.0 / dz if dz < 0.0 else 0.0
+    S[_ZB * _L + j] = 0.0 if dz < 0.0 else _BIG
+    S[_FOX * _L + j] = fox
+    S[_FOY * _L + j] = foy
+    S[_OFFX * _L + j] = offx
+    S[_OFFY * _L + j] = offy
+    S[_T * _L + j] = t
+    S[_PX * _L + j] = ox + t * dx
+    S[_PY * _L + j] = oy + t * dy
+    S[_PZ * _L + j] = oz + t * dz
+    S[_MIP * _L + j] = md
+    S[_MD * _L + j] = md
+    S[_CELL * _L + j] = cell
+    S[_ICELL * _L + j] = 1.0 / cell
+    S[_IT * _L + j] = 0.0
+    S[_LIVE * _L + j] = 1.0
+    return True
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_end(S, j, k, it, on, hit, iters, on_screen):
+    """Write out where ray k (in lane j) stopped."""
+    hit[k, 0] = S[_PX * _L + j]
+    hit[k, 1] = S[_PY * _L + j]
+    hit[k, 2] = S[_PZ * _L + j]
+    iters[k] = it
+    on_screen[k] = on
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen):
+    """Give lane j the next ray of the block range [nxt, end) that takes a first step; rays that end
+    before it are written out at once. Returns the new nxt; K[j] = -1 when none is left."""
+    while nxt < end:
+        k = nxt
+        nxt += 1
+        K[j] = k
+        if _lane_start(S, j, k, ray_o, ray_d, ray_md) and _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh):
+            return nxt
+        _lane_end(S, j, k, 0, False, hit, iters, on_screen)
+    K[j] = -1
+    S[_LIVE * _L + j] = 0.0
+    return nxt
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_texel_index(S, idx, stride, stack_rows, last):
+    """Texel of every lane in the stacked pyramid (core/passes/depth_pyramid.py): row stack_rows (1 -
+    2^-mip) + y / 2^mip. Idle lanes hold stale positions: the index is clamped into the buffer (a
+    no-op for live lanes, which are on screen)."""
+    for j in range(_L):
+        ic = S[_ICELL * _L + j]
+        icx = math.floor(S[_PX * _L + j] * ic)  # x / 2^mip is exact: floor == hiz_traverse's >>
+        icy = math.floor(S[_PY * _L + j] * ic)
+        v = (stack_rows - stack_rows * ic + icy) * stride + icx
+        v = v if v >= 0.0 else 0.0     # clamped as a float (NaN -> 0): int() of it is defined
+        v = v if v <= last else last
+        idx[j] = int(v)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_load(pyr, idx, S):
+    """The texel loads, on their own: a loop with an indirect load cannot be vectorised."""
+    for j in range(_L):
+        S[_SV * _L + j] = pyr[idx[j]]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_march(S, max_mip, max_iter, fw, fh):
+    """hiz_traverse's loop body and loop test for every lane, without branches (selects only), so
+    LLVM runs it as SIMD vectors; the cell size moves by exact factors of 2 with the mip."""
+    for j in range(_L):
+        cell = S[_CELL * _L + j]
+        ic = S[_ICELL * _L + j]
+        icx = math.floor(S[_PX * _L + j] * ic)
+        icy = math.floor(S[_PY * _L + j] * ic)
+        s = S[_SV * _L + j]
+        ox = S[_OX * _L + j]
+        oy = S[_OY * _L + j]
+        oz = S[_OZ * _L + j]
+        tx = ((icx + S[_FOX * _L + j]) * cell + S[_OFFX * _L + j] - ox) * S[_IX * _L + j]
+        ty = ((icy + S[_FOY * _L + j]) * cell + S[_OFFY * _L + j] - oy) * S[_IY * _L + j]
+        tz = (s - oz) * S[_IZ * _L + j] + S[_ZB * _L + j]
+        tmin = min(tx, ty, tz)
+        above = s < S[_PZ * _L + j]
+        t = tmin if above else S[_T * _L + j]
+        S[_T * _L + j] = t
+        npx = ox + t * S[_DX * _L + j]
+        npy = oy + t * S[_DY * _L + j]
+        S[_PX * _L + j] = npx
+        S[_PY * _L + j] = npy
+        S[_PZ * _L + j] = oz + t * S[_DZ * _L + j]
+        skipped = above & (tmin != tz)
+        mip = S[_MIP * _L + j]
+        up = skipped & (mip < max_mip)
+        down = ~skipped
+        nm = mip + 1.0 if up else (mip - 1.0 if down else mip)
+        S[_MIP * _L + j] = nm
+        S[_CELL * _L + j] = cell * 2.0 if up else (cell * 0.5 if down else cell)
+        S[_ICELL * _L + j] = ic * 0.5 if up else (ic * 2.0 if down else ic)
+        it = S[_IT * _L + j] + 1.0
+        S[_IT * _L + j] = it
+        on = (npx >= 0.0) & (npx < fw) & (npy >= 0.0) & (npy < fh)
+        go_on = on & (nm >= S[_MD * _L + j]) & (it < max_iter)
+        S[_LIVE * _L + j] = S[_LIVE * _L + j] if go_on else 0.0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _traverse_kernel(ray_o, ray_d, ray_md, block_starts, pyr, stride, stack_rows, max_mip, max_iter,
+                     width, height, hit, iters, on_screen):
+    """hiz_traverse for every ray, TRAVERSAL_LANES rays at a time per thread.
+
+    One ray's Hi-Z steps form a chain of dependent operations (texel load, boundary planes, min,
+    select): scalar code waits on it, about 15 ns a step here. The lanes step together instead:
+    index (vectorised), load (scalar), march (vectorised), then lanes whose ray ended are written
+    out and take the next ray of the thread's block, so no lane waits for the longest ray. Same
+    arithmetic as hiz_traverse: the results are identical (tests/passes/test_intersect.py).
+    One prange iteration per block of core/kernels/schedule.py's balanced order."""
+    fw = float(width)
+    fh = float(height)
+    last = float(pyr.shape[0] - 1)
+    fmax_mip = float(max_mip)
+    fmax_iter = float(max_iter)
+    fstack = float(stack_rows)
+    for b in prange(block_starts.shape[0] - 1):
+        nxt = block_starts[b]
+        end = block_starts[b + 1]
+        S = np.zeros(_LANE_ROWS * _L)
+        K = np.empty(_L, np.int64)      # the lane's ray, -1 = idle
+        idx = np.zeros(_L, np.int64)
+        for j in range(_L):
+            S[_CELL * _L + j] = 1.0
+            S[_ICELL * _L + j] = 1.0
+        live = 0
+        for j in range(_L):
+            nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
+            live += K[j] >= 0
+        while live > 0:
+            _step_texel_index(S, idx, stride, fstack, last)
+            _step_load(pyr, idx, S)
+            _step_march(S, fmax_mip, fmax_iter, fw, fh)
+            for j in range(_L):
+                if S[_LIVE * _L + j] != 0.0 or K[j] < 0:
+                    continue
+                _lane_end(S, j, K[j], int(S[_IT * _L + j]),
+                          _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh), hit, iters, on_screen)
+                nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
+                live -= K[j] < 0
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _validate_kernel(rays, slot, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
+                     depth_mip0_levels, radiance, normal, proj, n_to_view, c2w, ortho, sky_test, clip_end,
+                     copy_h, copy_v, copy_d, thickness, width, height, out_rad, out_len, out_conf, out_hit,
+                     out_iter, out_rayhit):
+    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray.
+
+    Runs in ray-list order (rays: the ray list; slot[i]: ray i's index in the per-ray arrays, which
+    are in balanced order), so each thread writes one contiguous part of the screen: dealt in
+    chunks, neighbouring tiles of the two threads shared cache lines of every output row, and the
+    kernel did not scale past one thread. Returns the confident hit count."""
+    fw = float(width)
+    fh = float(height)
+    inv_w = 1.0 / fw
+    inv_h = 1.0 / fh
+    mip1 = 1 if depth_mip0_levels > 1 else 0
+    confident = 0
+    for i in prange(rays.shape[0]):
+        k = slot[i]
+        row = rays[i, 0]
+        col = rays[i, 1]
+        ox = ray_o[k, 0]
+        oy = ray_o[k, 1]
+        vx, vy, vz = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
+        hx = hit[k, 0]
+        hy = hit[k, 1]
+        hz = hit[k, 2]
+        out_iter[i] = iters[k]
+        out_rayhit[i, 0] = hx
+        out_rayhit[i, 1] = hy
+        out_rayhit[i, 2] = hz
+        conf = 0.0
+        hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
+        if on_screen[k]:
+            hix = int(hx)  # on screen: hx >= 0
+            hiy = int(hy)
+            if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
+                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
+                if s1 > sky_test:
+                    px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
+                    qx = px_ - vx
+                    qy = py_ - vy
+                    qz = pz_ - vz
+                    rx, ry, rz = rotate3(c2w, qx, qy, qz)
+                    back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry
+                            + normal[hiy, hix, 2] * rz) > 0.0
+                    s0 = pyr[hiy * width + hix]
+                    if (not back) and s0 > sky_test:
+                        # Thickness = how far the ray point lies behind the hit texel's surface,
+                        # measured along that surface's normal (its tangent plane through the
+                        # texel centre). FFX measures along the view ray, which at grazing angles
+                        # exceeds any thickness within one pixel and rejected valid floor hits
+                        # in stripes; the plane distance is what "thickness" means.
+                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
+                        hnx = normal[hiy, hix, 0]
+                        hny = normal[hiy, hix, 1]
+                        hnz = normal[hiy, hix, 2]
+                        mx, my, mz = rotate3(n_to_view, hnx, hny, hnz)
+                        if mx * mx + my * my + mz * mz > 0.25:
+                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
+                        else:  # no usable normal at the hit: distance to the texel's surface point
+                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+                        c = 1.0 - smoothstep(0.0, thickness, dist)
+                        u = hx * inv_w
+                        v = hy * inv_h
+                        fx = _VIGNETTE * fh / fw
+                        fy = _VIGNETTE
+                        if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
+                            vig = 1.0  # inside the border: every smoothstep factor is 1
+                        else:
+                            vig = (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
+                                   * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
+                        conf = vig * c * c
+                        if conf > 0.0:
+                            hit_r = radiance[hiy, hix, 0]
+                            hit_g = radiance[hiy, hix, 1]
+                            hit_b = radiance[hiy, hix, 2]
+        # ---- shading: lerp(environment, hit, confidence) ----
+        er = ray_env[k, 0]
+        eg = ray_env[k, 1]
+        eb = ray_env[k, 2]
+        cr = er + (hit_r - er) * conf
+        cg = eg + (hit_g - eg) * conf
+        cb = eb + (hit_b - eb) * conf
+        # ray length to where the march stopped, depth clamped to the clip end
+        if ortho:
+            zs = min(max(hz, -clip_end), -1e-6)
+        else:
+            zs = max(hz, 1.0 / clip_end)
+        tx_, ty_, tz_ = _unproject(proj, ortho, hx, hy, zs, fw, fh)
+        qx = tx_ - vx
+        qy = ty_ - vy
+        qz = tz_ - vz
+        rx, ry, rz = rotate3(c2w, qx, qy, qz)
+        length = math.sqrt(rx * rx + ry * ry + rz * rz)
+        if not (length < 3.0e38):
+            length = 0.0
+        hpx = hx if conf > 0.0 else np.nan
+        hpy = hy if conf > 0.0 else np.nan
+        confident += conf > 0.0
+        # write the pixel and its quad copies (each target has exactly one writer)
+        for c in range(4):
+            if c == 0:
+                tr, tc = row, col
+            elif c == 1:
+                if not copy_h[row, col]:
+                    continue
+                tr, tc = row, col ^ 1
+            elif c == 2:
+                if not copy_v[row, col]:
+                    continue
+                tr, tc = row ^ 1, col
+            else:
+                if not copy_d[row, col]:
+                    continue
+                tr, tc = row ^ 1, col ^ 1
+            out_rad[tr, tc, 0] = cr
+            out_rad[tr, tc, 1] = cg
+            out_rad[tr, tc, 2] = cb
+            out_len[tr, tc] = length
+            out_conf[tr, tc] = conf
+            out_hit[tr, tc, 0] = hpx
+            out_hit[tr, tc, 1] = hpy
+    return confident
+
+
+@njit(cache=True, parallel=True)
+def _clear(rad, length, conf, hit):
+    h, w = length.shape
+    for y in prange(h):
+        for x in range(w):
+            rad[y, x, 0] = 0.0
+            rad[y, x, 1] = 0.0
+            rad[y, x, 2] = 0.0
+            length[y, x] = 0.0
+            conf[y, x] = 0.0
+            hit[y, x, 0] = np.nan
+            hit[y, x, 1] = np.nan
+
+
+RAY_CHUNK = 64  # rays of one tile stay together on one thread (core/kernels/schedule.py)
+
+
+def _matrices(camera):
+    proj = np.ascontiguousarray(camera.projection, np.float64)
+    w2c3 = camera.world_to_camera[:3, :3]
+    n_to_view = np.ascontiguousarray(np.linalg.inv(w2c3).T, np.float64)
+    c2w3 = np.ascontiguousarray(camera.camera_to_world[:3, :3], np.float64)
+    return proj, n_to_view, c2w3
+
+
+def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, frame_index: int = 0,
+              debug: bool = False) -> TraceResult:
+    """Trace every ray of classification.ray_list. Deterministic for a given (frame_index, cfg.seed).
+
+    debug=True also returns, in stats, the per-ray screen-space origin and direction
+    ("ray_origin", "ray_dir": (N, 3) float32 (px, py, zm)) for reference-march tests.
+    """
+    from ..config import MIRROR_ALPHA
+    t0 = time.perf_counter()
+    h, w = frame.height, frame.width
+    cam = frame.camera
+    proj, n_to_view, c2w3 = _matrices(cam)
+    noise = disk_table(blue_noise_for_frame(int(frame_index) + int(cfg.seed)))
+    rays_in = np.ascontiguousarray(classification.ray_list, np.int32)
+    n = rays_in.shape[0]
+    order = balanced_order(n, chunk=RAY_CHUNK)
+    starts = balanced_block_starts(n, chunk=RAY_CHUNK)
+    rays = np.ascontiguousarray(rays_in[order])
+    out_rad = np.empty((h, w, 3), np.float32)
+    out_len = np.empty((h, w), np.float32)
+    out_conf = np.empty((h, w), np.float32)
+    out_hit = np.empty((h, w, 2), np.float32)
+    _clear(out_rad, out_len, out_conf, out_hit)  # parallel first touch
+    # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
+    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp).astype(np.float64)
+    max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
+    ray_o = np.empty((n, 3), np.float64)
+    ray_d = np.empty((n, 3), np.float64)
+    ray_md = np.empty(n, np.int64)
+    ray_env = np.empty((n, 3), np.float32)
+    t_setup = time.perf_counter()
+    _ray_setup_kernel(rays, pyramid.data, pyramid.offsets, pyramid.row_stride, classification.alpha,
+                      frame.normal, noise, proj, n_to_view, c2w3, bool(pyramid.orthographic), env,
+                      int(cfg.most_detailed_mip), int(max_mip), int(w), int(h), float(MIRROR_ALPHA),
+                      ray_o, ray_d, ray_md, ray_env)
+    t_trav = time.perf_counter()
+    hit = np.empty((n, 3), np.float64)
+    iters = np.empty(n, np.int32)
+    on_screen = np.empty(n, np.bool_)
+    _traverse_kernel(ray_o, ray_d, ray_md, starts, pyramid.data, pyramid.row_stride, pyramid.stack_rows,
+                     int(max_mip), int(cfg.max_traversal_iterations), int(w), int(h), hit, iters, on_screen)
+    t_valid = time.perf_counter()
+    out_iter = np.empty(n, np.int32)
+    out_rayhit = np.empty((n, 3), np.float32)
+    slot = np.empty(n, np.int64)
+    slot[order] = np.arange(n, dtype=np.int64)
+    confident = _validate_kernel(rays_in, slot, ray_o, ray_env, hit, iters, on_screen, pyramid.data,
+                                 pyramid.offsets, pyramid.row_stride, pyramid.levels, frame.radiance,
+                                 frame.normal, proj, n_to_view, c2w3, bool(pyramid.orthographic),
+                                 float(pyramid.sky_test_zm), float(cam.clip_end), classification.copy_h,
+                                 classification.copy_v, classification.copy_d, float(cfg.depth_thickness),
+                                 int(w), int(h), out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit)
+    t_end = time.perf_counter()
+    if debug:  # per-ray set-up back in ray_list order
+        dbg_o = np.empty_like(ray_o)
+        dbg_d = np.empty_like(ray_d)
+        dbg_o[order] = ray_o
+        dbg_d[order] = ray_d
+    stats = {
+        "rays": int(n),
+        "mean_iterations": float(out_iter.mean()) if n else 0.0,
+        "max_iterations_hit": int(np.count_nonzero(out_iter >= cfg.max_traversal_iterations)),
+        "confident_hits": int(confident),
+        "seconds": time.perf_counter() - t0,
+        # the three kernels' shares (ray setup + VNDF, Hi-Z traversal, validation + copies)
+        "setup_seconds": t_trav - t_setup,
+        "traverse_seconds": t_valid - t_trav,
+        "validate_seconds": t_end - t_valid,
+    }
+    if debug:
+        stats["ray_origin"] = dbg_o
+        stats["ray_dir"] = dbg_d
+    return TraceResult(radiance=out_rad, ray_length=out_len, confidence=out_conf, hit_pixel=out_hit,
+                       iterations=out_iter, stats=stats, ray_hit=out_rayhit)

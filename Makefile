@@ -27,7 +27,9 @@ $(STAMP): requirements.txt requirements.lock pyproject.toml
 	@echo "Installing pinned packages into $(VENV) (bpy is a ~370 MB download the first time; cached in $(PIP_CACHE_DIR))"
 	@$(PY) -m pip install -q --upgrade pip==26.3
 	@$(PY) -m pip install -q -r requirements.lock
-	@$(PY) -m pip install -q --no-deps --no-build-isolation -e .  # core, sssr_addon, tools importable from anywhere
+	@# core, sssr_addon and tools importable from anywhere (editable: the venv sees this checkout);
+	@# setuptools' deprecation chatter is shown only if the install fails
+	@$(PY) -m pip install -q --no-deps --no-build-isolation -e . >/dev/null 2>&1 || $(PY) -m pip install --no-deps --no-build-isolation -e .
 	@rm -f $(VENV)/.installed-*; touch $@
 
 demo: venv

@@ -7,8 +7,6 @@ PYTHON ?= python3.11
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt pyproject.toml | cksum | cut -d' ' -f1)
-# Numba's JIT cache lives outside the repo so it survives clean clones.
-export NUMBA_CACHE_DIR ?= $(HOME)/.cache/blender-sssr/numba
 export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
 
 .PHONY: demo test venv bench study extension clean help

@@ -6,10 +6,8 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
-from pathlib import Path
 
 from .errors import SSSRError
 
@@ -27,16 +25,12 @@ output per frame: DIR/<stem>.sssr.exr with layers Reflection, Composite, TileCla
   RaysPerPixel, Confidence, HitDistance (and Variance with the temporal denoiser), plus
   DIR/<stem>.sssr.json, the report (stage times, what ran or was skipped and why, rays).
 Numba compiles its kernels on first use (tens of seconds); the cache lives in
-  $NUMBA_CACHE_DIR (default ~/.cache/blender-sssr/numba), so later runs start in about a second.
+  $NUMBA_CACHE_DIR/core-<version> (default ~/.cache/blender-sssr/numba), so later runs start in about
+  a second.
 """
 
 
-def _cache_dir():
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
-
-
 def main(argv=None) -> int:
-    _cache_dir()
     ap = argparse.ArgumentParser(prog="python -m core", description="FidelityFX-style stochastic screen-space "
                                  "reflections and reflection denoiser for Blender renders.",
                                  epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -330,7 +330,6 @@ def _on_sigterm(signum, frame):
 
 
 def main(argv=None) -> int:
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
     ap = build_parser()
     try:
         args = ap.parse_args(argv)

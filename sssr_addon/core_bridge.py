@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
-import os
-from pathlib import Path
 
 # Python packages the core needs beyond the standard library, with the reason shown to the user.
 DEPENDENCIES = (
@@ -22,10 +20,6 @@ DEPENDENCIES = (
 
 class DependencyError(Exception):
     """A package the core needs is missing; the message is one sentence for the user."""
-
-
-def _numba_cache_default():
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
 
 
 def check_dependencies() -> None:
@@ -52,7 +46,6 @@ def _vendored_name() -> str | None:
 
 def core_package():
     """The core package (vendored copy first, else the repository's), after checking dependencies."""
-    _numba_cache_default()
     check_dependencies()
     name = _vendored_name() or "core"  # the repository's core, installed beside the add-on
     try:

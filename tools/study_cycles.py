@@ -160,7 +160,6 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny resolution and few samples (tests)")
     ap.add_argument("--evaluate", action="store_true", help="also run the SSSR sweep and print the errors")
     args = ap.parse_args(argv)
-    os.environ.setdefault("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
     man = build_manifest(args.blend, args.quick)
     Path(args.manifest).write_text(json.dumps(man, indent=1))
     if args.evaluate:

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from ..kernel_cache import cache_root
+
 SIZE = 128
 GOLDEN = 1.61803398875
 _VERSION = 1
@@ -25,9 +27,8 @@ _RADIUS = 7  # exp(-49/4.5) ~ 2e-5: the kernel is negligible beyond
 
 
 def _cache_path() -> Path:
-    numba_dir = os.environ.get("NUMBA_CACHE_DIR")
-    base = Path(numba_dir).parent if numba_dir else Path.home() / ".cache" / "blender-sssr"
-    return base / f"blue_noise_{SIZE}_v{_VERSION}.npy"
+    """Beside the kernel cache (core/kernel_cache.py): <root>/../blue_noise_128_v1.npy."""
+    return cache_root().parent / f"blue_noise_{SIZE}_v{_VERSION}.npy"
 
 
 @njit(cache=True)

@@ -19,9 +19,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.kernel_cache import cache_root
 from tests.support import ROOT
 PY = sys.executable
-NUMBA_CACHE = os.environ.get("NUMBA_CACHE_DIR", str(Path.home() / ".cache" / "blender-sssr" / "numba"))
+NUMBA_CACHE = str(cache_root())  # the subprocesses get a temporary HOME, but the user's kernel cache
 
 
 def _env(**extra):

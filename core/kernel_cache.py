@@ -1,0 +1,115 @@
+"""Where Numba keeps the core's compiled kernels: the one rule, applied when `core` is imported.
+
+    <root>/core-<hash>/<subpackage>/...
+
+- root: $NUMBA_CACHE_DIR when set, else $XDG_CACHE_HOME/blender-sssr/numba (~/.cache/... by
+  default). The add-on points NUMBA_CACHE_DIR at its own user folder before importing the core.
+- core-<hash>: one directory per version of the core, the hash taken over every .py file of the
+  package and Numba's version. Numba checks a cached kernel against its own source file only, so
+  after an edit of a module that the kernel calls into (io/camera.py, kernels/...), it would load
+  stale machine code; a directory per version rules that out. The `KEEP` most recently used
+  versions are kept, older ones removed.
+- <subpackage>: the module's folder relative to the core package. Numba's own locator names the
+  folder by a hash of its absolute path, so every checkout, CI clone or installed copy of the
+  extension compiled everything again; keyed by the relative path and the content hash above, a
+  second checkout of the same version loads the kernels the first one compiled.
+
+Numba's cache index still stores each source file's content hash, so a kernel is never loaded for
+other source.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+from pathlib import Path
+
+KEEP = 8
+CORE_DIR = Path(__file__).resolve().parent
+_configured: Path | None = None
+
+
+def cache_root() -> Path:
+    """The folder all versions' kernels live under (see the module docstring)."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return Path(os.environ["NUMBA_CACHE_DIR"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "blender-sssr" / "numba"
+
+
+def source_hash(numba_version: str) -> str:
+    """16 hex digits over Numba's version and every .py file of the core (relative path + bytes)."""
+    h = hashlib.sha1(numba_version.encode())
+    for p in sorted(CORE_DIR.rglob("*.py")):
+        if "__pycache__" in p.parts:
+            continue
+        h.update(p.relative_to(CORE_DIR).as_posix().encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def version_dir() -> Path | None:
+    """This version's kernel folder once configure() has run (None before, or without numba)."""
+    return _configured
+
+
+def configure() -> Path | None:
+    """Point Numba at this version's folder and install the path-independent locator. Idempotent;
+    returns the folder, or None without numba (the kernels' import then reports that)."""
+    global _configured
+    if _configured is not None:
+        return _configured
+    try:
+        import numba
+        from numba.core import caching
+    except ImportError:
+        return None
+    root = cache_root()
+    target = root / f"core-{source_hash(numba.__version__)}"
+    numba.config.CACHE_DIR = str(target)
+    # Numba 0.68 names them CacheImpl / UserProvidedCacheLocator, older releases with a leading
+    # underscore; without either the kernels still cache, by Numba's path-keyed rule
+    impl = getattr(caching, "CacheImpl", None) or getattr(caching, "_CacheImpl", None)
+    base = getattr(caching, "UserProvidedCacheLocator", None) or getattr(caching, "_UserProvidedCacheLocator", None)
+    if impl is not None and base is not None:
+        if _CoreLocator.cls is None:
+            _CoreLocator.cls = _make_locator(base, caching.config)
+        if _CoreLocator.cls not in impl._locator_classes:
+            impl._locator_classes.insert(0, _CoreLocator.cls)
+    try:
+        target.mkdir(parents=True, exist_ok=True)
+        target.touch()  # mtime = last use, for the pruning below
+        old = sorted((d for d in root.glob("core-*") if d.is_dir() and d != target),
+                     key=lambda d: d.stat().st_mtime, reverse=True)
+        for d in old[KEEP - 1:]:
+            shutil.rmtree(d, ignore_errors=True)
+    except OSError:
+        pass  # a read-only or shared cache: Numba falls back to its own locators or compiles
+    _configured = target
+    return target
+
+
+class _CoreLocator:
+    cls = None  # the locator class, built on first use (it subclasses a Numba class)
+
+
+def _make_locator(base, numba_config):
+    class CoreCacheLocator(base):
+        """Numba's user-directory locator with the module's folder named by its path relative to
+        the core package instead of a hash of its absolute path; None for files outside the core,
+        which Numba's own locators then handle."""
+
+        def __init__(self, py_func, py_file):
+            super().__init__(py_func, py_file)
+            rel = Path(py_file).resolve().parent.relative_to(CORE_DIR)
+            self._cache_path = os.path.join(numba_config.CACHE_DIR, "core", *rel.parts)
+
+        @classmethod
+        def from_function(cls, py_func, py_file):
+            try:
+                Path(py_file).resolve().relative_to(CORE_DIR)
+            except ValueError:
+                return None
+            return super().from_function(py_func, py_file)
+
+    return CoreCacheLocator

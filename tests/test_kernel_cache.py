@@ -1,0 +1,61 @@
+"""The kernel cache rule (core/kernel_cache.py): one folder per version of the core, found again from
+any checkout path, never shared between versions."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+from tests.support import ROOT
+
+# Imports the core from the folder given, calls one small kernel and prints where its cache went and
+# whether it was loaded (a cache hit) or compiled.
+PROBE = r"""
+import json, sys
+import numpy as np
+import core
+from core import kernel_cache
+from core.denoiser.denoise_common import f16_to_f32
+assert core.__file__.startswith(sys.argv[1]), core.__file__
+bits = np.array([[0x3C00, 0x7C00]], np.uint16)
+out = np.empty(bits.shape, np.float32)
+f16_to_f32(bits, out)
+assert out[0, 0] == 1.0 and np.isinf(out[0, 1])
+print(json.dumps({"dir": str(kernel_cache.version_dir()), "hits": sum(f16_to_f32.stats.cache_hits.values()),
+                  "misses": sum(f16_to_f32.stats.cache_misses.values())}))
+"""
+
+
+def _copy_core(dst):
+    shutil.copytree(ROOT / "core", dst / "core", ignore=shutil.ignore_patterns("__pycache__"))
+    return dst
+
+
+def _probe(src, cache):
+    # PYTHONPATH puts the copy under test ahead of the installed checkout
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(src)}
+    r = subprocess.run([sys.executable, "-c", PROBE, str(src)], capture_output=True, text=True, env=env, cwd=str(src))
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def test_a_second_checkout_loads_the_kernels_the_first_compiled(tmp_path):
+    cache = tmp_path / "cache"
+    a = _copy_core(tmp_path / "checkout_a")
+    b = _copy_core(tmp_path / "elsewhere" / "checkout_b")
+    first = _probe(a, cache)
+    assert first["misses"] == 1 and first["hits"] == 0  # compiled
+    second = _probe(b, cache)
+    assert second["dir"] == first["dir"]
+    assert second["hits"] == 1 and second["misses"] == 0  # loaded, though the path differs
+
+
+def test_an_edited_core_gets_its_own_folder(tmp_path):
+    cache = tmp_path / "cache"
+    a = _copy_core(tmp_path / "a")
+    b = _copy_core(tmp_path / "b")
+    with open(b / "core" / "kernels" / "schedule.py", "a") as fh:
+        fh.write("\n# an edit in a module the kernel does not even call\n")
+    first, second = _probe(a, cache), _probe(b, cache)
+    assert first["dir"] != second["dir"]
+    assert second["misses"] == 1 and second["hits"] == 0

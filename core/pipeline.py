@@ -19,7 +19,7 @@ from numba import njit, prange
 from .passes import composite as compositing
 from .buffers import Classification
 from .config import SSSRConfig
-from .denoiser.denoise_common import f16_to_f32
+from .kernels.float_codecs import f16_to_f32
 from .errors import SSSRInputError
 from .io.frame import Frame
 

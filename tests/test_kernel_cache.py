@@ -15,7 +15,7 @@ import json, sys
 import numpy as np
 import core
 from core import kernel_cache
-from core.denoiser.denoise_common import f16_to_f32
+from core.kernels.float_codecs import f16_to_f32
 assert core.__file__.startswith(sys.argv[1]), core.__file__
 bits = np.array([[0x3C00, 0x7C00]], np.uint16)
 out = np.empty(bits.shape, np.float32)

@@ -14,42 +14,42 @@ also get a radiance edge stop, SVGF's luminance weight guided by the temporal no
 with nu and n the history's noise estimate and sample count (core/denoiser/temporal.py step 7): sqrt(nu/n)
 L_c is the expected error of the accumulated value, so the blur removes what is left of the noise
 without flattening detail the history has resolved. For n <= 1 (no temporal estimate yet) the stop
-is off: DN1.0's blur. This replaced a max(0.1, 1/n) shrink of all neighbour weights.
+is off: DN1.0's blur.
 
 The centre has weight 36/256, so the weight sum never vanishes. The weights are float32, their sums
 float64: a float64 sum of float32 products (each exact in float64) divided by the weight sum stays
 within float64 rounding of [min, max] of the taps, and rounding it to float32 cannot cross a float32
 bound, so the output stays within the range of what it averages, exactly.
 
-Layout (the traversal-lane pattern of core/passes/intersect.py): per band, the radiance and luminance of its
-rows +-2 over the columns its taps reach are copied into contiguous per-channel planes; each row of
-a run of flagged tiles is done in chunks of LANES pixels with the 24 taps outer and the pixels
-inner, every weight branch-free (exp by denoise_common.exp2_neg), so LLVM vectorises the pixel loop:
-104 -> 71 ms single-threaded on the bench frame. Per tap a float32 pass computes the weights
-(8 vector lanes), a float64 pass adds them up (4 lanes); the lane state sits in flat arrays of
-constant channel stride, so LLVM needs run-time overlap checks only against the planes it reads:
-as 2D rows of run-time stride it counted more than it allows and did not vectorise the tap loop
-(the form of the last session, float32 sums with a per-lane range clamp, ran 50 ms that way).
-51 -> 41 ms, within 4e-6 of that form.
+Layout (the traversal-lane pattern of core/passes/intersect.py): _blur_kernel deals the bands of
+tile rows to the threads; _blur_band copies the radiance and luminance of its rows +-2, over the
+columns its taps reach, into contiguous per-channel planes (_band_planes); each row of a run of
+flagged tiles is done in chunks of LANES pixels (_blur_chunk) with the 24 taps outer and the pixels
+inner, every weight branch-free (exp by kernels/fast_math.exp2_neg), so LLVM vectorises the pixel
+loop. Per tap a float32 pass computes the weights (8 vector lanes) and a float64 pass adds them up
+(4 lanes) (_tap_lanes); the lane state sits in flat arrays of constant channel stride, so LLVM needs
+run-time overlap checks only against the planes it reads (as 2D rows of run-time stride it counts
+more than it allows and leaves the tap loop scalar).
 """
 from __future__ import annotations
 
 import time
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
 
 from ..buffers import TILE, Classification
 from ..config import SSSRConfig
-from .denoise_common import (FMA_ONLY, LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles, copy_rows, exp2_neg,
-                             f16_value, f32c, lobe_scale, luminance, next_tile_run)
+from ..kernels.fast_math import (F32_ONE, F32_THREE, F32_TWO, F32_ZERO, FMA_ONLY, LOG2E, exp2_neg, lobe_scale,
+                                 luminance)
+from ..kernels.float_codecs import f16_value
+from ..kernels.lanes import LANES
 from ..kernels.schedule import balanced_order
-from .temporal import history_usable
+from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
+from .constants import BINOMIAL5, BLUR_LUMINANCE_K, SAMPLE_SCALE
+from .history import history_usable
 
-BINOMIAL5 = np.array([1.0, 4.0, 6.0, 4.0, 1.0]) / 16.0
-# Width of the luminance edge stop in expected errors of the accumulated value (SVGF uses 4 on a
-# per-frame variance; measured here on tests/denoiser/test_denoiser_sequences.py's static sequence: 1-2 best).
-BLUR_LUMINANCE_K = 1.0
 
 # Lane state channels (offsets into the flat state arrays, uint64 as the lane index): float32, the
 # centre's roughness, lobe scale, luminance, log2(e) / stop width; float64, the weighted sums r, g, b
@@ -58,144 +58,210 @@ BLUR_LUMINANCE_K = 1.0
 (_O_R, _O_G, _O_B, _O_W) = (np.uint64(c * LANES) for c in range(4))
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
-def _blur_kernel(rad, rough, needs, tiles, s_min, s_max, r_full, out, bands, nu, samp, use_lum, k_lum):
-    h, w = rough.shape
-    th = tiles.shape[0]
-    touched = np.zeros(th, np.int64)
-    step = s_max > s_min  # else the roughness stop is a step at s_max (smoothstep's degenerate case)
-    # float32 lane math: 8 vector lanes where float64 gives 4 (module docstring)
-    inv_range = np.float32(1.0 / (s_max - s_min) if step else 0.0)
-    s_min32 = np.float32(s_min)
-    s_max32 = np.float32(s_max)
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
-    two = np.float32(2.0)
-    three = np.float32(3.0)
-    for band in prange(th):
-        ty = bands[band]  # bands dealt evenly to the threads (core/kernels/schedule.py)
-        y0 = ty * TILE
-        y1 = min(y0 + TILE, h)
-        copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        tx_lo, tx_hi = band_tile_span(tiles, ty)
-        if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces): no planes
-            touched[ty] = 0
+class BlurInputs(NamedTuple):
+    """What the blur reads: (H, W[, C]) float32 unless noted."""
+    rad: np.ndarray    # (H, W, 3) the temporal resolve's result
+    rough: np.ndarray  # (H, W) perceptual roughness
+    needs: np.ndarray  # (H, W) bool: denoised pixels (written, and the only neighbours)
+    tiles: np.ndarray  # (TH, TW) bool: tiles holding a denoised pixel
+    nu: np.ndarray     # (H, W) uint16 float16 codes of the history's noise estimate; (1, 1) without
+    samp: np.ndarray   # (H, W) uint16 history sample counts x SAMPLE_SCALE; (1, 1) without
+
+
+class BlurParams(NamedTuple):
+    s_min: float    # blur_roughness_sigma_min
+    s_max: float    # blur_roughness_sigma_max
+    r_full: float   # spatial_full_roughness (lobe scale)
+    use_lum: bool   # nu and samp hold this frame's history: the luminance stop is on
+    k_lum: float    # BLUR_LUMINANCE_K
+
+
+class BandPlanes(NamedTuple):
+    """A band's rows ly0 .. ly0 + nrow as contiguous float32 planes of width W."""
+    r: np.ndarray
+    g: np.ndarray
+    b: np.ndarray
+    lum: np.ndarray
+    ly0: int
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _band_planes(rad, y0, y1, xa, xb):
+    """The radiance and luminance of rows y0 - 2 .. y1 + 2 (clipped to the image) over columns
+    xa .. xb as contiguous planes: the taps then load with unit stride, which LLVM vectorises
+    ((H, W, 3) loads of stride 3 run 3x slower). Band-sized, so the frame's peak memory does not
+    grow."""
+    h, w = rad.shape[0], rad.shape[1]
+    ly0 = max(y0 - 2, 0)
+    nrow = min(y1 + 2, h) - ly0
+    pl = BandPlanes(np.empty(nrow * w, np.float32), np.empty(nrow * w, np.float32), np.empty(nrow * w, np.float32),
+                    np.empty(nrow * w, np.float32), ly0)
+    for yy in range(nrow):
+        for xx in range(xa, xb):
+            a = rad[ly0 + yy, xx, 0]
+            b = rad[ly0 + yy, xx, 1]
+            c = rad[ly0 + yy, xx, 2]
+            pl.r[yy * w + xx] = a
+            pl.g[yy * w + xx] = b
+            pl.b[yy * w + xx] = c
+            pl.lum[yy * w + xx] = luminance(float(a), float(b), float(c))
+    return pl
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _centre_lanes(inp, par, pl, y, xa, n, st, acc):
+    """The lane state of the chunk's n pixels xa .. xa + n - 1 of row y: the centre's roughness,
+    lobe scale, luminance and luminance-stop width, and the centre as the first term of the sums
+    (weight 36/256, which every pixel gets, so the weight sum never vanishes)."""
+    w = inp.rough.shape[1]
+    wc = BINOMIAL5[2] * BINOMIAL5[2]
+    crow = np.uint64((y - pl.ly0) * w + xa)
+    for i in range(np.uint64(n)):
+        x = np.uint64(xa) + i
+        rc = float(inp.rough[y, x])
+        st[_O_ROUGH + i] = inp.rough[y, x]
+        st[_O_LOBE + i] = lobe_scale(rc, par.r_full)
+        lc = float(pl.lum[crow + i])
+        st[_O_LUM + i] = pl.lum[crow + i]
+        isl = 0.0  # 0: luminance stop off (2^-0 = 1)
+        if par.use_lum and inp.samp[y, x] > SAMPLE_SCALE:
+            sl = par.k_lum * np.sqrt(f16_value(inp.nu[y, x]) / (inp.samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
+            isl = LOG2E / sl if sl > 1e-30 else 0.0
+        st[_O_INV_L + i] = isl
+        acc[_O_R + i] = wc * np.float64(pl.r[crow + i])
+        acc[_O_G + i] = wc * np.float64(pl.g[crow + i])
+        acc[_O_B + i] = wc * np.float64(pl.b[crow + i])
+        acc[_O_W + i] = wc
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _tap_lanes(inp, stop, pl, tap, st, acc, wts):
+    """One tap for lanes i0 .. i1 - 1 of a chunk. tap = (qy, xa + di, i0, i1, binomial weight);
+    stop = (s_min, s_max, 1 / (s_max - s_min) or 0 for a step) in float32. Float32 weights (8
+    vector lanes), then their float64 products added to the sums (4 lanes)."""
+    qy, qx0, i0, i1, kq = tap
+    s_min32, s_max32, inv_range = stop
+    step = inv_range > F32_ZERO
+    w = inp.rough.shape[1]
+    # unsigned indices: Numba wraps negative signed ones, and that select hides the unit stride
+    # from LLVM's vectoriser
+    u0 = np.uint64(i0)
+    qb = np.uint64(qx0 + i0)
+    prow = np.uint64((qy - pl.ly0) * w + qx0 + i0)
+    for jj in range(np.uint64(i1 - i0)):
+        i = u0 + jj
+        q = qb + jj
+        dr = abs(inp.rough[qy, q] - st[_O_ROUGH + i])
+        if step:
+            t = (dr - s_min32) * inv_range
+            t = t if t > F32_ZERO else F32_ZERO  # ternaries: Numba's min/max do not vectorise
+            t = t if t < F32_ONE else F32_ONE
+            rstop = F32_ONE - t * t * (F32_THREE - F32_TWO * t)
+        else:
+            rstop = F32_ZERO if dr >= s_max32 else F32_ONE
+        e = abs(pl.lum[prow + jj] - st[_O_LUM + i]) * st[_O_INV_L + i]
+        wq = kq * st[_O_LOBE + i] * rstop * exp2_neg(e)
+        wts[i] = wq if inp.needs[qy, q] else F32_ZERO
+    for jj in range(np.uint64(i1 - i0)):
+        i = u0 + jj
+        wq = np.float64(wts[i])  # np.float64: Numba's float() of a float32 stays float32
+        # float64 sums of float32 products (exact in float64): the weighted mean stays within
+        # float64 rounding of the taps' [min, max], and rounding it to float32 cannot cross a
+        # float32 bound
+        acc[_O_R + i] += wq * np.float64(pl.r[prow + jj])
+        acc[_O_G + i] += wq * np.float64(pl.g[prow + jj])
+        acc[_O_B + i] += wq * np.float64(pl.b[prow + jj])
+        acc[_O_W + i] += wq
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _write_lanes(needs, y, xa, n, acc, out):
+    """The weighted means of the chunk's denoised pixels into out."""
+    for i in range(np.uint64(n)):
+        x = np.uint64(xa) + i
+        if needs[y, x]:
+            inv = 1.0 / acc[_O_W + i]  # >= the centre's 36/256
+            out[y, x, 0] = np.float32(acc[_O_R + i] * inv)
+            out[y, x, 1] = np.float32(acc[_O_G + i] * inv)
+            out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+def _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out):
+    """The 5x5 blur of the chunk's n pixels xa .. xa + n - 1 of row y: the centre, the 24 taps
+    outer and the pixels inner, the means. lanes = (st, acc, wts), the lane state."""
+    h, w = inp.rough.shape
+    st, acc, wts = lanes
+    _centre_lanes(inp, par, pl, y, xa, n, st, acc)
+    for j in range(-2, 3):
+        qy = y + j
+        if qy < 0 or qy >= h:
             continue
-        # the band's rows y0 - 2 .. y1 + 2 as contiguous planes (radiance per channel, luminance),
-        # filled over the columns its taps reach: the taps then load with unit stride, which LLVM
-        # vectorises; (H, W, 3) loads of stride 3 measured 3x slower. Band-sized, so the frame's
-        # peak memory does not grow.
-        ly0 = max(y0 - 2, 0)
-        nrow = min(y1 + 2, h) - ly0
-        p_r = np.empty(nrow * w, np.float32)
-        p_g = np.empty(nrow * w, np.float32)
-        p_b = np.empty(nrow * w, np.float32)
-        p_l = np.empty(nrow * w, np.float32)
-        for yy in range(nrow):
-            for xx in range(max(tx_lo * TILE - 2, 0), min((tx_hi + 1) * TILE + 2, w)):
-                a = rad[ly0 + yy, xx, 0]
-                b = rad[ly0 + yy, xx, 1]
-                c = rad[ly0 + yy, xx, 2]
-                p_r[yy * w + xx] = a
-                p_g[yy * w + xx] = b
-                p_b[yy * w + xx] = c
-                p_l[yy * w + xx] = luminance(float(a), float(b), float(c))
-        # lane state of one row of LANES pixels in flat arrays, channel c of lane i at c * LANES + i:
-        # a constant channel stride, so LLVM sees one pointer group per array and needs run-time
-        # overlap checks only against what it reads (as 2D rows it counted too many); wts holds
-        # one tap's float32 weights between the weight pass and the float64 sum pass
-        st = np.empty(4 * LANES, np.float32)
-        acc = np.empty(4 * LANES, np.float64)
-        wts = np.empty(LANES, np.float32)
-        cnt = 0
-        tx = tx_lo
-        while tx <= tx_hi:
-            tx, te = next_tile_run(tiles, ty, tx, tx_hi)  # a run of flagged tiles
-            if tx > tx_hi:
-                break
-            run0 = tx * TILE
-            run1 = min(te * TILE, w)
-            tx = te
-            for y in range(y0, y1):
-                for xa in range(run0, run1, LANES):
-                    n = min(LANES, run1 - xa)
-                    nneed = 0
-                    for i in range(n):
-                        nneed += needs[y, xa + i]
-                    if nneed == 0:
-                        continue
+        for di in range(-2, 3):
+            if di == 0 and j == 0:
+                continue
+            i0 = max(0, -(xa + di))
+            i1 = min(n, w - (xa + di))
+            if i1 <= i0:
+                continue
+            kq = np.float32(BINOMIAL5[j + 2] * BINOMIAL5[di + 2])
+            _tap_lanes(inp, stop, pl, (qy, xa + di, i0, i1, kq), st, acc, wts)
+    _write_lanes(inp.needs, y, xa, n, acc, out)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+def _blur_band(ty, inp, par, out):
+    """Tile row ty: pass-through, then every denoised pixel of its runs of flagged tiles, LANES
+    pixels at a time. Returns the pixels done."""
+    h, w = inp.rough.shape
+    y0 = ty * TILE
+    y1 = min(y0 + TILE, h)
+    copy_rows(inp.rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
+    tx_lo, tx_hi = band_tile_span(inp.tiles, ty)
+    if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces): no planes
+        return 0
+    pl = _band_planes(inp.rad, y0, y1, max(tx_lo * TILE - 2, 0), min((tx_hi + 1) * TILE + 2, w))
+    step = par.s_max > par.s_min  # else the roughness stop is a step at s_max (smoothstep's limit)
+    # float32 lane math: 8 vector lanes where float64 gives 4
+    stop = (np.float32(par.s_min), np.float32(par.s_max), np.float32(1.0 / (par.s_max - par.s_min) if step else 0.0))
+    # the lane state in flat arrays, channel c of lane i at c * LANES + i: a constant channel
+    # stride, so LLVM sees one pointer group per array and needs run-time overlap checks only
+    # against what it reads; wts holds one tap's weights between the two passes
+    lanes = (np.empty(4 * LANES, np.float32), np.empty(4 * LANES, np.float64), np.empty(LANES, np.float32))
+    cnt = 0
+    tx = tx_lo
+    while tx <= tx_hi:
+        tx, te = next_tile_run(inp.tiles, ty, tx, tx_hi)  # a run of flagged tiles
+        if tx > tx_hi:
+            break
+        run0 = tx * TILE
+        run1 = min(te * TILE, w)
+        tx = te
+        for y in range(y0, y1):
+            for xa in range(run0, run1, LANES):
+                n = min(LANES, run1 - xa)
+                nneed = 0
+                for i in range(n):
+                    nneed += inp.needs[y, xa + i]
+                if nneed:
                     cnt += nneed
-                    wc = BINOMIAL5[2] * BINOMIAL5[2]  # the centre always counts fully
-                    crow = np.uint64((y - ly0) * w + xa)
-                    for i in range(np.uint64(n)):
-                        x = np.uint64(xa) + i
-                        rc = float(rough[y, x])
-                        st[_O_ROUGH + i] = rough[y, x]
-                        st[_O_LOBE + i] = lobe_scale(rc, r_full)
-                        lc = float(p_l[crow + i])
-                        st[_O_LUM + i] = p_l[crow + i]
-                        isl = 0.0  # 0: luminance stop off (2^-0 = 1)
-                        if use_lum and samp[y, x] > SAMPLE_SCALE:
-                            sl = k_lum * np.sqrt(f16_value(nu[y, x]) / (samp[y, x] * (1.0 / SAMPLE_SCALE))) * lc
-                            isl = LOG2E / sl if sl > 1e-30 else 0.0
-                        st[_O_INV_L + i] = isl
-                        vr = p_r[crow + i]
-                        vg = p_g[crow + i]
-                        vb = p_b[crow + i]
-                        acc[_O_R + i] = wc * np.float64(vr)
-                        acc[_O_G + i] = wc * np.float64(vg)
-                        acc[_O_B + i] = wc * np.float64(vb)
-                        acc[_O_W + i] = wc
-                    for j in range(-2, 3):
-                        qy = y + j
-                        if qy < 0 or qy >= h:
-                            continue
-                        for di in range(-2, 3):
-                            if di == 0 and j == 0:
-                                continue
-                            kq = np.float32(BINOMIAL5[j + 2] * BINOMIAL5[di + 2])
-                            i0 = max(0, -(xa + di))
-                            i1 = min(n, w - (xa + di))
-                            if i1 <= i0:
-                                continue
-                            # unsigned indices: Numba wraps negative signed ones, and that select
-                            # hides the unit stride from LLVM's vectoriser
-                            u0 = np.uint64(i0)
-                            qb = np.uint64(xa + di + i0)
-                            prow = np.uint64((qy - ly0) * w + xa + di + i0)
-                            for jj in range(np.uint64(i1 - i0)):
-                                i = u0 + jj
-                                q = qb + jj
-                                dr = abs(rough[qy, q] - st[_O_ROUGH + i])
-                                if step:
-                                    t = (dr - s_min32) * inv_range
-                                    t = t if t > zero else zero  # ternaries: Numba's min/max do not vectorise
-                                    t = t if t < one else one
-                                    stop = one - t * t * (three - two * t)
-                                else:
-                                    stop = zero if dr >= s_max32 else one
-                                e = abs(p_l[prow + jj] - st[_O_LUM + i]) * st[_O_INV_L + i]
-                                wq = kq * st[_O_LOBE + i] * stop * exp2_neg(e)
-                                wts[i] = wq if needs[qy, q] else zero
-                            for jj in range(np.uint64(i1 - i0)):
-                                i = u0 + jj
-                                wq = np.float64(wts[i])  # np.float64: Numba's float() of a float32 stays float32
-                                # float64 sums of float32 products (exact in float64): the weighted
-                                # mean stays within float64 rounding of the taps' [min, max], and
-                                # rounding it to float32 cannot cross a float32 bound
-                                acc[_O_R + i] += wq * np.float64(p_r[prow + jj])
-                                acc[_O_G + i] += wq * np.float64(p_g[prow + jj])
-                                acc[_O_B + i] += wq * np.float64(p_b[prow + jj])
-                                acc[_O_W + i] += wq
-                    for i in range(np.uint64(n)):
-                        x = np.uint64(xa) + i
-                        if needs[y, x]:
-                            inv = 1.0 / acc[_O_W + i]  # >= the centre's 36/256
-                            out[y, x, 0] = np.float32(acc[_O_R + i] * inv)
-                            out[y, x, 1] = np.float32(acc[_O_G + i] * inv)
-                            out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
-        touched[ty] = cnt
-    return touched.sum()
+                    _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out)
+    return cnt
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _blur_kernel(inp, par, out, bands):
+    """The blur of every band, in the balanced order `bands` (kernels/schedule.py). inp:
+    BlurInputs; par: BlurParams; out: (H, W, 3) float32, written. Returns the pixels done."""
+    th = inp.tiles.shape[0]
+    touched = np.zeros(th, np.int64)
+    for band in prange(th):
+        ty = bands[band]
+        touched[ty] = _blur_band(ty, inp, par, out)
+    total = 0
+    for ty in range(th):
+        total += touched[ty]
+    return total
 
 
 def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cfg: SSSRConfig,
@@ -219,9 +285,10 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
         nu, samp = history.noise.view(np.uint16), history.sample_count
     else:
         nu, samp = np.zeros((1, 1), np.uint16), np.zeros((1, 1), np.uint16)
-    touched = _blur_kernel(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_),
-                           tiles, float(cfg.blur_roughness_sigma_min),
-                           float(cfg.blur_roughness_sigma_max), float(cfg.spatial_full_roughness),
-                           out, balanced_order(tiles.shape[0]), nu, samp, use_lum, BLUR_LUMINANCE_K)
+    inp = BlurInputs(rad, f32c(frame.roughness), np.ascontiguousarray(classification.needs_denoiser, np.bool_), tiles,
+                     nu, samp)
+    par = BlurParams(float(cfg.blur_roughness_sigma_min), float(cfg.blur_roughness_sigma_max),
+                     float(cfg.spatial_full_roughness), use_lum, BLUR_LUMINANCE_K)
+    touched = _blur_kernel(inp, par, out, balanced_order(tiles.shape[0]))
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

@@ -21,57 +21,57 @@ Self-Stabilizing Recurrent Blurs", 2020) in the place of DN1.2's variance-scaled
 L_h(p) is the history's luminance at the pixel p's own motion vector points to (rounded), nu and n
 the history's noise estimate and sample count at the centre's (core/denoiser/temporal.py step 7), so
 sqrt(nu / n) * L_h is the expected error of the history. Both are computed once per pixel into two
-planes (_guide_planes) that the taps read in place; taking the centre's shift for every tap, as
-this did before, was a scattered read per tap that cost more than the rest of the guide. A single
-frame cannot tell texture from noise; the accumulated history can, and taps across a real edge of
-the history stop while taps within its noise keep full weight. Without a history there (first
-frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3 start estimate. This replaced the earlier
-max(0.1, 1/n) shrink of all neighbour weights, which removed bias and noise reduction alike. The
-planes' rows are dealt to the threads in interleaved blocks (schedule.balanced_order): in
-contiguous halves the bottom one, the glossy floor, did six times the work of the top (10.8 -> 7.7
-ms on 2 threads).
+planes (_guide_planes) that the taps read in place (the centre's shift applied to every tap would
+be a scattered read per tap). A single frame cannot tell texture from noise; the accumulated
+history can, and taps across a real edge of the history stop while taps within its noise keep full
+weight. Without a history there (first frame, n = 0) g = 1: DN1.0's filter; at n = 1 nu is the 3x3
+start estimate. A uniform shrink of all neighbour weights by the sample count (max(0.1, 1/n)) would
+remove bias and noise reduction alike; the guide removes only what the history shows to be noise.
+The planes' rows are dealt to the threads in interleaved blocks (kernels/schedule.balanced_order):
+the glossy floor at the bottom of a frame would otherwise give one thread most of the work.
 
 The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1e-6 (only possible
 for non-finite weights) falls back to the centre.
 
-Layout (the lane pattern of core/denoiser/blur.py and core/passes/intersect.py): per band of tile rows, every pixel
-a tap can reach (rows and columns +-3 of the band's flagged tiles) is copied once into float32
-planes (normal, depth, guide luminance, radiance), split into even and odd columns, with empty
-entries (zero normal: weight 0) outside the image and at non-glossy pixels. Each row of a run of
-flagged tiles is done one column parity at a time (one mirror pattern), in chunks of LANES pixels,
-taps outer and pixels inner: every tap then loads with unit stride and no bounds, glossy or
-n.n' <= 0 test, and the pixel loop vectorises. The three stops are one power of two,
+Layout (the lane pattern of core/denoiser/blur.py and core/passes/intersect.py): _spatial_kernel
+deals the bands of tile rows to the threads; _spatial_band copies every pixel a tap of the band can
+reach (rows and columns +-3 of its flagged tiles) once into float32 planes (_fill_planes: normal,
+depth, guide luminance, radiance), split into even and odd columns, with empty entries (zero normal:
+weight 0) outside the image and at non-glossy pixels. Each row of a run of flagged tiles is done
+one column parity at a time (one mirror pattern), in chunks of LANES pixels, taps outer and pixels
+inner (_centre_lanes, _tap_lanes, _write_lanes): every tap then loads with unit stride and no
+bounds, glossy or n.n' <= 0 test, and the pixel loop vectorises. The three stops are one power of
+two,
     w(q) = lobe * 2^-(rel'^2 + g' + sigma * -log2(n . n'))
-with float32 log2 and exp2 built from the bits (denoise_common.neg_log2_unit, exp2_neg; relative
+with float32 log2 and exp2 built from the bits (kernels/fast_math.neg_log2_unit, exp2_neg; relative
 error about 3e-7): pow by squaring, besides needing a loop per pixel, goes subnormal for small
 powers, which stalls vector lanes. The weights are float32 (8 lanes); the sums float64, so the
-weighted mean of float32 values cannot round past them. 112 -> 69 ms single-threaded on the bench
-frame (tools/bench_denoise.py), within 2e-5 of the scalar form (which used a table exp and float64
-pow). The lane state lives in flat arrays of constant channel stride: as 2D rows LLVM counted
-about 300 run-time overlap checks and did not vectorise at all; on the stack (denoise_common.
-stack_f32) it needs none. The planes are band-sized (14 rows), so the frame's peak memory does not
-grow.
+weighted mean of float32 values cannot round past them. The lane state lives in flat stack arrays
+of constant channel stride (kernels/lanes.stack_f32): LLVM needs no run-time overlap checks for
+them (as 2D heap rows it counted about 300 and did not vectorise). The planes are band-sized (14
+rows), so the frame's peak memory does not grow.
 """
 from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import numpy as np
 from numba import carray, njit, prange
 
 from ..buffers import TILE, Classification
 from ..config import SSSRConfig
-from .denoise_common import (FMA_ONLY, HALTON_OFFSETS, LANES, LOG2E, SAMPLE_SCALE, band_tile_span, check_tiles,
-                             copy_rows, exp2_neg, f16_value, f32c, lobe_scale, luminance, neg_log2_unit,
-                             next_tile_run, stack_f32, stack_f64)
+from ..kernels.fast_math import FMA_ONLY, LOG2E, exp2_neg, lobe_scale, luminance, neg_log2_unit
+from ..kernels.float_codecs import f16_value
+from ..kernels.lanes import LANES, stack_f32, stack_f64
 from ..kernels.schedule import balanced_order
-from .temporal import history_usable
+from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
+from .constants import HALTON_OFFSETS, SAMPLE_SCALE, SPATIAL_GUIDE_K
+from .history import history_usable
 
 N_TAPS = HALTON_OFFSETS.shape[0]
 
-# Width of the history-guided radiance edge stop, in expected errors of the history (see above).
-SPATIAL_GUIDE_K = 0.7
 
 
 @njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
@@ -128,148 +128,203 @@ _ACC_SIZE = 4 * LANES
 _DEPTH_STOP2 = math.sqrt(0.5 * LOG2E)  # exp(-rel^2 / 2) = 2^-(rel * this)^2
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow, xa, xb, hw):
-    """planes[c, (parity * nrow + row - ry0) * hw + (x - parity) // 2 + HP] for rows ry0 .. ry0 + nrow
-    and cols xa .. xb (PAD outside the image allowed): normal, depth, guide luminance and radiance
-    of glossy pixels; empty entries (zero normal, guide -1) elsewhere, which every tap weights 0."""
-    h, w = depth.shape
-    for yy in range(nrow):
-        y = ry0 + yy
+class SpatialInputs(NamedTuple):
+    """What the spatial kernel reads: (H, W[, C]) float32 unless noted."""
+    rad: np.ndarray     # (H, W, 3) the trace's radiance
+    depth: np.ndarray   # (H, W) view depth
+    normal: np.ndarray  # (H, W, 3) world normal
+    rough: np.ndarray   # (H, W) perceptual roughness
+    glossy: np.ndarray  # (H, W) bool: holds a traced or copied value (may be a neighbour)
+    needs: np.ndarray   # (H, W) bool: denoised here
+    tiles: np.ndarray   # (TH, TW) bool: tiles holding a denoised pixel
+    g_lum: np.ndarray   # (H, W) history luminance at each pixel's motion (_guide_planes); (1, 1) without
+    g_isg: np.ndarray   # (H, W) inverse width of the guide stop, 0 = off; (1, 1) without
+
+
+class SpatialParams(NamedTuple):
+    nsig: float       # spatial_normal_sigma
+    inv_dsig: float   # 1 / spatial_depth_sigma
+    r_full: float     # spatial_full_roughness (lobe scale)
+    use_guide: bool   # g_lum and g_isg hold this frame's guide
+
+
+class PlaneLayout(NamedTuple):
+    """Where a band's neighbour planes sit: rows ry0 .. ry0 + nrow, hw half-columns a row."""
+    ry0: int
+    nrow: int
+    hw: int
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _fill_planes(planes, inp, lay, xa, xb, use_guide):
+    """planes[c, (parity * nrow + row - ry0) * hw + (x - parity) // 2 + HP] for the rows of lay and
+    cols xa .. xb (PAD outside the image allowed): normal, depth, guide luminance and radiance of
+    glossy pixels; empty entries (zero normal, guide -1) elsewhere, which every tap weights 0."""
+    h, w = inp.depth.shape
+    for yy in range(lay.nrow):
+        y = lay.ry0 + yy
         for x in range(xa, xb):
             par = x & 1
-            k = (par * nrow + yy) * hw + ((x - par) >> 1) + HP
-            if y >= 0 and y < h and x >= 0 and x < w and glossy[y, x]:
-                planes[_R_NX, k] = normal[y, x, 0]
-                planes[_R_NY, k] = normal[y, x, 1]
-                planes[_R_NZ, k] = normal[y, x, 2]
-                planes[_R_DEPTH, k] = depth[y, x]
-                planes[_R_GUIDE, k] = g_lum[y, x] if use_guide else np.float32(-1.0)
-                planes[_R_R, k] = rad[y, x, 0]
-                planes[_R_G, k] = rad[y, x, 1]
-                planes[_R_B, k] = rad[y, x, 2]
+            k = (par * lay.nrow + yy) * lay.hw + ((x - par) >> 1) + HP
+            if y >= 0 and y < h and x >= 0 and x < w and inp.glossy[y, x]:
+                planes[_R_NX, k] = inp.normal[y, x, 0]
+                planes[_R_NY, k] = inp.normal[y, x, 1]
+                planes[_R_NZ, k] = inp.normal[y, x, 2]
+                planes[_R_DEPTH, k] = inp.depth[y, x]
+                planes[_R_GUIDE, k] = inp.g_lum[y, x] if use_guide else np.float32(-1.0)
+                planes[_R_R, k] = inp.rad[y, x, 0]
+                planes[_R_G, k] = inp.rad[y, x, 1]
+                planes[_R_B, k] = inp.rad[y, x, 2]
             else:
                 for c in range(REC):
                     planes[c, k] = np.float32(0.0)
                 planes[_R_GUIDE, k] = np.float32(-1.0)
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
-def _spatial_kernel(rad, depth, normal, rough, glossy, needs, tiles, nsig, inv_dsig, r_full,
-                    out, bands, g_lum, g_isg, use_guide):
-    h, w = depth.shape
-    th = tiles.shape[0]
-    touched = np.zeros(th, np.int64)
-    hw = w // 2 + 2 * HP + 2  # half-columns per plane row: -HP .. (w + PAD) // 2
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _centre_lanes(inp, par, planes, cb, y, ja, n, px, st, acc):
+    """The lane state of the chunk's n pixels x = 2 (ja + i) + px of row y (plane entries from
+    cb): the centre's normal, depth, depth and guide stop widths, lobe scale, and the centre
+    as the first term (weight 1) of the sums."""
     zero = np.float32(0.0)
-    nsig32 = np.float32(nsig)
+    gy = y if par.use_guide else 0  # g_isg is (1, 1) without the guide
+    for i in range(np.uint64(n)):  # unsigned indices and selects: vectorised
+        x = np.uint64(2) * (np.uint64(ja) + i) + np.uint64(px)
+        c = cb + i
+        dc = planes[_R_DEPTH, c]
+        st[_O_NX + i] = planes[_R_NX, c]
+        st[_O_NY + i] = planes[_R_NY, c]
+        st[_O_NZ + i] = planes[_R_NZ, c]
+        st[_O_DEPTH + i] = dc
+        okd = dc > 1e-30
+        inv_d = 1.0 / (np.float64(dc) if okd else 1.0)
+        st[_O_INV_D + i] = np.float32((inv_d if okd else 0.0) * par.inv_dsig * _DEPTH_STOP2)
+        st[_O_GUIDE + i] = planes[_R_GUIDE, c]
+        # history guide (module docstring): on when the centre has a width for it
+        isg = inp.g_isg[gy, x if par.use_guide else np.uint64(0)]
+        on = par.use_guide & (isg > zero)
+        st[_O_INV_G + i] = np.float32(np.float64(isg) * LOG2E) if on else zero
+        st[_O_LOBE + i] = lobe_scale(np.float64(inp.rough[y, x]), par.r_full)
+        acc[_O_R + i] = planes[_R_R, c]  # the centre, weight 1
+        acc[_O_G + i] = planes[_R_G, c]
+        acc[_O_B + i] = planes[_R_B, c]
+        acc[_O_W + i] = 1.0
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _tap_lanes(planes, qb, n, nsig32, st, acc, wts):
+    """One tap for the chunk's n lanes, its plane entries from qb: float32 weights (8 vector
+    lanes), then their float64 products added to the sums."""
+    zero = np.float32(0.0)
+    for i in range(np.uint64(n)):
+        q = qb + i
+        nd = (st[_O_NX + i] * planes[_R_NX, q] + st[_O_NY + i] * planes[_R_NY, q]
+              + st[_O_NZ + i] * planes[_R_NZ, q])
+        rel = (st[_O_DEPTH + i] - planes[_R_DEPTH, q]) * st[_O_INV_D + i]
+        lq = planes[_R_GUIDE, q]
+        g = abs(lq - st[_O_GUIDE + i]) * st[_O_INV_G + i]
+        g = g if lq >= zero else zero
+        # the normal, depth and guide stops as one power of 2: n.n' <= 0 (empty entries too) gives
+        # -log2 >= 99.7, beyond exp2_neg's range: 0
+        t = rel * rel + g + nsig32 * neg_log2_unit(nd)
+        wts[i] = st[_O_LOBE + i] * exp2_neg(t)
+    for i in range(np.uint64(n)):
+        q = qb + i
+        wq = np.float64(wts[i])  # np.float64: Numba's float() of a float32 stays float32
+        # float64 sums of float32 products (exact in float64): the weighted mean stays within
+        # float64 rounding of the taps' [min, max], and rounding it to float32 cannot cross a
+        # float32 bound
+        acc[_O_R + i] += wq * np.float64(planes[_R_R, q])
+        acc[_O_G + i] += wq * np.float64(planes[_R_G, q])
+        acc[_O_B + i] += wq * np.float64(planes[_R_B, q])
+        acc[_O_W + i] += wq
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _write_lanes(needs, y, ja, n, px, acc, out):
+    """The weighted means of the chunk's denoised pixels into out."""
+    for i in range(np.uint64(n)):
+        x = 2 * (ja + int(i)) + px
+        ws = acc[_O_W + i]
+        # ws >= 1 (centre); a NaN sum leaves the centre (already copied)
+        if needs[y, x] and ws > 1e-6:
+            inv = 1.0 / ws
+            out[y, x, 0] = np.float32(acc[_O_R + i] * inv)
+            out[y, x, 1] = np.float32(acc[_O_G + i] * inv)
+            out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
+
+
+@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+def _spatial_band(ty, inp, par, out):
+    """Tile row ty: pass-through, then every denoised pixel of its runs of flagged tiles, one
+    column parity (one mirror pattern) and LANES pixels at a time. Returns the pixels done."""
+    h, w = inp.depth.shape
+    y0 = ty * TILE
+    y1 = min(y0 + TILE, h)
+    copy_rows(inp.rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
+    tx_lo, tx_hi = band_tile_span(inp.tiles, ty)
+    if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
+        return 0
+    lay = PlaneLayout(y0 - PAD, y1 - y0 + 2 * PAD, w // 2 + 2 * HP + 2)  # half-columns -HP .. (w + PAD) // 2
+    planes = np.empty((REC, 2 * lay.nrow * lay.hw), np.float32)
+    _fill_planes(planes, inp, lay, tx_lo * TILE - PAD, min((tx_hi + 1) * TILE, w) + PAD, par.use_guide)
+    # on the stack (kernels/lanes.stack_f64), where nothing can alias it: no run-time overlap
+    # checks against the planes' rows
+    st = carray(stack_f32(_ST_SIZE), _ST_SIZE)
+    acc = carray(stack_f64(_ACC_SIZE), _ACC_SIZE)
+    wts = carray(stack_f32(LANES), LANES)
+    nsig32 = np.float32(par.nsig)
+    cnt = 0
+    tx = tx_lo
+    while tx <= tx_hi:
+        tx, te = next_tile_run(inp.tiles, ty, tx, tx_hi)  # a run of flagged tiles
+        if tx > tx_hi:
+            break
+        run0 = tx * TILE
+        run1 = min(te * TILE, w)
+        tx = te
+        for y in range(y0, y1):
+            sy = 2 * (y & 1) - 1
+            for px in range(2):  # one mirror parity at a time: unit-stride taps
+                sx = 2 * px - 1
+                j_lo = (run0 - px + 1) >> 1  # the run's pixels x = 2 j + px
+                j_hi = (run1 - px + 1) >> 1
+                for ja in range(j_lo, j_hi, LANES):
+                    n = min(LANES, j_hi - ja)
+                    nneed = 0
+                    for i in range(n):
+                        nneed += inp.needs[y, 2 * (ja + i) + px]
+                    if nneed == 0:
+                        continue
+                    cnt += nneed
+                    row = px * lay.nrow + y - lay.ry0
+                    _centre_lanes(inp, par, planes, np.uint64(row * lay.hw + ja + HP), y, ja, n, px, st, acc)
+                    for k in range(N_TAPS):
+                        dx = HALTON_OFFSETS[k, 0]
+                        dy = HALTON_OFFSETS[k, 1]
+                        qpar = (px + dx) & 1
+                        sj = (px + sx * dx - qpar) >> 1  # tap x + sx dx = 2 (j + sj) + qpar
+                        # unsigned indices: Numba wraps negative signed ones, and that select
+                        # hides the unit stride from LLVM's vectoriser
+                        qb = np.uint64((qpar * lay.nrow + y - lay.ry0 + sy * dy) * lay.hw + ja + HP + sj)
+                        _tap_lanes(planes, qb, n, nsig32, st, acc, wts)
+                    _write_lanes(inp.needs, y, ja, n, px, acc, out)
+    return cnt
+
+
+@njit(cache=True, parallel=True, error_model="numpy")
+def _spatial_kernel(inp, par, out, bands):
+    """The spatial resolve of every band, in the balanced order `bands` (kernels/schedule.py).
+    inp: SpatialInputs; par: SpatialParams; out: (H, W, 3) float32, written. Returns the pixels done."""
+    th = inp.tiles.shape[0]
+    touched = np.zeros(th, np.int64)
     for band in prange(th):
-        ty = bands[band]  # bands dealt evenly to the threads (core/kernels/schedule.py)
-        y0 = ty * TILE
-        y1 = min(y0 + TILE, h)
-        copy_rows(rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-        tx_lo, tx_hi = band_tile_span(tiles, ty)
-        if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
-            touched[ty] = 0
-            continue
-        ry0 = y0 - PAD
-        nrow = y1 - y0 + 2 * PAD
-        planes = np.empty((REC, 2 * nrow * hw), np.float32)
-        _fill_planes(planes, rad, depth, normal, glossy, g_lum, use_guide, ry0, nrow,
-                     tx_lo * TILE - PAD, min((tx_hi + 1) * TILE, w) + PAD, hw)
-        # on the stack (denoise_common.stack_f64), where nothing can alias it: no run-time overlap
-        # checks against the planes' rows (4-7 % faster single-threaded than heap scratch, identical)
-        st = carray(stack_f32(_ST_SIZE), _ST_SIZE)
-        acc = carray(stack_f64(_ACC_SIZE), _ACC_SIZE)
-        wts = carray(stack_f32(LANES), LANES)
-        cnt = 0
-        tx = tx_lo
-        while tx <= tx_hi:
-            tx, te = next_tile_run(tiles, ty, tx, tx_hi)  # a run of flagged tiles
-            if tx > tx_hi:
-                break
-            run0 = tx * TILE
-            run1 = min(te * TILE, w)
-            tx = te
-            for y in range(y0, y1):
-                sy = 2 * (y & 1) - 1
-                for px in range(2):  # one mirror parity at a time: unit-stride taps
-                    sx = 2 * px - 1
-                    j_lo = (run0 - px + 1) >> 1  # the run's pixels x = 2 j + px
-                    j_hi = (run1 - px + 1) >> 1
-                    for ja in range(j_lo, j_hi, LANES):
-                        n = min(LANES, j_hi - ja)
-                        nneed = 0
-                        for i in range(n):
-                            nneed += needs[y, 2 * (ja + i) + px]
-                        if nneed == 0:
-                            continue
-                        cnt += nneed
-                        cb = np.uint64((px * nrow + y - ry0) * hw + ja + HP)
-                        gy = y if use_guide else 0  # g_isg is (1, 1) without the guide
-                        for i in range(np.uint64(n)):  # unsigned indices and selects: vectorised
-                            x = np.uint64(2) * (np.uint64(ja) + i) + np.uint64(px)
-                            c = cb + i
-                            dc = planes[_R_DEPTH, c]
-                            st[_O_NX + i] = planes[_R_NX, c]
-                            st[_O_NY + i] = planes[_R_NY, c]
-                            st[_O_NZ + i] = planes[_R_NZ, c]
-                            st[_O_DEPTH + i] = dc
-                            okd = dc > 1e-30
-                            inv_d = 1.0 / (np.float64(dc) if okd else 1.0)
-                            st[_O_INV_D + i] = np.float32((inv_d if okd else 0.0) * inv_dsig * _DEPTH_STOP2)
-                            st[_O_GUIDE + i] = planes[_R_GUIDE, c]
-                            # history guide (module docstring): on when the centre has a width for it
-                            isg = g_isg[gy, x if use_guide else np.uint64(0)]
-                            on = use_guide & (isg > zero)
-                            st[_O_INV_G + i] = np.float32(np.float64(isg) * LOG2E) if on else zero
-                            st[_O_LOBE + i] = lobe_scale(np.float64(rough[y, x]), r_full)
-                            acc[_O_R + i] = planes[_R_R, c]  # the centre, weight 1
-                            acc[_O_G + i] = planes[_R_G, c]
-                            acc[_O_B + i] = planes[_R_B, c]
-                            acc[_O_W + i] = 1.0
-                        for k in range(N_TAPS):
-                            dx = HALTON_OFFSETS[k, 0]
-                            dy = HALTON_OFFSETS[k, 1]
-                            qpar = (px + dx) & 1
-                            # tap x + sx dx = 2 (j + sj) + qpar
-                            sj = (px + sx * dx - qpar) >> 1
-                            # unsigned indices: Numba wraps negative signed ones, and that select
-                            # hides the unit stride from LLVM's vectoriser
-                            qb = np.uint64((qpar * nrow + y - ry0 + sy * dy) * hw + ja + HP + sj)
-                            for i in range(np.uint64(n)):  # float32 weights: 8 vector lanes
-                                q = qb + i
-                                nd = (st[_O_NX + i] * planes[_R_NX, q] + st[_O_NY + i] * planes[_R_NY, q]
-                                      + st[_O_NZ + i] * planes[_R_NZ, q])
-                                rel = (st[_O_DEPTH + i] - planes[_R_DEPTH, q]) * st[_O_INV_D + i]
-                                lq = planes[_R_GUIDE, q]
-                                g = abs(lq - st[_O_GUIDE + i]) * st[_O_INV_G + i]
-                                g = g if lq >= zero else zero
-                                # the normal, depth and guide stops as one power of 2: n.n' <= 0
-                                # (empty entries too) gives -log2 >= 99.7, beyond exp2_neg's range: 0
-                                t = rel * rel + g + nsig32 * neg_log2_unit(nd)
-                                wts[i] = st[_O_LOBE + i] * exp2_neg(t)
-                            for i in range(np.uint64(n)):
-                                q = qb + i
-                                wq = np.float64(wts[i])  # np.float64: Numba's float() of a float32 stays float32
-                                # float64 sums of float32 products (exact in float64): the weighted
-                                # mean stays within float64 rounding of the taps' [min, max], and
-                                # rounding it to float32 cannot cross a float32 bound
-                                acc[_O_R + i] += wq * np.float64(planes[_R_R, q])
-                                acc[_O_G + i] += wq * np.float64(planes[_R_G, q])
-                                acc[_O_B + i] += wq * np.float64(planes[_R_B, q])
-                                acc[_O_W + i] += wq
-                        for i in range(np.uint64(n)):
-                            x = 2 * (ja + int(i)) + px
-                            ws = acc[_O_W + i]
-                            # ws >= 1 (centre); a NaN sum leaves the centre (already copied)
-                            if needs[y, x] and ws > 1e-6:
-                                inv = 1.0 / ws
-                                out[y, x, 0] = np.float32(acc[_O_R + i] * inv)
-                                out[y, x, 1] = np.float32(acc[_O_G + i] * inv)
-                                out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
-        touched[ty] = cnt
-    return touched.sum()
+        ty = bands[band]
+        touched[ty] = _spatial_band(ty, inp, par, out)
+    total = 0
+    for ty in range(th):
+        total += touched[ty]
+    return total
 
 
 def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classification: Classification,
@@ -297,10 +352,11 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
                       motion, has_motion, SPATIAL_GUIDE_K, g_lum, g_isg, balanced_order(h, chunk=TILE))
     else:
         g_lum = g_isg = np.zeros((1, 1), np.float32)
-    touched = _spatial_kernel(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), glossy, needs,
-                              tiles, float(cfg.spatial_normal_sigma),
-                              1.0 / float(cfg.spatial_depth_sigma), float(cfg.spatial_full_roughness),
-                              out, balanced_order(tiles.shape[0]), g_lum, g_isg, use_guide)
+    inp = SpatialInputs(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), glossy, needs, tiles,
+                        g_lum, g_isg)
+    par = SpatialParams(float(cfg.spatial_normal_sigma), 1.0 / float(cfg.spatial_depth_sigma),
+                        float(cfg.spatial_full_roughness), use_guide)
+    touched = _spatial_kernel(inp, par, out, balanced_order(tiles.shape[0]))
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
              "ms": (time.perf_counter() - t0) * 1e3}
     return out, ray_length, stats

@@ -17,6 +17,8 @@ tile_needs_denoiser: any pixel of the tile glossy (mirrors included), as the SDK
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from numba import njit, prange
 
@@ -140,12 +142,127 @@ def classify_tiles_numpy(frame, cfg: SSSRConfig, variance_history=None) -> Class
 
 
 # ---- Numba form (what the pipeline runs: one pass over the frame, ~10x faster) -------------------
+class ClassifyInputs(NamedTuple):
+    sky: np.ndarray        # (H, W) bool
+    normal: np.ndarray     # (H, W, 3) float32 world normal (zero: no surface)
+    roughness: np.ndarray  # (H, W) float32 perceptual roughness
+    var: np.ndarray        # (H, W) last frame's temporal variance (float32, or float16 bits as uint16)
+
+
+class ClassifyParams(NamedTuple):
+    threshold: float     # roughness_threshold (float32)
+    mirror_alpha: float  # MIRROR_ALPHA (float32)
+    spq: int             # samples_per_quad: 1, 2 or 4
+    use_var: bool        # variance-guided rays
+    var_threshold: float  # a ray where var > var_threshold and var <= var_top (var's type)
+    var_top: float
+
+
+class ClassifyOut(NamedTuple):
+    """Per-pixel flags (H, W) bool and alpha (H, W) float32 (Classification's fields), per-tile
+    counters: tile_den (TH, TW) bool, tile_count (TH, TW) int64 rays, var_count (TH,) int64."""
+    glossy: np.ndarray
+    mirror: np.ndarray
+    needs_ray: np.ndarray
+    needs_den: np.ndarray
+    copy_h: np.ndarray
+    copy_v: np.ndarray
+    copy_d: np.ndarray
+    alpha: np.ndarray
+    tile_den: np.ndarray
+    tile_count: np.ndarray
+    var_count: np.ndarray
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _quad_flags(inp, par, qy, qx, out, g, nd, ins):
+    """Glossy (g), needs-denoiser (nd) and inside-the-image (ins) flags of quad (qy, qx), pixel
+    k = 2 * (y & 1) + (x & 1); writes alpha."""
+    h, w = inp.roughness.shape
+    for k in range(4):
+        g[k] = False
+        nd[k] = False
+        ins[k] = False
+        y = 2 * qy + (k >> 1)
+        x = 2 * qx + (k & 1)
+        if y < h and x < w:
+            ins[k] = True
+            r = inp.roughness[y, x]
+            a = r * r
+            out.alpha[y, x] = a
+            refl = (not inp.sky[y, x]) and (inp.normal[y, x, 0] != 0.0 or inp.normal[y, x, 1] != 0.0
+                                            or inp.normal[y, x, 2] != 0.0)
+            g[k] = refl and r < par.threshold
+            nd[k] = g[k] and not (a < par.mirror_alpha)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _quad_base(spq, g, nd, base):
+    """The quad's base pixels (with the fallback described in the module doc)."""
+    for k in range(4):
+        base[k] = spq == 4
+    if spq == 2:
+        base[0] = g[0]
+        base[1] = (not g[0]) and nd[1]
+        base[3] = g[3]
+        base[2] = (not g[3]) and nd[2]
+    elif spq == 1:
+        if g[0]:
+            base[0] = True
+        elif nd[1]:
+            base[1] = True
+        elif nd[2]:
+            base[2] = True
+        elif nd[3]:
+            base[3] = True
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _quad_rays(inp, par, qy, qx, g, nd, base, ray):
+    """Which pixels of the quad trace: base pixels and mirrors, plus variance-guided extra rays.
+    Returns the number of extra rays."""
+    extra = 0
+    for k in range(4):
+        ray[k] = g[k] and ((not nd[k]) or base[k])
+        if par.use_var and nd[k] and not ray[k]:
+            v = inp.var[2 * qy + (k >> 1), 2 * qx + (k & 1)]
+            if v > par.var_threshold and v <= par.var_top:  # NaN (and, as float16 bits, NaN or < 0) fails
+                ray[k] = True
+                extra += 1
+    return extra
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out):
+    """The quad's flags, copy flags and tile counters into out."""
+    spq = par.spq
+    for k in range(4):
+        if not ins[k]:
+            continue
+        y = 2 * qy + (k >> 1)
+        x = 2 * qx + (k & 1)
+        out.glossy[y, x] = g[k]
+        out.mirror[y, x] = g[k] and not nd[k]
+        out.needs_den[y, x] = nd[k]
+        out.needs_ray[y, x] = ray[k]
+        b = base[k] and ray[k]
+        out.copy_h[y, x] = b and spq != 4 and nd[k ^ 1] and not ray[k ^ 1]
+        out.copy_v[y, x] = b and spq == 1 and nd[k ^ 2] and not ray[k ^ 2]
+        out.copy_d[y, x] = b and spq == 1 and nd[k ^ 3] and not ray[k ^ 3]
+        t = x >> 3
+        if g[k]:
+            out.tile_den[ty, t] = True
+        if ray[k]:
+            out.tile_count[ty, t] += 1
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
-def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, use_var, var_threshold, var_top,
-                     glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha,
-                     tile_den, tile_count, var_count):
-    h, w = roughness.shape
-    th, tw = tile_den.shape
+def _classify_kernel(inp, par, out):
+    """ClassifyTiles over every tile row, quad by quad. inp: ClassifyInputs; par: ClassifyParams;
+    out: ClassifyOut (written; tile_den, tile_count and var_count start at 0)."""
+    h, w = inp.roughness.shape
+    th = out.tile_den.shape[0]
+    var_count = out.var_count  # unpacked before prange (kernels/__init__.py: writes through a field are lost there)
     for ty in prange(th):
         # per-thread scratch for one quad (k = 2 * (y & 1) + (x & 1))
         g = np.zeros(4, np.bool_)
@@ -153,69 +270,14 @@ def _classify_kernel(sky, normal, roughness, threshold, mirror_alpha, spq, var, 
         ins = np.zeros(4, np.bool_)
         base = np.zeros(4, np.bool_)
         ray = np.zeros(4, np.bool_)
+        extra = 0
         for qy in range(4 * ty, min(4 * ty + 4, (h + 1) // 2)):
             for qx in range((w + 1) // 2):
-                for k in range(4):
-                    g[k] = False
-                    nd[k] = False
-                    ins[k] = False
-                    base[k] = False
-                for k in range(4):
-                    y = 2 * qy + (k >> 1)
-                    x = 2 * qx + (k & 1)
-                    if y < h and x < w:
-                        ins[k] = True
-                        r = roughness[y, x]
-                        a = r * r
-                        alpha[y, x] = a
-                        refl = (not sky[y, x]) and (normal[y, x, 0] != 0.0 or normal[y, x, 1] != 0.0
-                                                    or normal[y, x, 2] != 0.0)
-                        g[k] = refl and r < threshold
-                        nd[k] = g[k] and not (a < mirror_alpha)
-                # base pixels (with the fallback described in the module doc)
-                if spq == 4:
-                    base[:] = True
-                elif spq == 2:
-                    base[0] = g[0]
-                    base[1] = (not g[0]) and nd[1]
-                    base[3] = g[3]
-                    base[2] = (not g[3]) and nd[2]
-                else:
-                    if g[0]:
-                        base[0] = True
-                    elif nd[1]:
-                        base[1] = True
-                    elif nd[2]:
-                        base[2] = True
-                    elif nd[3]:
-                        base[3] = True
-                for k in range(4):
-                    ray[k] = g[k] and ((not nd[k]) or base[k])
-                    if use_var and nd[k] and not ray[k]:
-                        y = 2 * qy + (k >> 1)
-                        x = 2 * qx + (k & 1)
-                        v = var[y, x]
-                        if v > var_threshold and v <= var_top:  # NaN (and, as float16 bits, NaN or < 0) fails
-                            ray[k] = True
-                            var_count[ty] += 1
-                for k in range(4):
-                    if not ins[k]:
-                        continue
-                    y = 2 * qy + (k >> 1)
-                    x = 2 * qx + (k & 1)
-                    glossy[y, x] = g[k]
-                    mirror[y, x] = g[k] and not nd[k]
-                    needs_den[y, x] = nd[k]
-                    needs_ray[y, x] = ray[k]
-                    b = base[k] and ray[k]
-                    copy_h[y, x] = b and spq != 4 and nd[k ^ 1] and not ray[k ^ 1]
-                    copy_v[y, x] = b and spq == 1 and nd[k ^ 2] and not ray[k ^ 2]
-                    copy_d[y, x] = b and spq == 1 and nd[k ^ 3] and not ray[k ^ 3]
-                    t = x >> 3
-                    if g[k]:
-                        tile_den[ty, t] = True
-                    if ray[k]:
-                        tile_count[ty, t] += 1
+                _quad_flags(inp, par, qy, qx, out, g, nd, ins)
+                _quad_base(par.spq, g, nd, base)
+                extra += _quad_rays(inp, par, qy, qx, g, nd, base, ray)
+                _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out)
+        var_count[ty] = extra
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -233,6 +295,10 @@ def _fill_ray_list(needs_ray, tile_start, rays):
                         n += 1
 
 
+_NO_VARIANCE = np.zeros((1, 1), np.uint16)
+_NO_VARIANCE.setflags(write=False)  # like the temporal resolve's read-only variance
+
+
 def _f16_floor_bits(t: float) -> np.uint16:
     """Bits of the largest non-negative float16 <= t (t >= 0): v > t <=> bits(v) > this, for v >= 0."""
     f = np.float16(min(float(t), 65504.0))
@@ -245,30 +311,32 @@ def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classificat
     h, w = frame.height, frame.width
     th, tw = -(-h // TILE), -(-w // TILE)
     use_var = bool(cfg.variance_guided_tracing and variance_history is not None)
-    var_threshold, var_top = np.float32(cfg.temporal_variance_threshold), np.float32(np.inf)
+    # float16 bits of the threshold: the pipeline's variance is the temporal resolve's float16 output,
+    # compared as bits without a float32 copy (non-negative float16 patterns sort like their values;
+    # +inf is 0x7C00, NaN and negative patterns lie above it); the frame without a variance uses the
+    # same types, so a sequence compiles the kernel once
+    var = _NO_VARIANCE
+    var_threshold, var_top = _f16_floor_bits(cfg.temporal_variance_threshold), np.uint16(0x7C00)
     if use_var:
         var = np.asarray(variance_history)
         if var.shape != (h, w):
             raise ValueError(f"variance_history has shape {var.shape}, expected {(h, w)}")
         if var.dtype == np.float16 and var.flags.c_contiguous:
-            # the temporal resolve's own float16 output, compared as bits without a float32 copy
-            # (non-negative float16 patterns sort like their values; +inf is 0x7C00, NaN and
-            # negative patterns lie above it)
-            var, var_threshold, var_top = var.view(np.uint16), _f16_floor_bits(var_threshold), np.uint16(0x7C00)
+            var = var.view(np.uint16)
         else:
             var = np.ascontiguousarray(var, np.float32)
-    else:
-        var = np.zeros((1, 1), np.float32)
+            var_threshold, var_top = np.float32(cfg.temporal_variance_threshold), np.float32(np.inf)
     glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d = (np.empty((h, w), np.bool_) for _ in range(7))
     alpha = np.empty((h, w), np.float32)
     tile_den = np.zeros((th, tw), np.bool_)
     tile_count = np.zeros((th, tw), np.int64)
     var_count = np.zeros(th, np.int64)
-    rough = np.ascontiguousarray(frame.roughness, np.float32)
-    _classify_kernel(np.ascontiguousarray(frame.sky), np.ascontiguousarray(frame.normal, np.float32), rough,
-                     np.float32(cfg.roughness_threshold), np.float32(MIRROR_ALPHA), int(cfg.samples_per_quad),
-                     var, use_var, var_threshold, var_top,
-                     glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha, tile_den, tile_count, var_count)
+    inp = ClassifyInputs(np.ascontiguousarray(frame.sky), np.ascontiguousarray(frame.normal, np.float32),
+                         np.ascontiguousarray(frame.roughness, np.float32), var)
+    par = ClassifyParams(np.float32(cfg.roughness_threshold), np.float32(MIRROR_ALPHA), int(cfg.samples_per_quad),
+                         use_var, var_threshold, var_top)
+    _classify_kernel(inp, par, ClassifyOut(glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha,
+                                           tile_den, tile_count, var_count))
     flat = tile_count.ravel()
     start = np.zeros_like(flat)
     np.cumsum(flat[:-1], out=start[1:])

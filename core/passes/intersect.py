@@ -5,7 +5,7 @@ where the work changes shape (a GPU backend keeps the one pass):
 - _ray_setup_kernel: origin, VNDF direction, screen-space direction, environment light, in
   64-ray struct-of-arrays chunks so the arithmetic vectorises;
 - _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
-  (hiz_traverse is the readable one-ray form, tested identical ray by ray);
+  (tests/reference/hiz.py is the readable one-ray form, tested identical ray by ray);
 - _validate_kernel: hit validation, environment blend, ray length and quad copies.
 
 Screen space here is (px, py, zm): continuous pixel coordinates (row 0 top) and the march depth of
@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, prange
@@ -47,7 +48,7 @@ from .blue_noise import blue_noise_for_frame
 from ..buffers import TraceResult
 from ..io.camera import rotate3, unproject_point
 from ..config import SSSRConfig
-from ..denoiser.denoise_common import smoothstep
+from ..kernels.fast_math import smoothstep
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
 from ..kernels.schedule import balanced_block_starts, balanced_order
 from .vndf import disk_table, sample_reflection_disk
@@ -57,6 +58,71 @@ _SELF_HIT_PX = 2.0
 _VIGNETTE = 0.05
 _UV_OFFSET = 0.005
 _MIN_HORIZON_COS = 0.01  # reflected rays leave the surface at >= ~0.6 degrees
+
+
+# ---- the buffers the kernels share, documented once -------------------------------------------
+class HiZ(NamedTuple):
+    """The depth pyramid as the kernels read it (core/passes/depth_pyramid.py DepthPyramid)."""
+    data: np.ndarray     # flat float32 march depth, mips stacked with row stride `stride`
+    offs: np.ndarray     # (levels,) int64 start of each mip in data
+    stride: int          # row stride (mip-0 width)
+    stack_rows: float    # mip m starts at row stack_rows (1 - 2^-m)
+    levels: int          # mips in the pyramid
+    ortho: bool          # march depth is -d (orthographic) or 1/d
+    sky_test: float      # march depth <= this is sky
+
+
+class View(NamedTuple):
+    """This frame's camera: (4x4 / 3x3 float64, column-vector form) and size."""
+    proj: np.ndarray       # view -> clip projection
+    n_to_view: np.ndarray  # world normal -> view space (3x3)
+    c2w: np.ndarray        # camera -> world rotation (3x3)
+    width: float
+    height: float
+    clip_end: float
+
+
+class TraceParams(NamedTuple):
+    most_detailed: int   # most_detailed_mip
+    max_mip: int         # coarsest mip the march climbs to
+    max_iter: int        # max_traversal_iterations
+    mirror_alpha: float  # MIRROR_ALPHA: mirrors march from mip 0
+    thickness: float     # depth_thickness
+
+
+class RaySetup(NamedTuple):
+    """Per ray, in balanced order (_ray_setup_kernel's output)."""
+    o: np.ndarray    # (N, 3) float64 origin (px, py, zm)
+    d: np.ndarray    # (N, 3) float64 screen-space direction
+    md: np.ndarray   # (N,) int64 start mip
+    env: np.ndarray  # (N, 3) float32 environment light along the sampled reflection
+
+
+class Hits(NamedTuple):
+    """Per ray, in balanced order (_traverse_kernel's output)."""
+    end: np.ndarray        # (N, 3) float64 where the march stopped (px, py, zm)
+    iters: np.ndarray      # (N,) int32 Hi-Z steps
+    on_screen: np.ndarray  # (N,) bool
+
+
+class Surface(NamedTuple):
+    """The frame's per-pixel inputs the trace reads."""
+    alpha: np.ndarray     # (H, W) float32 GGX alpha
+    normal: np.ndarray    # (H, W, 3) float32 world normal
+    radiance: np.ndarray  # (H, W, 3) float32 the lit frame (the hit colour)
+    copy_h: np.ndarray    # (H, W) bool quad copies (ClassifyTiles)
+    copy_v: np.ndarray
+    copy_d: np.ndarray
+
+
+class TraceOut(NamedTuple):
+    """Per pixel (H, W[, C]) float32, after quad copies, and per ray in ray-list order."""
+    rad: np.ndarray     # (H, W, 3) radiance
+    length: np.ndarray  # (H, W) ray length
+    conf: np.ndarray    # (H, W) confidence
+    hit: np.ndarray     # (H, W, 2) hit (col, row), NaN where none
+    iters: np.ndarray   # (N,) int32
+    rayhit: np.ndarray  # (N, 3) float32 raw traversal end
 
 
 @njit(cache=True, error_model="numpy")
@@ -82,8 +148,8 @@ def _project(proj, ortho, x, y, z, width, height):
     return px, py, zm
 
 
-# Not inline="always": inlined at Numba's level inside the set-up's compute loop it stopped LLVM
-# vectorising that loop (measured); LLVM inlines it itself.
+# Not forced inline: inlined into the set-up's compute loop it stops LLVM vectorising that loop
+# (measured); LLVM inlines it where that pays.
 @njit(cache=True, error_model="numpy")
 def _unproject(proj, ortho, px, py, zm, width, height):
     """(px, py, zm) -> view point: march depth back to view depth, then the shared solve."""
@@ -91,17 +157,17 @@ def _unproject(proj, ortho, px, py, zm, width, height):
     return unproject_point(proj, px, py, d, width, height)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _on_screen(px, py, width, height):
     """The march's screen test (False for NaN)."""
     return px >= 0.0 and px < width and py >= 0.0 and py < height
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _march_start(ox, oy, dx, dy, md):
     """FFX's set-up of a Hi-Z march at mip md: inverse direction, cell-boundary offsets, and the
     initial advance t to the boundary of the origin's cell (avoids the self-hit).
-    Returns (ix, iy, offx, offy, fox, foy, t); shared by hiz_traverse and the lanes."""
+    Returns (ix, iy, offx, offy, fox, foy, t); shared by the lanes and the one-ray reference march."""
     ix = 1.0 / dx if dx != 0.0 else _BIG
     iy = 1.0 / dy if dy != 0.0 else _BIG
     cell = float(1 << md)
@@ -112,40 +178,6 @@ def _march_start(ox, oy, dx, dy, md):
     tx = ((math.floor(ox / cell) + fox) * cell + offx - ox) * ix
     ty = ((math.floor(oy / cell) + foy) * cell + offy - oy) * iy
     return ix, iy, offx, offy, fox, foy, min(tx, ty)
-
-
-@njit(cache=True, error_model="numpy")
-def hiz_traverse(pyr, offs, stride, ox, oy, oz, dx, dy, dz, md, max_mip, max_iter, width, height):
-    """FFX Hi-Z march from o along d (px, py, zm). Returns (x, y, z, iterations, on_screen).
-    The readable one-ray form: the trace runs the same steps in _traverse_kernel's lanes (tested
-    identical, ray by ray)."""
-    ix, iy, offx, offy, fox, foy, t = _march_start(ox, oy, dx, dy, md)
-    iz = 1.0 / dz if dz != 0.0 else _BIG
-    px = ox + t * dx
-    py = oy + t * dy
-    pz = oz + t * dz
-    mip = md
-    i = 0
-    while mip >= md and i < max_iter:
-        if not _on_screen(px, py, width, height):
-            return px, py, pz, i, False
-        icx = int(px) >> mip  # px >= 0: truncation == floor
-        icy = int(py) >> mip
-        s = pyr[offs[mip] + icy * stride + icx]
-        cell = float(1 << mip)
-        tx = ((icx + fox) * cell + offx - ox) * ix
-        ty = ((icy + foy) * cell + offy - oy) * iy
-        tz = (s - oz) * iz if dz < 0.0 else _BIG
-        tmin = min(tx, ty, tz)
-        above = s < pz
-        t = tmin if above else t
-        px = ox + t * dx
-        py = oy + t * dy
-        pz = oz + t * dz
-        skipped = above and tmin != tz
-        mip = min(mip + 1, max_mip) if skipped else mip - 1
-        i += 1
-    return px, py, pz, i, _on_screen(px, py, width, height)
 
 
 @njit(cache=True, error_model="numpy")
@@ -189,73 +221,97 @@ _C = _SETUP_CHUNK
 _SETUP_ROWS = 15
 
 
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _setup_gather(rays, k0, m, hiz, surf, noise, par, G, ray_md):
+    """Chunk rays k0 .. k0 + m - 1 into G: origin, normal, alpha and noise (scalar: pixel loads);
+    each ray's start mip into ray_md."""
+    for j in range(m):
+        k = k0 + j
+        row = rays[k, 0]
+        col = rays[k, 1]
+        a = surf.alpha[row, col]
+        md = 0 if a < par.mirror_alpha else par.most_detailed
+        if md > par.max_mip:
+            md = par.max_mip
+        ray_md[k] = md
+        G[_G_OX * _C + j] = col + 0.5
+        G[_G_OY * _C + j] = row + 0.5
+        G[_G_OZ * _C + j] = hiz.data[hiz.offs[md] + (row >> md) * hiz.stride + (col >> md)]
+        G[_G_NX * _C + j] = surf.normal[row, col, 0]
+        G[_G_NY * _C + j] = surf.normal[row, col, 1]
+        G[_G_NZ * _C + j] = surf.normal[row, col, 2]
+        G[_G_A * _C + j] = a
+        G[_G_P1 * _C + j] = noise[row & 127, col & 127, 0]
+        G[_G_P2 * _C + j] = noise[row & 127, col & 127, 1]
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _setup_compute(m, view, ortho, G):
+    """Per ray of the chunk: the VNDF reflection, folded above the horizon; its screen-space
+    direction with the end point kept in front of the camera; its world direction. Every branch
+    is a select of arithmetic, so LLVM vectorises the loop."""
+    fw = view.width
+    fh = view.height
+    proj = view.proj
+    for j in range(m):
+        ox = G[_G_OX * _C + j]
+        oy = G[_G_OY * _C + j]
+        oz = G[_G_OZ * _C + j]
+        vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
+        nx, ny, nz = rotate3(view.n_to_view, G[_G_NX * _C + j], G[_G_NY * _C + j], G[_G_NZ * _C + j])
+        # orthographic view rays are parallel to -Z
+        sx = 0.0 if ortho else vx
+        sy = 0.0 if ortho else vy
+        sz = -1.0 if ortho else vz
+        lx, ly, lz = sample_reflection_disk(sx, sy, sz, nx, ny, nz, G[_G_A * _C + j],
+                                            G[_G_P1 * _C + j], G[_G_P2 * _C + j])
+        lx, ly, lz = _above_horizon(lx, ly, lz, nx, ny, nz)
+        w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
+        wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
+        s = min(1.0, 0.5 * w0 / (-wl)) if wl < 0.0 else 1.0
+        ex, ey, ez = _project(proj, ortho, vx + s * lx, vy + s * ly, vz + s * lz, fw, fh)
+        G[_G_DX * _C + j] = ex - ox
+        G[_G_DY * _C + j] = ey - oy
+        G[_G_DZ * _C + j] = ez - oz
+        gx, gy, gz = rotate3(view.c2w, lx, ly, lz)
+        G[_G_GX * _C + j] = gx
+        G[_G_GY * _C + j] = gy
+        G[_G_GZ * _C + j] = gz
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _setup_scatter(k0, m, G, env, out):
+    """The chunk's origins, directions and environment light into RaySetup out."""
+    for j in range(m):
+        k = k0 + j
+        out.o[k, 0] = G[_G_OX * _C + j]
+        out.o[k, 1] = G[_G_OY * _C + j]
+        out.o[k, 2] = G[_G_OZ * _C + j]
+        out.d[k, 0] = G[_G_DX * _C + j]
+        out.d[k, 1] = G[_G_DY * _C + j]
+        out.d[k, 2] = G[_G_DZ * _C + j]
+        er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j])
+        out.env[k, 0] = er
+        out.env[k, 1] = eg
+        out.env[k, 2] = eb
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
-def _ray_setup_kernel(rays, pyr, offs, stride, alpha, normal, noise, proj, n_to_view, c2w, ortho, env,
-                      most_detailed, max_mip, width, height, mirror_alpha, ray_o, ray_d, ray_md, ray_env):
-    """Per ray: screen-space origin and direction (px, py, zm), start mip, and the environment light
-    along the sampled reflection (needed only on a miss, but its direction is known only here)."""
-    fw = float(width)
-    fh = float(height)
+def _ray_setup_kernel(rays, hiz, view, surf, noise, env, par, out):
+    """Per ray of `rays` ((N, 2) int32 (row, col), balanced order): screen-space origin and
+    direction (px, py, zm), start mip, and the environment light along the sampled reflection
+    (needed only on a miss, but its direction is known only here), into RaySetup out.
+    hiz: HiZ; view: View; surf: Surface; noise: (128, 128, 2) disk table (vndf.disk_table);
+    env: (3,) float64 world light; par: TraceParams."""
     n = rays.shape[0]
+    ray_md = out.md  # unpacked before prange (kernels/__init__.py)
     for c in prange((n + _C - 1) // _C):
         k0 = c * _C
         m = min(n, k0 + _C) - k0
         G = np.empty(_SETUP_ROWS * _C)
-        for j in range(m):  # gather
-            k = k0 + j
-            row = rays[k, 0]
-            col = rays[k, 1]
-            a = alpha[row, col]
-            md = 0 if a < mirror_alpha else most_detailed
-            if md > max_mip:
-                md = max_mip
-            ray_md[k] = md
-            G[_G_OX * _C + j] = col + 0.5
-            G[_G_OY * _C + j] = row + 0.5
-            G[_G_OZ * _C + j] = pyr[offs[md] + (row >> md) * stride + (col >> md)]
-            G[_G_NX * _C + j] = normal[row, col, 0]
-            G[_G_NY * _C + j] = normal[row, col, 1]
-            G[_G_NZ * _C + j] = normal[row, col, 2]
-            G[_G_A * _C + j] = a
-            G[_G_P1 * _C + j] = noise[row & 127, col & 127, 0]
-            G[_G_P2 * _C + j] = noise[row & 127, col & 127, 1]
-        for j in range(m):  # compute: every branch below is a select of arithmetic
-            ox = G[_G_OX * _C + j]
-            oy = G[_G_OY * _C + j]
-            oz = G[_G_OZ * _C + j]
-            vx, vy, vz = _unproject(proj, ortho, ox, oy, oz, fw, fh)
-            nx, ny, nz = rotate3(n_to_view, G[_G_NX * _C + j], G[_G_NY * _C + j], G[_G_NZ * _C + j])
-            # orthographic view rays are parallel to -Z
-            sx = 0.0 if ortho else vx
-            sy = 0.0 if ortho else vy
-            sz = -1.0 if ortho else vz
-            lx, ly, lz = sample_reflection_disk(sx, sy, sz, nx, ny, nz, G[_G_A * _C + j],
-                                                G[_G_P1 * _C + j], G[_G_P2 * _C + j])
-            lx, ly, lz = _above_horizon(lx, ly, lz, nx, ny, nz)
-            # screen-space direction, with the end point kept in front of the camera
-            w0 = proj[3, 0] * vx + proj[3, 1] * vy + proj[3, 2] * vz + proj[3, 3]
-            wl = proj[3, 0] * lx + proj[3, 1] * ly + proj[3, 2] * lz
-            s = min(1.0, 0.5 * w0 / (-wl)) if wl < 0.0 else 1.0
-            ex, ey, ez = _project(proj, ortho, vx + s * lx, vy + s * ly, vz + s * lz, fw, fh)
-            G[_G_DX * _C + j] = ex - ox
-            G[_G_DY * _C + j] = ey - oy
-            G[_G_DZ * _C + j] = ez - oz
-            gx, gy, gz = rotate3(c2w, lx, ly, lz)
-            G[_G_GX * _C + j] = gx
-            G[_G_GY * _C + j] = gy
-            G[_G_GZ * _C + j] = gz
-        for j in range(m):  # scatter
-            k = k0 + j
-            ray_o[k, 0] = G[_G_OX * _C + j]
-            ray_o[k, 1] = G[_G_OY * _C + j]
-            ray_o[k, 2] = G[_G_OZ * _C + j]
-            ray_d[k, 0] = G[_G_DX * _C + j]
-            ray_d[k, 1] = G[_G_DY * _C + j]
-            ray_d[k, 2] = G[_G_DZ * _C + j]
-            er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j])
-            ray_env[k, 0] = er
-            ray_env[k, 1] = eg
-            ray_env[k, 2] = eb
+        _setup_gather(rays, k0, m, hiz, surf, noise, par, G, ray_md)
+        _setup_compute(m, view, hiz.ortho, G)
+        _setup_scatter(k0, m, G, env, out)
 
 
 # The traversal's lanes (struct of arrays: row r of the flat lane state S is S[r * LANES + lane]).
@@ -267,17 +323,18 @@ _L = TRAVERSAL_LANES
 _LANE_ROWS = 25
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _lane_start(S, j, k, ray_o, ray_d, ray_md):
-    """Load ray k into lane j: hiz_traverse's set-up up to its first loop test. False when the ray
-    has no screen direction (it then ends where it starts, as in _intersect's zero-length rule)."""
-    ox = ray_o[k, 0]
-    oy = ray_o[k, 1]
-    oz = ray_o[k, 2]
-    dx = ray_d[k, 0]
-    dy = ray_d[k, 1]
-    dz = ray_d[k, 2]
-    md = ray_md[k]
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _lane_start(S, j, k, rs):
+    """Load ray k of RaySetup rs into lane j: the one-ray march's set-up (tests/reference/hiz.py)
+    up to its first loop test. False when the ray has no screen direction (it then ends where it
+    starts)."""
+    ox = rs.o[k, 0]
+    oy = rs.o[k, 1]
+    oz = rs.o[k, 2]
+    dx = rs.d[k, 0]
+    dy = rs.d[k, 1]
+    dz = rs.d[k, 2]
+    md = rs.md[k]
     S[_OX * _L + j] = ox
     S[_OY * _L + j] = oy
     S[_OZ * _L + j] = oz
@@ -313,40 +370,40 @@ def _lane_start(S, j, k, ray_o, ray_d, ray_md):
     return True
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _lane_end(S, j, k, it, on, hit, iters, on_screen):
-    """Write out where ray k (in lane j) stopped."""
-    hit[k, 0] = S[_PX * _L + j]
-    hit[k, 1] = S[_PY * _L + j]
-    hit[k, 2] = S[_PZ * _L + j]
-    iters[k] = it
-    on_screen[k] = on
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _lane_end(S, j, k, it, on, hits):
+    """Write out where ray k (in lane j) stopped, into Hits."""
+    hits.end[k, 0] = S[_PX * _L + j]
+    hits.end[k, 1] = S[_PY * _L + j]
+    hits.end[k, 2] = S[_PZ * _L + j]
+    hits.iters[k] = it
+    hits.on_screen[k] = on
 
 
-@njit(cache=True, error_model="numpy", inline="always")
-def _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen):
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _lane_fill(S, K, j, nxt, end, rs, fw, fh, hits):
     """Give lane j the next ray of the block range [nxt, end) that takes a first step; rays that end
     before it are written out at once. Returns the new nxt; K[j] = -1 when none is left."""
     while nxt < end:
         k = nxt
         nxt += 1
         K[j] = k
-        if _lane_start(S, j, k, ray_o, ray_d, ray_md) and _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh):
+        if _lane_start(S, j, k, rs) and _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh):
             return nxt
-        _lane_end(S, j, k, 0, False, hit, iters, on_screen)
+        _lane_end(S, j, k, 0, False, hits)
     K[j] = -1
     S[_LIVE * _L + j] = 0.0
     return nxt
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _step_texel_index(S, idx, stride, stack_rows, last):
     """Texel of every lane in the stacked pyramid (core/passes/depth_pyramid.py): row stack_rows (1 -
     2^-mip) + y / 2^mip. Idle lanes hold stale positions: the index is clamped into the buffer (a
     no-op for live lanes, which are on screen)."""
     for j in range(_L):
         ic = S[_ICELL * _L + j]
-        icx = math.floor(S[_PX * _L + j] * ic)  # x / 2^mip is exact: floor == hiz_traverse's >>
+        icx = math.floor(S[_PX * _L + j] * ic)  # x / 2^mip is exact: floor == the one-ray march's >>
         icy = math.floor(S[_PY * _L + j] * ic)
         v = (stack_rows - stack_rows * ic + icy) * stride + icx
         v = v if v >= 0.0 else 0.0     # clamped as a float (NaN -> 0): int() of it is defined
@@ -354,17 +411,18 @@ def _step_texel_index(S, idx, stride, stack_rows, last):
         idx[j] = int(v)
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _step_load(pyr, idx, S):
     """The texel loads, on their own: a loop with an indirect load cannot be vectorised."""
     for j in range(_L):
         S[_SV * _L + j] = pyr[idx[j]]
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def _step_march(S, max_mip, max_iter, fw, fh):
-    """hiz_traverse's loop body and loop test for every lane, without branches (selects only), so
-    LLVM runs it as SIMD vectors; the cell size moves by exact factors of 2 with the mip."""
+    """The one-ray march's loop body and loop test (tests/reference/hiz.py) for every lane, without
+    branches (selects only), so LLVM runs it as SIMD vectors; the cell size moves by exact factors
+    of 2 with the mip."""
     for j in range(_L):
         cell = S[_CELL * _L + j]
         ic = S[_ICELL * _L + j]
@@ -401,172 +459,187 @@ def _step_march(S, max_mip, max_iter, fw, fh):
         S[_LIVE * _L + j] = S[_LIVE * _L + j] if go_on else 0.0
 
 
+@njit(cache=True, error_model="numpy")
+def _traverse_block(rs, nxt, end, hiz, par, fw, fh, hits):
+    """Rays nxt .. end - 1 of RaySetup rs, TRAVERSAL_LANES at a time (the kernel's docstring)."""
+    last = float(hiz.data.shape[0] - 1)
+    fmax_mip = float(par.max_mip)
+    fmax_iter = float(par.max_iter)
+    fstack = float(hiz.stack_rows)
+    S = np.zeros(_LANE_ROWS * _L)
+    K = np.empty(_L, np.int64)      # the lane's ray, -1 = idle
+    idx = np.zeros(_L, np.int64)
+    for j in range(_L):
+        S[_CELL * _L + j] = 1.0
+        S[_ICELL * _L + j] = 1.0
+    live = 0
+    for j in range(_L):
+        nxt = _lane_fill(S, K, j, nxt, end, rs, fw, fh, hits)
+        live += K[j] >= 0
+    while live > 0:
+        _step_texel_index(S, idx, hiz.stride, fstack, last)
+        _step_load(hiz.data, idx, S)
+        _step_march(S, fmax_mip, fmax_iter, fw, fh)
+        for j in range(_L):
+            if S[_LIVE * _L + j] != 0.0 or K[j] < 0:
+                continue
+            _lane_end(S, j, K[j], int(S[_IT * _L + j]), _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh), hits)
+            nxt = _lane_fill(S, K, j, nxt, end, rs, fw, fh, hits)
+            live -= K[j] < 0
+
+
 @njit(cache=True, parallel=True, error_model="numpy")
-def _traverse_kernel(ray_o, ray_d, ray_md, block_starts, pyr, stride, stack_rows, max_mip, max_iter,
-                     width, height, hit, iters, on_screen):
-    """hiz_traverse for every ray, TRAVERSAL_LANES rays at a time per thread.
+def _traverse_kernel(rs, block_starts, hiz, par, view, hits):
+    """The Hi-Z march of every ray of RaySetup rs into Hits, TRAVERSAL_LANES rays at a time per
+    thread, one prange iteration per block of kernels/schedule.py's balanced order (block_starts).
 
     One ray's Hi-Z steps form a chain of dependent operations (texel load, boundary planes, min,
     select): scalar code waits on it, about 15 ns a step here. The lanes step together instead:
     index (vectorised), load (scalar), march (vectorised), then lanes whose ray ended are written
-    out and take the next ray of the thread's block, so no lane waits for the longest ray. Same
-    arithmetic as hiz_traverse: the results are identical (tests/passes/test_intersect.py).
-    One prange iteration per block of core/kernels/schedule.py's balanced order."""
-    fw = float(width)
-    fh = float(height)
-    last = float(pyr.shape[0] - 1)
-    fmax_mip = float(max_mip)
-    fmax_iter = float(max_iter)
-    fstack = float(stack_rows)
+    out and take the next ray of the thread's block, so no lane waits for the longest ray. The
+    arithmetic is the one-ray march's (tests/reference/hiz.py): the results are identical
+    (tests/passes/test_intersect.py)."""
     for b in prange(block_starts.shape[0] - 1):
-        nxt = block_starts[b]
-        end = block_starts[b + 1]
-        S = np.zeros(_LANE_ROWS * _L)
-        K = np.empty(_L, np.int64)      # the lane's ray, -1 = idle
-        idx = np.zeros(_L, np.int64)
-        for j in range(_L):
-            S[_CELL * _L + j] = 1.0
-            S[_ICELL * _L + j] = 1.0
-        live = 0
-        for j in range(_L):
-            nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
-            live += K[j] >= 0
-        while live > 0:
-            _step_texel_index(S, idx, stride, fstack, last)
-            _step_load(pyr, idx, S)
-            _step_march(S, fmax_mip, fmax_iter, fw, fh)
-            for j in range(_L):
-                if S[_LIVE * _L + j] != 0.0 or K[j] < 0:
-                    continue
-                _lane_end(S, j, K[j], int(S[_IT * _L + j]),
-                          _on_screen(S[_PX * _L + j], S[_PY * _L + j], fw, fh), hit, iters, on_screen)
-                nxt = _lane_fill(S, K, j, nxt, end, ray_o, ray_d, ray_md, fw, fh, hit, iters, on_screen)
-                live -= K[j] < 0
+        _traverse_block(rs, block_starts[b], block_starts[b + 1], hiz, par, view.width, view.height, hits)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _thickness_stop(hiz, surf, view, thickness, hix, hiy, p):
+    """1 - smoothstep(0, thickness, distance) for march point p (view space) at hit texel
+    (hix, hiy); 0 when the texel is sky (the confidence is its square). The distance is how far p lies behind the hit texel's
+    surface, along that surface's normal (its tangent plane through the texel centre). FFX
+    measures along the view ray, which at grazing angles exceeds any thickness within one pixel
+    and rejects valid floor hits in stripes; the plane distance is what "thickness" means."""
+    s0 = hiz.data[hiy * hiz.stride + hix]
+    if not s0 > hiz.sky_test:
+        return 0.0
+    px_, py_, pz_ = p
+    sx, sy, sz = _unproject(view.proj, hiz.ortho, hix + 0.5, hiy + 0.5, s0, view.width, view.height)
+    mx, my, mz = rotate3(view.n_to_view, surf.normal[hiy, hix, 0], surf.normal[hiy, hix, 1], surf.normal[hiy, hix, 2])
+    if mx * mx + my * my + mz * mz > 0.25:
+        dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
+    else:  # no usable normal at the hit: distance to the texel's surface point
+        dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+    return 1.0 - smoothstep(0.0, thickness, dist)
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _vignette(hx, hy, fw, fh):
+    """FFX's screen-edge fade: 1 inside a border of 5 % of the height on each side."""
+    u = hx * (1.0 / fw)
+    v = hy * (1.0 / fh)
+    fx = _VIGNETTE * fh / fw
+    fy = _VIGNETTE
+    if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
+        return 1.0  # inside the border: every smoothstep factor is 1
+    return (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
+            * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _validate_hit(hiz, surf, view, par, origin, v, end):
+    """FFX_SSSR_ValidateHit for a march from origin (px, py) with view point v that stopped at end
+    (px, py, zm), on screen: 0 for a self-hit (within 2 pixels on both axes), a sky texel (mip 1,
+    as the SDK) or a back face; else vignette x thickness confidence."""
+    hx, hy, hz = end
+    hix = int(hx)  # on screen: hx >= 0
+    hiy = int(hy)
+    if abs(hx - origin[0]) < _SELF_HIT_PX and abs(hy - origin[1]) < _SELF_HIT_PX:
+        return 0.0
+    mip1 = 1 if hiz.levels > 1 else 0
+    if not hiz.data[hiz.offs[mip1] + (hiy >> mip1) * hiz.stride + (hix >> mip1)] > hiz.sky_test:
+        return 0.0
+    p = _unproject(view.proj, hiz.ortho, hx, hy, hz, view.width, view.height)
+    rx, ry, rz = rotate3(view.c2w, p[0] - v[0], p[1] - v[1], p[2] - v[2])
+    if surf.normal[hiy, hix, 0] * rx + surf.normal[hiy, hix, 1] * ry + surf.normal[hiy, hix, 2] * rz > 0.0:
+        return 0.0  # the back of a surface
+    c = _thickness_stop(hiz, surf, view, par.thickness, hix, hiy, p)
+    return _vignette(hx, hy, view.width, view.height) * c * c
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _ray_length(hiz, view, v, end):
+    """World distance from view point v to where the march stopped, its depth clamped to the clip
+    end (a miss that reached the sky plane would report 1e10); 0 if not finite."""
+    hx, hy, hz = end
+    if hiz.ortho:
+        zs = min(max(hz, -view.clip_end), -1e-6)
+    else:
+        zs = max(hz, 1.0 / view.clip_end)
+    tx_, ty_, tz_ = _unproject(view.proj, hiz.ortho, hx, hy, zs, view.width, view.height)
+    rx, ry, rz = rotate3(view.c2w, tx_ - v[0], ty_ - v[1], tz_ - v[2])
+    length = math.sqrt(rx * rx + ry * ry + rz * rz)
+    return length if length < 3.0e38 else 0.0
+
+
+@njit(cache=True, error_model="numpy", forceinline=True)
+def _write_pixel_and_copies(surf, row, col, rgb, length, conf, hit_px, out):
+    """The ray's result into its pixel and the quad neighbours it copies to (each target has
+    exactly one writer)."""
+    for c in range(4):
+        if c == 0:
+            tr, tc = row, col
+        elif c == 1:
+            if not surf.copy_h[row, col]:
+                continue
+            tr, tc = row, col ^ 1
+        elif c == 2:
+            if not surf.copy_v[row, col]:
+                continue
+            tr, tc = row ^ 1, col
+        else:
+            if not surf.copy_d[row, col]:
+                continue
+            tr, tc = row ^ 1, col ^ 1
+        out.rad[tr, tc, 0] = rgb[0]
+        out.rad[tr, tc, 1] = rgb[1]
+        out.rad[tr, tc, 2] = rgb[2]
+        out.length[tr, tc] = length
+        out.conf[tr, tc] = conf
+        out.hit[tr, tc, 0] = hit_px[0]
+        out.hit[tr, tc, 1] = hit_px[1]
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
-def _validate_kernel(rays, slot, ray_o, ray_env, hit, iters, on_screen, pyr, offs, stride,
-                     depth_mip0_levels, radiance, normal, proj, n_to_view, c2w, ortho, sky_test, clip_end,
-                     copy_h, copy_v, copy_d, thickness, width, height, out_rad, out_len, out_conf, out_hit,
-                     out_iter, out_rayhit):
-    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray.
+def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
+    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray,
+    into TraceOut out. Returns the confident hit count.
 
-    Runs in ray-list order (rays: the ray list; slot[i]: ray i's index in the per-ray arrays, which
-    are in balanced order), so each thread writes one contiguous part of the screen: dealt in
-    chunks, neighbouring tiles of the two threads shared cache lines of every output row, and the
-    kernel did not scale past one thread. Returns the confident hit count."""
-    fw = float(width)
-    fh = float(height)
-    inv_w = 1.0 / fw
-    inv_h = 1.0 / fh
-    mip1 = 1 if depth_mip0_levels > 1 else 0
+    Runs in ray-list order (rays: (N, 2) int32 the ray list; slot[i]: ray i's index in the per-ray
+    RaySetup rs and Hits, which are in balanced order), so each thread writes one contiguous part
+    of the screen: dealt in chunks, neighbouring tiles of the two threads would share cache lines
+    of every output row. hiz: HiZ; surf: Surface; view: View; par: TraceParams."""
     confident = 0
+    out_iters, out_rayhit = out.iters, out.rayhit  # unpacked before prange (kernels/__init__.py)
     for i in prange(rays.shape[0]):
         k = slot[i]
         row = rays[i, 0]
         col = rays[i, 1]
-        ox = ray_o[k, 0]
-        oy = ray_o[k, 1]
-        vx, vy, vz = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
-        hx = hit[k, 0]
-        hy = hit[k, 1]
-        hz = hit[k, 2]
-        out_iter[i] = iters[k]
-        out_rayhit[i, 0] = hx
-        out_rayhit[i, 1] = hy
-        out_rayhit[i, 2] = hz
-        conf = 0.0
-        hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
-        if on_screen[k]:
-            hix = int(hx)  # on screen: hx >= 0
-            hiy = int(hy)
-            if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
-                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
-                if s1 > sky_test:
-                    px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
-                    qx = px_ - vx
-                    qy = py_ - vy
-                    qz = pz_ - vz
-                    rx, ry, rz = rotate3(c2w, qx, qy, qz)
-                    back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry
-                            + normal[hiy, hix, 2] * rz) > 0.0
-                    s0 = pyr[hiy * width + hix]
-                    if (not back) and s0 > sky_test:
-                        # Thickness = how far the ray point lies behind the hit texel's surface,
-                        # measured along that surface's normal (its tangent plane through the
-                        # texel centre). FFX measures along the view ray, which at grazing angles
-                        # exceeds any thickness within one pixel and rejected valid floor hits
-                        # in stripes; the plane distance is what "thickness" means.
-                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
-                        hnx = normal[hiy, hix, 0]
-                        hny = normal[hiy, hix, 1]
-                        hnz = normal[hiy, hix, 2]
-                        mx, my, mz = rotate3(n_to_view, hnx, hny, hnz)
-                        if mx * mx + my * my + mz * mz > 0.25:
-                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
-                        else:  # no usable normal at the hit: distance to the texel's surface point
-                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
-                        c = 1.0 - smoothstep(0.0, thickness, dist)
-                        u = hx * inv_w
-                        v = hy * inv_h
-                        fx = _VIGNETTE * fh / fw
-                        fy = _VIGNETTE
-                        if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
-                            vig = 1.0  # inside the border: every smoothstep factor is 1
-                        else:
-                            vig = (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
-                                   * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
-                        conf = vig * c * c
-                        if conf > 0.0:
-                            hit_r = radiance[hiy, hix, 0]
-                            hit_g = radiance[hiy, hix, 1]
-                            hit_b = radiance[hiy, hix, 2]
-        # ---- shading: lerp(environment, hit, confidence) ----
-        er = ray_env[k, 0]
-        eg = ray_env[k, 1]
-        eb = ray_env[k, 2]
-        cr = er + (hit_r - er) * conf
-        cg = eg + (hit_g - eg) * conf
-        cb = eb + (hit_b - eb) * conf
-        # ray length to where the march stopped, depth clamped to the clip end
-        if ortho:
-            zs = min(max(hz, -clip_end), -1e-6)
+        origin = (rs.o[k, 0], rs.o[k, 1])
+        v = _unproject(view.proj, hiz.ortho, rs.o[k, 0], rs.o[k, 1], rs.o[k, 2], view.width, view.height)
+        end = (hits.end[k, 0], hits.end[k, 1], hits.end[k, 2])
+        out_iters[i] = hits.iters[k]
+        out_rayhit[i, 0] = end[0]
+        out_rayhit[i, 1] = end[1]
+        out_rayhit[i, 2] = end[2]
+        conf = _validate_hit(hiz, surf, view, par, origin, v, end) if hits.on_screen[k] else 0.0
+        # shading: lerp(environment, hit texel, confidence)
+        er = rs.env[k, 0]
+        eg = rs.env[k, 1]
+        eb = rs.env[k, 2]
+        if conf > 0.0:
+            hix = int(end[0])
+            hiy = int(end[1])
+            hr = np.float64(surf.radiance[hiy, hix, 0])
+            hg = np.float64(surf.radiance[hiy, hix, 1])
+            hb = np.float64(surf.radiance[hiy, hix, 2])
+            rgb = (er + (hr - er) * conf, eg + (hg - eg) * conf, eb + (hb - eb) * conf)
+            hit_px = (end[0], end[1])
         else:
-            zs = max(hz, 1.0 / clip_end)
-        tx_, ty_, tz_ = _unproject(proj, ortho, hx, hy, zs, fw, fh)
-        qx = tx_ - vx
-        qy = ty_ - vy
-        qz = tz_ - vz
-        rx, ry, rz = rotate3(c2w, qx, qy, qz)
-        length = math.sqrt(rx * rx + ry * ry + rz * rz)
-        if not (length < 3.0e38):
-            length = 0.0
-        hpx = hx if conf > 0.0 else np.nan
-        hpy = hy if conf > 0.0 else np.nan
+            rgb = (er + (0.0 - er) * conf, eg + (0.0 - eg) * conf, eb + (0.0 - eb) * conf)
+            hit_px = (np.nan, np.nan)
         confident += conf > 0.0
-        # write the pixel and its quad copies (each target has exactly one writer)
-        for c in range(4):
-            if c == 0:
-                tr, tc = row, col
-            elif c == 1:
-                if not copy_h[row, col]:
-                    continue
-                tr, tc = row, col ^ 1
-            elif c == 2:
-                if not copy_v[row, col]:
-                    continue
-                tr, tc = row ^ 1, col
-            else:
-                if not copy_d[row, col]:
-                    continue
-                tr, tc = row ^ 1, col ^ 1
-            out_rad[tr, tc, 0] = cr
-            out_rad[tr, tc, 1] = cg
-            out_rad[tr, tc, 2] = cb
-            out_len[tr, tc] = length
-            out_conf[tr, tc] = conf
-            out_hit[tr, tc, 0] = hpx
-            out_hit[tr, tc, 1] = hpy
+        _write_pixel_and_copies(surf, row, col, rgb, _ray_length(hiz, view, v, end), conf, hit_px, out)
     return confident
 
 
@@ -621,42 +694,35 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
     env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp).astype(np.float64)
     max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
-    ray_o = np.empty((n, 3), np.float64)
-    ray_d = np.empty((n, 3), np.float64)
-    ray_md = np.empty(n, np.int64)
-    ray_env = np.empty((n, 3), np.float32)
+    hiz = HiZ(pyramid.data, pyramid.offsets, int(pyramid.row_stride), float(pyramid.stack_rows), int(pyramid.levels),
+              bool(pyramid.orthographic), float(pyramid.sky_test_zm))
+    view = View(proj, n_to_view, c2w3, float(w), float(h), float(cam.clip_end))
+    par = TraceParams(int(cfg.most_detailed_mip), int(max_mip), int(cfg.max_traversal_iterations), float(MIRROR_ALPHA),
+                      float(cfg.depth_thickness))
+    surf = Surface(classification.alpha, frame.normal, frame.radiance, classification.copy_h, classification.copy_v,
+                   classification.copy_d)
+    rs = RaySetup(np.empty((n, 3), np.float64), np.empty((n, 3), np.float64), np.empty(n, np.int64),
+                  np.empty((n, 3), np.float32))
     t_setup = time.perf_counter()
-    _ray_setup_kernel(rays, pyramid.data, pyramid.offsets, pyramid.row_stride, classification.alpha,
-                      frame.normal, noise, proj, n_to_view, c2w3, bool(pyramid.orthographic), env,
-                      int(cfg.most_detailed_mip), int(max_mip), int(w), int(h), float(MIRROR_ALPHA),
-                      ray_o, ray_d, ray_md, ray_env)
+    _ray_setup_kernel(rays, hiz, view, surf, noise, env, par, rs)
     t_trav = time.perf_counter()
-    hit = np.empty((n, 3), np.float64)
-    iters = np.empty(n, np.int32)
-    on_screen = np.empty(n, np.bool_)
-    _traverse_kernel(ray_o, ray_d, ray_md, starts, pyramid.data, pyramid.row_stride, pyramid.stack_rows,
-                     int(max_mip), int(cfg.max_traversal_iterations), int(w), int(h), hit, iters, on_screen)
+    hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
+    _traverse_kernel(rs, starts, hiz, par, view, hits)
     t_valid = time.perf_counter()
-    out_iter = np.empty(n, np.int32)
-    out_rayhit = np.empty((n, 3), np.float32)
+    out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)
     slot[order] = np.arange(n, dtype=np.int64)
-    confident = _validate_kernel(rays_in, slot, ray_o, ray_env, hit, iters, on_screen, pyramid.data,
-                                 pyramid.offsets, pyramid.row_stride, pyramid.levels, frame.radiance,
-                                 frame.normal, proj, n_to_view, c2w3, bool(pyramid.orthographic),
-                                 float(pyramid.sky_test_zm), float(cam.clip_end), classification.copy_h,
-                                 classification.copy_v, classification.copy_d, float(cfg.depth_thickness),
-                                 int(w), int(h), out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit)
+    confident = _validate_kernel(rays_in, slot, rs, hits, hiz, surf, view, par, out)
     t_end = time.perf_counter()
     if debug:  # per-ray set-up back in ray_list order
-        dbg_o = np.empty_like(ray_o)
-        dbg_d = np.empty_like(ray_d)
-        dbg_o[order] = ray_o
-        dbg_d[order] = ray_d
+        dbg_o = np.empty_like(rs.o)
+        dbg_d = np.empty_like(rs.d)
+        dbg_o[order] = rs.o
+        dbg_d[order] = rs.d
     stats = {
         "rays": int(n),
-        "mean_iterations": float(out_iter.mean()) if n else 0.0,
-        "max_iterations_hit": int(np.count_nonzero(out_iter >= cfg.max_traversal_iterations)),
+        "mean_iterations": float(out.iters.mean()) if n else 0.0,
+        "max_iterations_hit": int(np.count_nonzero(out.iters >= cfg.max_traversal_iterations)),
         "confident_hits": int(confident),
         "seconds": time.perf_counter() - t0,
         # the three kernels' shares (ray setup + VNDF, Hi-Z traversal, validation + copies)
@@ -668,4 +734,4 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
         stats["ray_origin"] = dbg_o
         stats["ray_dir"] = dbg_d
     return TraceResult(radiance=out_rad, ray_length=out_len, confidence=out_conf, hit_pixel=out_hit,
-                       iterations=out_iter, stats=stats, ray_hit=out_rayhit)
+                       iterations=out.iters, stats=stats, ray_hit=out.rayhit)

@@ -119,7 +119,7 @@ def disk_table(noise):
     return np.ascontiguousarray(np.stack([r * np.cos(phi), r * np.sin(phi)], -1))
 
 
-@njit(cache=True, error_model="numpy", inline="always")
+@njit(cache=True, error_model="numpy", forceinline=True)
 def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
     """sample_reflection with the unit-disk point (p1, p2) of Heitz step 3 given."""
     vl = math.sqrt(vx * vx + vy * vy + vz * vz)

@@ -13,7 +13,8 @@ from core.passes.classify import classify_tiles
 from core.config import SSSRConfig
 from core.denoiser.blur import resolve_blur
 from core.denoiser.spatial import resolve_spatial
-from core.denoiser.temporal import TemporalHistory, resolve_temporal
+from core.denoiser.history import TemporalHistory
+from core.denoiser.temporal import resolve_temporal
 from tests.reference.denoiser import blur_reference, spatial_reference, temporal_reference
 
 W, H = 64, 36
@@ -131,7 +132,7 @@ def test_temporal_matches_reference(pair):
     ref, ref_var, ref_n, choice = temporal_reference(rad1, rl1, f1, c1, hist, CFG)
     act = c1.needs_denoiser
     # threshold decisions (F >= 0.9, texel cuts) may flip on a handful of pixels: the kernel's exp()
-    # is a float32 polynomial (denoise_common.exp2_neg); everything else must agree
+    # is a float32 polynomial (kernels/fast_math.exp2_neg); everything else must agree
     # the variance is stored as float16 (relative rounding <= 2^-11): compare within that too
     var_tol = 2e-4 + np.abs(ref_var) * 2.0 ** -11
     close = np.all(np.abs(out - ref) <= 2e-4 * (1 + np.abs(ref)), axis=-1) & (np.abs(var.astype(np.float32) - ref_var) <= var_tol)
@@ -254,7 +255,7 @@ def test_mirrors_pass_through_and_are_stored(pair):
 def test_float16_decoder_matches_numpy_on_every_pattern():
     """f16_to_f32 (the parallel float16 -> float32 decode of the Variance layer) on all 65536 bit
     patterns: signs, subnormals, Inf and NaN as NumPy decodes them."""
-    from core.denoiser.denoise_common import f16_to_f32
+    from core.kernels.float_codecs import f16_to_f32
     bits = np.arange(65536, dtype=np.uint16).reshape(256, 256)
     out = np.empty(bits.shape, np.float32)
     f16_to_f32(bits, out)
@@ -270,7 +271,7 @@ def test_float16_encoder_matches_numpy():
     neighbours either way), random values over the whole range, and the clamps (NaN and v <= 0 -> 0,
     v >= 65504 -> the largest finite half)."""
     from numba import njit
-    from core.denoiser.denoise_common import f16_code
+    from core.kernels.float_codecs import f16_code
 
     @njit(cache=False)
     def encode(vs, out):
@@ -306,7 +307,7 @@ def test_lane_log2_and_exp2_match_numpy():
     and the clamps: x <= 0, NaN and x < 1e-30 act as 1e-30, x >= 1 as 1; t <= 0 -> 1, NaN and
     t >= EXP2_RANGE -> 0."""
     from numba import njit
-    from core.denoiser.denoise_common import EXP2_RANGE, exp2_neg, neg_log2_unit
+    from core.kernels.fast_math import EXP2_RANGE, exp2_neg, neg_log2_unit
 
     @njit(cache=False)
     def both(xs, nl, ex):
@@ -387,7 +388,7 @@ def test_stack_arrays_take_only_compile_time_sizes():
     values; a run-time size must not type (it would be a dynamic allocation)."""
     from numba import carray, njit
     from numba.core.errors import TypingError
-    from core.denoiser.denoise_common import stack_f32, stack_f64
+    from core.kernels.lanes import stack_f32, stack_f64
 
     @njit
     def fixed(v):

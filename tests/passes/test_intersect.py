@@ -295,10 +295,10 @@ def test_trace_is_identical_whatever_the_thread_count():
 
 
 def _scalar_reference_trace(pyr, cls, cfg, res):
-    """hiz_traverse (one ray at a time, the readable loop) on every ray of a debug trace."""
+    """The one-ray march (tests/reference/hiz.py) on every ray of a debug trace."""
     from core.config import MIRROR_ALPHA
     from core.passes.depth_pyramid import MAX_TRAVERSAL_MIP
-    from core.passes.intersect import hiz_traverse
+    from tests.reference.hiz import hiz_traverse
     max_mip = min(MAX_TRAVERSAL_MIP, pyr.levels - 1)
     o, d = res.stats["ray_origin"], res.stats["ray_dir"]
     h, w = cls.alpha.shape
@@ -318,7 +318,7 @@ def _scalar_reference_trace(pyr, cls, cfg, res):
 @pytest.mark.parametrize("width, height, spq, iters, ortho", [(161, 97, 4, 128, False), (96, 54, 1, 7, False),
                                                                (5, 3, 4, 128, False), (90, 60, 2, 128, True)])
 def test_lane_traversal_is_identical_to_the_scalar_loop(width, height, spq, iters, ortho):
-    """The vectorised lanes (core/passes/intersect.py _traverse_kernel) against hiz_traverse, ray by ray:
+    """The vectorised lanes (core/passes/intersect.py _traverse_kernel) against the one-ray march, ray by ray:
     same end point and iteration count, bit for bit (odd sizes, a low iteration cap, orthographic)."""
     if ortho:
         from core.io.camera import Camera

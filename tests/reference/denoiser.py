@@ -10,11 +10,9 @@ import math
 
 import numpy as np
 
-from core.denoiser.blur import BLUR_LUMINANCE_K
-from core.denoiser.denoise_common import HALTON_OFFSETS, NOISE_MAX, SAMPLE_SCALE
-from core.denoiser.spatial import SPATIAL_GUIDE_K
-from core.denoiser.temporal import (DISOCCLUSION_DEPTH_WEIGHT, DISOCCLUSION_NORMAL_WEIGHT, DISOCCLUSION_THRESHOLD,
-                           NORMAL_SIMILARITY_THRESHOLD, ROUGHNESS_STOP, TEXEL_THRESHOLD)
+from core.denoiser.constants import (BLUR_LUMINANCE_K, DISOCCLUSION_DEPTH_WEIGHT, DISOCCLUSION_NORMAL_WEIGHT,
+                                     DISOCCLUSION_THRESHOLD, HALTON_OFFSETS, NOISE_MAX, NORMAL_SIMILARITY_THRESHOLD,
+                                     ROUGHNESS_STOP, SAMPLE_SCALE, SPATIAL_GUIDE_K, TEXEL_THRESHOLD)
 
 
 def _smoothstep(e0, e1, x):

@@ -190,7 +190,7 @@ def pixel_of_array(world_to_ndc_imath, points, width, height):
     return (ndc[..., 0] + 1) / 2 * width - 0.5, (1 - ndc[..., 1]) / 2 * height - 0.5
 
 
-@pytest.mark.skipif(importlib.util.find_spec("core.frame") is None, reason="core/io/frame.py not written yet")
+@pytest.mark.skipif(importlib.util.find_spec("core.io.frame") is None, reason="core/io/frame.py not written yet")
 def test_core_reader_sees_the_same_motion_and_camera(out_dir):
     from core.io.frame import read_frame
     scene = moving_camera_scene()

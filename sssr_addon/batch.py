@@ -163,9 +163,10 @@ def _say(quiet):
 
 def _get_scene(args):
     import bpy
-    from . import render_passes
+    from .scene.blend import open_blend
+    from .scene.errors import RenderSetupError
     if args.blend:
-        scene = render_passes.open_blend(args.blend)
+        scene = open_blend(args.blend)
         blend_path = str(Path(args.blend).resolve())
     elif bpy.data.filepath:
         scene = bpy.context.scene
@@ -176,7 +177,7 @@ def _get_scene(args):
     if args.scene:
         found = bpy.data.scenes.get(args.scene)
         if found is None:
-            raise render_passes.RenderSetupError(
+            raise RenderSetupError(
                 f"No scene named '{args.scene}' in {blend_path}; it has {', '.join(s.name for s in bpy.data.scenes)}.")
         scene = found
         if bpy.context.window is not None:
@@ -185,7 +186,8 @@ def _get_scene(args):
 
 
 def run(args) -> int:
-    from . import core_bridge, job as jobmod, render_passes
+    from . import core_bridge, job as jobmod
+    from .scene.export import expected_resolution
 
     log = _say(args.quiet)
     frames_given = parse_frames(args.frames) if args.frames else None  # checked before Blender loads
@@ -209,7 +211,7 @@ def run(args) -> int:
     job = jobmod.Job(scene, settings, log=log)
     t_start = time.perf_counter()
     job.prepare()
-    w, h = render_passes.expected_resolution(scene, resolution)
+    w, h = expected_resolution(scene, resolution)
     log(f"SSSR batch: scene '{scene.name}' frames {frames[0]}-{frames[-1]} ({len(frames)}), {w}x{h}, "
         f"preset {args.preset}, output {out}")
     for note in job.notes + list(job.plan.warnings):
@@ -340,7 +342,7 @@ def main(argv=None) -> int:
     except ValueError:  # not the main thread
         pass
     try:
-        from . import core_bridge, job as jobmod, render_passes
+        from . import core_bridge, job as jobmod
         errors = (UsageError,) + jobmod.user_errors()
     except ImportError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -2,7 +2,7 @@
 
 Layout of an output folder DIR::
 
-    DIR/passes/frame_NNNN.exr        the rendered multilayer pass EXRs (render_passes)
+    DIR/passes/frame_NNNN.exr        the rendered multilayer pass EXRs (scene.export)
     DIR/frame_NNNN.sssr.exr          core result: Reflection, Composite and the debug layers
     DIR/frame_NNNN.sssr.json         per-frame report (stage times, rays traced, ...)
     DIR/sssr-run.json                the settings the folder was made with (resume check)
@@ -30,7 +30,9 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from . import core_bridge
-from . import render_passes
+from .scene.errors import NothingToReflect, RenderSetupError
+from .scene.export import expected_resolution, render_frames
+from .scene.plan import inspect_scene
 
 RUN_FILE = "sssr-run.json"
 WORK_DIR = ".sssr-work"
@@ -77,7 +79,7 @@ def frame_name(frame: int) -> str:
 
 def user_errors() -> tuple:
     """Exception types whose message is a one-sentence user error."""
-    errors = (render_passes.RenderSetupError, core_bridge.DependencyError, JobError)
+    errors = (RenderSetupError, core_bridge.DependencyError, JobError)
     try:
         errors += (core_bridge.core_module("errors").SSSRError,)
     except core_bridge.DependencyError:
@@ -86,7 +88,7 @@ def user_errors() -> tuple:
 
 
 def remove_stale_temporaries(folder: Path) -> list[str]:
-    """Hidden temporary files left by a killed run (render_passes, core.exr and runner names)."""
+    """Hidden temporary files left by a killed run (scene.export, scene.exr, core.exr and runner names)."""
     removed = []
     if not folder.is_dir():
         return removed
@@ -133,10 +135,10 @@ class Job:
             raise JobError("No frames to render.")
         config = core_bridge.core_module("config")
         self.cfg = config.preset(self.s.preset, **self.s.overrides)
-        self.plan = render_passes.inspect_scene(self.scene, self.frames[0], self.frames[-1],
-                                                self.cfg.roughness_threshold)
+        self.plan = inspect_scene(self.scene, self.frames[0], self.frames[-1],
+                                  self.cfg.roughness_threshold)
         if not self.plan.needs_sssr:
-            raise render_passes.NothingToReflect(
+            raise NothingToReflect(
                 f"No material in scene '{self.scene.name}' is glossy enough to reflect (roughness below "
                 f"{self.cfg.roughness_threshold:.2f}): add a Principled or Glossy BSDF with low roughness.")
         if self.plan.engine_note != "Cycles":
@@ -173,7 +175,7 @@ class Job:
             "version": SIGNATURE_VERSION,
             "blend": blend,
             "scene": self.scene.name,
-            "resolution": list(render_passes.expected_resolution(self.scene, self.s.resolution)),
+            "resolution": list(expected_resolution(self.scene, self.s.resolution)),
             "samples": self.s.samples if self.s.samples is not None else int(self.scene.cycles.samples),
             "passes": list(self.plan.passes),
             "preset": self.s.preset,
@@ -196,8 +198,8 @@ class Job:
 
     def render_frame(self, frame: int) -> float:
         t0 = time.perf_counter()
-        render_passes.render_frames(self.scene, [frame], self.passes, plan=self.plan,
-                                    resolution=self.s.resolution, samples=self.s.samples)
+        render_frames(self.scene, [frame], self.passes, plan=self.plan,
+                      resolution=self.s.resolution, samples=self.s.samples)
         seconds = time.perf_counter() - t0
         rec = self.records[frame]
         rec.render_s = round(seconds, 3)

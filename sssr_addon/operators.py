@@ -1,6 +1,6 @@
 """Operators: Render SSSR for the current frame or the frame range.
 
-Both render the passes (render_passes), run the core through its one entry point
+Both render the passes (scene.export), run the core through its one entry point
 (``core.runner.run_files``, via ``job.Job``) and show the result: the chosen layer goes into the
 "SSSR Result" image (shown in any open Image Editor) and the result EXR into the "SSSR" compositor
 node group. ``execute`` runs synchronously (background mode, the bpy module, scripts); ``invoke``

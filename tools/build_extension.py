@@ -3,6 +3,7 @@
 Stages build/extension/ with:
   blender_manifest.toml          from the repository root
   __init__.py, operators.py, ... the add-on (sssr_addon/*.py) at the extension root
+  scene/                         its scene subpackage (sssr_addon/scene/, recursively)
   core/                          a vendored copy of the core (imported relatively by core_bridge)
   wheels/*.whl                   numba, llvmlite, OpenEXR for Blender's Python 3.11 (linux x86_64)
 then runs Blender's own ``blender_ext.py validate`` and ``build`` (found inside the bpy wheel) to
@@ -97,6 +98,13 @@ def stage(staging: Path, manifest: dict) -> None:
         shutil.copy2(src, staging / src.name)
     if (addon / "core").exists():
         raise BuildError("sssr_addon/core exists in the repository; remove it (the build vendors core/).")
+    # The add-on's subpackages (scene/), Python modules only, no caches.
+    for src in sorted(addon.glob("*/**/*.py")):
+        if "__pycache__" in src.parts:
+            continue
+        dst = staging / src.relative_to(addon)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
     # The core package with its subpackages: Python modules plus the study's data (preset
     # expectations) the panel shows; no caches.
     core = ROOT / "core"

@@ -7,7 +7,7 @@ Renders, for demo.blend (any .blend with --blend):
   to glossy rays (emitters and the world stay visible), is the light SSSR's Reflection stands for
   (docs/conventions.md, ../shared/reference/blender.md "Glossy");
 - **Cycles itself** at rising sample counts, the same split, each with its wall-clock render time;
-- the **SSSR passes** (render_passes.render_frames) at one or two sample counts, once.
+- the **SSSR passes** (sssr_addon.scene.export.render_frames) at one or two sample counts, once.
 Reference and curve renders use Filter Glossy 0 and no clamping (both bias the estimate) and a seed
 different from the curve's, so the N-spp renders are not the reference's own first samples.
 Everything is cached under ~/.cache/blender-sssr/reference/ keyed by the .blend's content hash,
@@ -60,8 +60,8 @@ def render_glossy_reference(scene, frame: int, resolution, samples: int, seed: i
     """(Glossy Direct + Glossy Indirect (H, W, 3) float32 with lamps glossy-invisible, seconds)."""
     import bpy
 
-    from sssr_addon import render_passes
-    stash = render_passes.SceneRestorer()
+    from sssr_addon.scene.setup import SceneRestorer, set_float_exr_output
+    stash = SceneRestorer()
     render = scene.render
     try:
         stash.set(render, "engine", "CYCLES")
@@ -78,7 +78,7 @@ def render_glossy_reference(scene, frame: int, resolution, samples: int, seed: i
         stash.set(render, "resolution_percentage", 100)
         for attr in ("use_border", "use_stamp", "use_compositing", "use_sequencer", "use_motion_blur"):
             stash.set(render, attr, False)
-        render_passes.set_float_exr_output(stash, render.image_settings)
+        set_float_exr_output(stash, render.image_settings)
         layer = scene.view_layers[0]
         for lay in scene.view_layers:
             stash.set(lay, "use", lay == layer)
@@ -118,7 +118,7 @@ def cached_glossy(scene, blend_hash, frame, resolution, samples, seed, log=print
 
 
 def cached_passes(scene, blend_hash, frames, resolution, samples, log=print):
-    from sssr_addon.render_passes import render_frames
+    from sssr_addon.scene.export import render_frames
     w, h = resolution
     folder = CACHE / f"passes_{blend_hash}_{w}x{h}_s{samples}_f{frames[0]}-{frames[-1]}"
     meta = folder / "seconds.json"
@@ -134,7 +134,7 @@ def cached_passes(scene, blend_hash, frames, resolution, samples, log=print):
 
 
 def build_manifest(blend=None, quick=False, log=print) -> dict:
-    from sssr_addon.render_passes import open_blend
+    from sssr_addon.scene.blend import open_blend
     p = QUICK if quick else FULL
     blend = Path(blend or ROOT / "demo.blend")
     bh = file_hash(blend)

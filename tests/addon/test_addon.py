@@ -176,7 +176,8 @@ def test_extension_builds_and_validates(built_zip):
     script = next((Path(sys.prefix) / "lib").glob(
         "python3*/site-packages/bpy/*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
     names = zipfile.ZipFile(built_zip).namelist()
-    for need in ("blender_manifest.toml", "__init__.py", "operators.py", "batch.py", "core/runner.py"):
+    for need in ("blender_manifest.toml", "__init__.py", "operators.py", "batch.py", "scene/export.py",
+                 "core/runner.py"):
         assert need in names, need
     assert sum(n.startswith("wheels/") and n.endswith(".whl") for n in names) == 3
     assert not any("__pycache__" in n for n in names)

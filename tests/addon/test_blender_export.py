@@ -21,7 +21,10 @@ OpenEXR = pytest.importorskip("OpenEXR")
 
 import tests.support.blender_scenes as bs  # noqa: E402
 from tests.support import ROOT  # noqa: E402
-from sssr_addon import render_passes as rp  # noqa: E402
+from sssr_addon.scene.blend import open_blend  # noqa: E402
+from sssr_addon.scene.errors import NothingToReflect, RenderSetupError  # noqa: E402
+from sssr_addon.scene.export import render_frames  # noqa: E402
+from sssr_addon.scene.plan import GLOSSY_SPLIT, inspect_scene  # noqa: E402
 
 SSSR_PASSES = {"Combined", "Depth", "Normal", "Roughness", "Glossy Color", "Glossy Indirect",
                "Glossy Direct"}
@@ -84,12 +87,12 @@ def floor_scene(width=64, height=36):
 
 def test_depth_normal_roughness_and_exact_passes_of_a_static_floor(out_dir):
     scene = floor_scene()
-    plan = rp.inspect_scene(scene)
+    plan = inspect_scene(scene)
     assert plan.needs_sssr and not plan.scene_moves
     assert "Vector" not in plan.passes and "nothing moves" in plan.pass_reasons["Vector"]
     assert set(plan.glossy_materials) == {"Const", "Gradient"}
 
-    [path] = rp.render_frames(scene, [1], out_dir)
+    [path] = render_frames(scene, [1], out_dir)
     passes, header, headers = read_exr(path)
     assert set(passes) == SSSR_PASSES  # exactly the planned passes, no Vector for a static shot
     assert all(a.dtype == np.float32 for a in passes.values())
@@ -116,7 +119,7 @@ def test_header_matches_camera_and_scene(out_dir):
     scene.render.resolution_percentage = 50
     camera = scene.camera
     camera.data.clip_start, camera.data.clip_end = 0.5, 200.0
-    [path] = rp.render_frames(scene, [1], out_dir)
+    [path] = render_frames(scene, [1], out_dir)
     passes, header, _ = read_exr(path)
     assert passes["Depth"].shape[:2] == (20, 40)
     assert tuple(header["sssrResolution"]) == (40, 20)
@@ -124,7 +127,7 @@ def test_header_matches_camera_and_scene(out_dir):
     assert np.allclose(header["sssrWorldColor"], (0.1, 0.2, 0.4), atol=1e-6)
     assert header["sssrFrame"] == 1 and header["sssrSceneMoves"] == 0
     assert header["sssrCameraType"] == "PERSP"
-    assert header["sssrGlossySplit"] == rp.GLOSSY_SPLIT
+    assert header["sssrGlossySplit"] == GLOSSY_SPLIT
     expected_view = np.array(camera.matrix_world.inverted(), dtype=np.float64)
     assert header["worldToCamera"].dtype == np.float32
     assert np.allclose(header["worldToCamera"], expected_view.T, atol=1e-5)  # Imath = transpose
@@ -142,7 +145,7 @@ def test_world_to_ndc_projects_a_known_point_onto_its_pixel(out_dir, camera_type
     centre = (0.7, 0.4, 1.1)
     bs.add_sphere(scene, "Dot", 0.12, centre, bs.emission("Dot", strength=1.0))
     bs.add_plane(scene, "Mirror", 0.5, (-3.0, 5.0, -4.0), material=bs.principled("Shiny", roughness=0.0))
-    [path] = rp.render_frames(scene, [1], out_dir)
+    [path] = render_frames(scene, [1], out_dir)
     passes, header, _ = read_exr(path)
     assert header["sssrCameraType"] == camera_type
     weight = passes["Combined"][..., 0].astype(np.float64)
@@ -163,9 +166,9 @@ def moving_camera_scene():
 
 def test_vector_points_to_where_each_surface_was_in_the_previous_frame(out_dir):
     scene = moving_camera_scene()
-    plan = rp.inspect_scene(scene)
+    plan = inspect_scene(scene)
     assert plan.camera_moves and "Vector" in plan.passes and "camera" in plan.pass_reasons["Vector"]
-    paths = rp.render_frames(scene, [1, 2], out_dir)
+    paths = render_frames(scene, [1, 2], out_dir)
     (_, header1, _), (passes2, header2, _) = read_exr(paths[0]), read_exr(paths[1])
     assert set(passes2) == SSSR_PASSES | {"Vector"}
     assert header2["sssrSceneMoves"] == 1 and header2["sssrFrame"] == 2
@@ -194,7 +197,7 @@ def pixel_of_array(world_to_ndc_imath, points, width, height):
 def test_core_reader_sees_the_same_motion_and_camera(out_dir):
     from core.io.frame import read_frame
     scene = moving_camera_scene()
-    paths = rp.render_frames(scene, [1, 2], out_dir)
+    paths = render_frames(scene, [1, 2], out_dir)
     frame = read_frame(paths[1])
     assert frame.motion is not None
     assert np.allclose(frame.motion[..., 0], 64 / 7.2, atol=1e-3)
@@ -213,10 +216,10 @@ def test_glossy_split_leaves_only_lamp_highlights_in_cycles_glossy(out_dir):
     bs.add_camera(scene, (0.0, -6.0, 2.0), (85.0, 0.0, 0.0))
     bs.add_plane(scene, "Mirror", 40, material=bs.principled("Mirror", roughness=0.0, metallic=1.0))
     wall = bs.add_plane(scene, "Wall", 3, (0.0, 4.0, 3.0), (90.0, 0.0, 0.0), bs.emission("Wall", strength=5.0))
-    plan = rp.inspect_scene(scene)
+    plan = inspect_scene(scene)
     assert plan.emissive_objects == ["Wall"] and plan.world_used
     assert plan.world_visible_fraction > 0  # the camera sees sky above the wall
-    [path] = rp.render_frames(scene, [1], out_dir)
+    [path] = render_frames(scene, [1], out_dir)
     passes, _, _ = read_exr(path)
     floor = np.isclose(passes["Normal"][..., 2], 1.0, atol=1e-3)
     assert floor.sum() > 100
@@ -227,7 +230,7 @@ def test_glossy_split_leaves_only_lamp_highlights_in_cycles_glossy(out_dir):
 
     lamp = bs.add_point_light(scene, (0.0, 6.0, 1.0), power=500.0)
     lamp.data.shadow_soft_size = 0.5  # big enough to cover pixels in the mirror
-    [path] = rp.render_frames(scene, [1], out_dir / "lamp")
+    [path] = render_frames(scene, [1], out_dir / "lamp")
     passes, _, _ = read_exr(path)
     assert passes["Glossy Direct"][floor].max() > 0.01  # the lamp's highlight stays Cycles'
 
@@ -238,10 +241,10 @@ def test_moving_object_alone_requests_vector():
     bs.keyframe_location(ball, [(1, (0.0, 0.0, 1.0)), (4, (2.0, 0.0, 1.0))])
     scene.frame_end = 4
     scene.frame_current = 3
-    plan = rp.inspect_scene(scene)
+    plan = inspect_scene(scene)
     assert not plan.camera_moves and plan.moving_objects == ["Ball"] and "Vector" in plan.passes
     assert scene.frame_current == 3  # inspection restores the frame
-    assert rp.inspect_scene(scene, 5, 9).moving_objects == []  # after the last key nothing moves
+    assert inspect_scene(scene, 5, 9).moving_objects == []  # after the last key nothing moves
 
 
 def test_diffuse_only_scene_requests_no_sssr_passes_and_renders_nothing(out_dir):
@@ -252,7 +255,7 @@ def test_diffuse_only_scene_requests_no_sssr_passes_and_renders_nothing(out_dir)
     bs.add_plane(scene, "NoSpec", 2, (-1.0, 0.0, 1.0),
                  material=bs.principled("NoSpecular", roughness=0.0, specular=0.0))
     bs.add_plane(scene, "Lamp", 1, (0.0, 2.0, 1.0), material=bs.emission("Glow"))
-    plan = rp.inspect_scene(scene, roughness_threshold=0.6)
+    plan = inspect_scene(scene, roughness_threshold=0.6)
     report = json.loads(json.dumps(plan.to_dict()))  # JSON-ready
     assert report["needs_sssr"] is False and report["passes"] == []
     assert "no material can reflect" in report["pass_reasons"]["(none)"]
@@ -260,8 +263,8 @@ def test_diffuse_only_scene_requests_no_sssr_passes_and_renders_nothing(out_dir)
     assert "diffuse only" in " ".join(report["non_glossy_materials"]["NoSpecular"])
     assert ">= threshold" in " ".join(report["non_glossy_materials"]["VeryRough"])
     assert report["world"]["used"] is False
-    with pytest.raises(rp.NothingToReflect, match="nothing to render"):
-        rp.render_frames(scene, [1], out_dir, plan=plan)
+    with pytest.raises(NothingToReflect, match="nothing to render"):
+        render_frames(scene, [1], out_dir, plan=plan)
     assert not out_dir.exists() or not any(out_dir.iterdir())
 
 
@@ -280,7 +283,7 @@ def test_metallic_glossy_and_textured_inputs_count_as_glossy():
                                        textured_metal.node_tree.nodes["Principled BSDF"].inputs["Metallic"])
     for i, m in enumerate([mat, textured_metal, bs.principled("Rough", roughness=0.9)]):
         bs.add_plane(scene, f"P{i}", 1, (i, 0.0, 0.0), material=m)
-    plan = rp.inspect_scene(scene, roughness_threshold=0.5)
+    plan = inspect_scene(scene, roughness_threshold=0.5)
     assert plan.glossy_materials == ["GlossyNode", "TexturedMetallic"]
     assert "metallic (textured)" in " ".join(plan.materials["TexturedMetallic"].reasons)
 
@@ -317,10 +320,10 @@ def test_roughness_aov_follows_mix_group_and_coat_lobes(out_dir):
     expected = {"Grouped": 0.2, "Mixed": 0.1, "Coated": 0.03}
     for x, mat in zip((-2.0, 0.0, 2.0), (grouped, mixed, coated)):
         bs.add_plane(scene, mat.name, 1.5, (x, 0.0, 0.0), material=mat)
-    plan = rp.inspect_scene(scene)
+    plan = inspect_scene(scene)
     assert plan.glossy_materials == sorted(expected)
     assert any("node group" in w for w in plan.warnings)
-    [path] = rp.render_frames(scene, [1], out_dir, plan=plan)
+    [path] = render_frames(scene, [1], out_dir, plan=plan)
     passes, header, _ = read_exr(path)
     rough = passes["Roughness"][..., 0]
     for x, name in zip((-2.0, 0.0, 2.0), ("Grouped", "Mixed", "Coated")):
@@ -376,11 +379,11 @@ def test_blend_file_and_scene_settings_are_untouched(tmp_path, out_dir):
     digest = hashlib.sha256(blend.read_bytes()).hexdigest()
     mtime = blend.stat().st_mtime_ns
 
-    scene = rp.open_blend(blend)
+    scene = open_blend(blend)
     before = snapshot(scene)
-    plan = rp.inspect_scene(scene)
+    plan = inspect_scene(scene)
     assert "switched to Cycles" in plan.engine_note and plan.emissive_objects == ["Glow"]
-    paths = rp.render_frames(scene, [1, 2], out_dir, plan=plan, resolution=(48, 27), samples=2)
+    paths = render_frames(scene, [1, 2], out_dir, plan=plan, resolution=(48, 27), samples=2)
     assert snapshot(scene) == before
     assert scene.view_layers.get("Other") is not None and second is not None
     assert hashlib.sha256(blend.read_bytes()).hexdigest() == digest
@@ -397,8 +400,8 @@ def test_blend_file_and_scene_settings_are_untouched(tmp_path, out_dir):
 def test_cancel_between_frames_keeps_only_finished_frames(out_dir):
     scene = moving_camera_scene()
     seen = []
-    paths = rp.render_frames(scene, [1, 2], out_dir, progress=lambda f, i, n, s: seen.append((f, i, n)),
-                             cancelled=lambda: len(seen) >= 1)
+    paths = render_frames(scene, [1, 2], out_dir, progress=lambda f, i, n, s: seen.append((f, i, n)),
+                          cancelled=lambda: len(seen) >= 1)
     assert [p.name for p in paths] == ["frame_0001.exr"] and seen == [(1, 0, 2)]
     assert sorted(p.name for p in out_dir.iterdir()) == ["frame_0001.exr"]
 
@@ -406,19 +409,19 @@ def test_cancel_between_frames_keeps_only_finished_frames(out_dir):
 def test_bad_inputs_get_one_sentence_errors(tmp_path):
     not_blend = tmp_path / "notes.blend"
     not_blend.write_text("hello")
-    with pytest.raises(rp.RenderSetupError, match="is not a .blend file"):
-        rp.open_blend(not_blend)
+    with pytest.raises(RenderSetupError, match="is not a .blend file"):
+        open_blend(not_blend)
     truncated = tmp_path / "cut.blend"
     truncated.write_bytes((ROOT / "demo.blend").read_bytes()[:5000])
-    with pytest.raises(rp.RenderSetupError, match="could not be opened by Blender"):
-        rp.open_blend(truncated)
-    with pytest.raises(rp.RenderSetupError, match="no such .blend"):
-        rp.open_blend(tmp_path / "missing.blend")
+    with pytest.raises(RenderSetupError, match="could not be opened by Blender"):
+        open_blend(truncated)
+    with pytest.raises(RenderSetupError, match="no such .blend"):
+        open_blend(tmp_path / "missing.blend")
     scene = bs.reset_scene()
     bs.add_plane(scene, "Floor", 20, material=bs.principled("Shiny", roughness=0.0))
-    with pytest.raises(rp.RenderSetupError, match="no active camera"):
-        rp.inspect_scene(scene)
+    with pytest.raises(RenderSetupError, match="no active camera"):
+        inspect_scene(scene)
     camera = bs.add_camera(scene, (0.0, 0.0, 10.0))
     camera.data.type = "PANO"
-    with pytest.raises(rp.RenderSetupError, match="panoramic"):
-        rp.render_frames(scene, [1], tmp_path / "out")
+    with pytest.raises(RenderSetupError, match="panoramic"):
+        render_frames(scene, [1], tmp_path / "out")

@@ -15,7 +15,7 @@ import tests.support.blender_scenes as bs  # noqa: E402
 from core.config import SSSRConfig  # noqa: E402
 from core.io.frame import read_frame  # noqa: E402
 from core.pipeline import run_frame  # noqa: E402
-from sssr_addon import render_passes  # noqa: E402
+from sssr_addon.scene.export import render_frames  # noqa: E402
 
 W, H = 64, 48
 
@@ -61,7 +61,7 @@ def erode(mask, r=1):
 def test_composite_matches_cycles_combined_where_the_reflection_is_on_screen(tmp_path):
     scene, floor, wall = mirror_and_emitter_scene()
     truth = render_combined(scene, tmp_path / "truth.exr")
-    paths = render_passes.render_frames(scene, [1], tmp_path / "passes")
+    paths = render_frames(scene, [1], tmp_path / "passes")
     frame = read_frame(paths[0])
     # The split did its job: the emitter's reflection is in neither glossy light pass.
     floor_px = frame.reflective & (frame.roughness < 0.01)

@@ -1,0 +1,84 @@
+"""The pass EXR as the core reads it: header attributes for the camera, and the rewrite that adds them.
+
+Blender writes the multilayer EXR; ``rewrite_exr`` reopens it with OpenEXR (imported lazily: the
+extension bundles it as a wheel), adds the header attributes of docs/conventions.md to every part
+(``frame_header``: the camera matrices, clip range, frame, resolution, world colour, glossy split,
+camera type and whether the scene moves), drops the parts Blender wrote that are not in the plan
+(user AOVs, light groups) so each EXR holds exactly the planned passes, and publishes the file
+under its final name by one atomic rename.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .errors import RenderSetupError
+from .plan import GLOSSY_SPLIT
+from .world import world_color
+
+
+def _matrix_rows(matrix):
+    return [[float(matrix[r][c]) for c in range(4)] for r in range(4)]
+
+
+def frame_header(scene, depsgraph, frame, width, height, scene_moves) -> dict:
+    """Header attributes of docs/conventions.md for the camera as evaluated in `depsgraph`.
+
+    Matrices are Imath row-vector form (transpose of Blender's column form), float32 4x4, which the
+    OpenEXR binding writes as M44f."""
+    import numpy as np
+    camera = scene.camera.evaluated_get(depsgraph)
+    view = camera.matrix_world.inverted()
+    projection = camera.calc_matrix_camera(depsgraph, x=width, y=height,
+                                           scale_x=scene.render.pixel_aspect_x,
+                                           scale_y=scene.render.pixel_aspect_y)
+    world_to_camera = np.array(_matrix_rows(view), dtype=np.float64)
+    world_to_ndc = np.array(_matrix_rows(projection), dtype=np.float64) @ world_to_camera
+    return {
+        "worldToCamera": np.ascontiguousarray(world_to_camera.T, dtype=np.float32),
+        "worldToNDC": np.ascontiguousarray(world_to_ndc.T, dtype=np.float32),
+        "sssrClipRange": (float(camera.data.clip_start), float(camera.data.clip_end)),
+        "sssrFrame": int(frame),
+        "sssrResolution": (int(width), int(height)),
+        "sssrWorldColor": tuple(float(c) for c in world_color(scene.world)),
+        "sssrGlossySplit": GLOSSY_SPLIT,
+        "sssrCameraType": str(camera.data.type),
+        "sssrSceneMoves": int(bool(scene_moves)),
+    }
+
+
+def _pass_of_part(part_name, layer_name):
+    prefix = layer_name + "."
+    return part_name[len(prefix):] if part_name.startswith(prefix) else part_name
+
+
+def rewrite_exr(blender_path: Path, final_path: Path, header: dict, keep_passes, layer_name):
+    """Add header attributes, drop unplanned parts, publish atomically (temp name + os.replace)."""
+    try:
+        import OpenEXR
+    except ImportError:
+        raise RenderSetupError("The OpenEXR Python module is missing; the extension must bundle it "
+                               "(blender_manifest.toml 'wheels').") from None
+    tmp_path = final_path.with_name(f".{final_path.stem}.header.tmp.exr")
+    try:
+        with OpenEXR.File(str(blender_path), separate_channels=True) as exr:
+            parts = [p for p in exr.parts if _pass_of_part(p.name(), layer_name) in keep_passes]
+            found = {_pass_of_part(p.name(), layer_name) for p in parts}
+            missing = [p for p in keep_passes if p not in found]
+            if missing:
+                raise RenderSetupError(f"Blender's EXR {blender_path.name} lacks pass(es) "
+                                       f"{', '.join(missing)}.")
+            for part in parts:
+                part.header.update(header)
+            OpenEXR.File(parts).write(str(tmp_path))
+        os.replace(tmp_path, final_path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def exr_size(path: Path) -> tuple[int, int]:
+    import OpenEXR
+    with OpenEXR.File(str(path), header_only=True) as exr:
+        (x0, y0), (x1, y1) = exr.parts[0].header["dataWindow"]
+    return int(x1 - x0 + 1), int(y1 - y0 + 1)

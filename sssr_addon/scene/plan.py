@@ -1,0 +1,211 @@
+"""The plan: what a scene needs for SSSR, decided without rendering.
+
+``inspect_scene(scene, frame_start=None, frame_end=None, roughness_threshold=DEFAULT_ROUGHNESS_THRESHOLD)
+-> ScenePlan`` checks the camera (perspective or orthographic), analyses the materials of every
+rendered object (materials), steps through the frame range for motion and sky (motion, world) and
+from that picks the passes to request, each with a reason: none when no material can reflect, the
+SSSR passes otherwise, plus Vector when anything moves. The world colour is the environment
+fallback whenever any material can reflect. If the engine is not Cycles, the plan says it is
+switched to Cycles for the render and back. ``ScenePlan.to_dict()`` is JSON-ready; the operators
+and the batch report it.
+
+The pass list, the Roughness AOV name and the glossy split name are part of the contract with the
+core (docs/conventions.md).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .errors import RenderSetupError
+from .materials import MaterialInfo, analyse_material
+from .motion import camera_state, deform_reason, differs, matrix_values
+from .objects import RENDERABLE_TYPES, render_view_layer, rendered_objects
+from .world import sky_fraction, world_color, world_color_textured
+
+# Same default and strict test (r < threshold) as core.config.SSSRConfig.roughness_threshold;
+# the batch passes the core's value, this only serves callers that give none.
+DEFAULT_ROUGHNESS_THRESHOLD = 0.45
+GLOSSY_SPLIT = "emitters-world-glossy-invisible"
+ROUGHNESS_AOV = "Roughness"
+
+SSSR_PASSES = ("Combined", "Depth", "Normal", ROUGHNESS_AOV,
+               "Glossy Color", "Glossy Indirect", "Glossy Direct")
+
+
+@dataclass
+class ScenePlan:
+    frame_start: int
+    frame_end: int
+    roughness_threshold: float
+    needs_sssr: bool
+    passes: list[str]
+    pass_reasons: dict[str, str]
+    materials: dict[str, MaterialInfo]
+    objects_without_material: list[str]
+    emissive_objects: list[str]
+    camera_moves: bool
+    moving_objects: list[str]
+    deforming_objects: dict[str, str]
+    world_color: tuple[float, float, float]
+    world_used: bool
+    world_reason: str
+    world_visible_fraction: float | None
+    engine_note: str
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def scene_moves(self) -> bool:
+        return self.camera_moves or bool(self.moving_objects) or bool(self.deforming_objects)
+
+    @property
+    def glossy_materials(self) -> list[str]:
+        return sorted(n for n, m in self.materials.items() if m.reflective)
+
+    def to_dict(self) -> dict:
+        return {
+            "frame_range": [self.frame_start, self.frame_end],
+            "roughness_threshold": self.roughness_threshold,
+            "needs_sssr": self.needs_sssr,
+            "passes": list(self.passes),
+            "pass_reasons": dict(self.pass_reasons),
+            "glossy_materials": {n: m.reasons for n, m in sorted(self.materials.items()) if m.reflective},
+            "non_glossy_materials": {n: m.reasons for n, m in sorted(self.materials.items())
+                                     if not m.reflective},
+            "objects_without_material": list(self.objects_without_material),
+            "emissive_objects": list(self.emissive_objects),
+            "scene_moves": self.scene_moves,
+            "camera_moves": self.camera_moves,
+            "moving_objects": list(self.moving_objects),
+            "deforming_objects": dict(self.deforming_objects),
+            "world": {"color": list(self.world_color), "used": self.world_used,
+                      "reason": self.world_reason,
+                      "visible_to_camera_fraction": self.world_visible_fraction},
+            "engine": self.engine_note,
+            "glossy_split": GLOSSY_SPLIT,
+            "warnings": list(self.warnings),
+        }
+
+
+def inspect_scene(scene, frame_start=None, frame_end=None,
+                  roughness_threshold=DEFAULT_ROUGHNESS_THRESHOLD) -> ScenePlan:
+    """Plan what to render for SSSR (see module doc). Steps through the frames (restored after)."""
+    frame_start = scene.frame_start if frame_start is None else int(frame_start)
+    frame_end = scene.frame_end if frame_end is None else int(frame_end)
+    if frame_end < frame_start:
+        raise RenderSetupError(f"Frame range {frame_start}..{frame_end} is empty.")
+    camera = scene.camera
+    if camera is None:
+        raise RenderSetupError(f"Scene '{scene.name}' has no active camera: set one "
+                               "(Scene properties > Camera) and try again.")
+    if camera.type != "CAMERA":
+        raise RenderSetupError(f"The active camera '{camera.name}' is not a camera object.")
+    if camera.data.type == "PANO":
+        raise RenderSetupError("SSSR needs a perspective or orthographic camera; "
+                               f"'{camera.name}' is panoramic.")
+    view_layer = render_view_layer(scene)
+    objects = rendered_objects(scene, view_layer)
+    warnings: list[str] = []
+
+    materials: dict[str, MaterialInfo] = {}
+    without_material: list[str] = []
+    emissive_objects: list[str] = []
+    for obj in objects:
+        if obj.type not in RENDERABLE_TYPES:
+            continue
+        slots = [s.material for s in obj.material_slots]
+        if not slots or any(m is None for m in slots):
+            without_material.append(obj.name)
+        emissive = False
+        for mat in slots:
+            if mat is None:
+                continue
+            if mat.name not in materials:
+                materials[mat.name] = analyse_material(mat, roughness_threshold)
+                if materials[mat.name].roughness_in_group:
+                    warnings.append(f"Material '{mat.name}': its glossy BSDF is inside a node group, "
+                                    "the Roughness AOV uses the BSDF's own roughness value.")
+                if mat.node_tree is None:
+                    warnings.append(f"Material '{mat.name}' has no node tree; its pixels get "
+                                    "no Roughness AOV.")
+            emissive |= materials[mat.name].emissive
+        if emissive:
+            emissive_objects.append(obj.name)
+    glossy = sorted(n for n, m in materials.items() if m.reflective)
+
+    # Motion: compare every frame with the first (evaluated matrices, camera projection).
+    original_frame, original_sub = scene.frame_current, scene.frame_subframe
+    movers = [o for o in objects if o.type in RENDERABLE_TYPES]  # lamps moving need no Vector
+    camera_moves = False
+    moving: set[str] = set()
+    sky_samples: list[float] = []
+    sample_frames = {frame_start, (frame_start + frame_end) // 2, frame_end}
+    try:
+        first_cam = first = None
+        for frame in range(frame_start, frame_end + 1):
+            scene.frame_set(frame)
+            depsgraph = view_layer.depsgraph
+            cam_state = camera_state(scene, camera, depsgraph)
+            states = {o.name: matrix_values(o, depsgraph) for o in movers}
+            if first is None:
+                first_cam, first = cam_state, states
+            else:
+                camera_moves |= differs(cam_state, first_cam)
+                moving.update(n for n, s in states.items() if differs(s, first[n]))
+            if frame in sample_frames:
+                sky_samples.append(sky_fraction(scene, camera.evaluated_get(depsgraph), depsgraph))
+    finally:
+        scene.frame_set(original_frame, subframe=original_sub)
+    deforming = {o.name: r for o in objects if o.type in RENDERABLE_TYPES
+                 for r in [deform_reason(o)] if r}
+
+    # World: the environment fallback whenever anything can reflect.
+    world = scene.world
+    colour = world_color(world)
+    if world is None:
+        visible = 0.0
+    elif scene.render.film_transparent or not world.cycles_visibility.camera:
+        visible = 0.0
+    else:
+        visible = max(sky_samples) if sky_samples else None
+    if not glossy:
+        world_used, world_reason = False, "no glossy material, so no reflection can miss into the sky"
+    elif world is None:
+        world_used, world_reason = True, "no world: reflections that miss fall back to black"
+    else:
+        world_used = True
+        world_reason = (f"glossy materials exist: rays that leave the screen fall back to the world "
+                        f"colour; camera sees the sky in ~{100 * (visible or 0):.0f}% of sample rays")
+        if world_color_textured(world):
+            warnings.append("The world Background colour is textured; the environment fallback uses "
+                            "its unlinked colour value as an approximation.")
+
+    engine = scene.render.engine
+    engine_note = ("Cycles" if engine == "CYCLES" else
+                   f"engine is {engine}: switched to Cycles for the SSSR render, then back")
+
+    moves = camera_moves or bool(moving) or bool(deforming)
+    if not glossy:
+        passes = []
+        pass_reasons = {"(none)": "no material can reflect within roughness threshold "
+                                  f"{roughness_threshold:.2f}: SSSR has nothing to do, nothing is rendered"}
+    else:
+        passes = list(SSSR_PASSES)
+        pass_reasons = {
+            "Combined": "the radiance SSSR reflects, and the base of the composite",
+            "Depth": "ray marching against the depth buffer",
+            "Normal": "reflection directions",
+            ROUGHNESS_AOV: "which pixels reflect and their GGX lobe (value AOV)",
+            "Glossy Color": "weights the reflection in the composite",
+            "Glossy Indirect": "the part of Cycles' reflection that SSSR replaces",
+            "Glossy Direct": "lamp highlights, kept from Cycles",
+        }
+        if moves:
+            what = (["camera"] if camera_moves else []) + sorted(moving) + sorted(deforming)
+            passes.append("Vector")
+            pass_reasons["Vector"] = "temporal reprojection: moves in frame range: " + ", ".join(what)
+        else:
+            pass_reasons["Vector"] = "not requested: nothing moves in the frame range"
+    return ScenePlan(frame_start, frame_end, float(roughness_threshold), bool(glossy), passes,
+                     pass_reasons, materials, without_material, emissive_objects, camera_moves,
+                     sorted(moving), deforming, colour, world_used, world_reason, visible,
+                     engine_note, warnings)

@@ -31,7 +31,8 @@ def _functions():
 
 
 def _is_kernel(node) -> bool:
-    return any("njit" in ast.unparse(d) or "intrinsic" in ast.unparse(d) for d in node.decorator_list)
+    """Compiled by Numba: @njit, core/kernels/jit.py's @helper / @inlined, or an @intrinsic."""
+    return any(ast.unparse(d).split("(")[0] in ("njit", "helper", "inlined", "intrinsic") for d in node.decorator_list)
 
 
 def test_every_function_is_under_100_lines():
@@ -49,7 +50,8 @@ def test_no_kernel_takes_more_than_12_parameters():
 def test_kernels_are_found():
     """The two checks above see the kernels at all (they would pass vacuously otherwise)."""
     kernels = {n.name for _, n in _functions() if _is_kernel(n)}
-    assert {"_temporal_kernel", "_spatial_kernel", "_blur_kernel", "_validate_kernel", "_classify_kernel"} <= kernels
+    assert {"_temporal_kernel", "_spatial_kernel", "_blur_kernel", "_validate_kernel", "_classify_kernel",
+            "_row_reproject", "_texel", "f32_bits"} <= kernels
 
 
 def test_no_ir_level_inlining():

@@ -44,6 +44,7 @@ from ..config import SSSRConfig
 from ..kernels.fast_math import (F32_ONE, F32_THREE, F32_TWO, F32_ZERO, FMA_ONLY, LOG2E, exp2_neg, lobe_scale,
                                  luminance)
 from ..kernels.float_codecs import f16_value
+from ..kernels.jit import helper, inlined
 from ..kernels.lanes import LANES
 from ..kernels.schedule import balanced_order
 from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
@@ -85,7 +86,7 @@ class BandPlanes(NamedTuple):
     ly0: int
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _band_planes(rad, y0, y1, xa, xb):
     """The radiance and luminance of rows y0 - 2 .. y1 + 2 (clipped to the image) over columns
     xa .. xb as contiguous planes: the taps then load with unit stride, which LLVM vectorises
@@ -108,7 +109,7 @@ def _band_planes(rad, y0, y1, xa, xb):
     return pl
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _centre_lanes(inp, par, pl, y, xa, n, st, acc):
     """The lane state of the chunk's n pixels xa .. xa + n - 1 of row y: the centre's roughness,
     lobe scale, luminance and luminance-stop width, and the centre as the first term of the sums
@@ -134,7 +135,7 @@ def _centre_lanes(inp, par, pl, y, xa, n, st, acc):
         acc[_O_W + i] = wc
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _tap_lanes(inp, stop, pl, tap, st, acc, wts):
     """One tap for lanes i0 .. i1 - 1 of a chunk. tap = (qy, xa + di, i0, i1, binomial weight);
     stop = (s_min, s_max, 1 / (s_max - s_min) or 0 for a step) in float32. Float32 weights (8
@@ -174,7 +175,7 @@ def _tap_lanes(inp, stop, pl, tap, st, acc, wts):
         acc[_O_W + i] += wq
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _write_lanes(needs, y, xa, n, acc, out):
     """The weighted means of the chunk's denoised pixels into out."""
     for i in range(np.uint64(n)):
@@ -186,7 +187,7 @@ def _write_lanes(needs, y, xa, n, acc, out):
             out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
 
 
-@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+@helper(fastmath=FMA_ONLY)
 def _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out):
     """The 5x5 blur of the chunk's n pixels xa .. xa + n - 1 of row y: the centre, the 24 taps
     outer and the pixels inner, the means. lanes = (st, acc, wts), the lane state."""
@@ -209,7 +210,7 @@ def _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out):
     _write_lanes(inp.needs, y, xa, n, acc, out)
 
 
-@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+@helper(fastmath=FMA_ONLY)
 def _blur_band(ty, inp, par, out):
     """Tile row ty: pass-through, then every denoised pixel of its runs of flagged tiles, LANES
     pixels at a time. Returns the pixels done."""

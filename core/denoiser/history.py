@@ -11,11 +11,11 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-from numba import njit
 
 from ..io.camera import Camera
 from ..kernels.fast_math import F32_ONE, F32_ZERO, hi, lo
 from ..kernels.float_codecs import decode_bf16
+from ..kernels.jit import inlined
 from .constants import SAMPLE_SCALE
 
 _UNIT11 = np.float32(2.0 / 2047.0)
@@ -69,7 +69,7 @@ def history_usable(history: Optional[TemporalHistory], h: int, w: int) -> Option
     return None
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def unpack_nr(b):
     """uint32 -> (nx, ny, nz, roughness) in float32 (pack_nr; NumPy twin:
     decode_normal_roughness). The octahedral fold is selected, not branched to, so the
@@ -88,7 +88,7 @@ def unpack_nr(b):
     return u * inv, v * inv, z * inv, r
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def pack_nr(nx, ny, nz, r):
     """(normal, roughness) -> uint32: octahedral normal 11 + 11 bits, roughness 10 bits (unpack_nr).
     Branch-free (selects), so the guide pass vectorises; no normal (sky, sanitised) stores +z."""

@@ -64,6 +64,7 @@ from ..buffers import TILE, Classification
 from ..config import SSSRConfig
 from ..kernels.fast_math import FMA_ONLY, LOG2E, exp2_neg, lobe_scale, luminance, neg_log2_unit
 from ..kernels.float_codecs import f16_value
+from ..kernels.jit import helper, inlined
 from ..kernels.lanes import LANES, stack_f32, stack_f64
 from ..kernels.schedule import balanced_order
 from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
@@ -155,7 +156,7 @@ class PlaneLayout(NamedTuple):
     hw: int
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _fill_planes(planes, inp, lay, xa, xb, use_guide):
     """planes[c, (parity * nrow + row - ry0) * hw + (x - parity) // 2 + HP] for the rows of lay and
     cols xa .. xb (PAD outside the image allowed): normal, depth, guide luminance and radiance of
@@ -181,7 +182,7 @@ def _fill_planes(planes, inp, lay, xa, xb, use_guide):
                 planes[_R_GUIDE, k] = np.float32(-1.0)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _centre_lanes(inp, par, planes, cb, y, ja, n, px, st, acc):
     """The lane state of the chunk's n pixels x = 2 (ja + i) + px of row y (plane entries from
     cb): the centre's normal, depth, depth and guide stop widths, lobe scale, and the centre
@@ -211,7 +212,7 @@ def _centre_lanes(inp, par, planes, cb, y, ja, n, px, st, acc):
         acc[_O_W + i] = 1.0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _tap_lanes(planes, qb, n, nsig32, st, acc, wts):
     """One tap for the chunk's n lanes, its plane entries from qb: float32 weights (8 vector
     lanes), then their float64 products added to the sums."""
@@ -240,7 +241,7 @@ def _tap_lanes(planes, qb, n, nsig32, st, acc, wts):
         acc[_O_W + i] += wq
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _write_lanes(needs, y, ja, n, px, acc, out):
     """The weighted means of the chunk's denoised pixels into out."""
     for i in range(np.uint64(n)):
@@ -254,7 +255,7 @@ def _write_lanes(needs, y, ja, n, px, acc, out):
             out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
 
 
-@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+@helper(fastmath=FMA_ONLY)
 def _spatial_band(ty, inp, par, out):
     """Tile row ty: pass-through, then every denoised pixel of its runs of flagged tiles, one
     column parity (one mirror pattern) and LANES pixels at a time. Returns the pixels done."""

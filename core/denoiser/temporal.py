@@ -97,6 +97,7 @@ from ..io.camera import pixel_ray, rotate3
 from ..kernels.fast_math import (F32_ONE, F32_THREE, F32_TWO, F32_ZERO, FMA_ONLY, LOG2E, exp2_neg, exp_neg, hi,
                                  lo, luminance)
 from ..kernels.float_codecs import bf16_bits, bf16_value32, f16_bits, f16_code, f16_value32
+from ..kernels.jit import helper, inlined
 from ..kernels.lanes import LANES, stack_f64
 from ..kernels.schedule import balanced_order
 from ..kernels.tiles import check_tiles, f32c
@@ -108,7 +109,7 @@ from .history import TemporalHistory, history_usable, pack_nr, unpack_nr
 
 
 # ---- small matrix helpers (float64 scalars) ---------------------------------------------------
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _xform(m, x, y, z):
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z + m[0, 3],
             m[1, 0] * x + m[1, 1] * y + m[1, 2] * z + m[1, 3],
@@ -205,7 +206,7 @@ _Q_SIZE = _Q_CHANNELS * SLOTS
 _HIT = np.uint64(LANES)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _expected_depth(pproj, px, py, ok, pv, nv, w, h, fin, j):
     """Fetch slot j's inputs for history position (px, py): the position (0.5, 0.5 where not ok, so
     the texel indices stay defined), the depth z_e the history should have there (the previous
@@ -233,7 +234,7 @@ def _expected_depth(pproj, px, py, ok, pv, nv, w, h, fin, j):
     fin[_P_OK + j] = 1.0 if good else 0.0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _reproject_lanes(kn, pin, y, hit_rough, cams, w, h, fin):
     """Steps 1 and 2's geometry for the chunk's kn pixels of row y (their inputs in pin): both
     history positions of each pixel and the depth each should find there, into fin.
@@ -293,7 +294,7 @@ _INV_SS32 = np.float32(INV_SAMPLE_SCALE)
 _MIN_W32 = np.float32(1e-3)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _texel(hist, w, h, qx, qy, bw, ok, nw, r, z_e, inv_ze):
     """One bilinear texel of a fetch, in float32: its weight and the weighted (e, g, R, G, B, samples,
     noise, similarity, roughness), weight 0 where the texel is outside, has no history or fails the
@@ -322,13 +323,13 @@ def _texel(hist, w, h, qx, qy, bw, ok, nw, r, z_e, inv_ze):
             a * (np.float32(s) * _INV_SS32), a * f16_value32(hist.nu[q]), a * sim, a * rq)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _add_texel(a, b):
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3], a[4] + b[4], a[5] + b[5], a[6] + b[6],
             a[7] + b[7], a[8] + b[8], a[9] + b[9])
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _fetch_lanes(base, kn, fin, fout, w, h, hist):
     """Step 2 for fetch slots base .. base + kn - 1 of fin: the bilinear, disocclusion-weighted
     fetch of HistoryIn hist, into fout; F is the weighted geometric mean of the accepted texels'
@@ -381,7 +382,7 @@ _C_TOUCHED, _C_HIT, _C_SURFACE, _C_REJECTED, _C_OFFSCREEN = range(5)
 
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _box3(rad, glossy, x, y, w, h):
     """Mean and std per channel over the glossy pixels of the 3x3 neighbourhood (centre glossy).
     Sums in float64 (np.float64: Numba's float() of a float32 stays float32, whose squares lose
@@ -419,7 +420,7 @@ def _box3(rad, glossy, x, y, w, h):
             np.sqrt(max(q2 * inv_c - m2 * m2, 0.0)))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _row_box3(rad, glossy, y, xa, xb, col, lane):
     """_box3 of the pixels xa .. xb - 1 of row y (xa - 1 and xb included where in the image), into
     their lane rows (the tail reads the reprojected ones): the glossy pixels' sums (r, g, b, their squares,
@@ -470,7 +471,7 @@ def _row_box3(rad, glossy, y, xa, xb, col, lane):
         lane[_L_T2, x] = np.sqrt(hi((col[5, xl] * fl + col[5, x] + col[5, xr] * fr) * inv_c - m2 * m2, 0.0))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _clip_ratio(p0, p1, p2, e0, e1, e2):
     """ClipAABB's scale: 1 / max |offset / extent| when > 1, else 1 (extents > 0); branch-free
     for the lane tail."""
@@ -478,7 +479,7 @@ def _clip_ratio(p0, p1, p2, e0, e1, e2):
     return 1.0 / ratio if ratio > 1.0 else 1.0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _nu_start(rad, glossy, x, y, w, h, lum_floor):
     """Noise estimate of a pixel without history: relative variance of its 3x3 luminance."""
     m0, m1, m2, e0, e1, e2 = _box3(rad, glossy, x, y, w, h)
@@ -498,7 +499,7 @@ class RowScratch(NamedTuple):
     hit_of: np.ndarray  # (LANES,) uint64: the pixel of each compacted hit fetch
 
 
-@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+@helper(fastmath=FMA_ONLY)
 def _row_prepare(y, ty, cur, par, out, sc):
     """The per-pixel pass of row y (tile row ty): every pixel's pass-through value and the new
     history's guide channels; denoised pixels without history start anew (n = 1, v = 1); the
@@ -539,7 +540,7 @@ def _row_prepare(y, ty, cur, par, out, sc):
     return nc, n_touched, n_rejected
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _gather_inputs(kn, k0, y, cur, par, cand, pin):
     """The chunk's per-pixel inputs into the lanes pin (stack: see kernels/lanes.stack_f64)."""
     for i in range(np.uint64(kn)):
@@ -555,7 +556,7 @@ def _gather_inputs(kn, k0, y, cur, par, cand, pin):
         pin[_I_MY + i] = cur.motion[y, x, 1] if par.has_motion else 0.0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _compact_hits(kn, fin, hit_of):
     """Move the fetchable hit positions to the front of the hit slots: slot _HIT + m gets pixel
     hit_of[m]'s (m <= i). Returns their count (a third of the pixels on the bench frame)."""
@@ -569,7 +570,7 @@ def _compact_hits(kn, fin, hit_of):
     return nh
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _choose(i, j, has_hit, fin, fout):
     """Step 3 for chunk pixel i (its hit fetch in slot j if has_hit): 1 = hit, 0 = surface,
     -1 = history rejected."""
@@ -584,7 +585,7 @@ def _choose(i, j, has_hit, fin, fout):
     return 0 if s_ok else -1
 
 
-@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+@helper(fastmath=FMA_ONLY)
 def _row_reproject(y, nc, cur, cams, hist, par, out, sc):
     """Steps 1-3 for row y's nc candidates (sc.cand), LANES at a time: reproject, fetch, choose.
     Reprojected pixels get their lane rows (sc.lane) and sc.taken; rejected ones start anew.
@@ -646,7 +647,7 @@ def _row_reproject(y, nc, cur, cams, hist, par, out, sc):
     return x_lo, x_hi, n_hit, n_surface, n_rejected, n_offscreen
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _tail_lanes(x, xe, par, lane, res):
     """Steps 4-7 for the reprojected pixels x .. xe - 1 of a row, as branch-free lanes: clip (the
     3x3 box for the change detector, the noise-widened box for the blend), accumulate, variance,
@@ -701,7 +702,7 @@ def _tail_lanes(x, xe, par, lane, res):
         res[_RES_NU, i] = f16_code(lo(k_nu + (lo(dd * dd, NOISE_MAX) - k_nu) * inv_n, NOISE_MAX))
 
 
-@njit(cache=True, error_model="numpy", fastmath=FMA_ONLY)
+@helper(fastmath=FMA_ONLY)
 def _row_tail(y, par, out, sc):
     """Steps 4-7 over each run of row y's reprojected pixels (_tail_lanes), then their results into
     the new history."""
@@ -726,7 +727,7 @@ def _row_tail(y, par, out, sc):
         x = xe
 
 
-@njit(cache=True, error_model="numpy")
+@helper()
 def _temporal_band(ty, cur, cams, hist, par, out):
     """Tile row ty, row by row: the per-pixel pass, steps 1-3 for the candidates, the 3x3 boxes of
     the reprojected pixels, steps 4-7. Returns its counters (_C_*)."""

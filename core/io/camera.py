@@ -13,12 +13,12 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from ..errors import SSSRInputError
+from ..kernels.jit import inlined
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def unproject_point(p, px, py, d, w, h):
     """Camera.unproject for one point, for Numba kernels: view-space (x, y, z) at continuous pixel
     coords (px, py) and view depth d, with p the view -> clip projection (column form)."""
@@ -38,7 +38,7 @@ def unproject_point(p, px, py, d, w, h):
     return (b0 * a11 - a01 * b1) * r, (a00 * b1 - b0 * a10) * r, z
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def pixel_ray(p, px, py, w, h):
     """The view ray through continuous pixel coords (px, py) as (ox, oy, oz, ex, ey, ez): its point
     at depth 0 and its change per unit of view depth, so unproject_point(p, px, py, d) =
@@ -63,7 +63,7 @@ def pixel_ray(p, px, py, w, h):
             (c0 * a11 - a01 * c1) * r, (a00 * c1 - c0 * a10) * r, -1.0)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def rotate3(m, x, y, z):
     """The 3x3 part of m applied to (x, y, z), for Numba kernels (directions, normals)."""
     return (m[0, 0] * x + m[0, 1] * y + m[0, 2] * z,

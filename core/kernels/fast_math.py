@@ -6,9 +6,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from .float_codecs import f32_bits, f32_from_bits
+from .jit import inlined
 
 # Fast-math flags of the denoiser kernels: only 'contract', which lets LLVM fuse a * b + c into one
 # fused multiply-add (a single rounding, so never less accurate, and it cannot turn finite values
@@ -18,7 +18,7 @@ from .float_codecs import f32_bits, f32_from_bits
 FMA_ONLY = {"contract"}
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def smoothstep(e0, e1, x):
     if e1 <= e0:
         return 1.0 if x >= e1 else 0.0
@@ -27,7 +27,7 @@ def smoothstep(e0, e1, x):
     return t * t * (3.0 - 2.0 * t)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def luminance(r, g, b):
     return 0.299 * r + 0.587 * g + 0.114 * b
 
@@ -49,7 +49,7 @@ EXP_LUT = np.exp(-np.arange(EXP_STEPS + 2, dtype=np.float64) / EXP_SCALE)
 EXP_LUT[-1] = 0.0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def exp_neg(e):
     """exp(-e) for e >= 0 (table); 0 beyond EXP_RANGE; exact 1 at 0."""
     if e <= 0.0:
@@ -62,7 +62,7 @@ def exp_neg(e):
     return EXP_LUT[i] + f * (EXP_LUT[i + 1] - EXP_LUT[i])
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def lobe_scale(r, r_full):
     """Neighbour weight scale min(1, (r / r_full)^2) = alpha / alpha_full; 1 when r_full = 0."""
     if r_full <= 0.0 or r >= r_full:
@@ -105,7 +105,7 @@ EXP2_RANGE = EXP_RANGE / math.log(2.0)  # exp2_neg's cut-off: 2^-t = exp(-EXP_RA
 _F32_EXP2_RANGE = np.float32(EXP2_RANGE)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def neg_log2_unit(x):
     """-log2(x) for float32 x in (0, 1] in float32, without a libm call, so lane loops vectorise;
     x is clamped to [1e-30, 1] (NaN and x <= 0 -> 1e-30, i.e. about 99.7). x = m 2^k with m in
@@ -126,7 +126,7 @@ def neg_log2_unit(x):
     return -(np.float32(k) + u * (c1 + u2 * (c3 + u2 * (c5 + u2 * (c7 + u2 * c9)))))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def exp2_neg(t):
     """2^-t for float32 t >= 0 in float32, without a table or libm call, so lane loops vectorise:
     t = k + f with k = round(t), 2^-k built from its bits and 2^-f (|f| <= 1/2) by a degree-7 Taylor
@@ -143,13 +143,13 @@ def exp2_neg(t):
 
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def lo(a, b):
     """min(a, b) as a select: Numba's min and max keep LLVM from vectorising a loop."""
     return a if a < b else b
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def hi(a, b):
     """max(a, b) as a select (see lo)."""
     return a if a > b else b

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange, types
 from numba.extending import intrinsic
+from .jit import inlined
 
 _F32_F16_SUB = np.float32(2.0 ** -24)  # float16's subnormal step
 
@@ -49,7 +50,7 @@ def f32_from_bits(typingctx, b):
     return types.float32(types.int32), codegen
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def f16_code(v):
     """float16 bit pattern of v >= 0 as an int64, rounded to nearest (halfway up); clamped to
     [0, 65504]; NaN -> 0. Without branches (every case is computed, then selected), so loops
@@ -62,13 +63,13 @@ def f16_code(v):
     return code if v > 0.0 else 0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def f16_bits(v):
     """f16_code(v) as the uint16 a float16 array's uint16 view stores."""
     return np.uint16(f16_code(v))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def f16_value32(b):
     """Value of a float16 bit pattern as float32 (finite patterns as f16_bits writes them; the sign
     bit is ignored; every float16 is exact in float32). Normal patterns by moving the exponent and
@@ -81,13 +82,13 @@ def f16_value32(b):
     return nrm if x >= np.int32(0x400) else sub
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def f16_value(b):
     """f16_value32(b) as float64 (exact)."""
     return np.float64(f16_value32(b))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def bf16_bits(b):
     """bfloat16 bits (uint16) of a float32 given by its uint32 bit pattern b, rounded to nearest even
     (Inf and NaN patterns are truncated, so they stay Inf and NaN)."""
@@ -96,14 +97,14 @@ def bf16_bits(b):
     return np.uint16((b >> np.uint32(16)) if special else rounded)  # selected: loops vectorise
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def bf16_value32(b):
     """Value of a bfloat16 bit pattern (bf16_bits) as float32: its bits are the top half of a
     float32's, so a shift and a bitcast (exact for every pattern; no table or branch)."""
     return f32_from_bits(np.int32(np.uint32(b) << np.uint32(16)))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def bf16_value(b):
     """bf16_value32(b) as float64 (exact)."""
     return np.float64(bf16_value32(b))

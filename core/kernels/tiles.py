@@ -2,11 +2,11 @@
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from ..buffers import TILE
+from .jit import inlined
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def copy_rows(src, dst, y0, y1):
     """dst[y0:y1] = src[y0:y1] for (H, W, 3) images: a band's pass-through before its
     denoised pixels are overwritten."""
@@ -17,7 +17,7 @@ def copy_rows(src, dst, y0, y1):
             dst[y, x, 2] = src[y, x, 2]
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def band_tile_span(tiles, ty):
     """(first, last) flagged tile of tile row ty; last = -1 when none is flagged."""
     lo = tiles.shape[1]
@@ -29,7 +29,7 @@ def band_tile_span(tiles, ty):
     return lo, hi
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def next_tile_run(tiles, ty, tx, tx_hi):
     """(start, end) of the first run of flagged tiles of row ty at or after tx, end exclusive;
     start > tx_hi when there is none up to tx_hi."""

@@ -24,6 +24,7 @@ from numba import njit, prange
 
 from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SSSRConfig
+from ..kernels.jit import inlined
 
 
 def _pad_even(a: np.ndarray) -> np.ndarray:
@@ -174,7 +175,7 @@ class ClassifyOut(NamedTuple):
     var_count: np.ndarray
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _quad_flags(inp, par, qy, qx, out, g, nd, ins):
     """Glossy (g), needs-denoiser (nd) and inside-the-image (ins) flags of quad (qy, qx), pixel
     k = 2 * (y & 1) + (x & 1); writes alpha."""
@@ -196,7 +197,7 @@ def _quad_flags(inp, par, qy, qx, out, g, nd, ins):
             nd[k] = g[k] and not (a < par.mirror_alpha)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _quad_base(spq, g, nd, base):
     """The quad's base pixels (with the fallback described in the module doc)."""
     for k in range(4):
@@ -217,7 +218,7 @@ def _quad_base(spq, g, nd, base):
             base[3] = True
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _quad_rays(inp, par, qy, qx, g, nd, base, ray):
     """Which pixels of the quad trace: base pixels and mirrors, plus variance-guided extra rays.
     Returns the number of extra rays."""
@@ -232,7 +233,7 @@ def _quad_rays(inp, par, qy, qx, g, nd, base, ray):
     return extra
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out):
     """The quad's flags, copy flags and tile counters into out."""
     spq = par.spq

@@ -44,13 +44,14 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, prange
 
-from .blue_noise import blue_noise_for_frame
 from ..buffers import TraceResult
-from ..io.camera import rotate3, unproject_point
 from ..config import SSSRConfig
+from ..io.camera import rotate3, unproject_point
 from ..kernels.fast_math import smoothstep
-from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
+from ..kernels.jit import helper, inlined
 from ..kernels.schedule import balanced_block_starts, balanced_order
+from .blue_noise import blue_noise_for_frame
+from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
 from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
@@ -125,14 +126,14 @@ class TraceOut(NamedTuple):
     rayhit: np.ndarray  # (N, 3) float32 raw traversal end
 
 
-@njit(cache=True, error_model="numpy")
+@helper()
 def environment_radiance(env, dx, dy, dz):
     """World light along world direction d. Constant world colour for now (the one place an
     equirectangular lookup slots in)."""
     return env[0], env[1], env[2]
 
 
-@njit(cache=True, error_model="numpy")
+@helper()
 def _project(proj, ortho, x, y, z, width, height):
     """View point -> (px, py, zm). Caller guarantees clip w > 0."""
     cx = proj[0, 0] * x + proj[0, 1] * y + proj[0, 2] * z + proj[0, 3]
@@ -150,20 +151,20 @@ def _project(proj, ortho, x, y, z, width, height):
 
 # Not forced inline: inlined into the set-up's compute loop it stops LLVM vectorising that loop
 # (measured); LLVM inlines it where that pays.
-@njit(cache=True, error_model="numpy")
+@helper()
 def _unproject(proj, ortho, px, py, zm, width, height):
     """(px, py, zm) -> view point: march depth back to view depth, then the shared solve."""
     d = -zm if ortho else 1.0 / max(zm, 1e-30)
     return unproject_point(proj, px, py, d, width, height)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _on_screen(px, py, width, height):
     """The march's screen test (False for NaN)."""
     return px >= 0.0 and px < width and py >= 0.0 and py < height
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _march_start(ox, oy, dx, dy, md):
     """FFX's set-up of a Hi-Z march at mip md: inverse direction, cell-boundary offsets, and the
     initial advance t to the boundary of the origin's cell (avoids the self-hit).
@@ -180,7 +181,7 @@ def _march_start(ox, oy, dx, dy, md):
     return ix, iy, offx, offy, fox, foy, min(tx, ty)
 
 
-@njit(cache=True, error_model="numpy")
+@helper()
 def _above_horizon(lx, ly, lz, nx, ny, nz):
     """Fold a reflected direction that points into the surface back above it (mirror it in the
     tangent plane). VNDF gives such directions for rough lobes at grazing views; FFX traces them
@@ -221,7 +222,7 @@ _C = _SETUP_CHUNK
 _SETUP_ROWS = 15
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _setup_gather(rays, k0, m, hiz, surf, noise, par, G, ray_md):
     """Chunk rays k0 .. k0 + m - 1 into G: origin, normal, alpha and noise (scalar: pixel loads);
     each ray's start mip into ray_md."""
@@ -245,7 +246,7 @@ def _setup_gather(rays, k0, m, hiz, surf, noise, par, G, ray_md):
         G[_G_P2 * _C + j] = noise[row & 127, col & 127, 1]
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _setup_compute(m, view, ortho, G):
     """Per ray of the chunk: the VNDF reflection, folded above the horizon; its screen-space
     direction with the end point kept in front of the camera; its world direction. Every branch
@@ -279,7 +280,7 @@ def _setup_compute(m, view, ortho, G):
         G[_G_GZ * _C + j] = gz
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _setup_scatter(k0, m, G, env, out):
     """The chunk's origins, directions and environment light into RaySetup out."""
     for j in range(m):
@@ -323,7 +324,7 @@ _L = TRAVERSAL_LANES
 _LANE_ROWS = 25
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _lane_start(S, j, k, rs):
     """Load ray k of RaySetup rs into lane j: the one-ray march's set-up (tests/reference/hiz.py)
     up to its first loop test. False when the ray has no screen direction (it then ends where it
@@ -370,7 +371,7 @@ def _lane_start(S, j, k, rs):
     return True
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _lane_end(S, j, k, it, on, hits):
     """Write out where ray k (in lane j) stopped, into Hits."""
     hits.end[k, 0] = S[_PX * _L + j]
@@ -380,7 +381,7 @@ def _lane_end(S, j, k, it, on, hits):
     hits.on_screen[k] = on
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _lane_fill(S, K, j, nxt, end, rs, fw, fh, hits):
     """Give lane j the next ray of the block range [nxt, end) that takes a first step; rays that end
     before it are written out at once. Returns the new nxt; K[j] = -1 when none is left."""
@@ -396,7 +397,7 @@ def _lane_fill(S, K, j, nxt, end, rs, fw, fh, hits):
     return nxt
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _step_texel_index(S, idx, stride, stack_rows, last):
     """Texel of every lane in the stacked pyramid (core/passes/depth_pyramid.py): row stack_rows (1 -
     2^-mip) + y / 2^mip. Idle lanes hold stale positions: the index is clamped into the buffer (a
@@ -411,14 +412,14 @@ def _step_texel_index(S, idx, stride, stack_rows, last):
         idx[j] = int(v)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _step_load(pyr, idx, S):
     """The texel loads, on their own: a loop with an indirect load cannot be vectorised."""
     for j in range(_L):
         S[_SV * _L + j] = pyr[idx[j]]
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _step_march(S, max_mip, max_iter, fw, fh):
     """The one-ray march's loop body and loop test (tests/reference/hiz.py) for every lane, without
     branches (selects only), so LLVM runs it as SIMD vectors; the cell size moves by exact factors
@@ -459,7 +460,7 @@ def _step_march(S, max_mip, max_iter, fw, fh):
         S[_LIVE * _L + j] = S[_LIVE * _L + j] if go_on else 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@helper()
 def _traverse_block(rs, nxt, end, hiz, par, fw, fh, hits):
     """Rays nxt .. end - 1 of RaySetup rs, TRAVERSAL_LANES at a time (the kernel's docstring)."""
     last = float(hiz.data.shape[0] - 1)
@@ -503,7 +504,7 @@ def _traverse_kernel(rs, block_starts, hiz, par, view, hits):
         _traverse_block(rs, block_starts[b], block_starts[b + 1], hiz, par, view.width, view.height, hits)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _thickness_stop(hiz, surf, view, thickness, hix, hiy, p):
     """1 - smoothstep(0, thickness, distance) for march point p (view space) at hit texel
     (hix, hiy); 0 when the texel is sky (the confidence is its square). The distance is how far p lies behind the hit texel's
@@ -523,7 +524,7 @@ def _thickness_stop(hiz, surf, view, thickness, hix, hiy, p):
     return 1.0 - smoothstep(0.0, thickness, dist)
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _vignette(hx, hy, fw, fh):
     """FFX's screen-edge fade: 1 inside a border of 5 % of the height on each side."""
     u = hx * (1.0 / fw)
@@ -536,7 +537,7 @@ def _vignette(hx, hy, fw, fh):
             * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _validate_hit(hiz, surf, view, par, origin, v, end):
     """FFX_SSSR_ValidateHit for a march from origin (px, py) with view point v that stopped at end
     (px, py, zm), on screen: 0 for a self-hit (within 2 pixels on both axes), a sky texel (mip 1,
@@ -557,7 +558,7 @@ def _validate_hit(hiz, surf, view, par, origin, v, end):
     return _vignette(hx, hy, view.width, view.height) * c * c
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _ray_length(hiz, view, v, end):
     """World distance from view point v to where the march stopped, its depth clamped to the clip
     end (a miss that reached the sky plane would report 1e10); 0 if not finite."""
@@ -572,7 +573,7 @@ def _ray_length(hiz, view, v, end):
     return length if length < 3.0e38 else 0.0
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def _write_pixel_and_copies(surf, row, col, rgb, length, conf, hit_px, out):
     """The ray's result into its pixel and the quad neighbours it copies to (each target has
     exactly one writer)."""

@@ -17,6 +17,7 @@ import numpy as np
 from numba import njit
 
 from ..config import MIRROR_ALPHA
+from ..kernels.jit import inlined
 
 _MIN_VZ = 1e-4
 
@@ -119,7 +120,7 @@ def disk_table(noise):
     return np.ascontiguousarray(np.stack([r * np.cos(phi), r * np.sin(phi)], -1))
 
 
-@njit(cache=True, error_model="numpy", forceinline=True)
+@inlined()
 def sample_reflection_disk(vx, vy, vz, nx, ny, nz, alpha, p1, p2):
     """sample_reflection with the unit-disk point (p1, p2) of Heitz step 3 given."""
     vl = math.sqrt(vx * vx + vy * vy + vz * vz)

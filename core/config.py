@@ -4,8 +4,9 @@
 default, its valid range and what it does in `field.metadata`; `describe()` prints them and `--set
 key=value` on the command line goes through `with_overrides`, which checks types and ranges.
 
-Defaults are FidelityFX's (reference: ../shared/reference/ffx_sssr.md section 8) unless the field's
-doc says why another value is better here.
+Defaults are FidelityFX's (the samples' and the SDK's default parameters; the version keys a field's
+doc cites, such as DN1.0 or SDK, are defined in docs/references.md) unless the field's doc says why
+another value is better here.
 """
 from __future__ import annotations
 
@@ -190,7 +191,7 @@ def describe() -> list[dict]:
 
 
 # Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 480x270,
-# candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261213-1158
+# candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261213-1428
 # (docs/accuracy.md; `python -m tools.study` re-derives them and writes their error band and time to
 # core/data/preset_expectations.json).
 PRESETS: dict[str, dict[str, Any]] = {

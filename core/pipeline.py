@@ -3,9 +3,10 @@
 `run_frame(frame, cfg, state)` is the single core entry point (the add-on and the CLI call it);
 `state` carries the temporal history explicitly from frame to frame and is never mutated.
 
-The plan decides per frame which stages the content calls for (issue 8): a frame with no glossy
-pixel traces nothing; mirrors only means no denoiser; the first frame, a camera cut or a disabled
-stage skip temporal work. Each stage appears in the report as ran / skipped with the reason.
+The plan decides per frame which stages the content calls for, so the cost follows the content
+(docs/performance.md, "Cost follows content"): a frame with no glossy pixel traces nothing; mirrors
+only means no denoiser; the first frame, a camera cut or a disabled stage skip temporal work. Each
+stage appears in the report as ran / skipped with the reason.
 """
 from __future__ import annotations
 
@@ -34,7 +35,7 @@ CUT_MOVE_FRACTION = 0.25
 @dataclass(frozen=True)
 class SequenceState:
     """What one frame hands to the next: the denoiser history and last frame's variance."""
-    history: object = None                 # core.temporal.TemporalHistory or None
+    history: object = None                 # core.denoiser.temporal.TemporalHistory or None
     variance: Optional[np.ndarray] = None  # (H, W) final temporal variance (feeds classification)
     frame_number: Optional[int] = None
     camera: object = None
@@ -79,7 +80,7 @@ def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
     if np.degrees(np.arccos(cosang)) > CUT_ANGLE_DEG:
         return f"camera cut: the view turned {np.degrees(np.arccos(cosang)):.0f} degrees"
     # median depth of a strided sample (every 4th pixel each way): a scale for the heuristic, for
-    # a sixteenth of the cost (a full-frame median took 8 ms a frame)
+    # a sixteenth of the cost (a full-frame median costs 8 ms a frame at 1920x1080)
     sub = frame.depth[::4, ::4]
     surf = sub[~frame.sky[::4, ::4]]
     if surf.size:
@@ -127,7 +128,8 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         else:
             from .denoiser import blur, spatial, temporal
             if cfg.spatial_enabled:
-                # Last frame's history lets the spatial kernel shrink as samples accumulate (DN1.2 idea).
+                # Last frame's history guides the spatial kernel's radiance edge stop (its noise estimate
+                # and sample counts; in the role of DN1.2's variance-scaled prefilter weight).
                 radiance, ray_length, _ = timer.run("spatial", spatial.resolve_spatial, radiance, ray_length,
                                                     frame, cls, cfg, pixels=n_denoise,
                                                     history=history if cfg.temporal_enabled else None)

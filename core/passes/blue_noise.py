@@ -2,10 +2,13 @@
 
 Origin: generated here by void-and-cluster (Ulichney 1993) on a 128x128 torus, Gaussian energy
 sigma 1.5, one independent rank map per channel (seeds 1 and 2). This substitutes for the Heitz
-2019 Sobol/scrambling tables FFX uses (ffx_sssr.md section 5: "any 128x128 2-D blue-noise tile plus
-the same golden-ratio rotation"). Simplification: phase 3 keeps filling the largest void instead of
-switching to minority-pixel clusters; the ranks are still a permutation of 0..N-1.
-Deterministic; generated once (~1 s) and cached as ~/.cache/blender-sssr/blue_noise_128_v1.npy.
+2019 Sobol, scrambling and ranking tables FFX uses (SSSR1.3 PrepareBlueNoiseTexture, SDK
+ffx_sssr_prepare_blue_noise_texture.h; version keys in docs/references.md): the sampler needs a
+128x128 2-D blue-noise tile and the same golden-ratio rotation, not those particular tables.
+Simplification: phase 3 keeps filling the largest void instead of switching to minority-pixel
+clusters; the ranks are still a permutation of 0..N-1.
+Deterministic; generated once (~1 s) and cached beside the kernel cache, by default as
+~/.cache/blender-sssr/blue_noise_128_v1.npy.
 Values u = (rank + 0.5) / 16384, so each channel is exactly uniform.
 """
 from __future__ import annotations

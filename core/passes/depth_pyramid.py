@@ -134,7 +134,7 @@ def stack_layout(h: int, w: int) -> tuple[list[int], list[int], np.ndarray, int,
 
 
 def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPyramid:
-    """Build the hierarchy from a core.frame.Frame (or a raw view-depth image + projection kind)."""
+    """Build the hierarchy from a core.io.frame.Frame (or a raw view-depth image + projection kind)."""
     if frame is not None:
         depth = frame.depth
         orthographic = bool(frame.camera.is_orthographic)

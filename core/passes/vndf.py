@@ -1,4 +1,5 @@
-"""GGX visible-normal sampling (Heitz 2018, JCGT 7(4)) and the FFX tangent frame (ffx_sssr.md s5).
+"""GGX visible-normal sampling (Heitz 2018, JCGT 7(4)) and the FFX tangent frame (SDK
+ffx_sssr_intersect.h SampleGGXVNDF; SSSR1.0 intersect.hlsl; keys in docs/references.md).
 
 Isotropic alpha = perceptual roughness^2. All vectors in view space. `sample_reflection_np` is the
 plain NumPy oracle used by the tests; `sample_reflection` is the scalar @njit form the trace kernel

@@ -1,5 +1,5 @@
 """Analytic scenes for tests and benchmarks: planes, boxes and spheres ray-cast per pixel in NumPy
-into a core.frame.Frame, with exact mirror-reflection ground truth.
+into a core.io.frame.Frame, with exact mirror-reflection ground truth.
 
 Scene model
 - Every object is a primitive in its own local space (Plane: z = 0 rectangle, normal +z; Box:

@@ -1,13 +1,16 @@
 """`python -m tools.bench`: median per-stage timings on 1920x1080 analytic frames (JIT warm).
 
-Prints, with the machine it ran on:
-- tracing (depth pyramid, classify, intersect) at 1 and 4 samples per quad (issue 3 bars:
+Prints, with the machine it ran on, each figure next to the project's target for it
+(docs/performance.md has the current numbers and what bounds each stage):
+- tracing (depth pyramid, classify, intersect) at 1 and 4 samples per quad (targets:
   classify + intersect <= 120 ms at 1 spq, <= 350 ms at 4 spq);
-- the denoiser (spatial, temporal, blur) and its memory per pixel (issue 4: <= 150 ms, <= 64 B/px);
+- the denoiser (spatial, temporal, blur) and its memory per pixel (targets: <= 150 ms, <= 64 B/px);
 - the whole chain, classification to composite, on frame 3 of a camera move (<= 400 ms);
-- the cost against the share of reflective pixels, 0/10/50/100 % (issue 8: cost follows content);
+- the cost against the share of reflective pixels, 0/10/50/100 % (the cost should follow the content);
 - a process start with the Numba cache warm (<= 3 s).
-Timings on a shared machine are noisy: each figure is a median, the load average is printed.
+Timings on a shared machine are noisy: each figure is a median, the load average is printed. To
+compare two versions of the core, use `python -m tools.ab_stages A B` (both in one process,
+interleaved), not two runs of this.
 """
 from __future__ import annotations
 

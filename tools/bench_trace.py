@@ -1,4 +1,5 @@
-"""Benchmark of the tracing passes on the demo-layout analytic frame (issue 3 speed bars).
+"""Benchmark of the tracing passes on the demo-layout analytic frame (the trace's speed targets:
+classify + intersect <= 120 ms at 1 sample per quad, <= 350 ms at 4, at 1920x1080).
 
 bench_trace() builds the frame with tools/analytic.py (outside the timings), warms the JIT, then
 reports median per-stage wall times over `repeats` runs.

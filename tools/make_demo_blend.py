@@ -1,4 +1,4 @@
-"""Generate demo.blend: the scene that exercises the whole SSSR pipeline (issue 2 item 5).
+"""Generate demo.blend: the scene that exercises the whole SSSR pipeline (`make demo` renders it).
 
     .venv/bin/python tools/make_demo_blend.py [OUTPUT.blend]     (default: demo.blend at the repo root)
 

@@ -1,4 +1,4 @@
-"""Accuracy study (issue 6): what each quality knob costs in time and buys in error.
+"""Accuracy study: what each quality knob costs in time and buys in error (docs/accuracy.md).
 
 Pure core (no bpy). Two kinds of ground truth:
 
@@ -389,7 +389,7 @@ def run_analytic(quick: bool = False, log=print) -> dict:
         resolutions, scenes = [], ["demo"]
     else:
         # 480x270: at 240x135 the knobs' costs differ by about a millisecond, within this machine's
-        # noise, and the presets came out in an arbitrary order.
+        # noise, and the presets come out in an arbitrary order.
         res, repeats, ref_samples = (480, 270), 3, 1024
         resolutions, scenes = [(120, 68), (240, 135), (480, 270)], ["demo", "mirror_wall"]
     w, h = res

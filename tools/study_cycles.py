@@ -1,11 +1,11 @@
-"""Cycles half of the accuracy study (issue 6), bpy side.
+"""Cycles half of the accuracy study (tools/study.py), bpy side.
 
     python -m tools.study_cycles --manifest OUT.json [--quick] [--blend demo.blend]
 
 Renders, for demo.blend (any .blend with --blend):
 - the **reference**: a high-sample render whose Glossy Direct + Glossy Indirect, with LAMPS invisible
   to glossy rays (emitters and the world stay visible), is the light SSSR's Reflection stands for
-  (docs/conventions.md, ../shared/reference/blender.md "Glossy");
+  (docs/conventions.md, "Who supplies which reflected light");
 - **Cycles itself** at rising sample counts, the same split, each with its wall-clock render time;
 - the **SSSR passes** (render_passes.render_frames) at one or two sample counts, once.
 Reference and curve renders use Filter Glossy 0 and no clamping (both bias the estimate) and a seed

@@ -1,4 +1,4 @@
-"""Issue 5: the extension builds, validates, installs and runs in bpy; the batch resumes exactly;
+"""The extension builds, validates, installs and runs in bpy; the batch resumes exactly;
 the operator's errors are one-line reports.
 
 Everything that imports bpy runs in a subprocess: the install test needs HOME pointed at a temporary

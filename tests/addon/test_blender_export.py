@@ -1,8 +1,9 @@
-"""Blender-side pass export (issue 2 item 2, issue 8 part 1): tiny Cycles renders of scenes built in code.
+"""Blender-side pass export (sssr_addon/render_passes.py): the planned passes, the header, motion
+vectors and the glossy split, checked on tiny Cycles renders of scenes built in code.
 
 Every render is 64x36..160x90 at 4 samples, so the file runs in well under a minute on 2 cores.
-The EXRs are read with OpenEXR directly (an independent check of docs/conventions.md); where
-core.frame exists, one more test reads them through it (the contract end to end).
+The EXRs are read with OpenEXR directly (an independent check of docs/conventions.md); one more test
+reads them through core/io/frame.py (the contract end to end).
 """
 
 from __future__ import annotations

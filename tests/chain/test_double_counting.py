@@ -1,4 +1,4 @@
-"""No double counting (issue 3): on a tiny Cycles scene lit only by emissive geometry and the world,
+"""No double counting: on a tiny Cycles scene lit only by emissive geometry and the world,
 with a mirror floor, SSSR's Composite matches Cycles' own Combined (an ordinary render, everything
 visible to glossy rays) wherever the reflected object is on screen.
 

@@ -1,25 +1,29 @@
-"""Issue 7: hard cases stay numerically stable. Each case runs every stage on its own and the whole
-chain (tests/support/hard_guarantees.py: finite, non-negative, within the convex-combination bound,
+"""Hard cases stay numerically stable. Each case runs every stage on its own and the whole chain
+(tests/support/hard_guarantees.py: finite, non-negative, within the convex-combination bound,
 classification sane, report JSON without NaN, written EXR finite).
 
-Cases that found a bug, and the fix (fixed in the shared mechanism, not per case):
-- sky everywhere / NaN normals with a non-zero Glossy Indirect: Composite subtracted it on pixels
-  SSSR is not responsible for. Fix (composite.py): only reflective pixels change; others keep Combined.
-- depth 1e-45, 1e-40, 1.17e-38 (denormals): the depth pyramid's 1/d overflowed to Inf. Fix
-  (frame.py sanitising rule): denormal depth counts as 0, i.e. sky.
-- radiance_clamp 3e38 with environment_intensity 1000: world colour x intensity overflowed float32
-  (Inf in intersect and Reflection), and at the default clamp exceeded it 1000-fold. Fix:
-  Frame.environment_light clamps it to radiance_clamp (pipeline); intersect clamps the same way
-  (commit e875e4b by its owner).
+Cases that need a guard, what goes wrong without it, and where the guard is (in the shared
+mechanism, not per case):
+- sky everywhere / NaN normals with a non-zero Glossy Indirect: Composite would subtract it on
+  pixels SSSR is not responsible for. composite.py changes only reflective pixels; others keep
+  Combined.
+- depth 1e-45, 1e-40, 1.17e-38 (denormals): the depth pyramid's 1/d overflows to Inf. The sanitising
+  rule (frame.py) counts denormal depth as 0, i.e. sky.
+- radiance_clamp 3e38 with environment_intensity 1000: world colour x intensity overflows float32
+  (Inf in intersect and Reflection), and at the default clamp exceeds it 1000-fold.
+  Frame.environment_light clamps it to radiance_clamp; the pipeline and intersect both take the
+  environment from it.
 - hypothesis, 13x4 frame at radiance_clamp 3e38: Reflection of rough pixels (Glossy Indirect +
-  environment) overflowed to Inf. Fix (composite.py): float64 sum saturated at the float32 maximum.
-- the same inputs in Composite (Combined + Color x (Reflection - Indirect)): overflow became Inf and
-  then 0, a black pixel (seen reading the code for the check "never darker where light is added").
-  Fix: float64, saturated at the float32 maximum.
-- float64 input beyond the float32 range (1e300): a RuntimeWarning from the cast in Frame.from_arrays
-  (an error under -W error). Fix: cast under errstate; the value becomes +-Inf and is sanitised.
-- NaN, zero or singular camera matrices: Frame.from_arrays accepted them (the EXR reader did not),
-  every ray became NaN or numpy raised LinAlgError. Fix (camera.py): one Camera.check used by both.
+  environment) overflows float32 to Inf. composite.py sums in float64, saturated at the float32
+  maximum.
+- the same inputs in Composite (Combined + Color x (Reflection - Indirect)): a float32 overflow
+  becomes Inf and then 0, a black pixel where light is added. Also float64, saturated at the float32
+  maximum.
+- float64 input beyond the float32 range (1e300): the cast in Frame.from_arrays raises a
+  RuntimeWarning (an error under -W error). The cast runs under errstate; the value becomes +-Inf
+  and is sanitised.
+- NaN, zero or singular camera matrices: every ray becomes NaN or numpy raises LinAlgError.
+  Camera.check (camera.py) refuses them, for Frame.from_arrays as for the EXR reader.
 """
 from __future__ import annotations
 
@@ -138,7 +142,7 @@ def test_sky_everywhere_and_sky_nowhere():
     res, _ = check_frame(make_frame(10, 12, depth=1e10))
     assert res.report["rays_traced"] == 0 and not res.report["stages"]["intersect"]["ran"]
     assert np.all(res.layers["Reflection"] == 0)
-    # sky keeps Combined even where a Glossy Indirect pass holds light (found: it was subtracted)
+    # sky keeps Combined even where a Glossy Indirect pass holds light (it must not be subtracted)
     assert np.array_equal(res.layers["Composite"], make_frame(10, 12, depth=1e10).radiance)
     res, _ = check_frame(make_frame(10, 12, depth=4.0))  # a wall: every ray leaves the screen or self-hits
     assert res.report["glossy_pixels"] == 120
@@ -151,7 +155,7 @@ def test_depth_zero_negative_nonfinite_and_tiny(d):
     depth[3:6, 3:6] = d
     f = make_frame(9, 9, depth=depth)
     res, _ = check_frame(f)
-    # denormal depths are zero for the chain (found: 1/d overflowed to Inf in the depth pyramid)
+    # denormal depths are zero for the chain (1/d would overflow to Inf in the depth pyramid)
     assert f.sky[4, 4] == (not (np.finfo(np.float32).tiny <= np.float32(d) < 1e9))
 
 
@@ -419,10 +423,10 @@ def test_variance_history_with_nan_and_wrong_shape_is_harmless():
     check_frame(dataclasses.replace(f, frame_number=2), CFG, st2)
 
 
-# ---- found while writing these ------------------------------------------------------------------------
+# ---- environment, float64 input, cameras, whole sequences, files -----------------------------------------
 def test_environment_times_intensity_stays_within_the_radiance_clamp():
     """World colour x environment_intensity (up to 1000) is radiance too: clamped like every input,
-    so a miss never returns more than radiance_clamp (found: up to 6.5e7, and Inf at clamp 3e38)."""
+    so a miss never returns more than radiance_clamp (unclamped: up to 6.5e7, and Inf at clamp 3e38)."""
     for clamp, env in ((65504.0, (65504.0, 100.0, 0.0)), (3.0e38, (3.0e38, 1.0, 0.0))):
         cfg = CFG.with_overrides(environment_intensity=1000.0, radiance_clamp=clamp)
         rough = np.zeros((8, 8))
@@ -467,8 +471,8 @@ def test_inputs_that_cannot_be_honoured_get_one_sentence():
 
 
 def test_unusable_cameras_get_one_sentence_and_extreme_ones_work():
-    """A NaN, zero or singular camera is refused by Frame.from_arrays as by the EXR reader (found:
-    from_arrays accepted them and every ray became NaN); extreme but real cameras run."""
+    """A NaN, zero or singular camera is refused by Frame.from_arrays as by the EXR reader (if
+    accepted, every ray would be NaN); extreme but real cameras run."""
     from core.io.camera import Camera
     h, w = 6, 8
     c = camera(w, h)

@@ -1,4 +1,4 @@
-"""Issue 7, property-based half: hypothesis draws random hostile frames (sizes 1..24, depth mixes of
+"""Hard cases, property-based half: hypothesis draws random hostile frames (sizes 1..24, depth mixes of
 sky / tiny / huge / NaN, normals incl. zero and NaN, roughness in [-1, 2] plus NaN, radiance incl.
 0, huge, Inf, NaN, motion incl. NaN, every setting anywhere in its range) and every stage, a single frame and a
 2-frame sequence with history carried, must meet the guarantees of tests/support/hard_guarantees.py.
@@ -18,7 +18,7 @@ from core.config import SSSRConfig, describe
 from core.io.frame import Frame
 from tests.support.hard_guarantees import check_frame, check_sequence, ortho_camera
 
-# No shrink phase: each example runs the whole chain, and shrinking a failure took over 10 minutes;
+# No shrink phase: each example runs the whole chain, and shrinking a failure takes over 10 minutes;
 # derandomize makes the first failing example (printed by hypothesis) reproducible as it is.
 PHASES = (Phase.explicit, Phase.reuse, Phase.generate)
 PROPS = settings(derandomize=True, max_examples=40, deadline=None, phases=PHASES,

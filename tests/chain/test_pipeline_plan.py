@@ -1,4 +1,4 @@
-"""Issue 8, core half: the per-frame plan runs only the stages the content calls for, and says why."""
+"""The per-frame plan (core/pipeline.py) runs only the stages the content calls for, and says why."""
 import numpy as np
 import pytest
 

@@ -72,17 +72,19 @@ def _synthetic_errors():
 
 def test_static_error_falls_with_synthetic_noise():
     """Noise-dominated input (truth + roughness-dependent noise, one value per quad): the error
-    falls frame by frame and every frame beats the raw input (the issue's 0.5x target is the test
-    below)."""
+    falls frame by frame and every frame beats the raw input (the 0.5x convergence target is the
+    test below)."""
     errs, raw_errs = _synthetic_errors()
     assert errs[7] <= 0.7 * errs[0] and errs[7] < errs[3] < errs[0]
     assert all(e < r for e, r in zip(errs, raw_errs))
 
 
 def test_issue4_target_frame8_at_most_half_of_frame1():
-    """Issue 4: frame 8 RMSE <= 0.5 x frame 1's. Measured 0.489 (0.1046 -> 0.0511); it was 0.63 with
-    DN1.0's 3x3 clip box and the 1/n shrink of the spatial and blur weights (core/denoiser/temporal.py step 4,
-    core/denoiser/spatial.py, core/denoiser/blur.py say what replaced them)."""
+    """Convergence target on the static synthetic sequence at 1 sample per quad: frame 8 RMSE <= 0.5 x
+    frame 1's. Measured 0.489 (0.1046 -> 0.0511). DN1.0's 3x3 clip box with a max(0.1, 1/n) shrink of
+    the spatial and blur weights reaches 0.63 here; the noise-widened clip box and the history-guided
+    edge stops that meet the target are described in core/denoiser/temporal.py step 4,
+    core/denoiser/spatial.py and core/denoiser/blur.py."""
     errs, _ = _synthetic_errors()
     assert errs[7] <= 0.5 * errs[0]
 

@@ -343,8 +343,8 @@ def test_clip_box_std_of_a_smooth_area_matches_numpy():
     flat float32 area (0.3 +- 2.4e-5), where the variance E[x^2] - E[x]^2 cancels almost all of
     E[x^2]: both match NumPy's float64 std to 1e-6, on the top, middle and bottom rows (where
     _row_box3 selects the missing row out) and at the left and right edges. Non-glossy pixels hold
-    Inf and NaN, which must not leak in. (With Numba's float() of a float32, which stays float32,
-    the squares were rounded in float32 and the std read 0.)"""
+    Inf and NaN, which must not leak in. (Numba's float() of a float32 stays float32: squares
+    taken that way are rounded in float32 and the std reads 0, which this test catches.)"""
     from numba import njit
     from core.denoiser import temporal
 

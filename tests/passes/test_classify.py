@@ -133,7 +133,7 @@ def test_variance_guided_rays():
     c = classify_tiles(f, cfg, variance_history=var)
     assert c.needs_ray[1, 1] and not c.needs_ray[3, 2]
     assert c.variance_rays == 1 and c.ray_count == 16 + 1
-    # the base of that quad no longer copies diagonally to it
+    # the base of that quad does not copy diagonally to it (the pixel traces its own ray)
     assert not c.copy_d[0, 0] and c.copy_h[0, 0] and c.copy_v[0, 0]
     off = classify_tiles(f, cfg.with_overrides(variance_guided_tracing=False), variance_history=var)
     assert off.ray_count == 16 and off.variance_rays == 0

@@ -1,8 +1,9 @@
 """Plain Python/NumPy reference of the reflection denoiser stages (slow, obviously correct).
 
 Written from the rules in the docstrings of core/denoiser/spatial.py, core/denoiser/temporal.py and core/denoiser/blur.py, with
-the geometry done through core.camera.Camera methods instead of the kernels' inlined matrices and
-with exact exp() instead of the kernels' table. Only for small images.
+the geometry done through core.io.camera.Camera methods instead of the kernels' inlined matrices
+and with exact exp() instead of the kernels' table and polynomial approximations. Only for small
+images.
 """
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Checks of the numerical guarantees (README "Numerical guarantees", issue 7) on every stage.
+"""Checks of the numerical guarantees (README "Numerical guarantees") on every stage.
 
 `check_frame(frame, cfg, state)` runs each stage on its own (classify, depth pyramid, intersect,
 spatial, temporal, blur, composite) and then the whole chain through `run_frame`, and asserts:

@@ -1,4 +1,4 @@
-"""Accuracy study (issue 6): the reduced study runs and its table is well formed, time grows with
+"""Accuracy study (tools/study.py): the reduced study runs and its table is well formed, time grows with
 samples per quad, the analytic lobe reference converges to the exact mirror, presets lie on the front."""
 import json
 
@@ -43,8 +43,8 @@ def test_rays_grow_with_samples_per_quad(quick):
 
 def test_intersect_work_grows_with_samples_per_quad():
     """The study's time axis follows the work: more rays per quad, more Hi-Z steps traced. Counted
-    (rays, steps), not timed: a timed version of this test flaked on the shared machine (1 spq took
-    longer than 2 spq in one run); the times themselves are the bench's and the study's business."""
+    (rays, steps), not timed: on the shared machine a single timing of 1 spq can exceed one of 2 spq;
+    the times themselves are the bench's and the study's business."""
     from core.passes.classify import classify_tiles
     from core.passes.depth_pyramid import build_depth_pyramid
     from core.passes.intersect import intersect

@@ -342,7 +342,7 @@ def main(argv=None) -> int:
     except ValueError:  # not the main thread
         pass
     try:
-        from . import core_bridge, job as jobmod
+        from . import job as jobmod  # it imports core_bridge and the scene modules: a missing one surfaces here
         errors = (UsageError,) + jobmod.user_errors()
     except ImportError as e:
         print(f"error: {e}", file=sys.stderr)

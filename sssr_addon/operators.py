@@ -11,7 +11,6 @@ half-written file. Errors are one-line reports, never a traceback.
 import os
 import tempfile
 import threading
-import time
 import traceback
 from pathlib import Path
 

@@ -213,7 +213,7 @@ def cast(scene: Scene, ro, rd, tmin=_EPS_T):
 
 
 def _material_arrays(scene, hit):
-    obj, pl, n = hit["obj"], hit["p_local"], hit["n"]
+    obj, pl = hit["obj"], hit["p_local"]
     n_r = obj.shape[0]
     albedo = np.zeros((n_r, 3))
     emission = np.zeros((n_r, 3))

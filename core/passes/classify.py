@@ -1,4 +1,4 @@
-"""ClassifyTiles (SDK ffx_sssr_classify_tiles.h; ffx_sssr.md section 3), vectorised per pixel.
+"""ClassifyTiles (SDK ffx_sssr_classify_tiles.h), vectorised per pixel.
 
 Rules per pixel: glossy = reflective & roughness < cfg.roughness_threshold (perceptual; FFX tests
 alpha against 0.2, see the config doc); mirror = glossy & alpha < MIRROR_ALPHA; needs_denoiser =
@@ -12,7 +12,8 @@ pixel is not glossy, the first pixel needing the denoiser in raster order of the
 the base's quad row (spq 2) becomes the base. Every needs_denoiser pixel is then traced or copied.
 
 Ray list: (row, col) tile by tile (tiles in raster order), raster order inside each 8x8 tile, so
-consecutive rays touch neighbouring texels (performance.md: ray order is first-order).
+consecutive rays touch neighbouring texels (docs/performance.md: the traversal runs four times faster
+in raster order than in random order).
 tile_needs_denoiser: any pixel of the tile glossy (mirrors included), as the SDK's tile list.
 """
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Intersect pass (SDK ffx_sssr_intersect.h; ffx_sssr.md sections 4, 5): per ray in the ray list,
+"""Intersect pass (SDK ffx_sssr_intersect.h, ffx_sssr_common.h): per ray in the ray list,
 GGX VNDF direction from blue noise, Hi-Z traversal of the depth hierarchy, hit validation,
 environment fallback, then the quad copies. Three @njit(parallel) kernels, the SDK's one pass split
 where the work changes shape (a GPU backend keeps the one pass):

@@ -11,8 +11,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import math
-from pathlib import Path
 
 import numpy as np
 import pytest

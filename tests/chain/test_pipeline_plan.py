@@ -6,7 +6,7 @@ from core.io.camera import look_at_camera
 from core.config import SSSRConfig
 from core.errors import SSSRInputError
 from core.io.frame import Frame
-from core.pipeline import SequenceState, check_sequence, run_frame
+from core.pipeline import check_sequence, run_frame
 
 
 def floor_frame(w=48, h=32, roughness=0.2, sky_above=True, frame_number=1, eye=(0, -6, 2.0), motion=False):

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from core.passes.vndf import (ggx_d, sample_ggx_vndf_np, sample_reflection_batch, sample_reflection_np, smith_g1,
-                       tangent_frame_np, vndf_density)
+from core.passes.vndf import (ggx_d, sample_ggx_vndf_np, sample_reflection_batch, sample_reflection_np,
+                              tangent_frame_np, vndf_density)
 
 N_VIEW = np.array([0.2, 0.3, 0.9]) / np.linalg.norm([0.2, 0.3, 0.9])
 

@@ -12,8 +12,8 @@ pixel is not glossy, the first pixel needing the denoiser in raster order of the
 the base's quad row (spq 2) becomes the base. Every needs_denoiser pixel is then traced or copied.
 
 Ray list: (row, col) tile by tile (tiles in raster order), raster order inside each 8x8 tile, so
-consecutive rays touch neighbouring texels (docs/performance.md: the traversal runs four times faster
-in raster order than in random order).
+consecutive rays touch neighbouring texels (the traversal steps about four times faster in raster order
+than in random order: docs/performance.md).
 tile_needs_denoiser: any pixel of the tile glossy (mirrors included), as the SDK's tile list.
 """
 from __future__ import annotations

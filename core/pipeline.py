@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
-from numba import njit, prange
 
 from .passes import composite as compositing
 from .buffers import Classification
 from .config import SSSRConfig
 from .kernels.float_codecs import f16_to_f32
+from .kernels.jit import kernel
+from .kernels.schedule import parallel_for
 from .errors import SSSRInputError
 from .io.frame import Frame
 
@@ -182,11 +183,12 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     return FrameResult(layers, report, new_state, cls, trace)
 
 
-@njit(cache=True, parallel=True)
-def _class_and_rays(reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
-    """TileClass and RaysPerPixel in one pass (from three boolean masks and one, not five passes)."""
-    h, w = reflective.shape
-    for y in prange(h):
+@kernel()
+def _class_and_rays_rows(y0, y1, reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
+    """TileClass and RaysPerPixel of rows y0 .. y1 - 1 in one pass (from three boolean masks and
+    one, not five passes)."""
+    w = reflective.shape[1]
+    for y in range(y0, y1):
         for x in range(w):
             # mirror and needs_denoiser are disjoint parts of reflective
             tile_class[y, x] = np.float32(reflective[y, x] + needs_denoiser[y, x] + 2 * mirror[y, x])
@@ -198,8 +200,8 @@ def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
     # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror
     tile_class = np.empty((h, w), np.float32)
     rays = np.empty((h, w), np.float32)
-    _class_and_rays(np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
-                    np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
+    parallel_for(_class_and_rays_rows, h, np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
+                 np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
     out = {"TileClass": tile_class, "RaysPerPixel": rays}
     if trace is not None:  # float32 already: no copy (nothing writes to them afterwards)
         out["Confidence"] = np.asarray(trace.confidence, np.float32)

@@ -4,6 +4,7 @@
   as the NamedTuples each module documents once);
 - no IR-level inlining (`inline="always"`): Numba then types the callee again at every call site,
   which made one kernel take minutes to compile; `forceinline=True` has LLVM inline instead;
+- no prange: parallel loops go through kernels/schedule.parallel_for;
 - the core never imports bpy;
 - comments and docstrings describe the code as it is: no session diary, no "was X ms" history.
 """
@@ -31,8 +32,9 @@ def _functions():
 
 
 def _is_kernel(node) -> bool:
-    """Compiled by Numba: @njit, core/kernels/jit.py's @helper / @inlined, or an @intrinsic."""
-    return any(ast.unparse(d).split("(")[0] in ("njit", "helper", "inlined", "intrinsic") for d in node.decorator_list)
+    """Compiled by Numba: @njit, core/kernels/jit.py's @kernel / @helper / @inlined, or an @intrinsic."""
+    names = ("njit", "kernel", "helper", "inlined", "intrinsic")
+    return any(ast.unparse(d).split("(")[0] in names for d in node.decorator_list)
 
 
 def test_every_function_is_under_100_lines():
@@ -87,39 +89,10 @@ def test_comments_do_not_narrate_history(folder):
     assert not hits, hits
 
 
-def test_no_prange_body_stores_through_a_tuple_field():
-    """Numba 0.68's parfor lowering loses `out.field[i] = v` inside a prange loop (the store goes to
-    a copy); kernels unpack such arrays before the loop (core/kernels/__init__.py)."""
-    bad = []
-    for path, fn in _functions():
-        for loop in ast.walk(fn):
-            if not (isinstance(loop, ast.For) and isinstance(loop.iter, ast.Call)
-                    and getattr(loop.iter.func, "id", "") == "prange"):
-                continue
-            for node in ast.walk(loop):
-                targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AugAssign) else []
-                for t in targets:
-                    if isinstance(t, ast.Subscript) and isinstance(t.value, ast.Attribute):
-                        bad.append(f"{path.relative_to(ROOT)}:{node.lineno} {ast.unparse(t)}")
-    assert not bad, bad
-
-
-def test_the_tuple_field_rule_is_still_needed():
-    """Pins the Numba behaviour the rule above works around: if this starts failing, Numba keeps
-    such stores and the rule can go."""
-    from typing import NamedTuple
-
-    import numpy as np
-    from numba import njit, prange
-
-    class Out(NamedTuple):
-        counts: np.ndarray
-
-    @njit(parallel=True)
-    def fill(out):
-        for i in prange(out.counts.shape[0]):
-            out.counts[i] = 5
-
-    out = Out(np.zeros(4, np.int64))
-    fill(out)
-    assert not np.all(out.counts == 5)
+def test_parallel_loops_go_through_parallel_for():
+    """Kernels run their blocks on kernels/schedule.parallel_for's threads (nogil): a prange loop
+    has Numba compile its body a second time and made a cold compile a third slower."""
+    hits = [f"{p.relative_to(ROOT)}:{i + 1}" for p in _core_files() if p.name != "schedule.py"
+            for i, line in enumerate(p.read_text().splitlines())
+            if re.search(r"\bprange\(|parallel\s*=\s*True", line) and not line.lstrip().startswith("#")]
+    assert not hits, hits

@@ -16,14 +16,17 @@ versions fairly; separate benchmark processes minutes apart do not.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib
 import os
+import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from core.kernel_cache import cache_root
 
 STAGES = ("depth_pyramid", "classify", "intersect", "spatial", "temporal", "blur", "composite")
 # every module of the core that holds kernels, imported eagerly: Numba fixes a function's cache
@@ -67,7 +70,16 @@ def main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=1080)
     ap.add_argument("--repeats", type=int, default=9)
     args = ap.parse_args(argv)
-    links = Path(tempfile.mkdtemp(prefix="sssr-ab-"))
+    # versions older than core/kernel_cache.py cache their kernels only under NUMBA_CACHE_DIR
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_root()))
+    # the aliases live in a folder named after the two sources, the same in every run: versions
+    # older than core/kernel_cache.py name their cache by the source path, so a new path each run
+    # would compile them again
+    key = hashlib.sha1(f"{Path(args.a).resolve()}|{Path(args.b).resolve()}".encode()).hexdigest()[:12]
+    links = cache_root().parent / "ab-links" / key
+    if links.exists():
+        shutil.rmtree(links)
+    links.mkdir(parents=True)
     sys.path.insert(0, str(links))  # the two aliases: a stand-in for installing both versions
     versions = {}
     for name, src in (("A", args.a), ("B", args.b)):

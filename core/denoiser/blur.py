@@ -37,16 +37,15 @@ import time
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
 
 from ..buffers import TILE, Classification
 from ..config import SSSRConfig
 from ..kernels.fast_math import (F32_ONE, F32_THREE, F32_TWO, F32_ZERO, FMA_ONLY, LOG2E, exp2_neg, lobe_scale,
                                  luminance)
 from ..kernels.float_codecs import f16_value
-from ..kernels.jit import helper, inlined
+from ..kernels.jit import helper, inlined, kernel
 from ..kernels.lanes import LANES
-from ..kernels.schedule import balanced_order
+from ..kernels.schedule import balanced_order, parallel_for
 from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
 from .constants import BINOMIAL5, BLUR_LUMINANCE_K, SAMPLE_SCALE
 from .history import history_usable
@@ -250,18 +249,13 @@ def _blur_band(ty, inp, par, out):
     return cnt
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _blur_kernel(inp, par, out, bands):
-    """The blur of every band, in the balanced order `bands` (kernels/schedule.py). inp:
-    BlurInputs; par: BlurParams; out: (H, W, 3) float32, written. Returns the pixels done."""
-    th = inp.tiles.shape[0]
-    touched = np.zeros(th, np.int64)
-    for band in prange(th):
-        ty = bands[band]
-        touched[ty] = _blur_band(ty, inp, par, out)
+@kernel()
+def _blur_kernel(b0, b1, bands, inp, par, out):
+    """The blur of bands[b0 .. b1 - 1] (balanced order, kernels/schedule.py). inp: BlurInputs; par:
+    BlurParams; out: (H, W, 3) float32, written. Returns the pixels done."""
     total = 0
-    for ty in range(th):
-        total += touched[ty]
+    for b in range(b0, b1):
+        total += _blur_band(bands[b], inp, par, out)
     return total
 
 
@@ -290,6 +284,6 @@ def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cf
                      nu, samp)
     par = BlurParams(float(cfg.blur_roughness_sigma_min), float(cfg.blur_roughness_sigma_max),
                      float(cfg.spatial_full_roughness), use_lum, BLUR_LUMINANCE_K)
-    touched = _blur_kernel(inp, par, out, balanced_order(tiles.shape[0]))
+    touched = sum(parallel_for(_blur_kernel, tiles.shape[0], balanced_order(tiles.shape[0]), inp, par, out))
     return out, {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
                  "ms": (time.perf_counter() - t0) * 1e3}

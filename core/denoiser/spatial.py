@@ -58,15 +58,15 @@ import time
 from typing import NamedTuple
 
 import numpy as np
-from numba import carray, njit, prange
+from numba import carray
 
 from ..buffers import TILE, Classification
 from ..config import SSSRConfig
 from ..kernels.fast_math import FMA_ONLY, LOG2E, exp2_neg, lobe_scale, luminance, neg_log2_unit
 from ..kernels.float_codecs import f16_value
-from ..kernels.jit import helper, inlined
+from ..kernels.jit import helper, inlined, kernel
 from ..kernels.lanes import LANES, stack_f32, stack_f64
-from ..kernels.schedule import balanced_order
+from ..kernels.schedule import balanced_order, parallel_for
 from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
 from .constants import HALTON_OFFSETS, SAMPLE_SCALE, SPATIAL_GUIDE_K
 from .history import history_usable
@@ -75,14 +75,17 @@ N_TAPS = HALTON_OFFSETS.shape[0]
 
 
 
-@njit(cache=True, parallel=True, error_model="numpy", fastmath=FMA_ONLY)
-def _guide_planes(g_rad, g_nu, g_samp, glossy, needs, motion, has_motion, k_guide, lum_out, inv_sigma_out, rows):
-    """Per pixel q of this frame: the history's luminance at the pixel q's motion vector points to
+@kernel(fastmath=FMA_ONLY)
+def _guide_planes(k0, k1, rows, hist, glossy, needs, motion, has_motion, k_guide, lum_out, inv_sigma_out):
+    """Rows rows[k0 .. k1 - 1] (balanced order: the glossy floor is at the bottom) of the guide: per
+    pixel q of this frame, the history's luminance at the pixel q's motion vector points to
     (rounded), -1 where there is none, and at denoised pixels the inverse width of the edge stop
-    1 / (k sqrt(nu / n) L_h), 0 where the stop is off. Read by the taps as one plane each."""
+    1 / (k sqrt(nu / n) L_h), 0 where the stop is off. Read by the taps as one plane each.
+    hist = (radiance (H, W, 3) float32, noise (H, W) float16 bits, sample count (H, W) uint16)."""
+    g_rad, g_nu, g_samp = hist
     h, w = glossy.shape
-    for k in prange(h):
-        y = rows[k]  # rows dealt evenly to the threads: the glossy floor is at the bottom
+    for k in range(k0, k1):
+        y = rows[k]
         for x in range(w):
             lum_out[y, x] = -1.0
             inv_sigma_out[y, x] = 0.0
@@ -313,18 +316,13 @@ def _spatial_band(ty, inp, par, out):
     return cnt
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _spatial_kernel(inp, par, out, bands):
-    """The spatial resolve of every band, in the balanced order `bands` (kernels/schedule.py).
-    inp: SpatialInputs; par: SpatialParams; out: (H, W, 3) float32, written. Returns the pixels done."""
-    th = inp.tiles.shape[0]
-    touched = np.zeros(th, np.int64)
-    for band in prange(th):
-        ty = bands[band]
-        touched[ty] = _spatial_band(ty, inp, par, out)
+@kernel()
+def _spatial_kernel(b0, b1, bands, inp, par, out):
+    """The spatial resolve of bands[b0 .. b1 - 1] (balanced order, kernels/schedule.py). inp:
+    SpatialInputs; par: SpatialParams; out: (H, W, 3) float32, written. Returns the pixels done."""
     total = 0
-    for ty in range(th):
-        total += touched[ty]
+    for b in range(b0, b1):
+        total += _spatial_band(bands[b], inp, par, out)
     return total
 
 
@@ -349,15 +347,16 @@ def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classif
         g_isg = np.empty((h, w), np.float32)
         has_motion = frame.motion is not None
         motion = f32c(frame.motion) if has_motion else np.zeros((1, 1, 2), np.float32)
-        _guide_planes(history.radiance, history.noise.view(np.uint16), history.sample_count, glossy, needs,
-                      motion, has_motion, SPATIAL_GUIDE_K, g_lum, g_isg, balanced_order(h, chunk=TILE))
+        hist = (history.radiance, history.noise.view(np.uint16), history.sample_count)
+        parallel_for(_guide_planes, h, balanced_order(h, chunk=TILE), hist, glossy, needs, motion, has_motion,
+                     SPATIAL_GUIDE_K, g_lum, g_isg)
     else:
         g_lum = g_isg = np.zeros((1, 1), np.float32)
     inp = SpatialInputs(rad, f32c(frame.depth), f32c(frame.normal), f32c(frame.roughness), glossy, needs, tiles,
                         g_lum, g_isg)
     par = SpatialParams(float(cfg.spatial_normal_sigma), 1.0 / float(cfg.spatial_depth_sigma),
                         float(cfg.spatial_full_roughness), use_guide)
-    touched = _spatial_kernel(inp, par, out, balanced_order(tiles.shape[0]))
+    touched = sum(parallel_for(_spatial_kernel, tiles.shape[0], balanced_order(tiles.shape[0]), inp, par, out))
     stats = {"pixels": int(touched), "tiles": int(np.count_nonzero(tiles)),
              "ms": (time.perf_counter() - t0) * 1e3}
     return out, ray_length, stats

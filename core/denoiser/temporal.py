@@ -89,7 +89,7 @@ import time
 from typing import NamedTuple, Optional
 
 import numpy as np
-from numba import carray, njit, prange
+from numba import carray
 
 from ..buffers import TILE, Classification
 from ..config import SSSRConfig
@@ -97,9 +97,9 @@ from ..io.camera import pixel_ray, rotate3
 from ..kernels.fast_math import (F32_ONE, F32_THREE, F32_TWO, F32_ZERO, FMA_ONLY, LOG2E, exp2_neg, exp_neg, hi,
                                  lo, luminance)
 from ..kernels.float_codecs import bf16_bits, bf16_value32, f16_bits, f16_code, f16_value32
-from ..kernels.jit import helper, inlined
+from ..kernels.jit import helper, inlined, kernel
 from ..kernels.lanes import LANES, stack_f64
-from ..kernels.schedule import balanced_order
+from ..kernels.schedule import balanced_order, parallel_for
 from ..kernels.tiles import check_tiles, f32c
 from .constants import (DISOCCLUSION_DEPTH_WEIGHT, DISOCCLUSION_NORMAL_WEIGHT, DISOCCLUSION_THRESHOLD, INV_SAMPLE_SCALE,
                         NOISE_MAX, NORMAL_SIMILARITY_THRESHOLD, ROUGHNESS_STOP, SAMPLE_SCALE, TEXEL_EXPONENT,
@@ -753,22 +753,16 @@ def _temporal_band(ty, cur, cams, hist, par, out):
     return n_touched, n_hit, n_surface, n_rejected, n_offscreen
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _temporal_kernel(cur, cams, hist, par, out, bands):
-    """The temporal resolve over every band of tile rows, in the balanced order `bands`
-    (kernels/schedule.py). cur: TemporalInputs; cams: Reprojection; hist: HistoryIn; par:
+@kernel()
+def _temporal_kernel(b0, b1, bands, cur, cams, hist, par, out):
+    """The temporal resolve of the tile rows bands[b0 .. b1 - 1] (balanced order,
+    kernels/schedule.py). cur: TemporalInputs; cams: Reprojection; hist: HistoryIn; par:
     TemporalParams; out: HistoryOut (written). Returns the counters (_C_*) summed over the bands."""
-    th = cur.tiles.shape[0]
-    counts = np.zeros((th, 5), np.int64)
-    for band in prange(th):
-        ty = bands[band]
-        c = _temporal_band(ty, cur, cams, hist, par, out)
-        for k in range(5):
-            counts[ty, k] = c[k]
     total = np.zeros(5, np.int64)
-    for ty in range(th):  # a loop, not counts.sum(axis=0), whose generic form compiles for seconds
+    for b in range(b0, b1):
+        c = _temporal_band(bands[b], cur, cams, hist, par, out)
         for k in range(5):
-            total[k] += counts[ty, k]
+            total[k] += c[k]
     return total
 
 
@@ -833,8 +827,8 @@ def resolve_temporal(radiance: np.ndarray, ray_length: np.ndarray, frame, classi
                          float(cfg.temporal_stability), float(cfg.max_history_samples),
                          float(cfg.temporal_variance_luminance_floor), has_motion, why_not is None)
     out = HistoryOut(o_rad, o_nr, o_depth, o_samp, o_var.view(np.uint16), o_nu.view(np.uint16))
-    counts = _temporal_kernel(cur, cams, HistoryIn(*(a.reshape(-1) for a in hist)), par, out,
-                              balanced_order(tiles.shape[0]))
+    counts = sum(parallel_for(_temporal_kernel, tiles.shape[0], balanced_order(tiles.shape[0]), cur, cams,
+                              HistoryIn(*(a.reshape(-1) for a in hist)), par, out))
     for a in (o_rad, o_nr, o_depth, o_samp, o_var, o_nu):
         a.setflags(write=False)
     new_history = TemporalHistory(o_rad, o_nr, o_depth, o_samp, o_var, o_nu, cam, int(frame.frame_number))

@@ -10,9 +10,11 @@ computed, one selected), so lane loops that call it vectorise.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, prange, types
+from numba import types
 from numba.extending import intrinsic
-from .jit import inlined
+
+from .jit import inlined, kernel
+from .schedule import parallel_for
 
 _F32_F16_SUB = np.float32(2.0 ** -24)  # float16's subnormal step
 
@@ -115,12 +117,11 @@ def decode_bf16(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.uint32) << 16).view(np.float32)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def f16_to_f32(bits, out):
-    """out[...] = the float16 values of `bits` (uint16 patterns, any: signs, subnormals, Inf, NaN)
-    as float32, in parallel; NumPy's float16 -> float32 cast is single-threaded and slower."""
-    h, w = bits.shape
-    for y in prange(h):
+@kernel()
+def _f16_to_f32_rows(y0, y1, bits, out):
+    """Rows y0 .. y1 - 1 of f16_to_f32."""
+    w = bits.shape[1]
+    for y in range(y0, y1):
         for x in range(w):
             b = int(bits[y, x])
             if (b & 0x7C00) == 0x7C00:  # exponent all ones: Inf or NaN
@@ -129,3 +130,8 @@ def f16_to_f32(bits, out):
                 v = f16_value(b & 0x7FFF)  # the magnitude; f16_value decodes finite patterns
             out[y, x] = np.float32(-v if b & 0x8000 else v)
 
+
+def f16_to_f32(bits: np.ndarray, out: np.ndarray) -> None:
+    """out[...] = the float16 values of `bits` ((H, W) uint16 patterns, any: signs, subnormals, Inf,
+    NaN) as float32, in parallel; NumPy's float16 -> float32 cast is single-threaded and slower."""
+    parallel_for(_f16_to_f32_rows, bits.shape[0], bits, out)

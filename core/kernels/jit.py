@@ -1,7 +1,9 @@
-"""The three kinds of compiled function in the core, and the options each is compiled with.
+"""The kinds of compiled function in the core, and the options each is compiled with.
 
-- `@njit(cache=True, ...)` stays on entry points: kernels Python calls (they need Numba's Python
-  wrapper).
+- `@kernel()`: an entry point Python calls with a block of iterations, kernel(lo, hi, ...), from
+  kernels/schedule.parallel_for's threads: it releases the GIL (nogil) so the blocks run at once.
+- `@njit(cache=True, ...)` stays on the few other functions Python calls (they need Numba's Python
+  wrapper, as kernels do).
 - `@helper()`: a function only other compiled functions call. Without the Python and C wrappers
   Numba generates for every function it compiles, a cold compile of the whole chain takes about a
   sixth less time (tools/compile_times.py).
@@ -18,6 +20,11 @@ from __future__ import annotations
 from numba import njit
 
 _OPTIONS = dict(cache=True, error_model="numpy", no_cpython_wrapper=True, no_cfunc_wrapper=True)
+
+
+def kernel(**options):
+    """Decorator: a block kernel for parallel_for (see the module doc)."""
+    return njit(cache=True, error_model="numpy", nogil=True, **options)
 
 
 def helper(**options):

@@ -21,11 +21,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
 
 from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SSSRConfig
-from ..kernels.jit import inlined
+from ..kernels.jit import inlined, kernel
+from ..kernels.schedule import parallel_for
 
 
 def _pad_even(a: np.ndarray) -> np.ndarray:
@@ -258,14 +258,12 @@ def _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out):
             out.tile_count[ty, t] += 1
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _classify_kernel(inp, par, out):
-    """ClassifyTiles over every tile row, quad by quad. inp: ClassifyInputs; par: ClassifyParams;
-    out: ClassifyOut (written; tile_den, tile_count and var_count start at 0)."""
+@kernel()
+def _classify_kernel(ty0, ty1, inp, par, out):
+    """ClassifyTiles over tile rows ty0 .. ty1 - 1, quad by quad. inp: ClassifyInputs; par:
+    ClassifyParams; out: ClassifyOut (written; tile_den, tile_count and var_count start at 0)."""
     h, w = inp.roughness.shape
-    th = out.tile_den.shape[0]
-    var_count = out.var_count  # unpacked before prange (kernels/__init__.py: writes through a field are lost there)
-    for ty in prange(th):
+    for ty in range(ty0, ty1):
         # per-thread scratch for one quad (k = 2 * (y & 1) + (x & 1))
         g = np.zeros(4, np.bool_)
         nd = np.zeros(4, np.bool_)
@@ -279,14 +277,15 @@ def _classify_kernel(inp, par, out):
                 _quad_base(par.spq, g, nd, base)
                 extra += _quad_rays(inp, par, qy, qx, g, nd, base, ray)
                 _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out)
-        var_count[ty] = extra
+        out.var_count[ty] = extra
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _fill_ray_list(needs_ray, tile_start, rays):
+@kernel()
+def _fill_ray_list(ty0, ty1, needs_ray, tile_start, rays):
+    """The rays of tile rows ty0 .. ty1 - 1, tile by tile from each tile's start in the list."""
     h, w = needs_ray.shape
-    th, tw = tile_start.shape
-    for ty in prange(th):
+    tw = tile_start.shape[1]
+    for ty in range(ty0, ty1):
         for tx in range(tw):
             n = tile_start[ty, tx]
             for y in range(8 * ty, min(8 * ty + 8, h)):
@@ -337,14 +336,14 @@ def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classificat
                          np.ascontiguousarray(frame.roughness, np.float32), var)
     par = ClassifyParams(np.float32(cfg.roughness_threshold), np.float32(MIRROR_ALPHA), int(cfg.samples_per_quad),
                          use_var, var_threshold, var_top)
-    _classify_kernel(inp, par, ClassifyOut(glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha,
-                                           tile_den, tile_count, var_count))
+    parallel_for(_classify_kernel, th, inp, par, ClassifyOut(glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d,
+                                                             alpha, tile_den, tile_count, var_count))
     flat = tile_count.ravel()
     start = np.zeros_like(flat)
     np.cumsum(flat[:-1], out=start[1:])
     n_rays = int(flat.sum())
     rays = np.empty((n_rays, 2), np.int32)
-    _fill_ray_list(needs_ray, start.reshape(th, tw), rays)
+    parallel_for(_fill_ray_list, th, needs_ray, start.reshape(th, tw), rays)
     spq = int(cfg.samples_per_quad)
     variance_rays = int(var_count.sum())
     stats = {

@@ -15,11 +15,14 @@ the missing part:
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
-from numba import njit, prange
 
 from ..buffers import Classification
 from ..io.frame import Frame
+from ..kernels.jit import kernel
+from ..kernels.schedule import parallel_for
 
 
 def reflection_layer(frame: Frame, traced: np.ndarray | None, classification: Classification | None,
@@ -59,27 +62,44 @@ def composite(frame: Frame, reflection: np.ndarray) -> tuple[np.ndarray | None, 
 _F32_MAX = float(np.finfo(np.float32).max)
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _composite_kernel(radiance, gcol, gind, reflective, glossy, traced, has_traced, has_gind, has_comp, env,
-                      refl_out, comp_out):
-    h, w = reflective.shape
-    for y in prange(h):
+class CompositeInputs(NamedTuple):
+    """The composite's inputs, (H, W, 3) float32 or (H, W) bool; (1, 1, 3) stand-ins where absent."""
+    radiance: np.ndarray    # Combined
+    gcol: np.ndarray        # Glossy Color
+    gind: np.ndarray        # Glossy Indirect
+    reflective: np.ndarray  # (H, W) bool: has a surface
+    glossy: np.ndarray      # (H, W) bool: SSSR's pixels
+    traced: np.ndarray      # the denoised trace
+
+
+class CompositeFlags(NamedTuple):
+    has_traced: bool
+    has_gind: bool
+    has_comp: bool  # Glossy Color and Indirect present: write the Composite
+
+
+@kernel()
+def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
+    """Rows y0 .. y1 - 1 of Reflection (refl_out) and, with flags.has_comp, Composite (comp_out);
+    env: (3,) float64 world light for reflective pixels rougher than the threshold."""
+    w = inp.reflective.shape[1]
+    for y in range(y0, y1):
         for x in range(w):
-            refl_px = reflective[y, x]
-            g = glossy[y, x]
+            refl_px = inp.reflective[y, x]
+            g = inp.glossy[y, x]
             for c in range(3):
-                gi = gind[y, x, c] if has_gind else 0.0
+                gi = inp.gind[y, x, c] if flags.has_gind else 0.0
                 if g:
-                    r = traced[y, x, c] if has_traced else 0.0
+                    r = inp.traced[y, x, c] if flags.has_traced else 0.0
                 elif refl_px:
                     r = min(float(gi) + env[c], _F32_MAX)  # float64 sum kept within float32
                 else:
                     r = 0.0
                 refl_out[y, x, c] = r
-                if has_comp:
-                    out = float(radiance[y, x, c])
+                if flags.has_comp:
+                    out = float(inp.radiance[y, x, c])
                     if refl_px:
-                        out += float(gcol[y, x, c]) * (float(refl_out[y, x, c]) - gi)
+                        out += float(inp.gcol[y, x, c]) * (float(refl_out[y, x, c]) - gi)
                     if not out >= 0.0:  # also NaN
                         out = 0.0
                     comp_out[y, x, c] = min(out, _F32_MAX)
@@ -94,11 +114,11 @@ def reflection_and_composite(frame: Frame, traced: np.ndarray | None, classifica
     has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
     refl = np.empty((h, w, 3), np.float32)
     comp = np.empty((h, w, 3), np.float32) if has_comp else dummy
-    _composite_kernel(frame.radiance, frame.glossy_color if has_comp else dummy,
-                      frame.glossy_indirect if frame.glossy_indirect is not None else dummy,
-                      frame.reflective, classification.glossy, traced if traced is not None else dummy,
-                      traced is not None, frame.glossy_indirect is not None, has_comp,
-                      np.asarray(environment, np.float64).reshape(3), refl, comp)
+    inp = CompositeInputs(frame.radiance, frame.glossy_color if has_comp else dummy,
+                          frame.glossy_indirect if frame.glossy_indirect is not None else dummy,
+                          frame.reflective, classification.glossy, traced if traced is not None else dummy)
+    flags = CompositeFlags(traced is not None, frame.glossy_indirect is not None, has_comp)
+    parallel_for(_composite_kernel, h, inp, flags, np.asarray(environment, np.float64).reshape(3), refl, comp)
     if not has_comp:
         return refl, *composite(frame, refl)
     return refl, comp, "ran"

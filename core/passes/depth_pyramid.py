@@ -26,9 +26,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit, prange
 
 from ..config import SKY_DEPTH, SKY_DEPTH_TEST
+from ..kernels.jit import kernel
+from ..kernels.schedule import parallel_for
 
 # Traversal never climbs above this mip (SDK FFX_SSSR_DEPTH_HIERARCHY_MAX_MIP).
 MAX_TRAVERSAL_MIP = 6
@@ -80,10 +81,11 @@ def sky_levels(orthographic: bool) -> tuple[float, float]:
     return 0.0, 1.0 / SKY_DEPTH_TEST
 
 
-@njit(cache=True, parallel=True)
-def _march_depth_into(depth, out, orthographic, sky_zm, sky_depth_test):
-    h, w = depth.shape
-    for y in prange(h):
+@kernel()
+def _march_depth_rows(y0, y1, depth, out, orthographic, sky_zm, sky_depth_test):
+    """March depth (see march_depth) of rows y0 .. y1 - 1 into the flat mip 0 `out`."""
+    w = depth.shape[1]
+    for y in range(y0, y1):
         for x in range(w):
             d = depth[y, x]
             if not (d < sky_depth_test and d > 0.0):
@@ -94,10 +96,13 @@ def _march_depth_into(depth, out, orthographic, sky_zm, sky_depth_test):
                 out[y * w + x] = 1.0 / d
 
 
-@njit(cache=True, parallel=True)
-def _reduce_max(data, stride, so, sh, sw, do, dh, dw):
-    """Mip (dh, dw) at data[do:] from the mip (sh, sw) at data[so:], both with row stride `stride`."""
-    for y in prange(dh):
+@kernel()
+def _reduce_max_rows(y0, y1, data, stride, src, dst):
+    """Rows y0 .. y1 - 1 of the mip dst = (offset, height, width) in data from the mip src, both
+    with row stride `stride`: the max of each 2x2 block (min depth, as march depth is 1/d)."""
+    so, sh, sw = src
+    do, dh, dw = dst
+    for y in range(y0, y1):
         y0 = 2 * y
         y1 = min(y0 + 1, sh - 1)
         r0 = so + y0 * stride
@@ -146,9 +151,10 @@ def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPy
     sky, sky_test = sky_levels(orthographic)
     widths, heights, offsets, total_rows, stack_rows = stack_layout(h, w)
     data = np.empty(total_rows * w, np.float32)
-    _march_depth_into(depth, data[:h * w], orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST))
+    parallel_for(_march_depth_rows, h, depth, data[:h * w], orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST))
     for m in range(1, len(widths)):
-        _reduce_max(data, w, offsets[m - 1], heights[m - 1], widths[m - 1], offsets[m], heights[m], widths[m])
+        src = (int(offsets[m - 1]), int(heights[m - 1]), int(widths[m - 1]))
+        parallel_for(_reduce_max_rows, int(heights[m]), data, w, src, (int(offsets[m]), int(heights[m]), int(widths[m])))
     # the rows between mips: never read either, zeroed so the whole buffer is defined
     ends = offsets + np.array(heights, np.int64) * w
     for m in range(len(widths)):

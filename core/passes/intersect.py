@@ -1,7 +1,7 @@
 """Intersect pass (SDK ffx_sssr_intersect.h, ffx_sssr_common.h): per ray in the ray list,
 GGX VNDF direction from blue noise, Hi-Z traversal of the depth hierarchy, hit validation,
-environment fallback, then the quad copies. Three @njit(parallel) kernels, the SDK's one pass split
-where the work changes shape (a GPU backend keeps the one pass):
+environment fallback, then the quad copies. Three block kernels (kernels/schedule.parallel_for),
+the SDK's one pass split where the work changes shape (a GPU backend keeps the one pass):
 - _ray_setup_kernel: origin, VNDF direction, screen-space direction, environment light, in
   64-ray struct-of-arrays chunks so the arithmetic vectorises;
 - _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
@@ -42,14 +42,13 @@ import time
 from typing import NamedTuple
 
 import numpy as np
-from numba import njit, prange
 
 from ..buffers import TraceResult
 from ..config import SSSRConfig
 from ..io.camera import rotate3, unproject_point
 from ..kernels.fast_math import smoothstep
-from ..kernels.jit import helper, inlined
-from ..kernels.schedule import balanced_block_starts, balanced_order
+from ..kernels.jit import helper, inlined, kernel
+from ..kernels.schedule import balanced_block_starts, balanced_order, parallel_for
 from .blue_noise import blue_noise_for_frame
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
 from .vndf import disk_table, sample_reflection_disk
@@ -297,20 +296,19 @@ def _setup_scatter(k0, m, G, env, out):
         out.env[k, 2] = eb
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _ray_setup_kernel(rays, hiz, view, surf, noise, env, par, out):
-    """Per ray of `rays` ((N, 2) int32 (row, col), balanced order): screen-space origin and
-    direction (px, py, zm), start mip, and the environment light along the sampled reflection
-    (needed only on a miss, but its direction is known only here), into RaySetup out.
-    hiz: HiZ; view: View; surf: Surface; noise: (128, 128, 2) disk table (vndf.disk_table);
-    env: (3,) float64 world light; par: TraceParams."""
+@kernel()
+def _ray_setup_kernel(c0, c1, rays, hiz, view, surf, noise, env, par, out):
+    """Chunks c0 .. c1 - 1 of _SETUP_CHUNK rays of `rays` ((N, 2) int32 (row, col), balanced
+    order): per ray the screen-space origin and direction (px, py, zm), start mip, and the
+    environment light along the sampled reflection (needed only on a miss, but its direction is
+    known only here), into RaySetup out. hiz: HiZ; view: View; surf: Surface; noise: (128, 128, 2)
+    disk table (vndf.disk_table); env: (3,) float64 world light; par: TraceParams."""
     n = rays.shape[0]
-    ray_md = out.md  # unpacked before prange (kernels/__init__.py)
-    for c in prange((n + _C - 1) // _C):
+    G = np.empty(_SETUP_ROWS * _C)
+    for c in range(c0, c1):
         k0 = c * _C
         m = min(n, k0 + _C) - k0
-        G = np.empty(_SETUP_ROWS * _C)
-        _setup_gather(rays, k0, m, hiz, surf, noise, par, G, ray_md)
+        _setup_gather(rays, k0, m, hiz, surf, noise, par, G, out.md)
         _setup_compute(m, view, hiz.ortho, G)
         _setup_scatter(k0, m, G, env, out)
 
@@ -489,10 +487,10 @@ def _traverse_block(rs, nxt, end, hiz, par, fw, fh, hits):
             live -= K[j] < 0
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _traverse_kernel(rs, block_starts, hiz, par, view, hits):
-    """The Hi-Z march of every ray of RaySetup rs into Hits, TRAVERSAL_LANES rays at a time per
-    thread, one prange iteration per block of kernels/schedule.py's balanced order (block_starts).
+@kernel()
+def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
+    """The Hi-Z march of the rays of blocks b0 .. b1 - 1 of kernels/schedule.py's balanced order
+    (block_starts, one block per thread) of RaySetup rs into Hits, TRAVERSAL_LANES rays at a time.
 
     One ray's Hi-Z steps form a chain of dependent operations (texel load, boundary planes, min,
     select): scalar code waits on it, about 15 ns a step here. The lanes step together instead:
@@ -500,7 +498,7 @@ def _traverse_kernel(rs, block_starts, hiz, par, view, hits):
     out and take the next ray of the thread's block, so no lane waits for the longest ray. The
     arithmetic is the one-ray march's (tests/reference/hiz.py): the results are identical
     (tests/passes/test_intersect.py)."""
-    for b in prange(block_starts.shape[0] - 1):
+    for b in range(b0, b1):
         _traverse_block(rs, block_starts[b], block_starts[b + 1], hiz, par, view.width, view.height, hits)
 
 
@@ -601,28 +599,27 @@ def _write_pixel_and_copies(surf, row, col, rgb, length, conf, hit_px, out):
         out.hit[tr, tc, 1] = hit_px[1]
 
 
-@njit(cache=True, parallel=True, error_model="numpy")
-def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
-    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray,
-    into TraceOut out. Returns the confident hit count.
+@kernel()
+def _validate_kernel(i0, i1, rays, slot, rs, hits, hiz, surf, view, par, out):
+    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, for rays
+    i0 .. i1 - 1 of the ray list, into TraceOut out. Returns their confident hit count.
 
     Runs in ray-list order (rays: (N, 2) int32 the ray list; slot[i]: ray i's index in the per-ray
     RaySetup rs and Hits, which are in balanced order), so each thread writes one contiguous part
     of the screen: dealt in chunks, neighbouring tiles of the two threads would share cache lines
     of every output row. hiz: HiZ; surf: Surface; view: View; par: TraceParams."""
     confident = 0
-    out_iters, out_rayhit = out.iters, out.rayhit  # unpacked before prange (kernels/__init__.py)
-    for i in prange(rays.shape[0]):
+    for i in range(i0, i1):
         k = slot[i]
         row = rays[i, 0]
         col = rays[i, 1]
         origin = (rs.o[k, 0], rs.o[k, 1])
         v = _unproject(view.proj, hiz.ortho, rs.o[k, 0], rs.o[k, 1], rs.o[k, 2], view.width, view.height)
         end = (hits.end[k, 0], hits.end[k, 1], hits.end[k, 2])
-        out_iters[i] = hits.iters[k]
-        out_rayhit[i, 0] = end[0]
-        out_rayhit[i, 1] = end[1]
-        out_rayhit[i, 2] = end[2]
+        out.iters[i] = hits.iters[k]
+        out.rayhit[i, 0] = end[0]
+        out.rayhit[i, 1] = end[1]
+        out.rayhit[i, 2] = end[2]
         conf = _validate_hit(hiz, surf, view, par, origin, v, end) if hits.on_screen[k] else 0.0
         # shading: lerp(environment, hit texel, confidence)
         er = rs.env[k, 0]
@@ -644,10 +641,12 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     return confident
 
 
-@njit(cache=True, parallel=True)
-def _clear(rad, length, conf, hit):
-    h, w = length.shape
-    for y in prange(h):
+@kernel()
+def _clear(y0, y1, rad, length, conf, hit):
+    """Rows y0 .. y1 - 1 of the outputs to 0 (hit to NaN): untraced pixels' values, written by the
+    threads that later write the traced ones (first touch)."""
+    w = length.shape[1]
+    for y in range(y0, y1):
         for x in range(w):
             rad[y, x, 0] = 0.0
             rad[y, x, 1] = 0.0
@@ -691,7 +690,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     out_len = np.empty((h, w), np.float32)
     out_conf = np.empty((h, w), np.float32)
     out_hit = np.empty((h, w, 2), np.float32)
-    _clear(out_rad, out_len, out_conf, out_hit)  # parallel first touch
+    parallel_for(_clear, h, out_rad, out_len, out_conf, out_hit)
     # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
     env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp).astype(np.float64)
     max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
@@ -705,15 +704,15 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     rs = RaySetup(np.empty((n, 3), np.float64), np.empty((n, 3), np.float64), np.empty(n, np.int64),
                   np.empty((n, 3), np.float32))
     t_setup = time.perf_counter()
-    _ray_setup_kernel(rays, hiz, view, surf, noise, env, par, rs)
+    parallel_for(_ray_setup_kernel, (n + _C - 1) // _C, rays, hiz, view, surf, noise, env, par, rs)
     t_trav = time.perf_counter()
     hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
-    _traverse_kernel(rs, starts, hiz, par, view, hits)
+    parallel_for(_traverse_kernel, starts.shape[0] - 1, rs, starts, hiz, par, view, hits)
     t_valid = time.perf_counter()
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)
     slot[order] = np.arange(n, dtype=np.int64)
-    confident = _validate_kernel(rays_in, slot, rs, hits, hiz, surf, view, par, out)
+    confident = sum(parallel_for(_validate_kernel, n, rays_in, slot, rs, hits, hiz, surf, view, par, out))
     t_end = time.perf_counter()
     if debug:  # per-ray set-up back in ray_list order
         dbg_o = np.empty_like(rs.o)

@@ -21,6 +21,8 @@ import pytest
 
 from core.kernel_cache import cache_root
 from tests.support import ROOT
+
+pytestmark = pytest.mark.blender  # Cycles renders or the extension in bpy: minutes
 PY = sys.executable
 NUMBA_CACHE = str(cache_root())  # the subprocesses get a temporary HOME, but the user's kernel cache
 

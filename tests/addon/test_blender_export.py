@@ -25,6 +25,8 @@ from sssr_addon.scene.errors import NothingToReflect, RenderSetupError  # noqa: 
 from sssr_addon.scene.export import render_frames  # noqa: E402
 from sssr_addon.scene.plan import GLOSSY_SPLIT, inspect_scene  # noqa: E402
 
+pytestmark = pytest.mark.blender  # Cycles renders or the extension in bpy: minutes
+
 SSSR_PASSES = {"Combined", "Depth", "Normal", "Roughness", "Glossy Color", "Glossy Indirect",
                "Glossy Direct"}
 HEADER_KEYS = {"worldToCamera", "worldToNDC", "sssrClipRange", "sssrFrame", "sssrResolution",

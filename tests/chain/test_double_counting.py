@@ -17,6 +17,8 @@ from core.io.frame import read_frame  # noqa: E402
 from core.pipeline import run_frame  # noqa: E402
 from sssr_addon.scene.export import render_frames  # noqa: E402
 
+pytestmark = pytest.mark.blender  # Cycles renders or the extension in bpy: minutes
+
 W, H = 64, 48
 
 

@@ -21,8 +21,8 @@ float64: a float64 sum of float32 products (each exact in float64) divided by th
 within float64 rounding of [min, max] of the taps, and rounding it to float32 cannot cross a float32
 bound, so the output stays within the range of what it averages, exactly.
 
-Layout (the traversal-lane pattern of core/passes/intersect.py): _blur_kernel deals the bands of
-tile rows to the threads; _blur_band copies the radiance and luminance of its rows +-2, over the
+Layout (the traversal-lane pattern of core/passes/intersect.py): _blur_kernel runs a thread's block
+of the bands of tile rows; per band it copies the radiance and luminance of its rows +-2, over the
 columns its taps reach, into contiguous per-channel planes (_band_planes); each row of a run of
 flagged tiles is done in chunks of LANES pixels (_blur_chunk) with the 24 taps outer and the pixels
 inner, every weight branch-free (exp by kernels/fast_math.exp2_neg), so LLVM vectorises the pixel
@@ -43,7 +43,7 @@ from ..config import SSSRConfig
 from ..kernels.fast_math import (F32_ONE, F32_THREE, F32_TWO, F32_ZERO, FMA_ONLY, LOG2E, exp2_neg, lobe_scale,
                                  luminance)
 from ..kernels.float_codecs import f16_value
-from ..kernels.jit import helper, inlined, kernel
+from ..kernels.jit import inlined, kernel
 from ..kernels.lanes import LANES
 from ..kernels.schedule import balanced_order, parallel_for
 from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
@@ -186,7 +186,7 @@ def _write_lanes(needs, y, xa, n, acc, out):
             out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
 
 
-@helper(fastmath=FMA_ONLY)
+@inlined(fastmath=FMA_ONLY)
 def _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out):
     """The 5x5 blur of the chunk's n pixels xa .. xa + n - 1 of row y: the centre, the 24 taps
     outer and the pixels inner, the means. lanes = (st, acc, wts), the lane state."""
@@ -209,18 +209,13 @@ def _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out):
     _write_lanes(inp.needs, y, xa, n, acc, out)
 
 
-@helper(fastmath=FMA_ONLY)
-def _blur_band(ty, inp, par, out):
-    """Tile row ty: pass-through, then every denoised pixel of its runs of flagged tiles, LANES
-    pixels at a time. Returns the pixels done."""
+@kernel(fastmath=FMA_ONLY)
+def _blur_kernel(b0, b1, bands, inp, par, out):
+    """The blur of the tile rows bands[b0 .. b1 - 1] (balanced order, kernels/schedule.py): per
+    band the pass-through, then every denoised pixel of its runs of flagged tiles, LANES pixels at
+    a time (_blur_chunk). inp: BlurInputs; par: BlurParams; out: (H, W, 3) float32, written.
+    Returns the pixels done."""
     h, w = inp.rough.shape
-    y0 = ty * TILE
-    y1 = min(y0 + TILE, h)
-    copy_rows(inp.rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-    tx_lo, tx_hi = band_tile_span(inp.tiles, ty)
-    if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces): no planes
-        return 0
-    pl = _band_planes(inp.rad, y0, y1, max(tx_lo * TILE - 2, 0), min((tx_hi + 1) * TILE + 2, w))
     step = par.s_max > par.s_min  # else the roughness stop is a step at s_max (smoothstep's limit)
     # float32 lane math: 8 vector lanes where float64 gives 4
     stop = (np.float32(par.s_min), np.float32(par.s_max), np.float32(1.0 / (par.s_max - par.s_min) if step else 0.0))
@@ -229,34 +224,32 @@ def _blur_band(ty, inp, par, out):
     # against what it reads; wts holds one tap's weights between the two passes
     lanes = (np.empty(4 * LANES, np.float32), np.empty(4 * LANES, np.float64), np.empty(LANES, np.float32))
     cnt = 0
-    tx = tx_lo
-    while tx <= tx_hi:
-        tx, te = next_tile_run(inp.tiles, ty, tx, tx_hi)  # a run of flagged tiles
-        if tx > tx_hi:
-            break
-        run0 = tx * TILE
-        run1 = min(te * TILE, w)
-        tx = te
-        for y in range(y0, y1):
-            for xa in range(run0, run1, LANES):
-                n = min(LANES, run1 - xa)
-                nneed = 0
-                for i in range(n):
-                    nneed += inp.needs[y, xa + i]
-                if nneed:
-                    cnt += nneed
-                    _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out)
-    return cnt
-
-
-@kernel()
-def _blur_kernel(b0, b1, bands, inp, par, out):
-    """The blur of bands[b0 .. b1 - 1] (balanced order, kernels/schedule.py). inp: BlurInputs; par:
-    BlurParams; out: (H, W, 3) float32, written. Returns the pixels done."""
-    total = 0
     for b in range(b0, b1):
-        total += _blur_band(bands[b], inp, par, out)
-    return total
+        ty = bands[b]
+        y0 = ty * TILE
+        y1 = min(y0 + TILE, h)
+        copy_rows(inp.rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
+        tx_lo, tx_hi = band_tile_span(inp.tiles, ty)
+        if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces): no planes
+            continue
+        pl = _band_planes(inp.rad, y0, y1, max(tx_lo * TILE - 2, 0), min((tx_hi + 1) * TILE + 2, w))
+        tx = tx_lo
+        while tx <= tx_hi:
+            tx, te = next_tile_run(inp.tiles, ty, tx, tx_hi)  # a run of flagged tiles
+            if tx > tx_hi:
+                break
+            run1 = min(te * TILE, w)
+            for y in range(y0, y1):
+                for xa in range(tx * TILE, run1, LANES):
+                    n = min(LANES, run1 - xa)
+                    nneed = 0
+                    for i in range(n):
+                        nneed += inp.needs[y, xa + i]
+                    if nneed:
+                        cnt += nneed
+                        _blur_chunk(inp, par, stop, pl, y, xa, n, lanes, out)
+            tx = te
+    return cnt
 
 
 def resolve_blur(radiance: np.ndarray, frame, classification: Classification, cfg: SSSRConfig,

@@ -34,12 +34,12 @@ The result is sum(w c) / sum(w); the centre makes sum(w) >= 1, and a sum below 1
 for non-finite weights) falls back to the centre.
 
 Layout (the lane pattern of core/denoiser/blur.py and core/passes/intersect.py): _spatial_kernel
-deals the bands of tile rows to the threads; _spatial_band copies every pixel a tap of the band can
+runs a thread's block of the bands of tile rows; per band it copies every pixel a tap can
 reach (rows and columns +-3 of its flagged tiles) once into float32 planes (_fill_planes: normal,
 depth, guide luminance, radiance), split into even and odd columns, with empty entries (zero normal:
 weight 0) outside the image and at non-glossy pixels. Each row of a run of flagged tiles is done
 one column parity at a time (one mirror pattern), in chunks of LANES pixels, taps outer and pixels
-inner (_centre_lanes, _tap_lanes, _write_lanes): every tap then loads with unit stride and no
+inner (_run_row: _centre_lanes, _tap_lanes, _write_lanes): every tap then loads with unit stride and no
 bounds, glossy or n.n' <= 0 test, and the pixel loop vectorises. The three stops are one power of
 two,
     w(q) = lobe * 2^-(rel'^2 + g' + sigma * -log2(n . n'))
@@ -64,7 +64,7 @@ from ..buffers import TILE, Classification
 from ..config import SSSRConfig
 from ..kernels.fast_math import FMA_ONLY, LOG2E, exp2_neg, lobe_scale, luminance, neg_log2_unit
 from ..kernels.float_codecs import f16_value
-from ..kernels.jit import helper, inlined, kernel
+from ..kernels.jit import inlined, kernel
 from ..kernels.lanes import LANES, stack_f32, stack_f64
 from ..kernels.schedule import balanced_order, parallel_for
 from ..kernels.tiles import band_tile_span, check_tiles, copy_rows, f32c, next_tile_run
@@ -258,72 +258,76 @@ def _write_lanes(needs, y, ja, n, px, acc, out):
             out[y, x, 2] = np.float32(acc[_O_B + i] * inv)
 
 
-@helper(fastmath=FMA_ONLY)
-def _spatial_band(ty, inp, par, out):
-    """Tile row ty: pass-through, then every denoised pixel of its runs of flagged tiles, one
-    column parity (one mirror pattern) and LANES pixels at a time. Returns the pixels done."""
-    h, w = inp.depth.shape
-    y0 = ty * TILE
-    y1 = min(y0 + TILE, h)
-    copy_rows(inp.rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
-    tx_lo, tx_hi = band_tile_span(inp.tiles, ty)
-    if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
-        return 0
-    lay = PlaneLayout(y0 - PAD, y1 - y0 + 2 * PAD, w // 2 + 2 * HP + 2)  # half-columns -HP .. (w + PAD) // 2
-    planes = np.empty((REC, 2 * lay.nrow * lay.hw), np.float32)
-    _fill_planes(planes, inp, lay, tx_lo * TILE - PAD, min((tx_hi + 1) * TILE, w) + PAD, par.use_guide)
-    # on the stack (kernels/lanes.stack_f64), where nothing can alias it: no run-time overlap
-    # checks against the planes' rows
-    st = carray(stack_f32(_ST_SIZE), _ST_SIZE)
-    acc = carray(stack_f64(_ACC_SIZE), _ACC_SIZE)
-    wts = carray(stack_f32(LANES), LANES)
-    nsig32 = np.float32(par.nsig)
+@inlined(fastmath=FMA_ONLY)
+def _run_row(inp, par, planes, lay, y, run, nsig32, lanes, out):
+    """Row y of a run of flagged tiles (columns run = (start, end)): both column parities, LANES
+    pixels at a time: the centre, the taps, the means. lanes = (st, acc, wts), the lane state.
+    Returns the pixels denoised."""
+    st, acc, wts = lanes
+    run0, run1 = run
     cnt = 0
-    tx = tx_lo
-    while tx <= tx_hi:
-        tx, te = next_tile_run(inp.tiles, ty, tx, tx_hi)  # a run of flagged tiles
-        if tx > tx_hi:
-            break
-        run0 = tx * TILE
-        run1 = min(te * TILE, w)
-        tx = te
-        for y in range(y0, y1):
-            sy = 2 * (y & 1) - 1
-            for px in range(2):  # one mirror parity at a time: unit-stride taps
-                sx = 2 * px - 1
-                j_lo = (run0 - px + 1) >> 1  # the run's pixels x = 2 j + px
-                j_hi = (run1 - px + 1) >> 1
-                for ja in range(j_lo, j_hi, LANES):
-                    n = min(LANES, j_hi - ja)
-                    nneed = 0
-                    for i in range(n):
-                        nneed += inp.needs[y, 2 * (ja + i) + px]
-                    if nneed == 0:
-                        continue
-                    cnt += nneed
-                    row = px * lay.nrow + y - lay.ry0
-                    _centre_lanes(inp, par, planes, np.uint64(row * lay.hw + ja + HP), y, ja, n, px, st, acc)
-                    for k in range(N_TAPS):
-                        dx = HALTON_OFFSETS[k, 0]
-                        dy = HALTON_OFFSETS[k, 1]
-                        qpar = (px + dx) & 1
-                        sj = (px + sx * dx - qpar) >> 1  # tap x + sx dx = 2 (j + sj) + qpar
-                        # unsigned indices: Numba wraps negative signed ones, and that select
-                        # hides the unit stride from LLVM's vectoriser
-                        qb = np.uint64((qpar * lay.nrow + y - lay.ry0 + sy * dy) * lay.hw + ja + HP + sj)
-                        _tap_lanes(planes, qb, n, nsig32, st, acc, wts)
-                    _write_lanes(inp.needs, y, ja, n, px, acc, out)
+    sy = 2 * (y & 1) - 1
+    for px in range(2):  # one mirror parity at a time: unit-stride taps
+        sx = 2 * px - 1
+        j_lo = (run0 - px + 1) >> 1  # the run's pixels x = 2 j + px
+        j_hi = (run1 - px + 1) >> 1
+        for ja in range(j_lo, j_hi, LANES):
+            n = min(LANES, j_hi - ja)
+            nneed = 0
+            for i in range(n):
+                nneed += inp.needs[y, 2 * (ja + i) + px]
+            if nneed == 0:
+                continue
+            cnt += nneed
+            row = px * lay.nrow + y - lay.ry0
+            _centre_lanes(inp, par, planes, np.uint64(row * lay.hw + ja + HP), y, ja, n, px, st, acc)
+            for k in range(N_TAPS):
+                dx = HALTON_OFFSETS[k, 0]
+                dy = HALTON_OFFSETS[k, 1]
+                qpar = (px + dx) & 1
+                sj = (px + sx * dx - qpar) >> 1  # tap x + sx dx = 2 (j + sj) + qpar
+                # unsigned indices: Numba wraps negative signed ones, and that select hides the
+                # unit stride from LLVM's vectoriser
+                qb = np.uint64((qpar * lay.nrow + y - lay.ry0 + sy * dy) * lay.hw + ja + HP + sj)
+                _tap_lanes(planes, qb, n, nsig32, st, acc, wts)
+            _write_lanes(inp.needs, y, ja, n, px, acc, out)
     return cnt
 
 
-@kernel()
+@kernel(fastmath=FMA_ONLY)
 def _spatial_kernel(b0, b1, bands, inp, par, out):
-    """The spatial resolve of bands[b0 .. b1 - 1] (balanced order, kernels/schedule.py). inp:
-    SpatialInputs; par: SpatialParams; out: (H, W, 3) float32, written. Returns the pixels done."""
-    total = 0
+    """The spatial resolve of the tile rows bands[b0 .. b1 - 1] (balanced order,
+    kernels/schedule.py): per band the pass-through, then every denoised pixel of its runs of
+    flagged tiles (_run_row). inp: SpatialInputs; par: SpatialParams; out: (H, W, 3) float32,
+    written. Returns the pixels done."""
+    h, w = inp.depth.shape
+    # on the stack (kernels/lanes.stack_f64), where nothing can alias it: no run-time overlap
+    # checks against the planes' rows
+    lanes = (carray(stack_f32(_ST_SIZE), _ST_SIZE), carray(stack_f64(_ACC_SIZE), _ACC_SIZE),
+             carray(stack_f32(LANES), LANES))
+    nsig32 = np.float32(par.nsig)
+    cnt = 0
     for b in range(b0, b1):
-        total += _spatial_band(bands[b], inp, par, out)
-    return total
+        ty = bands[b]
+        y0 = ty * TILE
+        y1 = min(y0 + TILE, h)
+        copy_rows(inp.rad, out, y0, y1)  # pass-through, then the denoised pixels are overwritten
+        tx_lo, tx_hi = band_tile_span(inp.tiles, ty)
+        if tx_hi < 0:  # no flagged tile in this band (sky, rough surfaces)
+            continue
+        # half-columns -HP .. (w + PAD) // 2
+        lay = PlaneLayout(y0 - PAD, y1 - y0 + 2 * PAD, w // 2 + 2 * HP + 2)
+        planes = np.empty((REC, 2 * lay.nrow * lay.hw), np.float32)
+        _fill_planes(planes, inp, lay, tx_lo * TILE - PAD, min((tx_hi + 1) * TILE, w) + PAD, par.use_guide)
+        tx = tx_lo
+        while tx <= tx_hi:
+            tx, te = next_tile_run(inp.tiles, ty, tx, tx_hi)  # a run of flagged tiles
+            if tx > tx_hi:
+                break
+            for y in range(y0, y1):
+                cnt += _run_row(inp, par, planes, lay, y, (tx * TILE, min(te * TILE, w)), nsig32, lanes, out)
+            tx = te
+    return cnt
 
 
 def resolve_spatial(radiance: np.ndarray, ray_length: np.ndarray, frame, classification: Classification,

@@ -55,11 +55,11 @@ at full rate. Mirrors pass through (n = 1, v = 0; they trace every frame anyway)
 Non-glossy pixels pass through with n = 0 (no history) and zeros in the normal, roughness and depth
 channels, which nothing reads where n = 0 (saves the packing of about half the frame).
 
-Layout: _temporal_kernel deals the bands of tile rows to the threads; _temporal_band runs one band
-row by row. _row_prepare is the scalar per-pixel pass: the pass-through, the new history's guide
-channels and the row's list of candidates. _row_reproject runs steps 1-3 as lanes, LANES candidates
-at a time: their inputs gathered into stack lanes, both history positions and expected depths
-(_reproject_lanes), the surface fetch of every candidate and the hit fetch of those that may take it
+Layout: _temporal_kernel runs a thread's block of the bands of tile rows, row by row. _row_prepare
+is the scalar per-pixel pass: the pass-through, the new history's guide channels and the row's list
+of candidates. _row_reproject runs steps 1-3 as lanes, LANES candidates at a time: their inputs
+gathered into stack lanes, both history positions and expected depths (_reproject_lanes), the
+surface fetch of every candidate and the hit fetch of those that may take it
 (_fetch_lanes: the four texels written out, every test a select), then the choice per pixel
 (_choose, scalar). The 3x3 boxes of the row's reprojected pixels come from per-column sums over the
 three rows (_row_box3), and _row_tail runs steps 4-7 for each run of reprojected pixels as lanes
@@ -727,42 +727,29 @@ def _row_tail(y, par, out, sc):
         x = xe
 
 
-@helper()
-def _temporal_band(ty, cur, cams, hist, par, out):
-    """Tile row ty, row by row: the per-pixel pass, steps 1-3 for the candidates, the 3x3 boxes of
-    the reprojected pixels, steps 4-7. Returns its counters (_C_*)."""
-    h, w = cur.depth.shape
-    sc = RowScratch(np.empty((_L_COUNT, w)), np.empty((_RES_COUNT, w)), np.empty(w, np.bool_),
-                    np.empty((7, w)), np.empty(w, np.int64), np.empty(LANES, np.uint64))
-    n_touched = 0
-    n_hit = 0
-    n_surface = 0
-    n_rejected = 0
-    n_offscreen = 0
-    for y in range(ty * TILE, min(ty * TILE + TILE, h)):
-        nc, touched, fresh = _row_prepare(y, ty, cur, par, out, sc)
-        x_lo, x_hi, hit, surface, rejected, offscreen = _row_reproject(y, nc, cur, cams, hist, par, out, sc)
-        if x_hi >= 0:
-            _row_box3(cur.rad, cur.glossy, y, x_lo, x_hi + 1, sc.col, sc.lane)
-        _row_tail(y, par, out, sc)
-        n_touched += touched
-        n_hit += hit
-        n_surface += surface
-        n_rejected += fresh + rejected
-        n_offscreen += offscreen
-    return n_touched, n_hit, n_surface, n_rejected, n_offscreen
-
-
 @kernel()
 def _temporal_kernel(b0, b1, bands, cur, cams, hist, par, out):
     """The temporal resolve of the tile rows bands[b0 .. b1 - 1] (balanced order,
-    kernels/schedule.py). cur: TemporalInputs; cams: Reprojection; hist: HistoryIn; par:
-    TemporalParams; out: HistoryOut (written). Returns the counters (_C_*) summed over the bands."""
+    kernels/schedule.py), row by row: the per-pixel pass, steps 1-3 for the candidates, the 3x3
+    boxes of the reprojected pixels, steps 4-7. cur: TemporalInputs; cams: Reprojection; hist:
+    HistoryIn; par: TemporalParams; out: HistoryOut (written). Returns the counters (_C_*)."""
+    h, w = cur.depth.shape
+    sc = RowScratch(np.empty((_L_COUNT, w)), np.empty((_RES_COUNT, w)), np.empty(w, np.bool_),
+                    np.empty((7, w)), np.empty(w, np.int64), np.empty(LANES, np.uint64))
     total = np.zeros(5, np.int64)
     for b in range(b0, b1):
-        c = _temporal_band(bands[b], cur, cams, hist, par, out)
-        for k in range(5):
-            total[k] += c[k]
+        ty = bands[b]
+        for y in range(ty * TILE, min(ty * TILE + TILE, h)):
+            nc, touched, fresh = _row_prepare(y, ty, cur, par, out, sc)
+            x_lo, x_hi, hit, surface, rejected, offscreen = _row_reproject(y, nc, cur, cams, hist, par, out, sc)
+            if x_hi >= 0:
+                _row_box3(cur.rad, cur.glossy, y, x_lo, x_hi + 1, sc.col, sc.lane)
+            _row_tail(y, par, out, sc)
+            total[_C_TOUCHED] += touched
+            total[_C_HIT] += hit
+            total[_C_SURFACE] += surface
+            total[_C_REJECTED] += fresh + rejected
+            total[_C_OFFSCREEN] += offscreen
     return total
 
 

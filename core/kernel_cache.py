@@ -5,7 +5,7 @@
 - root: $NUMBA_CACHE_DIR when set, else $XDG_CACHE_HOME/blender-sssr/numba (~/.cache/... by
   default). The add-on points NUMBA_CACHE_DIR at its own user folder before importing the core.
 - core-<hash>: one directory per version of the core, the hash taken over every .py file of the
-  package and Numba's version. Numba checks a cached kernel against its own source file only, so
+  package, the name it is imported under and Numba's version. Numba checks a cached kernel against its own source file only, so
   after an edit of a module that the kernel calls into (io/camera.py, kernels/...), it would load
   stale machine code; a directory per version rules that out. The `KEEP` most recently used
   versions are kept, older ones removed.
@@ -26,6 +26,7 @@ from pathlib import Path
 
 KEEP = 8
 CORE_DIR = Path(__file__).resolve().parent
+PACKAGE = __name__.rpartition(".")[0]  # "core", or the extension's "bl_ext.<repo>.sssr.core"
 _configured: Path | None = None
 
 
@@ -38,8 +39,12 @@ def cache_root() -> Path:
 
 
 def source_hash(numba_version: str) -> str:
-    """16 hex digits over Numba's version and every .py file of the core (relative path + bytes)."""
+    """16 hex digits over Numba's version, the name the core is imported under and every .py file
+    of the core (relative path + bytes). The import name counts because Numba's cache index pickles
+    the argument types with their module (core.denoiser.temporal.TemporalInputs): an index written
+    by the repository's `core` cannot be read by the extension's vendored copy, and the reverse."""
     h = hashlib.sha1(numba_version.encode())
+    h.update(PACKAGE.encode())
     for p in sorted(CORE_DIR.rglob("*.py")):
         if "__pycache__" in p.parts:
             continue

@@ -4,7 +4,7 @@
   as the NamedTuples each module documents once);
 - no IR-level inlining (`inline="always"`): Numba then types the callee again at every call site,
   which made one kernel take minutes to compile; `forceinline=True` has LLVM inline instead;
-- no prange: parallel loops go through kernels/schedule.parallel_for;
+- parallel loops go through kernels/schedule.parallel_for (one listed prange kernel);
 - the core never imports bpy;
 - comments and docstrings describe the code as it is: no session diary, no "was X ms" history.
 """
@@ -89,10 +89,52 @@ def test_comments_do_not_narrate_history(folder):
     assert not hits, hits
 
 
+PRANGE_KERNELS = {"_validate_kernel"}  # the exception core/kernels/__init__.py gives the reason for
+
+
+def _prange_loops():
+    for path, fn in _functions():
+        for loop in ast.walk(fn):
+            if (isinstance(loop, ast.For) and isinstance(loop.iter, ast.Call)
+                    and getattr(loop.iter.func, "id", "") == "prange"):
+                yield path, fn, loop
+
+
 def test_parallel_loops_go_through_parallel_for():
     """Kernels run their blocks on kernels/schedule.parallel_for's threads (nogil): a prange loop
-    has Numba compile its body a second time and made a cold compile a third slower."""
-    hits = [f"{p.relative_to(ROOT)}:{i + 1}" for p in _core_files() if p.name != "schedule.py"
-            for i, line in enumerate(p.read_text().splitlines())
-            if re.search(r"\bprange\(|parallel\s*=\s*True", line) and not line.lstrip().startswith("#")]
-    assert not hits, hits
+    has Numba compile its body a second time; only the listed kernel keeps one."""
+    found = {fn.name for _, fn, _ in _prange_loops()}
+    assert found == PRANGE_KERNELS, found
+
+
+def test_no_prange_body_stores_through_a_tuple_field():
+    """Numba 0.68's parfor lowering loses `out.field[i] = v` inside a prange loop (the store goes to
+    a copy); such arrays are unpacked before the loop (core/kernels/__init__.py)."""
+    bad = []
+    for path, fn, loop in _prange_loops():
+        for node in ast.walk(loop):
+            targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AugAssign) else []
+            bad += [f"{path.relative_to(ROOT)}:{node.lineno} {ast.unparse(t)}" for t in targets
+                    if isinstance(t, ast.Subscript) and isinstance(t.value, ast.Attribute)]
+    assert not bad, bad
+
+
+def test_the_tuple_field_rule_is_still_needed():
+    """Pins the Numba behaviour the rule above works around: if this starts failing, Numba keeps
+    such stores and the rule can go."""
+    from typing import NamedTuple
+
+    import numpy as np
+    from numba import njit, prange
+
+    class Out(NamedTuple):
+        counts: np.ndarray
+
+    @njit(parallel=True)
+    def fill(out):
+        for i in prange(out.counts.shape[0]):
+            out.counts[i] = 5
+
+    out = Out(np.zeros(4, np.int64))
+    fill(out)
+    assert not np.all(out.counts == 5)

@@ -60,3 +60,23 @@ def test_an_edited_core_gets_its_own_folder(tmp_path):
     first, second = _probe(a, cache), _probe(b, cache)
     assert first["dir"] != second["dir"]
     assert second["misses"] == 1 and second["hits"] == 0
+
+
+def test_a_copy_under_another_package_name_gets_its_own_folder(tmp_path):
+    """The extension vendors the core as <extension>.core: Numba's cache index pickles argument
+    types with their module, so that copy must not read (and fail on) the repository core's index."""
+    cache = tmp_path / "cache"
+    a = _copy_core(tmp_path / "a")
+    b = tmp_path / "b"
+    (b / "ext").mkdir(parents=True)
+    (b / "ext" / "__init__.py").write_text("")
+    shutil.copytree(ROOT / "core", b / "ext" / "core", ignore=shutil.ignore_patterns("__pycache__"))
+    first = _probe(a, cache)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache), "PYTHONPATH": str(b)}
+    probe = PROBE.replace("import core\n", "import ext.core as core\n").replace(
+        "from core import kernel_cache", "from ext.core import kernel_cache").replace(
+        "from core.kernels import float_codecs", "from ext.core.kernels import float_codecs")
+    r = subprocess.run([sys.executable, "-c", probe, str(b)], capture_output=True, text=True, env=env, cwd=str(b))
+    assert r.returncode == 0, r.stderr[-3000:]
+    second = json.loads(r.stdout.strip().splitlines()[-1])
+    assert second["dir"] != first["dir"] and second["misses"] == 1

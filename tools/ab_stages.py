@@ -19,7 +19,6 @@ import argparse
 import hashlib
 import importlib
 import os
-import shutil
 import sys
 import time
 from pathlib import Path
@@ -37,12 +36,18 @@ _OLD_KERNEL_MODULES = ("pipeline", "depth_pyramid", "classify", "intersect", "co
                        "blur")
 
 
-def load_core(src: Path, alias: str, links: Path):
+def load_core(src: Path, alias: str, links_root: Path):
     """Import the core package in src/core as `alias`, with every kernel module imported."""
     core_dir = Path(src).resolve() / "core"
     if not (core_dir / "__init__.py").is_file():
         raise SystemExit(f"{src} has no core/ package")
-    (links / alias).symlink_to(core_dir, target_is_directory=True)
+    links = links_root / hashlib.sha1(str(core_dir).encode()).hexdigest()[:12]
+    links.mkdir(parents=True, exist_ok=True)
+    link = links / alias
+    if link.is_symlink() or link.exists():
+        link.unlink()
+    link.symlink_to(core_dir, target_is_directory=True)
+    sys.path.insert(0, str(links))  # the alias: a stand-in for installing both versions
     pkg = importlib.import_module(alias)
     layout = _KERNEL_MODULES if (core_dir / "passes").is_dir() else _OLD_KERNEL_MODULES
     for m in layout:
@@ -72,19 +77,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     # versions older than core/kernel_cache.py cache their kernels only under NUMBA_CACHE_DIR
     os.environ.setdefault("NUMBA_CACHE_DIR", str(cache_root()))
-    # the aliases live in a folder named after the two sources, the same in every run: versions
-    # older than core/kernel_cache.py name their cache by the source path, so a new path each run
+    # each alias lives in a folder named after its source, the same in every run: versions older
+    # than core/kernel_cache.py name their kernel cache by the source path, so a new path each run
     # would compile them again
-    key = hashlib.sha1(f"{Path(args.a).resolve()}|{Path(args.b).resolve()}".encode()).hexdigest()[:12]
-    links = cache_root().parent / "ab-links" / key
-    if links.exists():
-        shutil.rmtree(links)
-    links.mkdir(parents=True)
-    sys.path.insert(0, str(links))  # the two aliases: a stand-in for installing both versions
+    links_root = cache_root().parent / "ab-links"
     versions = {}
     for name, src in (("A", args.a), ("B", args.b)):
         t = time.perf_counter()
-        pkg = load_core(Path(src), f"core_{name.lower()}", links)
+        pkg = load_core(Path(src), f"core_{name.lower()}", links_root)
         versions[name] = pkg
         print(f"{name}: {src} (imported in {time.perf_counter() - t:.1f} s)", flush=True)
     frames = bench_frames(args.width, args.height)

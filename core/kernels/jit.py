@@ -18,13 +18,19 @@ division by zero gives Inf or NaN, which the kernels guard, instead of raising.
 from __future__ import annotations
 
 from numba import njit
+from numba.core import cpu, options
+
+# Numba has the flag (its parfor gufuncs set it) but no jit option for it: `noalias=True` marks
+# every pointer argument of the compiled function noalias, as a prange body gets
+if not hasattr(cpu.CPUTargetOptions, "noalias"):
+    cpu.CPUTargetOptions.noalias = options._mapping("noalias")
 
 _OPTIONS = dict(cache=True, error_model="numpy", no_cpython_wrapper=True, no_cfunc_wrapper=True)
 
 
 def kernel(**options):
     """Decorator: a block kernel for parallel_for (see the module doc)."""
-    return njit(cache=True, error_model="numpy", nogil=True, **options)
+    return njit(cache=True, error_model="numpy", nogil=True, noalias=True, **options)
 
 
 def helper(**options):

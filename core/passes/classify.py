@@ -25,7 +25,7 @@ import numpy as np
 from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SSSRConfig
 from ..kernels.jit import inlined, kernel
-from ..kernels.schedule import parallel_for
+from ..kernels.schedule import balanced_order, parallel_for
 
 
 def _pad_even(a: np.ndarray) -> np.ndarray:
@@ -259,11 +259,13 @@ def _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out):
 
 
 @kernel()
-def _classify_kernel(ty0, ty1, inp, par, out):
-    """ClassifyTiles over tile rows ty0 .. ty1 - 1, quad by quad. inp: ClassifyInputs; par:
-    ClassifyParams; out: ClassifyOut (written; tile_den, tile_count and var_count start at 0)."""
+def _classify_kernel(b0, b1, rows, inp, par, out):
+    """ClassifyTiles over the tile rows rows[b0 .. b1 - 1] (balanced order, kernels/schedule.py: the
+    sky rows at the top cost little), quad by quad. inp: ClassifyInputs; par: ClassifyParams; out:
+    ClassifyOut (written; tile_den, tile_count and var_count start at 0)."""
     h, w = inp.roughness.shape
-    for ty in range(ty0, ty1):
+    for b in range(b0, b1):
+        ty = rows[b]
         # per-thread scratch for one quad (k = 2 * (y & 1) + (x & 1))
         g = np.zeros(4, np.bool_)
         nd = np.zeros(4, np.bool_)
@@ -336,8 +338,9 @@ def classify_tiles(frame, cfg: SSSRConfig, variance_history=None) -> Classificat
                          np.ascontiguousarray(frame.roughness, np.float32), var)
     par = ClassifyParams(np.float32(cfg.roughness_threshold), np.float32(MIRROR_ALPHA), int(cfg.samples_per_quad),
                          use_var, var_threshold, var_top)
-    parallel_for(_classify_kernel, th, inp, par, ClassifyOut(glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d,
-                                                             alpha, tile_den, tile_count, var_count))
+    out = ClassifyOut(glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha, tile_den, tile_count,
+                      var_count)
+    parallel_for(_classify_kernel, th, balanced_order(th), inp, par, out)
     flat = tile_count.ravel()
     start = np.zeros_like(flat)
     np.cumsum(flat[:-1], out=start[1:])

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import SKY_DEPTH, SKY_DEPTH_TEST
-from ..kernels.jit import kernel
+from ..kernels.jit import helper, kernel
 from ..kernels.schedule import parallel_for
 
 # Traversal never climbs above this mip (SDK FFX_SSSR_DEPTH_HIERARCHY_MAX_MIP).
@@ -81,11 +81,11 @@ def sky_levels(orthographic: bool) -> tuple[float, float]:
     return 0.0, 1.0 / SKY_DEPTH_TEST
 
 
-@kernel()
-def _march_depth_rows(y0, y1, depth, out, orthographic, sky_zm, sky_depth_test):
-    """March depth (see march_depth) of rows y0 .. y1 - 1 into the flat mip 0 `out`."""
+@helper()
+def _march_depth_rows(y_lo, y_hi, depth, out, orthographic, sky_zm, sky_depth_test):
+    """March depth (see march_depth) of rows y_lo .. y_hi - 1 into the flat mip 0 `out`."""
     w = depth.shape[1]
-    for y in range(y0, y1):
+    for y in range(y_lo, y_hi):
         for x in range(w):
             d = depth[y, x]
             if not (d < sky_depth_test and d > 0.0):
@@ -96,13 +96,13 @@ def _march_depth_rows(y0, y1, depth, out, orthographic, sky_zm, sky_depth_test):
                 out[y * w + x] = 1.0 / d
 
 
-@kernel()
-def _reduce_max_rows(y0, y1, data, stride, src, dst):
-    """Rows y0 .. y1 - 1 of the mip dst = (offset, height, width) in data from the mip src, both
-    with row stride `stride`: the max of each 2x2 block (min depth, as march depth is 1/d)."""
+@helper()
+def _reduce_max_rows(y_lo, y_hi, data, stride, src, dst):
+    """Rows y_lo .. y_hi - 1 of the mip dst = (offset, height, width) in data from the mip src,
+    both with row stride `stride`: the max of each 2x2 block (min depth, as march depth is 1/d)."""
     so, sh, sw = src
     do, dh, dw = dst
-    for y in range(y0, y1):
+    for y in range(y_lo, y_hi):
         y0 = 2 * y
         y1 = min(y0 + 1, sh - 1)
         r0 = so + y0 * stride
@@ -115,6 +115,40 @@ def _reduce_max_rows(y0, y1, data, stride, src, dst):
             data[do + y * stride + x] = max(a, b)
         for x in range(dw, stride):  # the row's padding: never read, but defined
             data[do + y * stride + x] = 0.0
+
+
+# Mips 0 .. BLOCK_MIPS are built in blocks of 2^BLOCK_MIPS rows of mip 0, one block after another
+# per thread: a block's rows of mip m need only that block's rows of mip m - 1 (mip sizes round
+# up, so the last block also holds each mip's last row), so the threads need no barrier between
+# mips, and a frame is two calls, not one per mip. The coarser mips, a few rows each, follow in
+# the calling thread.
+BLOCK_MIPS = MAX_TRAVERSAL_MIP
+
+
+@kernel()
+def _pyramid_blocks(k0, k1, depth, data, stride, layout, levels, sky):
+    """Blocks k0 .. k1 - 1 of mips 0 .. levels - 1 (see BLOCK_MIPS). layout = (offsets, heights,
+    widths) int64 arrays of every mip; sky = (orthographic, sky march depth, sky depth test)."""
+    offsets, heights, widths = layout
+    orthographic, sky_zm, sky_test = sky
+    h = depth.shape[0]
+    for kb in range(k0, k1):
+        a = kb << BLOCK_MIPS
+        b = min(h, a + (1 << BLOCK_MIPS))
+        _march_depth_rows(a, b, depth, data[:h * stride], orthographic, sky_zm, sky_test)
+        for m in range(1, levels):
+            y_hi = (b + (1 << m) - 1) >> m if b == h else b >> m
+            _reduce_max_rows(a >> m, y_hi, data, stride, (offsets[m - 1], heights[m - 1], widths[m - 1]),
+                             (offsets[m], heights[m], widths[m]))
+
+
+@kernel()
+def _coarse_mips(m0, m1, data, stride, layout):
+    """Mips m0 .. m1 - 1, whole, in order (each from the one before)."""
+    offsets, heights, widths = layout
+    for m in range(m0, m1):
+        _reduce_max_rows(0, heights[m], data, stride, (offsets[m - 1], heights[m - 1], widths[m - 1]),
+                         (offsets[m], heights[m], widths[m]))
 
 
 def stack_layout(h: int, w: int) -> tuple[list[int], list[int], np.ndarray, int, int]:
@@ -151,10 +185,12 @@ def build_depth_pyramid(frame=None, *, depth=None, orthographic=None) -> DepthPy
     sky, sky_test = sky_levels(orthographic)
     widths, heights, offsets, total_rows, stack_rows = stack_layout(h, w)
     data = np.empty(total_rows * w, np.float32)
-    parallel_for(_march_depth_rows, h, depth, data[:h * w], orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST))
-    for m in range(1, len(widths)):
-        src = (int(offsets[m - 1]), int(heights[m - 1]), int(widths[m - 1]))
-        parallel_for(_reduce_max_rows, int(heights[m]), data, w, src, (int(offsets[m]), int(heights[m]), int(widths[m])))
+    layout = (offsets, np.array(heights, np.int64), np.array(widths, np.int64))
+    levels = min(len(widths), BLOCK_MIPS + 1)
+    blocks = -(-h // (1 << BLOCK_MIPS))
+    parallel_for(_pyramid_blocks, blocks, depth, data, w, layout, levels,
+                 (orthographic, np.float32(sky), np.float32(SKY_DEPTH_TEST)))
+    _coarse_mips(levels, len(widths), data, w, layout)
     # the rows between mips: never read either, zeroed so the whole buffer is defined
     ends = offsets + np.array(heights, np.int64) * w
     for m in range(len(widths)):

@@ -42,6 +42,7 @@ import time
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit, prange
 
 from ..buffers import TraceResult
 from ..config import SSSRConfig
@@ -599,27 +600,33 @@ def _write_pixel_and_copies(surf, row, col, rgb, length, conf, hit_px, out):
         out.hit[tr, tc, 1] = hit_px[1]
 
 
-@kernel()
-def _validate_kernel(i0, i1, rays, slot, rs, hits, hiz, surf, view, par, out):
-    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, for rays
-    i0 .. i1 - 1 of the ray list, into TraceOut out. Returns their confident hit count.
+@njit(cache=True, parallel=True, error_model="numpy")
+def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
+    """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray of
+    the ray list, into TraceOut out. Returns the confident hit count.
 
-    Runs in ray-list order (rays: (N, 2) int32 the ray list; slot[i]: ray i's index in the per-ray
-    RaySetup rs and Hits, which are in balanced order), so each thread writes one contiguous part
-    of the screen: dealt in chunks, neighbouring tiles of the two threads would share cache lines
-    of every output row. hiz: HiZ; surf: Surface; view: View; par: TraceParams."""
+    The one prange kernel of the core (kernels/__init__.py): as a block kernel on parallel_for's
+    threads the same code runs 1.3-1.8x slower (measured in tools/ab_stages.py and alone; the
+    gufunc Numba makes of a prange body compiles to faster code here, for reasons not found), at
+    3 s more of compile. Runs in ray-list order, so each thread writes one contiguous part of the
+    screen. rays: (N, 2) int32 the ray list; slot[i]: ray i's index in the per-ray RaySetup rs and
+    Hits (in the traversal's balanced order). hiz: HiZ; surf: Surface; view: View; par:
+    TraceParams."""
     confident = 0
-    for i in range(i0, i1):
+    # the arrays the loop body stores into directly, unpacked: Numba 0.68's parfor lowering loses
+    # stores through a NamedTuple field inside a prange loop
+    out_iters, out_rayhit = out.iters, out.rayhit
+    for i in prange(rays.shape[0]):
         k = slot[i]
         row = rays[i, 0]
         col = rays[i, 1]
         origin = (rs.o[k, 0], rs.o[k, 1])
         v = _unproject(view.proj, hiz.ortho, rs.o[k, 0], rs.o[k, 1], rs.o[k, 2], view.width, view.height)
         end = (hits.end[k, 0], hits.end[k, 1], hits.end[k, 2])
-        out.iters[i] = hits.iters[k]
-        out.rayhit[i, 0] = end[0]
-        out.rayhit[i, 1] = end[1]
-        out.rayhit[i, 2] = end[2]
+        out_iters[i] = hits.iters[k]
+        out_rayhit[i, 0] = end[0]
+        out_rayhit[i, 1] = end[1]
+        out_rayhit[i, 2] = end[2]
         conf = _validate_hit(hiz, surf, view, par, origin, v, end) if hits.on_screen[k] else 0.0
         # shading: lerp(environment, hit texel, confidence)
         er = rs.env[k, 0]
@@ -712,7 +719,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)
     slot[order] = np.arange(n, dtype=np.int64)
-    confident = sum(parallel_for(_validate_kernel, n, rays_in, slot, rs, hits, hiz, surf, view, par, out))
+    confident = _validate_kernel(rays_in, slot, rs, hits, hiz, surf, view, par, out)
     t_end = time.perf_counter()
     if debug:  # per-ray set-up back in ray_list order
         dbg_o = np.empty_like(rs.o)

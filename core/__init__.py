@@ -3,6 +3,14 @@ in NumPy/Numba. Never imports bpy. Entry points: `core.pipeline` (run frames), `
 __version__ = "0.1.0"
 
 
-from . import kernel_cache
+import os
+
+# The one prange kernel (passes/intersect.py's ray validation) runs on Numba's OpenMP threads, the
+# rest on kernels/schedule.py's threads: OpenMP's workers would otherwise spin for a while after
+# each parallel region, taking a core from the next stage. Set before OpenMP loads; a value the
+# user set wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from . import kernel_cache  # noqa: E402
 
 kernel_cache.configure()  # before any kernel module is imported: Numba fixes a kernel's cache folder then

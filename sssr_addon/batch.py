@@ -275,7 +275,7 @@ def _write_json(path: Path, data) -> None:
 
 def _demo_outputs(job, summary, log) -> None:
     from . import core_bridge, previews
-    core = types.SimpleNamespace(frame=core_bridge.core_module("frame"), exr=core_bridge.core_module("exr"))
+    core = types.SimpleNamespace(frame=core_bridge.core_module("io.frame"), exr=core_bridge.core_module("io.exr"))
     pdir = job.out / "previews"
     n_png = 0
     for f in job.frames:

@@ -55,7 +55,8 @@ def core_package():
 
 
 def core_module(sub: str):
-    """A core submodule, e.g. core_module('runner'); import problems become DependencyError."""
+    """A core submodule, e.g. core_module('runner') or core_module('io.exr'); import problems become
+    DependencyError."""
     pkg = core_package()
     try:
         return importlib.import_module(f"{pkg.__name__}.{sub}")

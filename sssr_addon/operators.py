@@ -36,7 +36,7 @@ def output_dir(scene) -> Path:
 
 def show_layer(context, result_exr, layer):
     """Load `layer` of the result EXR into the "SSSR Result" float image; show it in Image Editors."""
-    exr = core_bridge.core_module("exr")
+    exr = core_bridge.core_module("io.exr")
     channels, _ = exr.read_channels(str(result_exr))
     rgb = previews.layer_rgb(channels, layer)
     if rgb is None:

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from core.kernel_cache import cache_root
-from tests.support import ROOT
+from tests.support import HANG_GUARD_S, ROOT
 
 pytestmark = pytest.mark.blender  # Cycles renders or the extension in bpy: minutes
 PY = sys.executable
@@ -44,7 +44,7 @@ def scene_blend(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("scene") / "demo.blend"
     script = ROOT / "tools" / "make_demo_blend.py"
     if script.is_file():
-        r = subprocess.run([PY, str(script), str(out)], capture_output=True, text=True, env=_env(), timeout=300)
+        r = subprocess.run([PY, str(script), str(out)], capture_output=True, text=True, env=_env(), timeout=HANG_GUARD_S)
         if r.returncode == 0 and out.is_file():
             return out
     # Last resort: a tiny scene built here (mirror floor, a diffuse cube, a moving camera).
@@ -61,7 +61,7 @@ def scene_blend(tmp_path_factory) -> Path:
         bs.add_point_light(sc, (2, -2, 4))
         bpy.ops.wm.save_as_mainfile(filepath={str(out)!r})
     """)
-    r = subprocess.run([PY, "-c", code], cwd=str(ROOT), capture_output=True, text=True, env=_env(), timeout=300)
+    r = subprocess.run([PY, "-c", code], cwd=str(ROOT), capture_output=True, text=True, env=_env(), timeout=HANG_GUARD_S)
     assert r.returncode == 0, r.stderr[-2000:]
     return out
 
@@ -165,7 +165,7 @@ def built_zip(tmp_path_factory) -> Path:
     tmp = tmp_path_factory.mktemp("ext")
     t0 = time.time()
     r = subprocess.run([PY, str(ROOT / "tools" / "build_extension.py"), "--staging", str(tmp / "staging"),
-                        "--output-dir", str(tmp / "dist")], capture_output=True, text=True, env=_env(), timeout=600)
+                        "--output-dir", str(tmp / "dist")], capture_output=True, text=True, env=_env(), timeout=HANG_GUARD_S)
     assert r.returncode == 0, r.stdout + r.stderr
     zips = list((tmp / "dist").glob("*.zip"))
     assert len(zips) == 1, zips
@@ -200,7 +200,7 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     env.pop("BLENDER_USER_SCRIPTS", None)
     env.pop("BLENDER_USER_EXTENSIONS", None)
     r = subprocess.run([PY, str(script), str(built_zip), str(scene_blend), str(out_dir), str(result)],
-                       capture_output=True, text=True, env=env, cwd=str(tmp_path), timeout=900)
+                       capture_output=True, text=True, env=env, cwd=str(tmp_path), timeout=HANG_GUARD_S)
     assert r.returncode == 0 and result.is_file(), (r.stdout + r.stderr)[-4000:]
     res = json.loads(result.read_text())
 
@@ -255,7 +255,7 @@ def _batch(blend, out, *extra, env=None, wait=True):
     if not wait:
         return subprocess.Popen(cmd, cwd=str(ROOT), env=env or _env(), stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, start_new_session=True)
-    return subprocess.run(cmd, cwd=str(ROOT), env=env or _env(), capture_output=True, text=True, timeout=600)
+    return subprocess.run(cmd, cwd=str(ROOT), env=env or _env(), capture_output=True, text=True, timeout=HANG_GUARD_S)
 
 
 def _read_exr(path):
@@ -287,7 +287,7 @@ def test_batch_kill_resume_identical(scene_blend, tmp_path):
     # Interrupted run: kill -9 once the first frame's complete outputs are there.
     proc = _batch(scene_blend, run, env=_env(SSSR_TEST_FRAME_DELAY="4"), wait=False)
     first = run / "frame_0001.sssr.json"
-    deadline = time.time() + 300
+    deadline = time.time() + HANG_GUARD_S
     while not first.exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     assert first.exists(), "the first frame never finished: " + (proc.communicate()[1] if proc.poll() is not None else "")
@@ -361,7 +361,7 @@ def test_batch_as_blender_script(scene_blend, tmp_path):
                     "--frames", "2", "--resolution", "64x36", "--samples", "4", "--out", {str(out)!r}]
         runpy.run_path({str(ROOT / 'sssr_addon' / 'batch.py')!r}, run_name="__main__")
     """)
-    r = subprocess.run([PY, "-c", code], cwd=str(tmp_path), capture_output=True, text=True, env=_env(), timeout=600)
+    r = subprocess.run([PY, "-c", code], cwd=str(tmp_path), capture_output=True, text=True, env=_env(), timeout=HANG_GUARD_S)
     assert r.returncode == 0, r.stderr[-3000:]
     assert (out / "frame_0002.sssr.exr").is_file() and (out / "frame_0002.sssr.json").is_file()
     assert not (out / "frame_0001.sssr.exr").exists()
@@ -445,7 +445,7 @@ def test_modal_operator_progress_and_esc(scene_blend, tmp_path):
     script.write_text(MODAL_SCRIPT)
     out, result = tmp_path / "out", tmp_path / "result.json"
     r = subprocess.run([PY, str(script), str(ROOT), str(scene_blend), str(out), str(result)], cwd=str(tmp_path),
-                       capture_output=True, text=True, env=_env(), timeout=600)
+                       capture_output=True, text=True, env=_env(), timeout=HANG_GUARD_S)
     assert r.returncode == 0 and result.is_file(), (r.stdout + r.stderr)[-4000:]
     res = json.loads(result.read_text())
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
@@ -17,6 +18,8 @@ from core.io.camera import look_at_camera
 from core.config import SSSRConfig, describe
 from core.io.frame import Frame
 from tests.support.hard_guarantees import check_frame, check_sequence, ortho_camera
+
+pytestmark = pytest.mark.slow  # hypothesis draws many frames
 
 # No shrink phase: each example runs the whole chain, and shrinking a failure takes over 10 minutes;
 # derandomize makes the first failing example (printed by hypothesis) reproducible as it is.

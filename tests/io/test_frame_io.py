@@ -14,7 +14,7 @@ from core.errors import SSSRConfigError, SSSRInputError
 from core.io.frame import Frame, info, read_frame
 from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
 
-from tests.support import ROOT
+from tests.support import HANG_GUARD_S, ROOT
 
 
 def test_roundtrip_reads_every_pass_with_conventions(tmp_path):
@@ -171,7 +171,7 @@ def test_config_overrides_and_errors():
 
 
 def _cli(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "core", *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    return subprocess.run([sys.executable, "-m", "core", *args], cwd=cwd, capture_output=True, text=True, timeout=HANG_GUARD_S)
 
 
 def test_cli_info_prints_json(tmp_path):

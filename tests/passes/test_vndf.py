@@ -155,6 +155,7 @@ def test_degenerate_inputs_stay_finite():
 
 
 # ---- blue noise driving the samples --------------------------------------------------------------
+@pytest.mark.slow
 def test_blue_noise_tile_is_uniform_deterministic_and_blue():
     from core.passes.blue_noise import blue_noise_for_frame, blue_noise_tile, generate
     tile = blue_noise_tile()

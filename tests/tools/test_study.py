@@ -16,6 +16,7 @@ def quick(tmp_path_factory):
     return study.run_study(quick=True, out_dir=out, cycles=False, log=lambda *a: None), out
 
 
+@pytest.mark.slow
 def test_reduced_study_writes_table_plot_and_expectations(quick):
     res, out = quick
     md = (out / "accuracy.md").read_text()
@@ -35,6 +36,7 @@ def test_reduced_study_writes_table_plot_and_expectations(quick):
         assert r["total_ms"] > 0 and all(r["stage_ms"][s] >= 0 for s in study.STAGE_NAMES)
 
 
+@pytest.mark.slow
 def test_rays_grow_with_samples_per_quad(quick):
     rows = [r for r in quick[0]["analytic"]["rows"] if r["knob"] == "samples_per_quad"]
     rays = [r["rays"] for r in sorted(rows, key=lambda r: r["value"])]
@@ -60,7 +62,7 @@ def test_intersect_work_grows_with_samples_per_quad():
 
 
 def test_lobe_reference_matches_mirror_at_low_roughness():
-    an = study._analytic()
+    an = study.analytic
     ref = study.lobe_reference("floor_r0.02", 64, 36, samples=8, cache=False)
     scene, cam = study.scene_and_camera("floor_r0.02", 64, 36)
     gt = an.mirror_ground_truth(scene, cam)

@@ -9,13 +9,15 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt pyproject.toml | cksum | cut -d' ' -f1)
 export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
 
-.PHONY: demo test venv bench study extension clean help
+.PHONY: demo test test-fast venv bench study extension compile-times clean help
 help:
 	@echo "make demo   - render demo.blend and run SSSR on it (output in out/demo/)"
 	@echo "make test   - run the test suite"
+	@echo "make test-fast - the inner loop: every test but the Blender and slow ones (about a minute)"
 	@echo "make bench  - per-stage timing benchmark (1920x1080 analytic frame)"
 	@echo "make study  - accuracy-versus-time study (docs/accuracy.md, docs/accuracy.png; 2-9 min)"
 	@echo "make extension - build the installable Blender extension zip in dist/"
+	@echo "make compile-times - cold Numba compile of a sequence run, kernel by kernel"
 
 venv: $(STAMP)
 $(STAMP): requirements.txt requirements.lock pyproject.toml
@@ -36,6 +38,9 @@ demo: venv
 test: venv
 	$(PY) -m pytest -q tests
 
+test-fast: venv
+	$(PY) -m pytest -q -m "not blender and not slow" tests
+
 bench: venv
 	$(PY) -m tools.bench
 
@@ -44,6 +49,9 @@ study: venv
 
 extension: venv
 	$(PY) tools/build_extension.py
+
+compile-times: venv
+	$(PY) -m tools.compile_times
 
 clean:
 	rm -rf out dist build .pytest_cache

@@ -1,7 +1,6 @@
 """Run the chain over EXR files on disk: check the sequence, read, run, write results atomically."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -9,7 +8,8 @@ import OpenEXR
 
 from .config import SSSRConfig
 from .errors import SSSRInputError
-from .io.exr import EXR_MAGIC, atomic_output, write_layers
+from .io.exr import EXR_MAGIC, write_layers
+from .io.files import write_json
 from .io.frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
@@ -41,17 +41,6 @@ def header_meta(path) -> tuple[str, int, int, int]:
     except Exception:
         raise SSSRInputError(f"{path} is truncated or corrupt and cannot be read; render it again.") from None
     return path, int(h.get("sssrFrame", h.get("Frame", 0)) or 0), w, hh
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    with atomic_output(path) as tmp, open(tmp, "w") as fh:
-        json.dump(data, fh, indent=2, default=_json_default)
-
-
-def _json_default(o):
-    if hasattr(o, "tolist"):
-        return o.tolist()
-    return str(o)
 
 
 def expected_summary(preset_name: str, width: int, height: int) -> dict | None:
@@ -93,7 +82,7 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
         report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
         report["config"] = cfg.to_dict()
         report["output"] = str(exr_path)
-        write_json_atomic(json_path, report)
+        write_json(json_path, report)
         outs.append(exr_path)
         if progress is not None:
             progress(i, len(paths), report)

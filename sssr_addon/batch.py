@@ -243,7 +243,7 @@ def run(args) -> int:
     summary["command"] = "batch"
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 3)
     summary["resolution"] = [w, h]
-    _write_json(out / "batch-report.json", summary)
+    core_bridge.core_module("io.files").write_json(out / "batch-report.json", summary)
     if args.demo:
         _demo_outputs(job, summary, log)
     log(f"done in {summary['wall_seconds']:.1f} s: {len(summary['rendered'])} rendered, {len(summary['ran'])} "
@@ -265,12 +265,6 @@ def _ranges(frames):
     if start is not None:
         out.append(f"{start}-{prev}" if prev != start else f"{start}")
     return ",".join(out)
-
-
-def _write_json(path: Path, data) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)
 
 
 def _demo_outputs(job, summary, log) -> None:
@@ -321,9 +315,8 @@ def _demo_outputs(job, summary, log) -> None:
               "tile classes, confidence; radiance shown with Blender's Standard view: clamp + sRGB), "
               "`batch-report.json`."]
     path = job.out / "REPORT.md"
-    tmp = path.with_name(".REPORT.md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    with core_bridge.core_module("io.files").atomic_output(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
     log(f"report: {path}")
 
 

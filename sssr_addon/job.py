@@ -194,7 +194,7 @@ class Job:
                 diff = sorted(k for k in sig if old is None or json.dumps(old.get(k)) != json.dumps(sig[k]))
                 raise JobError(f"{self.out} holds results made with other settings ({', '.join(diff) or 'unknown'} "
                                "differ): pass --force (or pick another output folder) to redo them.")
-        _write_json_atomic(path, sig)
+        core_bridge.core_module("io.files").write_json(path, sig)
 
     def render_frame(self, frame: int) -> float:
         t0 = time.perf_counter()
@@ -277,9 +277,3 @@ class Job:
     def result_for(self, frame: int) -> Optional[Path]:
         exr, js = self.result_paths(frame)
         return exr if exr.is_file() and js.is_file() else None
-
-
-def _write_json_atomic(path: Path, data: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str))
-    os.replace(tmp, path)

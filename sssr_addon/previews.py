@@ -7,7 +7,6 @@ as a palette. Files are written to a temporary name and renamed.
 """
 from __future__ import annotations
 
-import os
 import struct
 import zlib
 from pathlib import Path
@@ -35,12 +34,10 @@ def write_png(path, rgb8: np.ndarray) -> Path:
 
     png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(png)
-    os.replace(tmp, path)
-    return path
+    from .core_bridge import core_module
+    with core_module("io.files").atomic_output(path) as tmp:
+        tmp.write_bytes(png)
+    return Path(path)
 
 
 def srgb_encode(linear: np.ndarray) -> np.ndarray:

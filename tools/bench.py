@@ -14,7 +14,6 @@ interleaved), not two runs of this.
 """
 from __future__ import annotations
 
-import json
 import os
 import platform
 import subprocess
@@ -24,6 +23,7 @@ import time
 import numpy as np
 
 from core.config import SSSRConfig
+from core.io.files import write_json
 
 
 def machine() -> dict:
@@ -159,8 +159,7 @@ def main(args) -> int:
     out["cold_start_s"] = cs
     print(f"process start + small frame, Numba cache warm: {cs:.2f} s (bar 3)")
     if getattr(args, "json", None):
-        with open(args.json, "w") as fh:
-            json.dump(out, fh, indent=1, default=float)
+        write_json(args.json, out, indent=1)
         print(f"wrote {args.json}")
     return 0
 

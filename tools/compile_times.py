@@ -107,8 +107,8 @@ def main(argv=None) -> int:
     res = measure(args.width, args.height, args.frames)
     print(report(res))
     if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(res, fh, indent=1)
+        from core.io.files import write_json
+        write_json(args.json, res, indent=1)
     return 0
 
 

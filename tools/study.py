@@ -31,6 +31,7 @@ import numpy as np
 
 from . import analytic, metrics
 from core.config import MIRROR_ALPHA, SSSRConfig
+from core.io.files import write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("SSSR_STUDY_CACHE", Path.home() / ".cache" / "blender-sssr" / "study"))
@@ -566,7 +567,7 @@ def write_expectations(result: dict, path: Path = EXPECTATIONS) -> dict:
             if cr:
                 entry["demo_blend_rmse"] = {f"{r['pass_samples']}spp passes": round(r["rmse"], 4) for r in cr}
         out["presets"][name] = entry
-    path.write_text(json.dumps(out, indent=1) + "\n")
+    write_json(path, out, indent=1)
     return out
 
 
@@ -788,23 +789,13 @@ def run_study(quick: bool = False, out_dir: Path | None = None, expectations: Pa
     result["expectations"] = write_expectations(result, expectations)
     plot(result, out_dir / "accuracy.png")
     write_markdown(result, out_dir / "accuracy.md", "accuracy.png")
-    (out_dir / "accuracy.json").write_text(json.dumps(result, indent=1, default=_json_default) + "\n")
+    write_json(out_dir / "accuracy.json", result, indent=1)
     result["outputs"] = [str(out_dir / n) for n in ("accuracy.md", "accuracy.png", "accuracy.json")] + [str(expectations)]
     log("presets chosen (paste into core/config.py PRESETS):")
     for name, pr in result["analytic"]["presets"].items():
         log(f"    {name!r}: {pr['overrides']!r},")
     log(f"study done in {result['seconds']:.0f} s: " + ", ".join(result["outputs"]))
     return result
-
-
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 def cli(argv=None) -> int:

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.io.files import write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("SSSR_REFERENCE_CACHE", Path.home() / ".cache" / "blender-sssr" / "reference"))
 REF_SEED = 7919
@@ -126,7 +128,7 @@ def cached_passes(scene, blend_hash, frames, resolution, samples, log=print):
         secs = {}
         render_frames(scene, frames, folder, resolution=(w, h), samples=samples,
                       progress=lambda f, i, n, s: secs.__setitem__(str(f), s))
-        meta.write_text(json.dumps(secs))
+        write_json(meta, secs)
         log(f"  rendered SSSR passes {w}x{h} {samples} spp, frames {frames[0]}..{frames[-1]}")
     secs = json.loads(meta.read_text())
     return {"files": [str(folder / f"frame_{f:04d}.exr") for f in frames],
@@ -161,7 +163,7 @@ def main(argv=None) -> int:
     ap.add_argument("--evaluate", action="store_true", help="also run the SSSR sweep and print the errors")
     args = ap.parse_args(argv)
     man = build_manifest(args.blend, args.quick)
-    Path(args.manifest).write_text(json.dumps(man, indent=1))
+    write_json(args.manifest, man, indent=1)
     if args.evaluate:
         from tools.study import evaluate_blend
         print(json.dumps(evaluate_blend(man, quick=args.quick), indent=1, default=str))

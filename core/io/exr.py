@@ -10,25 +10,17 @@ import contextlib
 import io
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 
 from ..errors import SSSRInputError
+from .files import atomic_output
 
 EXR_MAGIC = b"\x76\x2f\x31\x01"
 
 
-def _umask_mode() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
-# mkstemp creates 0600 files; results get the mode an ordinary open() would give them.
-FILE_MODE = _umask_mode()
 
 
 def read_channels(path) -> tuple[dict[str, np.ndarray], dict]:
@@ -113,26 +105,6 @@ def _short(e: Exception) -> str:
 
 
 LAYER_CHANNELS = {1: ("V",), 2: ("X", "Y"), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}
-
-
-@contextlib.contextmanager
-def atomic_output(path, suffix=".tmp"):
-    """Yield a temporary path beside `path`; on success it is renamed to `path` (with the mode an
-    ordinary open() would give), on any failure removed. Readers never see a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.chmod(tmp, FILE_MODE)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def write_layers(path, layers: dict[str, np.ndarray], header: dict | None = None,

@@ -9,7 +9,6 @@ under its final name by one atomic rename.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from .errors import RenderSetupError
@@ -53,28 +52,24 @@ def _pass_of_part(part_name, layer_name):
 
 
 def rewrite_exr(blender_path: Path, final_path: Path, header: dict, keep_passes, layer_name):
-    """Add header attributes, drop unplanned parts, publish atomically (temp name + os.replace)."""
+    """Add header attributes, drop unplanned parts, publish atomically (core.io.files.atomic_output)."""
     try:
         import OpenEXR
     except ImportError:
         raise RenderSetupError("The OpenEXR Python module is missing; the extension must bundle it "
                                "(blender_manifest.toml 'wheels').") from None
-    tmp_path = final_path.with_name(f".{final_path.stem}.header.tmp.exr")
-    try:
-        with OpenEXR.File(str(blender_path), separate_channels=True) as exr:
-            parts = [p for p in exr.parts if _pass_of_part(p.name(), layer_name) in keep_passes]
-            found = {_pass_of_part(p.name(), layer_name) for p in parts}
-            missing = [p for p in keep_passes if p not in found]
-            if missing:
-                raise RenderSetupError(f"Blender's EXR {blender_path.name} lacks pass(es) "
-                                       f"{', '.join(missing)}.")
-            for part in parts:
-                part.header.update(header)
-            OpenEXR.File(parts).write(str(tmp_path))
-        os.replace(tmp_path, final_path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+    from ..core_bridge import core_module
+    with core_module("io.files").atomic_output(final_path, suffix=".tmp.exr") as tmp_path, \
+            OpenEXR.File(str(blender_path), separate_channels=True) as exr:
+        parts = [p for p in exr.parts if _pass_of_part(p.name(), layer_name) in keep_passes]
+        found = {_pass_of_part(p.name(), layer_name) for p in parts}
+        missing = [p for p in keep_passes if p not in found]
+        if missing:
+            raise RenderSetupError(f"Blender's EXR {blender_path.name} lacks pass(es) "
+                                   f"{', '.join(missing)}.")
+        for part in parts:
+            part.header.update(header)
+        OpenEXR.File(parts).write(str(tmp_path))
 
 
 def exr_size(path: Path) -> tuple[int, int]:

@@ -1,4 +1,4 @@
-"""Blender-side pass export (sssr_addon/render_passes.py): the planned passes, the header, motion
+"""Blender-side pass export (sssr_addon/scene/): the planned passes, the header, motion
 vectors and the glossy split, checked on tiny Cycles renders of scenes built in code.
 
 Every render is 64x36..160x90 at 4 samples, so the file runs in well under a minute on 2 cores.

@@ -30,7 +30,7 @@ from core.passes.depth_pyramid import build_depth_pyramid, march_depth
 from core.io.frame import Frame
 from core.passes.intersect import intersect
 from core.pipeline import STAGES, SequenceState, camera_cut, run_frame
-from core.runner import _json_default
+from core.io.files import json_default
 from core.denoiser.spatial import resolve_spatial
 from core.denoiser.temporal import resolve_temporal
 
@@ -168,7 +168,7 @@ def check_trace(f: Frame, cfg, cls, tr, env):
 
 
 def check_report(report, res_layers=None):
-    text = json.dumps(report, allow_nan=False, default=_json_default)  # raises on NaN/Inf
+    text = json.dumps(report, allow_nan=False, default=json_default)  # raises on NaN/Inf
     back = json.loads(text)
     assert set(back["stages"]) == set(STAGES)
     for s in back["stages"].values():

@@ -1,15 +1,20 @@
 """Command line of the SSSR core: `python -m core {info,run,settings} ...`.
 
-Every user-facing error is one sentence on stderr and exit status 2; no tracebacks.
+Every user-facing error is one sentence on stderr, never a traceback: exit status 2 for a bad
+command line or unusable input, 3 for the environment (output folder, disk, memory), 130 when
+interrupted (SIGINT or SIGTERM), 1 for an internal error (SSSR_DEBUG=1 shows its traceback).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import time
+import traceback
 
-from .errors import SSSRError
+from .errors import SSSRError, SSSROutputError, SSSRResourceError
 
 EPILOG = """\
 examples:
@@ -21,6 +26,11 @@ examples:
 input: multilayer EXRs rendered by the SSSR add-on (Render SSSR, or the batch command
   `python -m sssr_addon.batch scene.blend --out DIR`); each holds Combined, Depth, Normal,
   the Roughness AOV, Glossy Color/Direct/Indirect, Vector when something moves, and the camera.
+all or nothing: every input is checked and the output folder proved writable before any work;
+  results are staged in a hidden folder and moved into DIR only when every frame has succeeded,
+  so a failure or an interrupt leaves DIR as it was. One run at a time per DIR.
+exit status: 0 done, 2 bad command line or input, 3 output folder / disk / memory, 130
+  interrupted, 1 internal error.
 output per frame: DIR/<stem>.sssr.exr with layers Reflection, Composite, TileClass,
   RaysPerPixel, Confidence, HitDistance (and Variance with the temporal denoiser), plus
   DIR/<stem>.sssr.json, the report (stage times, what ran or was skipped and why, rays).
@@ -53,13 +63,38 @@ def main(argv=None) -> int:
 
     args = ap.parse_args(argv)
     try:
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread
+        pass
+    try:
         return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings}[args.cmd](args)
+    except (SSSROutputError, SSSRResourceError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 3
     except SSSRError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: finished frames are complete, no partial file was left", file=sys.stderr)
+        done = "nothing was written (a run is all or nothing)" if args.cmd == "run" else "stopped"
+        print(f"interrupted: {done}", file=sys.stderr)
         return 130
+    except MemoryError:
+        print("error: out of memory: use smaller frames or free memory (nothing was written)", file=sys.stderr)
+        return 3
+    except OSError as e:
+        from .io.files import os_error_sentence
+        print(f"error: {os_error_sentence(e, e.filename or 'a file', 'use')}", file=sys.stderr)
+        return 3
+    except Exception as e:  # a bug, not the user's: one sentence, the traceback on request
+        if os.environ.get("SSSR_DEBUG"):
+            traceback.print_exc()
+        print(f"error: internal error {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
+              "(set SSSR_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 1
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
 
 
 def cmd_info(args) -> int:

@@ -148,7 +148,8 @@ def _parse(f, text: str):
             raise ValueError
         return t(float(s)) if t is int and float(s).is_integer() else t(s)
     except ValueError:
-        raise SSSRConfigError(f"Setting '{f.name}' needs a {t.__name__}, got '{text}'.") from None
+        kind = {bool: "true or false", int: "an integer", float: "a number"}.get(t, f"a {t.__name__}")
+        raise SSSRConfigError(f"Setting '{f.name}' needs {kind}, got '{text}'.") from None
 
 
 def _check(f, value):

@@ -14,3 +14,11 @@ class SSSRInputError(SSSRError):
 
 class SSSRConfigError(SSSRError):
     """A setting has the wrong type, is out of range or is unknown."""
+
+
+class SSSROutputError(SSSRError):
+    """An output cannot be written: the folder is missing, read-only, a file, full or in use."""
+
+
+class SSSRResourceError(SSSRError):
+    """The job needs more than the machine has (memory for the resolution, a frame count cap)."""

@@ -1,19 +1,37 @@
-"""Run the chain over EXR files on disk: check the sequence, read, run, write results atomically."""
+"""Run the chain over EXR files on disk: check the sequence, read, run, write results atomically.
+
+All or nothing per invocation: before any work, every input's header is read, the sequence checked,
+two inputs mapping to one output name refused, the resolution checked against the memory the
+machine has and the output folder proved writable with room for the outputs; results are written
+into a hidden staging folder inside the output folder and moved into place only when every frame
+has succeeded. A failure, an interrupt or a full disk midway leaves the output folder as it was.
+One run at a time per output folder (core.io.files.FolderLock).
+"""
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from pathlib import Path
 from typing import Callable, Optional
 
 import OpenEXR
 
 from .config import SSSRConfig
-from .errors import SSSRInputError
+from .errors import SSSRInputError, SSSROutputError, SSSRResourceError
 from .io.exr import EXR_MAGIC, write_layers
-from .io.files import write_json
+from .io.files import FolderLock, os_error_sentence, prepare_output_dir, remove_stale_temporaries, write_json
 from .io.frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
 DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
+# Uncompressed size of one frame's result EXR per pixel (Reflection and Composite float32 RGB, the
+# debug layers), an upper bound for the free-space check: EXR compression only makes it smaller.
+OUTPUT_BYTES_PER_PIXEL = 48
+# Peak memory of one frame per pixel: the input passes as read (float32) plus the chain's buffers
+# and last frame's history (tools/bench_denoise.py measures the denoiser's share, 60 B/px).
+PEAK_BYTES_PER_PIXEL = 420
+STAGING_PREFIX = ".sssr-staging."
 
 
 def output_paths(out_dir, src) -> tuple[Path, Path]:
@@ -57,33 +75,122 @@ def expected_summary(preset_name: str, width: int, height: int) -> dict | None:
     return out
 
 
+def available_memory() -> int | None:
+    """Bytes of memory a new allocation can get (Linux MemAvailable, else physical memory), or None."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        return None
+
+
+def check_memory(width: int, height: int, what: str = "frames") -> None:
+    """Refuse a resolution whose estimated peak memory exceeds what the machine has, with the numbers."""
+    need = PEAK_BYTES_PER_PIXEL * int(width) * int(height)
+    have = available_memory()
+    if have is not None and need > have:
+        raise SSSRResourceError(
+            f"{what} of {width}x{height} need about {need / 2**30:.1f} GiB of memory for the SSSR chain but "
+            f"{have / 2**30:.1f} GiB are available: use a smaller resolution or free memory.")
+
+
+def plan_outputs(paths, out_dir) -> list[tuple[Path, Path]]:
+    """Each input's (result EXR, report JSON); two inputs that map to one name are an error."""
+    outs, seen = [], {}
+    for p in paths:
+        exr, js = output_paths(out_dir, p)
+        if exr.name in seen:
+            raise SSSRInputError(f"{seen[exr.name]} and {p} would both write {exr}: give inputs with distinct "
+                                 "file names (rename one, or run them into separate --out folders).")
+        seen[exr.name] = p
+        outs.append((exr, js))
+    return outs
+
+
+def remove_stale_staging(out_dir: Path) -> None:
+    """Staging folders of runs that were killed (their process is gone) are removed."""
+    from .io.files import pid_alive
+    for d in out_dir.glob(STAGING_PREFIX + "*"):
+        try:
+            pid = int(d.name[len(STAGING_PREFIX):].split(".")[0])
+        except ValueError:
+            continue
+        if d.is_dir() and pid != os.getpid() and not pid_alive(pid):
+            shutil.rmtree(d, ignore_errors=True)
+
+
 def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
               progress: Optional[Callable[[int, int, dict], None]] = None,
               state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None) -> list[Path]:
     metas = [header_meta(p) for p in paths]
     check_sequence(metas)
+    out_dir = Path(out_dir)
+    targets = plan_outputs(paths, out_dir)
+    w, h = metas[0][2], metas[0][3]
+    check_memory(w, h, f"{metas[0][0]} and the frames")
+    prepare_output_dir(out_dir, OUTPUT_BYTES_PER_PIXEL * w * h * len(paths))
+    with FolderLock(out_dir):
+        remove_stale_temporaries(out_dir)
+        remove_stale_staging(out_dir)
+        staging = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{os.getpid()}.", dir=out_dir))
+        try:
+            run_into(paths, staging, cfg, preset_name=preset_name, progress=progress, state=state, log=log,
+                     final_dir=out_dir)
+            return _publish(staging, targets)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
+             progress: Optional[Callable[[int, int, dict], None]] = None,
+             state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None,
+             final_dir=None) -> SequenceState:
+    """Run every frame in order, writing each one's results into `folder` (under output_paths'
+    names) before `progress(i, n, report)` is called; no checks, no staging (run_files does those,
+    the add-on's job publishes frame by frame). `final_dir`: where the results will end up, for
+    the reports' "output" field (default `folder`)."""
+    folder = Path(folder)
+    final_dir = Path(final_dir) if final_dir is not None else folder
     if log is not None:
         log("preparing the SSSR kernels (Numba compiles them on the first run, about a minute; then cached)")
     warm_s = warm_up(cfg)
     if log is not None:
         log(f"kernels ready in {warm_s:.1f} s")
-    outs = []
     for i, p in enumerate(paths):
         frame = read_frame(p, radiance_clamp=cfg.radiance_clamp)
         res = run_frame(frame, cfg, state)
         state = res.state
-        exr_path, json_path = output_paths(out_dir, p)
+        exr_path, json_path = output_paths(folder, p)
         header = frame.camera.to_header()
         header["sssrFrame"] = int(frame.frame_number)
-        write_layers(exr_path, res.layers, header)
         report = dict(res.report)
         report["preset"] = preset_name
         report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
         report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
         report["config"] = cfg.to_dict()
-        report["output"] = str(exr_path)
-        write_json(json_path, report)
-        outs.append(exr_path)
+        report["output"] = str(final_dir / exr_path.name)
+        try:
+            write_layers(exr_path, res.layers, header)
+            write_json(json_path, report)
+        except OSError as e:
+            raise SSSROutputError(os_error_sentence(e, final_dir, "write the results into")) from None
         if progress is not None:
             progress(i, len(paths), report)
-    return outs
+    return state
+
+
+def _publish(staging: Path, targets) -> list[Path]:
+    """Move every staged result to its final name (a rename within one folder each)."""
+    try:
+        for exr, js in targets:
+            os.replace(staging / exr.name, exr)
+            os.replace(staging / js.name, js)
+    except OSError as e:
+        raise SSSROutputError(os_error_sentence(e, targets[0][0].parent, "move the results into")) from None
+    return [exr for exr, _ in targets]

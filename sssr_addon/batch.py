@@ -21,17 +21,17 @@ import argparse
 import json
 import os
 import re
-import signal
 import sys
 import time
 import traceback
 import types
 from pathlib import Path
 
+from .interrupts import EXIT_INTERRUPTED, InterruptGuard, Interrupted
+
 EXIT_OK = 0
 EXIT_FAILED = 1       # a user-fixable problem (one sentence on stderr)
 EXIT_USAGE = 2        # bad command line
-EXIT_INTERRUPTED = 130
 
 DEMO_RESOLUTION = (320, 180)
 DEMO_SAMPLES = 32
@@ -69,10 +69,19 @@ resume
   was made with other settings (preset, --set, resolution, samples, a changed .blend) the run
   stops with a message; --force redoes everything.
 
+limits (checked before anything is rendered)
+  --frames: at most --max-frames frames (default 10000), each within Blender's -1048574..1048574.
+  Render size: at least 4x4, at most 65536 per side, and within the memory the machine has
+  (about 420 bytes per pixel for the chain). Output folder: writable, with room for the passes and
+  results (about 144 bytes per pixel per frame, uncompressed). One job at a time per folder: a
+  second one refuses, naming the process that holds it.
+
 exit status
   0 success; 1 the job failed (one sentence on stderr says why: no camera, nothing glossy,
-  unreadable file, missing dependency, ...); 2 bad command line; 130 interrupted (Ctrl-C or
-  SIGTERM; finished frames are complete, run again to resume).
+  unreadable file, output folder unusable or in use, disk full, not enough memory, missing
+  dependency, ...); 2 bad command line (also a frame list or size beyond the limits, an unknown
+  preset or --set value); 130 interrupted (Ctrl-C or SIGTERM, in any phase, a Cycles render
+  included, within a few seconds; finished frames are complete, run again to resume).
 
 examples
   python -m sssr_addon.batch demo.blend --out out/demo --demo
@@ -87,23 +96,51 @@ class UsageError(Exception):
     pass
 
 
-class Interrupted(BaseException):
-    pass
 
 
-def parse_frames(text: str) -> list[int]:
-    frames: set[int] = set()
+# Blender's frame numbers lie in [-MAXFRAME, MAXFRAME] (DNA_scene_types.h MAXFRAME)
+BLENDER_MAXFRAME = 1048574
+# A job of more frames than this is refused unless --max-frames raises the cap: a typo such as
+# 1-1000000 should be a sentence, not hours of planning.
+DEFAULT_MAX_FRAMES = 10000
+
+
+def _frame_number(digits: str) -> int:
+    # more digits than any frame has: no need to build a huge int to say it is out of range
+    return int(digits) if len(digits.lstrip("-")) <= 12 else (-1 if digits.startswith("-") else 1) * 10 ** 12
+
+
+def parse_frames(text: str, max_frames: int = DEFAULT_MAX_FRAMES) -> list[int]:
+    """'1-24', '1,3,5-8', '1..10': the frames in increasing order, each once. The count is taken
+    from the ranges before any list is built, so a huge range is refused at once."""
+    spans = []
     for part in text.split(","):
         part = part.strip()
         m = re.fullmatch(r"(-?\d+)(?:\s*(?:-|\.\.)\s*(-?\d+))?", part)
         if not m:
             raise UsageError(f"--frames '{text}' is not a frame list like 1-24 or 1,3,5-8.")
-        a = int(m.group(1))
-        b = int(m.group(2)) if m.group(2) is not None else a
+        a = _frame_number(m.group(1))
+        b = _frame_number(m.group(2)) if m.group(2) is not None else a
+        for v in (a, b):
+            if abs(v) > BLENDER_MAXFRAME:
+                shown = v if abs(v) < 10 ** 12 else part
+                raise UsageError(f"--frames '{part}': frame {shown} is outside Blender's frame range "
+                                 f"(-{BLENDER_MAXFRAME} to {BLENDER_MAXFRAME}).")
         if b < a:
             raise UsageError(f"--frames range '{part}' ends before it starts.")
-        frames.update(range(a, b + 1))
-    return sorted(frames)
+        spans.append((a, b))
+    spans.sort()
+    merged = []
+    for a, b in spans:
+        if merged and a <= merged[-1][1] + 1:
+            merged[-1][1] = max(merged[-1][1], b)
+        else:
+            merged.append([a, b])
+    count = sum(b - a + 1 for a, b in merged)
+    if count > max_frames:
+        raise UsageError(f"--frames '{text}' asks for {count:,} frames, more than the limit of {max_frames:,}: "
+                         "split the job, or pass --max-frames N to raise the limit.")
+    return [f for a, b in merged for f in range(a, b + 1)]
 
 
 def parse_resolution(text: str):
@@ -117,10 +154,46 @@ def parse_resolution(text: str):
     m = re.fullmatch(r"(\d+)\s*x\s*(\d+)", t)
     if m:
         w, h = int(m.group(1)), int(m.group(2))
-        if w < 4 or h < 4:
-            raise UsageError(f"--resolution {text} is too small (at least 4x4).")
+        check_size(w, h, f"--resolution {text}")
         return (w, h)
     raise UsageError(f"--resolution '{text}' must be a percentage like 50% or a size like 640x360.")
+
+
+# Blender's largest render size per side (DNA: 65536 / 100 %), and the smallest frame the chain runs
+MAX_SIDE = 65536
+MIN_SIDE = 4
+
+
+def check_size(w: int, h: int, what: str) -> None:
+    """A render size the job can do: at least 4x4, at most Blender's limit per side (a usage error)."""
+    if w < MIN_SIDE or h < MIN_SIDE:
+        raise UsageError(f"{what} gives {w}x{h} pixels, too small: the chain needs at least {MIN_SIDE}x{MIN_SIDE}.")
+    if w > MAX_SIDE or h > MAX_SIDE:
+        raise UsageError(f"{what} gives {w}x{h} pixels; Blender renders at most {MAX_SIDE} per side.")
+
+
+# Uncompressed size of one rendered pass EXR per pixel (Combined RGBA, Depth, Normal, Roughness,
+# three Glossy passes, Vector; float32), for the free-space check before rendering
+PASS_BYTES_PER_PIXEL = 96
+
+
+def check_settings(preset_name: str, sets: dict) -> None:
+    """The preset and --set values make a valid configuration (a usage error otherwise), checked
+    before Blender loads anything."""
+    from . import core_bridge
+    config = core_bridge.core_module("config")
+    try:
+        config.preset(preset_name, **sets)
+    except config.SSSRConfigError as e:
+        raise UsageError(str(e)) from None
+
+
+def _scene_frames(scene, max_frames: int) -> list[int]:
+    n = scene.frame_end - scene.frame_start + 1
+    if n > max_frames:
+        raise UsageError(f"scene '{scene.name}' has {n:,} frames ({scene.frame_start}-{scene.frame_end}), more than "
+                         f"the limit of {max_frames:,}: pass --frames, or --max-frames N to raise the limit.")
+    return list(range(scene.frame_start, scene.frame_end + 1, max(1, scene.frame_step)))
 
 
 def parse_sets(items) -> dict:
@@ -150,6 +223,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override one core setting (repeatable); 'python -m core settings' lists them")
     ap.add_argument("--demo", action="store_true", help="small default resolution and samples, PNG previews of "
                     "passes and results, and a REPORT.md in the output folder")
+    ap.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, metavar="N",
+                    help=f"refuse a job of more than N frames (default {DEFAULT_MAX_FRAMES})")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
     return ap
 
@@ -185,13 +260,16 @@ def _get_scene(args):
     return scene, blend_path
 
 
-def run(args) -> int:
+def run(args, guard) -> int:
     from . import core_bridge, job as jobmod
     from .scene.export import expected_resolution
 
     log = _say(args.quiet)
-    frames_given = parse_frames(args.frames) if args.frames else None  # checked before Blender loads
+    if args.max_frames < 1:
+        raise UsageError("--max-frames must be at least 1.")
+    frames_given = parse_frames(args.frames, args.max_frames) if args.frames else None  # before Blender loads
     sets = parse_sets(args.set)
+    check_settings(args.preset, sets)
     resolution = parse_resolution(args.resolution) if args.resolution else None
     samples = args.samples
     if samples is not None and samples < 1:
@@ -202,16 +280,36 @@ def run(args) -> int:
     out = Path(args.out or ("out/demo" if args.demo else "out/sssr"))
 
     core_bridge.check_dependencies()
-    scene, blend_path = _get_scene(args)
-    frames = frames_given or list(range(scene.frame_start, scene.frame_end + 1))
+    files = core_bridge.core_module("io.files")
+    files.check_output_dir(out)  # before the scene loads: a bad folder costs no time (nothing created yet)
+    with guard.native():
+        scene, blend_path = _get_scene(args)
+    frames = frames_given or _scene_frames(scene, args.max_frames)
+    w, h = expected_resolution(scene, resolution)
+    check_size(w, h, "the render size" if resolution is None else f"--resolution {args.resolution}")
+    runner = core_bridge.core_module("runner")
+    runner.check_memory(w, h, "frames")
+    files.prepare_output_dir(out, (PASS_BYTES_PER_PIXEL + runner.OUTPUT_BYTES_PER_PIXEL) * w * h * len(frames))
 
     settings = jobmod.JobSettings(frames=frames, out_dir=out, preset=args.preset, overrides=sets,
                                   resolution=resolution, samples=samples, force=args.force,
                                   blend_path=blend_path)
     job = jobmod.Job(scene, settings, log=log)
+    for folder in (job.out, job.passes):
+        guard.watch_folder(folder)
+    guard.watch_tree(job.work)
+    guard.on_hard_exit.append(job.unlock)
+    try:
+        return _run_job(args, guard, job, scene, frames, (w, h), samples, out, log)
+    finally:
+        job.unlock()
+
+
+def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
+    from . import core_bridge
+    w, h = size
     t_start = time.perf_counter()
     job.prepare()
-    w, h = expected_resolution(scene, resolution)
     log(f"SSSR batch: scene '{scene.name}' frames {frames[0]}-{frames[-1]} ({len(frames)}), {w}x{h}, "
         f"preset {args.preset}, output {out}")
     for note in job.notes + list(job.plan.warnings):
@@ -223,7 +321,8 @@ def run(args) -> int:
         log(f"rendering passes for {len(job.to_render)} frame(s) (Cycles, "
             f"{samples or scene.cycles.samples} samples) into {job.passes}")
     for i, frame in enumerate(job.to_render):
-        seconds = job.render_frame(frame)
+        with guard.native():  # Cycles holds the main thread: the signal waits (interrupts.py)
+            seconds = job.render_frame(frame)
         log(f"  render frame {frame:4d}  [{i + 1}/{len(job.to_render)}]  {seconds:6.2f} s")
     if job.core_frames:
         replay = [f for f in job.core_frames if job.records[f].status == "skipped"]
@@ -320,8 +419,8 @@ def _demo_outputs(job, summary, log) -> None:
     log(f"report: {path}")
 
 
-def _on_sigterm(signum, frame):
-    raise Interrupted()
+INTERRUPTED_MESSAGE = ("interrupted: finished frames are complete and no partial file was left; run the same "
+                       "command again to resume")
 
 
 def main(argv=None) -> int:
@@ -330,18 +429,25 @@ def main(argv=None) -> int:
         args = ap.parse_args(argv)
     except SystemExit as e:  # --help (0) or a usage error (2, message already printed)
         return int(e.code or 0)
+    guard = InterruptGuard(INTERRUPTED_MESSAGE).install()
     try:
-        signal.signal(signal.SIGTERM, _on_sigterm)
-    except ValueError:  # not the main thread
-        pass
+        return _main(args, guard)
+    finally:
+        guard.uninstall()
+
+
+def _main(args, guard) -> int:
     try:
         from . import job as jobmod  # it imports core_bridge and the scene modules: a missing one surfaces here
         errors = (UsageError,) + jobmod.user_errors()
     except ImportError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except Interrupted:
+        print(INTERRUPTED_MESSAGE, file=sys.stderr)
+        return EXIT_INTERRUPTED
     try:
-        return run(args)
+        return run(args, guard)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_USAGE
@@ -349,9 +455,16 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_FAILED
     except (KeyboardInterrupt, Interrupted):
-        print("interrupted: finished frames are complete and no partial file was left; run the same command "
-              "again to resume", file=sys.stderr)
+        print(INTERRUPTED_MESSAGE, file=sys.stderr)
         return EXIT_INTERRUPTED
+    except MemoryError:
+        print("error: out of memory: use a smaller --resolution or free memory (finished frames are complete; "
+              "run again to resume)", file=sys.stderr)
+        return EXIT_FAILED
+    except OSError as e:
+        from .core_bridge import core_module
+        print(f"error: {core_module('io.files').os_error_sentence(e, e.filename or args.out, 'use')}", file=sys.stderr)
+        return EXIT_FAILED
     except Exception as e:  # a bug, not the user's fault: still one sentence (traceback on request)
         if os.environ.get("SSSR_DEBUG"):
             traceback.print_exc()

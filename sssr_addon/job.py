@@ -87,18 +87,6 @@ def user_errors() -> tuple:
     return errors
 
 
-def remove_stale_temporaries(folder: Path) -> list[str]:
-    """Hidden temporary files left by a killed run (scene.export, scene.exr, core.exr and runner names)."""
-    removed = []
-    if not folder.is_dir():
-        return removed
-    for p in folder.iterdir():
-        if p.is_file() and p.name.startswith(".") and ".tmp" in p.name:
-            p.unlink()
-            removed.append(p.name)
-    return removed
-
-
 class Job:
     def __init__(self, scene, settings: JobSettings, log: Callable[[str], None] = print):
         self.scene = scene
@@ -116,6 +104,7 @@ class Job:
         self.outputs: list[Path] = []
         self.started = time.perf_counter()
         self.notes: list[str] = []
+        self._lock = None
 
     # -- paths --------------------------------------------------------------------------------
     def pass_path(self, frame) -> Path:
@@ -127,6 +116,20 @@ class Job:
     def complete(self, frame) -> bool:
         exr, js = self.result_paths(frame)
         return exr.is_file() and js.is_file()
+
+    # -- the output folder is ours for the length of the job ----------------------------------
+    def lock(self) -> None:
+        """Take the output folder's lock (core.io.files.FolderLock): a second job into the same
+        folder refuses with this process's id instead of mixing its files with ours."""
+        if self._lock is None:
+            lock = core_bridge.core_module("io.files").FolderLock(self.out)
+            lock.__enter__()
+            self._lock = lock
+
+    def unlock(self) -> None:
+        if self._lock is not None:
+            self._lock.__exit__(None, None, None)
+            self._lock = None
 
     # -- steps --------------------------------------------------------------------------------
     def prepare(self) -> None:
@@ -143,12 +146,14 @@ class Job:
                 f"{self.cfg.roughness_threshold:.2f}): add a Principled or Glossy BSDF with low roughness.")
         if self.plan.engine_note != "Cycles":
             self.notes.append(self.plan.engine_note)
-        self.out.mkdir(parents=True, exist_ok=True)
+        files = core_bridge.core_module("io.files")
+        files.prepare_output_dir(self.out)
+        self.lock()
         self.passes.mkdir(parents=True, exist_ok=True)
-        if self.work.exists():
+        if self.work.exists():  # the lock is ours: no other run is using it
             shutil.rmtree(self.work)
         for folder in (self.out, self.passes):
-            remove_stale_temporaries(folder)
+            files.remove_stale_temporaries(folder)
         self._check_signature()
 
         if self.s.force:
@@ -242,21 +247,24 @@ class Job:
                 raise Cancelled()
 
         try:
-            runner.run_files([str(p) for p in paths], self.work, self.cfg, preset_name=self.s.preset,
-                             progress=on_frame, log=log)
+            runner.run_into([str(p) for p in paths], self.work, self.cfg, preset_name=self.s.preset,
+                            progress=on_frame, log=log, final_dir=self.out)
         finally:
             shutil.rmtree(self.work, ignore_errors=True)
 
     def run_all(self, on_render=None, on_core=None, cancelled=None) -> dict:
-        self.prepare()
-        for i, frame in enumerate(self.to_render):
-            if cancelled is not None and cancelled():
-                raise Cancelled()
-            seconds = self.render_frame(frame)
-            if on_render is not None:
-                on_render(frame, i, len(self.to_render), seconds)
-        self.run_core(on_core, cancelled)
-        return self.summary()
+        try:
+            self.prepare()
+            for i, frame in enumerate(self.to_render):
+                if cancelled is not None and cancelled():
+                    raise Cancelled()
+                seconds = self.render_frame(frame)
+                if on_render is not None:
+                    on_render(frame, i, len(self.to_render), seconds)
+            self.run_core(on_core, cancelled)
+            return self.summary()
+        finally:
+            self.unlock()
 
     # -- results ------------------------------------------------------------------------------
     def summary(self) -> dict:

@@ -93,6 +93,13 @@ class _RenderSSSR:
         elif isinstance(exc, self._user_errors()):
             msg = _one_line(exc)
             self.report({"ERROR"}, msg)
+        elif isinstance(exc, MemoryError):
+            msg = "SSSR ran out of memory: lower the resolution or close other programs (finished frames are kept)"
+            self.report({"ERROR"}, msg)
+        elif isinstance(exc, OSError):
+            from .core_bridge import core_module
+            msg = core_module("io.files").os_error_sentence(exc, exc.filename or output_dir(context.scene), "use")
+            self.report({"ERROR"}, msg)
         else:
             traceback.print_exception(exc)  # to the system console, for a bug report
             msg = f"SSSR failed: internal error {type(exc).__name__}: {_one_line(exc)} (details in the console)"
@@ -128,6 +135,7 @@ class _RenderSSSR:
     def execute(self, context):
         wm = context.window_manager
         began = False
+        job = None
         try:
             job = self._make_job(context)
             job.prepare()
@@ -142,6 +150,8 @@ class _RenderSSSR:
         except Exception as exc:
             return self._fail(context, exc)
         finally:
+            if job is not None:
+                job.unlock()
             if began:
                 wm.progress_end()
 
@@ -157,6 +167,8 @@ class _RenderSSSR:
             self._job = self._make_job(context)
             self._job.prepare()
         except Exception as exc:
+            if getattr(self, "_job", None) is not None:
+                self._job.unlock()
             return self._fail(context, exc)
         self._queue = list(self._job.to_render)
         self._cancel = False
@@ -176,6 +188,7 @@ class _RenderSSSR:
             context.workspace.status_text_set(f"SSSR: {what} (Esc to cancel)")
 
     def _cleanup(self, context):
+        self._job.unlock()
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         wm.progress_end()

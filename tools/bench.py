@@ -171,7 +171,13 @@ def cli(argv=None) -> int:
     ap.add_argument("--height", type=int, default=1080)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", metavar="FILE", help="also write every figure to FILE")
-    return main(ap.parse_args(argv))
+    args = ap.parse_args(argv)
+    for name in ("width", "height"):
+        if getattr(args, name) < 16:
+            ap.error(f"--{name} {getattr(args, name)}: the bench frame needs at least 16 pixels")
+    if args.repeats < 1:
+        ap.error(f"--repeats {args.repeats}: at least 1")
+    return main(args)
 
 
 if __name__ == "__main__":

@@ -5,10 +5,15 @@ no temporary behind.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import re
+import shutil
 import tempfile
 from pathlib import Path
+
+from ..errors import SSSROutputError
 
 
 def _umask_mode() -> int:
@@ -23,12 +28,13 @@ FILE_MODE = _umask_mode()
 
 @contextlib.contextmanager
 def atomic_output(path, suffix=".tmp"):
-    """Yield a temporary path beside `path` (a unique name, so concurrent writers never share one);
+    """Yield a temporary path beside `path`, named `.<name>.<pid>.<random><suffix>` (unique, so
+    concurrent writers never share one; the process id tells remove_stale_temporaries whose it is);
     on success it is renamed to `path` (with the mode an ordinary open() would give), on any
     failure removed."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
         yield Path(tmp)
@@ -55,3 +61,180 @@ def write_json(path, data, indent: int = 2) -> Path:
     with atomic_output(path) as tmp:
         tmp.write_text(json.dumps(data, indent=indent, default=json_default) + "\n")
     return path
+
+
+# -- the output folder: one sentence for every way it can be unusable ------------------------------
+
+_REMEDY = {
+    errno.EACCES: "permission denied: choose a folder you can write to, or fix its permissions",
+    errno.EPERM: "permission denied: choose a folder you can write to, or fix its permissions",
+    errno.EROFS: "it is on a read-only file system: choose a folder on a writable disk",
+    errno.ENOSPC: "the disk is full: free some space or choose a folder on another disk",
+    errno.EDQUOT: "the disk quota is used up: free some space or choose a folder on another disk",
+    errno.ENOTDIR: "a part of the path is a file, not a folder: choose another path",
+    errno.EEXIST: "a file of that name is in the way: remove it or choose another path",
+    errno.ENAMETOOLONG: "the path is too long: choose a shorter one",
+    errno.ENOENT: "a folder on the way does not exist or vanished: check the path",
+}
+
+
+def os_error_sentence(e: OSError, path, doing: str = "write") -> str:
+    """One sentence for an OSError met while doing something to `path`: what, where, what to do."""
+    why = _REMEDY.get(e.errno, f"{e.strerror or type(e).__name__}: check the path and the disk")
+    return f"Cannot {doing} {path}: {why}."
+
+
+def check_output_dir(folder) -> Path:
+    """Whether `folder` could be created and written, without creating anything: the nearest
+    existing ancestor must be a folder that this process may write to. Raises SSSROutputError."""
+    folder = Path(folder)
+    probe = folder
+    while not probe.exists():
+        if probe.parent == probe:
+            break
+        probe = probe.parent
+    if probe.exists() and not probe.is_dir():
+        what = "is a file, not a folder" if probe == folder else f"lies under {probe}, which is a file"
+        raise SSSROutputError(f"The output folder {folder} {what}: choose another --out path.")
+    if probe.exists() and not os.access(probe, os.W_OK | os.X_OK):
+        raise SSSROutputError(os_error_sentence(PermissionError(errno.EACCES, "Permission denied"), probe,
+                                                "write into"))
+    return folder
+
+
+def prepare_output_dir(folder, needed_bytes: int = 0) -> Path:
+    """Create `folder` (with its parents) and prove it usable before any work starts: a folder, not
+    a file; writable (a probe file is created and removed); with at least `needed_bytes` free.
+    Raises SSSROutputError with one sentence otherwise."""
+    folder = check_output_dir(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=f".sssr-probe.{os.getpid()}.", suffix=".tmp", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        raise SSSROutputError(os_error_sentence(e, folder, "write into the output folder")) from None
+    if needed_bytes > 0:
+        free = shutil.disk_usage(folder).free
+        if free < needed_bytes:
+            raise SSSROutputError(
+                f"The output folder {folder} has {free / 1e6:.0f} MB free but the outputs need about "
+                f"{needed_bytes / 1e6:.0f} MB: free some space or choose a folder on another disk.")
+    return folder
+
+
+# -- temporaries of dead processes -----------------------------------------------------------------
+
+_TEMP_NAME = re.compile(r"^\..+?\.(\d+)\.[^.]*\.tmp(\.\w+)?$")
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether a process with this id exists (True when that cannot be told: never remove then)."""
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
+def remove_stale_temporaries(folder) -> list[str]:
+    """Remove the hidden temporaries (atomic_output's names) that processes no longer alive left in
+    `folder`; a live process's temporaries are left alone. Returns the names removed."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TEMP_NAME.match(p.name)
+        if m and p.is_file() and int(m.group(1)) != os.getpid() and not pid_alive(int(m.group(1))):
+            try:
+                p.unlink()
+                removed.append(p.name)
+            except OSError:
+                pass
+    return removed
+
+
+def remove_own_temporaries(folder) -> list[str]:
+    """Remove this process's hidden temporaries in `folder` (on the way out of an interrupted run)."""
+    folder = Path(folder)
+    removed = []
+    if not folder.is_dir():
+        return removed
+    for p in folder.iterdir():
+        m = _TEMP_NAME.match(p.name)
+        if m and int(m.group(1)) == os.getpid():
+            try:
+                p.unlink()
+                removed.append(p.name)
+            except OSError:
+                pass
+    return removed
+
+
+# -- one writer per folder -------------------------------------------------------------------------
+
+LOCK_NAME = ".sssr-lock"
+
+
+class FolderLock:
+    """An advisory lock on an output folder for the length of a run: a second run into the same
+    folder refuses with the first one's process id instead of interleaving files with it. The
+    operating system drops the lock when its process dies, however it dies, so a killed run never
+    leaves the folder locked (a stale lock file is just reused)."""
+
+    def __init__(self, folder):
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_NAME
+        self._fh = None
+
+    def __enter__(self):
+        try:
+            fh = open(self.path, "a+")
+        except OSError as e:
+            raise SSSROutputError(os_error_sentence(e, self.folder, "write into the output folder")) from None
+        if not _try_lock(fh):
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise SSSROutputError(
+                f"The output folder {self.folder} is in use by process {holder} (another SSSR run writing "
+                "there): wait for it to finish, or choose another output folder.")
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        self._fh = fh
+        return self
+
+    def __exit__(self, *exc):
+        if self._fh is not None:
+            try:
+                os.unlink(self.path)  # while still holding it: the folder is left as it was
+            except OSError:
+                pass
+            self._fh.close()  # closing releases the lock
+            self._fh = None
+        return False
+
+
+def _try_lock(fh) -> bool:
+    try:
+        import fcntl
+    except ImportError:  # Windows
+        import msvcrt
+        try:
+            fh.seek(0)
+            msvcrt.locking(fh.fileno(), msvcrt.LK_NBLCK, 1)
+            return True
+        except OSError:
+            return False
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return True
+    except OSError:
+        return False

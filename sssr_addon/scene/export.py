@@ -15,6 +15,7 @@ produces for the same ``resolution`` argument.
 """
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Callable, Iterable
@@ -64,7 +65,8 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
                 break
             started = time.perf_counter()
             final = out_dir / f"frame_{frame:04d}.exr"
-            blender_tmp = out_dir / f".frame_{frame:04d}.render.tmp.exr"
+            # the name core.io.files gives temporaries (process id inside), so a killed run's is found
+            blender_tmp = out_dir / f".frame_{frame:04d}.render.{os.getpid()}.blender.tmp.exr"
             scene.frame_set(frame)
             scene.render.filepath = str(blender_tmp)
             try:

@@ -164,7 +164,7 @@ def test_config_overrides_and_errors():
         SSSRConfig(depth_thickness=float("nan"))
     with pytest.raises(SSSRConfigError, match="Unknown setting"):
         SSSRConfig().with_overrides(nope="1")
-    with pytest.raises(SSSRConfigError, match="needs a int|needs a float|needs a bool"):
+    with pytest.raises(SSSRConfigError, match="needs an integer, got .many."):
         SSSRConfig().with_overrides(max_traversal_iterations="many")
     for name in ("fast", "balanced", "high", "reference"):
         assert isinstance(preset(name), SSSRConfig)

@@ -1,0 +1,141 @@
+"""Fault injection for the command-line batch (`python -m sssr_addon.batch`): bounded jobs, bad
+command lines exit 2 before Blender renders anything, a folder in use is refused, and SIGINT/SIGTERM
+stop the job within seconds in every phase, a Cycles render included, leaving finished frames
+complete and no temporaries; a resume then gives exactly the uninterrupted run's files.
+"""
+from __future__ import annotations
+
+import random
+import signal
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from sssr_addon import batch as batchmod
+from sssr_addon.interrupts import GRACE_S
+from tests.support import HANG_GUARD_S, ROOT
+from tests.support.batch_runs import PY, batch, read_exr, subprocess_env, visible_files
+
+pytestmark = pytest.mark.faults
+DEMO = ROOT / "demo.blend"
+# big enough that a frame's Cycles render takes seconds, so a signal lands inside one
+SLOW_ARGS = ["--frames", "1-3", "--resolution", "160x90", "--samples", "128", "--preset", "fast"]
+
+
+def _one_sentence(stderr: str) -> str:
+    lines = [ln for ln in stderr.strip().splitlines() if ln.strip() and not ln.startswith(("WARN", "Warning"))]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+# -- bounded jobs, exit 2 for a bad command line (no Blender needed) ----------------------------
+
+def test_frame_lists_are_bounded_and_counted_before_they_are_built():
+    assert batchmod.parse_frames("1-3,2-5,9") == [1, 2, 3, 4, 5, 9]
+    assert batchmod.parse_frames("-2..1") == [-2, -1, 0, 1]
+    t = time.perf_counter()
+    with pytest.raises(batchmod.UsageError, match="asks for 1,000,000 frames, more than the limit of 10,000"):
+        batchmod.parse_frames("1-1000000")
+    with pytest.raises(batchmod.UsageError, match="outside Blender's frame range"):
+        batchmod.parse_frames("1-1000000000")
+    with pytest.raises(batchmod.UsageError, match="outside Blender's frame range"):
+        batchmod.parse_frames("9" * 40)
+    assert time.perf_counter() - t < 1.0  # nothing was enumerated
+    assert len(batchmod.parse_frames("1-20000", max_frames=20000)) == 20000
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--frames", "1-1000000"], "--max-frames"),
+    (["--frames", "1-1000000000"], "outside Blender's frame range"),
+    (["--preset", "nope"], "Unknown preset 'nope'"),
+    (["--set", "samples_per_quad=3"], "samples_per_quad"),
+    (["--set", "max_traversal_iterations=many"], "needs an integer"),
+    (["--max-frames", "0"], "--max-frames"),
+    (["--resolution", "100000x100000"], "at most 65536 per side"),
+])
+def test_bad_command_lines_exit_2_before_blender_loads(tmp_path, args, words):
+    out = tmp_path / "o"
+    r = subprocess.run([PY, "-m", "sssr_addon.batch", str(DEMO), "--out", str(out), *args], cwd=ROOT,
+                       capture_output=True, text=True, env=subprocess_env(), timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and words in _one_sentence(r.stderr)
+    assert "Read blend" not in r.stdout + r.stderr and not out.exists()
+
+
+@pytest.mark.blender
+def test_too_small_a_percentage_is_refused_before_cycles(tmp_path):
+    out = tmp_path / "o"
+    r = batch(DEMO, out, args=["--resolution", "1%", "--frames", "1"])
+    assert r.returncode == 2 and "too small" in _one_sentence(r.stderr)
+    assert "rendering passes" not in r.stdout and not out.exists()
+
+
+def test_output_path_under_a_file_is_refused_before_blender_loads(tmp_path):
+    (tmp_path / "f").write_text("user data")
+    r = batch(DEMO, tmp_path / "f" / "o")
+    assert r.returncode == 1 and "which is a file" in _one_sentence(r.stderr)
+    assert "Read blend" not in r.stdout + r.stderr
+
+
+# -- signals and concurrent jobs (real Cycles renders) -----------------------------------------
+
+def _wait_for(proc, predicate, what):
+    deadline = time.time() + HANG_GUARD_S
+    while not predicate() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert predicate(), f"{what} never happened: " + (proc.communicate()[1] if proc.poll() is not None else "")
+
+
+def _signal_and_time(proc, sig):
+    t = time.perf_counter()
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=HANG_GUARD_S)
+    return time.perf_counter() - t, err
+
+
+@pytest.mark.blender
+def test_signal_during_cycles_render_stops_within_seconds_and_resume_is_identical(tmp_path):
+    ref = tmp_path / "ref"
+    r = batch(DEMO, ref, args=SLOW_ARGS)
+    assert r.returncode == 0, r.stderr
+    rng = random.Random(20261220)
+    run = tmp_path / "run"
+    for k, sig in enumerate((signal.SIGTERM, signal.SIGINT, signal.SIGTERM)):
+        proc = batch(DEMO, run, args=SLOW_ARGS, wait=False)
+        passes = run / "passes"
+        # first round: inside the first render; later rounds: a random moment after start-up
+        _wait_for(proc, lambda: (run / ".sssr-lock").exists(), "taking the folder")
+        time.sleep(0.5 if k == 0 else rng.uniform(0.2, 5.0))
+        if proc.poll() is not None:
+            break
+        seconds, err = _signal_and_time(proc, sig)
+        assert proc.returncode in (0, 130), err
+        if proc.returncode == 130:
+            assert seconds < GRACE_S + 3.0, f"took {seconds:.1f} s to stop"
+            assert "interrupted" in err and "Traceback" not in err, err
+        hidden = [p.name for p in run.rglob("*") if p.name.startswith(".")]
+        assert hidden == [], f"temporaries or lock left: {hidden}"
+        for p in visible_files(passes):  # every pass EXR that exists is complete
+            assert read_exr(p), p
+    r = batch(DEMO, run, args=SLOW_ARGS)
+    assert r.returncode == 0, r.stderr
+    assert [p.relative_to(run) for p in visible_files(run) if p.name != "batch-report.json"] == \
+        [p.relative_to(ref) for p in visible_files(ref) if p.name != "batch-report.json"]
+    for f in (1, 2, 3):
+        a, b = read_exr(ref / f"frame_{f:04d}.sssr.exr"), read_exr(run / f"frame_{f:04d}.sssr.exr")
+        assert a.keys() == b.keys()
+        for c in a:
+            assert np.array_equal(a[c], b[c], equal_nan=True), f"frame {f} {c} differs after resume"
+
+
+@pytest.mark.blender
+def test_second_job_into_a_folder_in_use_refuses_naming_the_first(tmp_path):
+    out = tmp_path / "o"
+    first = batch(DEMO, out, args=SLOW_ARGS, wait=False)
+    _wait_for(first, lambda: (out / ".sssr-lock").exists(), "the first job taking the folder")
+    second = batch(DEMO, out, args=SLOW_ARGS)
+    assert second.returncode == 1
+    assert f"in use by process {first.pid}" in _one_sentence(second.stderr)
+    seconds, err = _signal_and_time(first, signal.SIGTERM)
+    assert first.returncode == 130 and seconds < GRACE_S + 3.0, err

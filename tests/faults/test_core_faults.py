@@ -1,0 +1,242 @@
+"""Fault injection for `python -m core run`: every environment error is one sentence with exit
+status 3, bad input 2, an interrupt 130; a run is all or nothing (docs/reliability.md lists the cases).
+
+Faults that need the operating system's cooperation (a read-only disk, a full disk, permission
+denied as root) are injected by making the failing call raise the OSError the system would raise,
+in-process through core.__main__.main; the others are real (files in the way, a truncated frame,
+a second process holding the folder, signals at random moments of a real run).
+"""
+from __future__ import annotations
+
+import errno
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+import core.__main__ as cli
+from core import runner
+from core.io import files
+from core.io.camera import look_at_camera
+from tests.support import HANG_GUARD_S, ROOT
+from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+
+pytestmark = pytest.mark.faults
+
+
+def _frames(folder, n=3, names=None):
+    cam = look_at_camera((0, -10, 2), (0, 0, 1), width=20, height=12)
+    folder.mkdir(parents=True, exist_ok=True)
+    return [write_blender_like_exr(folder / (names[i] if names else f"frame_{i + 1:04d}.exr"),
+                                   blender_like_passes(12, 20, seed=i), cam, frame=i + 1) for i in range(n)]
+
+
+def _run(*args, env=None, wait=True):
+    cmd = [sys.executable, "-m", "core", "run", *map(str, args)]
+    if not wait:
+        return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=HANG_GUARD_S, env=env)
+
+
+def _one_sentence(stderr: str) -> str:
+    lines = [ln for ln in stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr
+    return lines[0]
+
+
+def _main(capsys, *args) -> tuple[int, str]:
+    rc = cli.main(["run", *map(str, args), "--quiet"])
+    return rc, _one_sentence(capsys.readouterr().err)
+
+
+def _listing(folder):
+    return sorted(p.name for p in folder.iterdir()) if folder.exists() else None
+
+
+# -- the output folder -------------------------------------------------------------------------
+
+def test_output_folder_is_a_file(tmp_path):
+    inputs = _frames(tmp_path / "in", 1)
+    target = tmp_path / "taken"
+    target.write_text("user data")
+    r = _run(*inputs, "--out", target)
+    assert r.returncode == 3 and "is a file, not a folder" in _one_sentence(r.stderr)
+    assert target.read_text() == "user data"
+    r = _run(*inputs, "--out", target / "sub")
+    assert r.returncode == 3 and f"lies under {target}, which is a file" in _one_sentence(r.stderr)
+
+
+@pytest.mark.parametrize("err, words", [(errno.EACCES, "permission denied"), (errno.EROFS, "read-only file system")])
+def test_unwritable_output_folder_is_one_sentence_before_any_work(tmp_path, monkeypatch, capsys, err, words):
+    inputs = _frames(tmp_path / "in", 2)
+    ran = []
+    monkeypatch.setattr(runner, "warm_up", lambda cfg: ran.append(1) or 0.0)
+
+    def refuse(*a, **k):
+        raise OSError(err, os.strerror(err))
+    monkeypatch.setattr(files.tempfile, "mkstemp", refuse)  # the writability probe
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o")
+    assert rc == 3 and words in msg and str(tmp_path / "o") in msg
+    assert not ran  # refused before the kernels were even prepared
+
+
+def test_disk_full_midway_writes_nothing(tmp_path, monkeypatch, capsys):
+    inputs = _frames(tmp_path / "in", 3)
+    out = tmp_path / "o"
+    real = runner.write_layers
+    calls = []
+
+    def fill_up(path, *a, **k):
+        calls.append(path)
+        if len(calls) == 2:
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return real(path, *a, **k)
+    monkeypatch.setattr(runner, "write_layers", fill_up)
+    rc, msg = _main(capsys, *inputs, "--out", out)
+    assert rc == 3 and "disk is full" in msg and str(out) in msg
+    assert len(calls) == 2
+    assert _listing(out) == []  # frame 1's results were staged, never published
+
+
+def test_free_space_is_checked_before_work(tmp_path, monkeypatch, capsys):
+    inputs = _frames(tmp_path / "in", 2)
+    monkeypatch.setattr(files.shutil, "disk_usage", lambda p: type("U", (), {"free": 1000})())
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o")
+    assert rc == 3 and "MB free but the outputs need about" in msg
+
+
+def test_out_of_memory_is_one_sentence(tmp_path, monkeypatch, capsys):
+    inputs = _frames(tmp_path / "in", 2)
+
+    def oom(*a, **k):
+        raise MemoryError
+    monkeypatch.setattr(runner, "run_frame", oom)
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o")
+    assert rc == 3 and "out of memory" in msg
+    assert _listing(tmp_path / "o") == []
+
+
+def test_resolution_beyond_memory_is_refused_with_the_numbers(tmp_path, monkeypatch, capsys):
+    inputs = _frames(tmp_path / "in", 1)
+    monkeypatch.setattr(runner, "available_memory", lambda: 50_000)  # 20x12 px need about 100 kB
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o")
+    assert rc == 3 and "20x12" in msg and "GiB" in msg and not (tmp_path / "o").exists()
+
+
+# -- all or nothing ----------------------------------------------------------------------------
+
+def test_truncated_second_frame_writes_nothing(tmp_path):
+    good, bad = _frames(tmp_path / "in", 2)
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) * 2 // 3])  # the header stays readable, the pixels do not
+    out = tmp_path / "o"
+    r = _run(good, bad, "--out", out)
+    assert r.returncode == 2 and str(bad) in _one_sentence(r.stderr)
+    assert _listing(out) == []
+
+
+def test_two_inputs_with_one_output_name_are_refused(tmp_path):
+    a = _frames(tmp_path / "A", 1, names=["shot.exr"])[0]
+    cam = look_at_camera((0, -10, 2), (0, 0, 1), width=20, height=12)
+    (tmp_path / "B").mkdir()
+    b = write_blender_like_exr(tmp_path / "B" / "shot.exr", blender_like_passes(12, 20, seed=5), cam, frame=2)
+    r = _run(a, b, "--out", tmp_path / "o")
+    msg = _one_sentence(r.stderr)
+    assert r.returncode == 2 and "would both write" in msg and "shot.sssr.exr" in msg
+    assert not (tmp_path / "o").exists()
+
+
+# -- concurrency and leftovers -----------------------------------------------------------------
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_second_run_into_a_folder_in_use_refuses_naming_the_holder(tmp_path):
+    inputs = _frames(tmp_path / "in", 1)
+    out = tmp_path / "o"
+    out.mkdir()
+    with files.FolderLock(out):
+        r = _run(*inputs, "--out", out)
+    assert r.returncode == 3 and f"in use by process {os.getpid()}" in _one_sentence(r.stderr)
+    r = _run(*inputs, "--out", out)  # released: the same run now succeeds, and no lock file stays
+    assert r.returncode == 0, r.stderr
+    assert _listing(out) == ["frame_0001.sssr.exr", "frame_0001.sssr.json"]
+
+
+def test_stale_temporaries_of_dead_processes_go_live_ones_stay(tmp_path):
+    inputs = _frames(tmp_path / "in", 1)
+    out = tmp_path / "o"
+    out.mkdir()
+    dead, live = _dead_pid(), os.getpid()
+    stale = out / f".frame_0001.sssr.exr.{dead}.k2j3.tmp.exr"
+    staging = out / f"{runner.STAGING_PREFIX}{dead}.x7y"
+    alive = out / f".frame_0001.sssr.json.{live}.abcd.tmp"
+    user = out / ".my-notes.tmp"  # not a name SSSR writes: never touched
+    for p in (stale, alive, user):
+        p.write_text("x")
+    staging.mkdir()
+    r = _run(*inputs, "--out", out)
+    assert r.returncode == 0, r.stderr
+    assert not stale.exists() and not staging.exists()
+    assert alive.exists() and user.exists()
+
+
+def test_interrupt_at_random_moments_is_all_or_nothing(tmp_path):
+    """SIGTERM or SIGINT at a random moment of a real run (start-up, kernel preparation, frames,
+    writing): exit 130 with nothing written, or 0 with everything; never a temporary, never a
+    traceback. The interrupted folder then gets exactly the results of an uninterrupted run."""
+    inputs = _frames(tmp_path / "in", 4)
+    ref = tmp_path / "ref"
+    assert _run(*inputs, "--out", ref).returncode == 0
+    rng = random.Random(20261220)
+    outcomes = []
+    for k in range(6):
+        out = tmp_path / f"o{k}"
+        proc = _run(*inputs, "--out", out, wait=False)
+        time.sleep(rng.uniform(0.05, 2.5))
+        proc.send_signal(rng.choice([signal.SIGTERM, signal.SIGINT]))
+        _, err = proc.communicate(timeout=HANG_GUARD_S)
+        outcomes.append(proc.returncode)
+        assert "Traceback" not in err, err
+        listing = _listing(out)
+        if proc.returncode == 130:
+            assert listing in (None, []), listing
+            assert "nothing was written" in err
+        else:
+            assert proc.returncode == 0, err
+            assert listing == _listing(ref)
+        r = _run(*inputs, "--out", out)
+        assert r.returncode == 0, r.stderr
+        assert _listing(out) == _listing(ref)
+        for name in _listing(ref):
+            if name.endswith(".exr"):
+                a, b = (files_read(d / name) for d in (ref, out))
+                assert a.keys() == b.keys() and all(np.array_equal(a[c], b[c], equal_nan=True) for c in a)
+    assert 130 in outcomes, f"no run was interrupted: {outcomes}"
+
+
+def files_read(path):
+    from core.io.exr import read_channels
+    return read_channels(path)[0]
+
+
+# -- the rest of the command line --------------------------------------------------------------
+
+def test_bench_rejects_a_bad_size_in_one_sentence():
+    r = subprocess.run([sys.executable, "-m", "tools.bench", "--width", "-5"], cwd=ROOT, capture_output=True,
+                       text=True, timeout=HANG_GUARD_S)
+    assert r.returncode == 2 and "--width" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_bad_setting_value_reads_as_english(tmp_path, capsys):
+    inputs = _frames(tmp_path / "in", 1)
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o", "--set", "max_traversal_iterations=many")
+    assert rc == 2 and "needs an integer, got 'many'" in msg

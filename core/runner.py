@@ -28,8 +28,9 @@ DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Varia
 # Uncompressed size of one frame's result EXR per pixel (Reflection and Composite float32 RGB, the
 # debug layers), an upper bound for the free-space check: EXR compression only makes it smaller.
 OUTPUT_BYTES_PER_PIXEL = 48
-# Peak memory of one frame per pixel: the input passes as read (float32) plus the chain's buffers
-# and last frame's history (tools/bench_denoise.py measures the denoiser's share, 60 B/px).
+# Memory one frame needs per pixel, for the check before a run. Measured with tracemalloc on frame 3
+# of a camera move at 960x540: 232 B/px at the peak (the passes 78, last frame's history 24, the
+# chain's buffers 131); the estimate adds the EXR reader's decoded channels and allocator slack.
 PEAK_BYTES_PER_PIXEL = 420
 STAGING_PREFIX = ".sssr-staging."
 

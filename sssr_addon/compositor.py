@@ -1,8 +1,12 @@
-"""The "SSSR" compositor node group (Blender 5.0: ``scene.compositing_node_group``).
+"""The "SSSR" compositor node group (Blender 5.0: ``scene.compositing_node_group``), only when the
+user asks for it (the *Add SSSR to Compositor* operator): a render of the add-on never changes the
+scene's compositor, so an ordinary F12 or Render Animation gives what it gave before.
 
-An Image node reads the result EXR (outputs Composite, Reflection and the debug layers) so the
-user can grade or mix it. Nodes this module makes carry the custom property ``sssr_managed`` and
-are the only ones it ever changes:
+When asked, an Image node reads the result EXRs as an **image sequence** that follows the frame
+being rendered (``frame_NNNN.sssr.exr`` for frame NNNN; outputs Composite, Reflection and the
+debug layers), so a Render Animation through the group is right on every frame the SSSR results
+exist for. Nodes this module makes carry the custom property ``sssr_managed`` and are the only
+ones it ever changes or removes (*Remove SSSR from Compositor*):
 
 * the scene has no compositor group: a new group "SSSR" is made and assigned, with the Image node
   and a Group Output fed by Composite;
@@ -25,24 +29,36 @@ def _tagged(tree, bl_idname):
     return None
 
 
-def result_image(path):
-    """The image data-block reading the result EXR (multilayer), reloaded for a new file."""
-    path = str(path)
+def result_sequence(first_exr):
+    """The image data-block reading the result EXRs as a sequence (multilayer), from `first_exr`."""
+    path = str(first_exr)
     img = bpy.data.images.get(RESULT_IMAGE)
     if img is not None and img.get(TAG):
         if bpy.path.abspath(img.filepath) != path:
             img.filepath = path
-        img.reload()
     else:
         img = bpy.data.images.load(path, check_existing=False)
         img.name = RESULT_IMAGE
         img[TAG] = True
+    img.source = "SEQUENCE"
+    img.reload()
     return img
 
 
-def update(scene, result_exr) -> bpy.types.NodeTree:
-    """Build or update the SSSR nodes for `result_exr`; returns the compositor group."""
-    img = result_image(result_exr)
+def _follow_frames(node, scene):
+    """The node's image user reads file number = the frame being rendered, over the scene's range
+    (Blender: file = frame - frame_start + 1 + frame_offset, for frames 1..frame_duration)."""
+    node.frame_start = scene.frame_start
+    node.frame_offset = scene.frame_start - 1
+    node.frame_duration = max(1, scene.frame_end - scene.frame_start + 1)
+    node.use_cyclic = False
+    node.use_auto_refresh = True
+
+
+def add(scene, first_exr) -> bpy.types.NodeTree:
+    """Build or update the SSSR nodes reading the result sequence that `first_exr` starts; returns
+    the compositor group."""
+    img = result_sequence(first_exr)
     tree = scene.compositing_node_group
     ours = False
     if tree is None:
@@ -59,6 +75,7 @@ def update(scene, result_exr) -> bpy.types.NodeTree:
         node.label = "SSSR Result (managed by the SSSR add-on)"
         node.location = (-400.0, 0.0)
     node.image = img
+    _follow_frames(node, scene)
 
     if ours:
         if not any(s.in_out == "OUTPUT" and s.name == "Image" for s in tree.interface.items_tree
@@ -74,3 +91,31 @@ def update(scene, result_exr) -> bpy.types.NodeTree:
         if composite is not None and target is not None and not target.is_linked:
             tree.links.new(composite, target)
     return tree
+
+
+def remove(scene) -> bool:
+    """Take out what `add` made: our group is unassigned (and deleted when nothing else uses it),
+    our nodes in a user's group are deleted; the user's nodes and links stay. Returns whether
+    anything was removed."""
+    tree = scene.compositing_node_group
+    if tree is None:
+        return False
+    if tree.get(TAG):
+        scene.compositing_node_group = None
+        if tree.users == 0:
+            bpy.data.node_groups.remove(tree)
+        removed = True
+    else:
+        ours = [n for n in tree.nodes if n.get(TAG)]
+        for n in ours:
+            tree.nodes.remove(n)
+        removed = bool(ours)
+    img = bpy.data.images.get(RESULT_IMAGE)
+    if img is not None and img.get(TAG) and img.users == 0:
+        bpy.data.images.remove(img)
+    return removed
+
+
+def is_added(scene) -> bool:
+    tree = scene.compositing_node_group
+    return tree is not None and (bool(tree.get(TAG)) or any(n.get(TAG) for n in tree.nodes))

@@ -2,8 +2,8 @@
 
 Both render the passes (scene.export), run the core through its one entry point
 (``core.runner.run_files``, via ``job.Job``) and show the result: the chosen layer goes into the
-"SSSR Result" image (shown in any open Image Editor) and the result EXR into the "SSSR" compositor
-node group. ``execute`` runs synchronously (background mode, the bpy module, scripts); ``invoke``
+"SSSR Result" image (shown in any open Image Editor). They never touch the scene's compositor:
+*Add SSSR to Compositor* does that, only when the user asks (compositor.py). ``execute`` runs synchronously (background mode, the bpy module, scripts); ``invoke``
 (a click in the UI) runs modally from a timer with progress in the status bar and can be cancelled
 with Esc between frames: every file is published by an atomic rename, so cancelling never leaves a
 half-written file. Errors are one-line reports, never a traceback.
@@ -123,7 +123,6 @@ class _RenderSSSR:
         props.last_output = str(path or "")
         if path is not None:
             show_layer(context, path, props.debug_view)
-            compositor.update(scene, path)
         notes = "; ".join(job.notes)
         msg = (f"SSSR: {len(summary['ran'])} frame(s) in {summary['seconds']:.1f} s, "
                f"{summary['rays_traced']:,} rays traced" + (f" ({notes})" if notes else ""))
@@ -281,7 +280,41 @@ class SSSR_OT_show_layer(bpy.types.Operator):
         return {"FINISHED"}
 
 
-classes = (SSSR_OT_render_frame, SSSR_OT_render_range, SSSR_OT_show_layer)
+class SSSR_OT_add_to_compositor(bpy.types.Operator):
+    """Read the SSSR results into the scene's compositor as an image sequence that follows the frame being rendered (your own nodes are kept)"""
+    bl_idname = "sssr.add_to_compositor"
+    bl_label = "Add SSSR to Compositor"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        scene = context.scene
+        folder = output_dir(scene)
+        first = folder / f"{jobmod.frame_name(scene.frame_start)}.sssr.exr"
+        found = sorted(folder.glob("frame_*.sssr.exr")) if folder.is_dir() else []
+        if not found:
+            self.report({"ERROR"}, f"No SSSR results in {folder}: run Render SSSR (or the animation) first.")
+            return {"CANCELLED"}
+        tree = compositor.add(scene, first if first.is_file() else found[0])
+        self.report({"INFO"}, f"SSSR results from {folder} read by the compositor group '{tree.name}'")
+        return {"FINISHED"}
+
+
+class SSSR_OT_remove_from_compositor(bpy.types.Operator):
+    """Remove the SSSR nodes from the scene's compositor (your own nodes are kept)"""
+    bl_idname = "sssr.remove_from_compositor"
+    bl_label = "Remove SSSR from Compositor"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        if not compositor.remove(context.scene):
+            self.report({"INFO"}, "The compositor had no SSSR nodes")
+            return {"CANCELLED"}
+        self.report({"INFO"}, "SSSR nodes removed from the compositor")
+        return {"FINISHED"}
+
+
+classes = (SSSR_OT_render_frame, SSSR_OT_render_range, SSSR_OT_show_layer, SSSR_OT_add_to_compositor,
+           SSSR_OT_remove_from_compositor)
 
 
 register, unregister = bpy.utils.register_classes_factory(classes)

@@ -1,7 +1,7 @@
 """The SSSR panel in Render properties (shown when the render engine is Cycles)."""
 import bpy
 
-from . import core_bridge
+from . import compositor, core_bridge
 
 
 class RENDER_PT_sssr(bpy.types.Panel):
@@ -50,6 +50,10 @@ class RENDER_PT_sssr(bpy.types.Panel):
         row = layout.row(align=True)
         row.prop(props, "debug_view")
         row.operator("sssr.show_layer", text="", icon="IMAGE_DATA")
+        if compositor.is_added(context.scene):
+            layout.operator("sssr.remove_from_compositor", icon="NODETREE")
+        else:
+            layout.operator("sssr.add_to_compositor", icon="NODETREE")
 
         if props.last_message:
             box = layout.box()

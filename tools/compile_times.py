@@ -67,7 +67,9 @@ print(json.dumps({"import_s": t_import, "run_s": time.perf_counter() - t_run, "f
 def measure(width: int = 64, height: int = 36, frames: int = 3) -> dict:
     """Run the child with an empty NUMBA_CACHE_DIR; returns its figures plus the process wall time."""
     with tempfile.TemporaryDirectory(prefix="sssr-cold-") as cache:
-        env = {**os.environ, "NUMBA_CACHE_DIR": cache}
+        # a folder below the temporary one: the blue-noise texture is cached beside the kernel cache
+        # (core/passes/blue_noise.py), so it is generated cold too
+        env = {**os.environ, "NUMBA_CACHE_DIR": os.path.join(cache, "numba")}
         t = time.perf_counter()
         r = subprocess.run([sys.executable, "-c", _CHILD, str(width), str(height), str(frames)],
                            capture_output=True, text=True, env=env)

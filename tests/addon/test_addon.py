@@ -80,13 +80,14 @@ res["core_file"] = getattr(sys.modules.get(res["core_package"] or ""), "__file__
 res["extension_dir"] = os.path.dirname(sys.modules[pkg].__file__) if pkg in sys.modules else None
 
 
-def fresh():
+def fresh(installed=True):
     bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
     sc = bpy.context.scene
     sc.render.resolution_x, sc.render.resolution_y, sc.render.resolution_percentage = 64, 36, 100
     sc.cycles.samples = 4
     sc.frame_current = sc.frame_start
-    sc.sssr.output_dir = out_dir
+    if installed:
+        sc.sssr.output_dir = out_dir
     return sc
 
 
@@ -97,6 +98,31 @@ def run_op(name):
         return sorted(out), None, bpy.context.scene.sssr.last_message
     except RuntimeError as e:
         return None, str(e), bpy.context.scene.sssr.last_message
+
+def f12(tag, frames=(1, 2)):
+    """The user's own render (F12 with write_still) of `frames`: the pixels of each, as written."""
+    sc = bpy.context.scene
+    sc.render.image_settings.file_format = "OPEN_EXR"
+    sc.render.image_settings.color_depth = "32"
+    out = []
+    for f in frames:
+        sc.frame_set(f)
+        sc.render.filepath = os.path.join(out_dir, "..", f"f12_{tag}_{f}.exr")
+        bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(sc.render.filepath, check_existing=False)
+        px = np.empty(len(img.pixels), np.float32); img.pixels.foreach_get(px)
+        bpy.data.images.remove(img)
+        out.append(px)
+    return out
+
+
+def same(a, b):
+    return all(x.shape == y.shape and np.array_equal(x, y) for x, y in zip(a, b))
+
+
+# the user's F12 before anything of ours ran
+sc = fresh()
+f12_before = f12("before")
 
 # error: no camera
 sc = fresh(); sc.camera = None
@@ -135,6 +161,33 @@ res["compositor"] = None if tree is None else {
     "links": [[l.from_node.name, l.from_socket.name, l.to_node.name, l.to_socket.name] for l in tree.links]}
 res["last_output"] = sc.sssr.last_output
 res["last_rays"] = sc.sssr.last_rays
+# the user's F12 after Render SSSR: unchanged
+res["f12_same_after_render"] = same(f12_before, f12("after"))
+res["compositor_after_render"] = None if sc.compositing_node_group is None else sc.compositing_node_group.name
+
+# asked for: the SSSR group reads the result of the frame being rendered
+sc = fresh()
+sc.frame_end = sc.frame_start + 1  # two frames are enough to tell them apart
+res["render_range"] = run_op("render_range")
+res["add_to_compositor"] = sorted(bpy.ops.sssr.add_to_compositor())
+tree = sc.compositing_node_group
+res["compositor"] = None if tree is None else {
+    "name": tree.name,
+    "nodes": {n.name: [bool(n.get("sssr_managed")), n.bl_idname, [o.name for o in n.outputs if o.enabled]]
+              for n in tree.nodes},
+    "links": [[l.from_node.name, l.from_socket.name, l.to_node.name, l.to_socket.name] for l in tree.links]}
+through = f12("through_sssr", frames=(1, 2))
+import importlib
+exr = importlib.import_module("bl_ext.user_default.sssr.core.io.exr")
+comps = []
+for f in (1, 2):
+    ch, _ = exr.read_channels(os.path.join(out_dir, f"frame_{f:04d}.sssr.exr"))
+    comps.append(np.stack([ch["Composite.R"], ch["Composite.G"], ch["Composite.B"]], -1)[::-1])  # rows bottom-up
+rgbs = [px.reshape(comps[0].shape[0], comps[0].shape[1], 4)[..., :3] for px in through]
+res["composite_follows_frame"] = [float(np.abs(r - c).max()) for r, c in zip(rgbs, comps)]
+res["composite_other_frame"] = float(np.abs(rgbs[0] - comps[1]).max())
+res["remove_from_compositor"] = sorted(bpy.ops.sssr.remove_from_compositor())
+res["compositor_after_remove"] = None if sc.compositing_node_group is None else sc.compositing_node_group.name
 
 # a user's compositor group: our node is added, theirs stays
 sc = fresh()
@@ -143,11 +196,21 @@ mine = user.nodes.new("CompositorNodeRGB"); mine.name = "User RGB"
 sc.compositing_node_group = user
 run_op("render_frame")
 res["user_tree"] = {"name": sc.compositing_node_group.name, "nodes": sorted(n.name for n in user.nodes)}
+bpy.ops.sssr.add_to_compositor()
+res["user_tree_added"] = sorted(n.name for n in user.nodes)
+bpy.ops.sssr.remove_from_compositor()
+res["user_tree_removed"] = sorted(n.name for n in user.nodes)
 
 # not Cycles: switched temporarily, restored afterwards
 sc = fresh(); sc.render.engine = "BLENDER_WORKBENCH"
 res["not_cycles"] = run_op("render_frame")
 res["engine_after"] = sc.render.engine
+
+# after uninstalling the extension the user's F12 is still what it was
+repo_index = next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default")
+res["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="sssr"))
+sc = fresh(installed=False)
+res["f12_same_after_uninstall"] = same(f12_before, f12("uninstalled"))
 
 json.dump(res, open(result_path, "w"), indent=1)
 '''
@@ -209,15 +272,28 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert Path(res["last_output"]).is_file() and Path(res["last_output"]).parent == out_dir
     assert res["image"]["size"] == [64, 36]
     assert res["image"]["finite"] and 0.0 < res["image"]["mean"] < 100.0
+    # Never change what the user's own render produces: F12 before and after Render SSSR and after
+    # uninstalling gives the same pixels, and the compositor is left alone.
+    assert res["f12_same_after_render"] and res["f12_same_after_uninstall"]
+    assert res["compositor_after_render"] is None
+    assert res["uninstall"] == ["FINISHED"]
+    # Asked for: the group reads the result sequence, so F12 on each frame shows that frame's Composite.
+    assert res["render_range"][0] == ["FINISHED"], res["render_range"]
+    assert res["add_to_compositor"] == ["FINISHED"]
     comp = res["compositor"]
     assert comp is not None and comp["name"] == "SSSR"
     image_node = comp["nodes"]["SSSR Result"]
     assert image_node[0] and image_node[1] == "CompositorNodeImage"
     assert {"Reflection", "Composite"} <= set(image_node[2])
     assert ["SSSR Result", "Composite", "Group Output", "Image"] in comp["links"]
-    # A user's own group: our Image node is added, their node stays, the group is not replaced.
+    assert max(res["composite_follows_frame"]) < 1e-4, res["composite_follows_frame"]
+    assert res["composite_other_frame"] > 1e-2  # the frames differ, so the match above is per frame
+    assert res["remove_from_compositor"] == ["FINISHED"] and res["compositor_after_remove"] is None
+    # A user's own group: Render SSSR leaves it alone; Add puts our node beside theirs, Remove takes it out.
     assert res["user_tree"]["name"] == "My Comp"
-    assert res["user_tree"]["nodes"] == ["SSSR Result", "User RGB"]
+    assert res["user_tree"]["nodes"] == ["User RGB"]
+    assert res["user_tree_added"] == ["SSSR Result", "User RGB"]
+    assert res["user_tree_removed"] == ["User RGB"]
 
     def one_line_error(key, *words):
         ok, err, last = res[key]
@@ -365,13 +441,14 @@ def context():
 def event(kind, value="NOTHING"):
     return types.SimpleNamespace(type=kind, value=value)
 
-def fresh():
+def fresh(installed=True):
     bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
     sc = bpy.context.scene
     sc.render.resolution_x, sc.render.resolution_y, sc.render.resolution_percentage = 64, 36, 100
     sc.cycles.samples = 4
     sc.frame_start, sc.frame_end = 1, 3
-    sc.sssr.output_dir = out_dir
+    if installed:
+        sc.sssr.output_dir = out_dir
     return sc
 
 res = {}
@@ -396,6 +473,12 @@ while state == {"RUNNING_MODAL"}:
     state = op.modal(ctx, event("TIMER"))
 res["cancelled"] = {"state": sorted(state), "reports": op.reports, "wm": ctx.window_manager.calls,
                     "files": sorted(str(p.relative_to(out_dir)) for p in Path(out_dir).rglob("*"))}
+# after uninstalling the extension the user's F12 is still what it was
+repo_index = next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default")
+res["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="sssr"))
+sc = fresh(installed=False)
+res["f12_same_after_uninstall"] = same(f12_before, f12("uninstalled"))
+
 json.dump(res, open(result_path, "w"), indent=1)
 '''
 

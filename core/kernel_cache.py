@@ -2,8 +2,11 @@
 
     <root>/core-<hash>/<subpackage>/...
 
-- root: $NUMBA_CACHE_DIR when set, else $XDG_CACHE_HOME/blender-sssr/numba (~/.cache/... by
-  default). The add-on points NUMBA_CACHE_DIR at its own user folder before importing the core.
+- root: $NUMBA_CACHE_DIR when set, else $SSSR_KERNEL_CACHE (the Blender extension sets it, before
+  the core is first imported, to its user folder `bpy.utils.extension_path_user(..., "numba")`, so
+  uninstalling the extension removes the kernels with it), else $XDG_CACHE_HOME/blender-sssr/numba
+  (~/.cache/... by default): every command-line entry point (python -m core, the batch, the
+  tools) uses that one.
 - core-<hash>: one directory per version of the core, the hash taken over every .py file of the
   package, the name it is imported under and Numba's version. Numba checks a cached kernel against its own source file only, so
   after an edit of a module that the kernel calls into (io/camera.py, kernels/...), it would load
@@ -32,8 +35,9 @@ _configured: Path | None = None
 
 def cache_root() -> Path:
     """The folder all versions' kernels live under (see the module docstring)."""
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        return Path(os.environ["NUMBA_CACHE_DIR"]).expanduser()
+    for var in ("NUMBA_CACHE_DIR", "SSSR_KERNEL_CACHE"):
+        if os.environ.get(var):
+            return Path(os.environ[var]).expanduser()
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
     return Path(base) / "blender-sssr" / "numba"
 

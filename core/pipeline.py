@@ -241,10 +241,17 @@ def run_sequence(frames: list, cfg: SSSRConfig, on_frame: Callable[[FrameResult,
     return state
 
 
-def warm_up(cfg: SSSRConfig) -> float:
+def warm_up(cfg: SSSRConfig, progress: Optional[Callable[[int, str], None]] = None) -> float:
     """Run every stage once on two tiny frames (the second with history and motion) so Numba has
     compiled, or loaded from its cache, every kernel before the real frames: their times are then
-    the real cost, and the one-time compile is reported on its own. Returns seconds."""
+    the real cost, and the one-time compile is reported on its own. `progress(k, name)` is called as
+    the k-th kernel starts compiling (cache misses only). Returns seconds."""
+    from .kernels.jit import compile_progress
+    with compile_progress(progress or (lambda k, name: None)):
+        return _warm_up(cfg)
+
+
+def _warm_up(cfg: SSSRConfig) -> float:
     from .io.camera import look_at_camera
     t0 = time.perf_counter()
     h, w = 16, 24

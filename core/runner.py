@@ -159,8 +159,8 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
     folder = Path(folder)
     final_dir = Path(final_dir) if final_dir is not None else folder
     if log is not None:
-        log("preparing the SSSR kernels (Numba compiles them on the first run, about a minute; then cached)")
-    warm_s = warm_up(cfg)
+        log("preparing the SSSR kernels (loaded from the cache; the first run compiles them, about half a minute)")
+    warm_s = warm_up(cfg, None if log is None else (lambda k, name: log(f"  compiling kernel {k}: {name}")))
     if log is not None:
         log(f"kernels ready in {warm_s:.1f} s")
     for i, p in enumerate(paths):

@@ -174,6 +174,7 @@ class _RenderSSSR:
         self._thread = None
         self._error = None
         self._core_done = 0
+        self._phase = ""
         self._total = max(1, len(self._queue) + len(self._job.core_frames))
         wm = context.window_manager
         wm.progress_begin(0, self._total)
@@ -198,8 +199,11 @@ class _RenderSSSR:
         def progress(rec, i, n):
             self._core_done = i + 1
 
+        def log(msg):  # the kernel preparation's lines, shown in the status bar by modal()
+            self._phase = msg.strip()
+
         try:
-            self._job.run_core(progress, lambda: self._cancel)
+            self._job.run_core(progress, lambda: self._cancel, log=log)
         except BaseException as exc:  # handed to the main thread
             self._error = exc
 
@@ -232,7 +236,10 @@ class _RenderSSSR:
             return {"RUNNING_MODAL"}
         if self._thread.is_alive():
             wm.progress_update(done_render + self._core_done)
-            self._status(context, f"SSSR frame {self._core_done}/{len(self._job.core_frames)}")
+            if self._core_done == 0 and self._phase.startswith("compiling"):
+                self._status(context, f"{self._phase} (first run only, then cached)")
+            else:
+                self._status(context, f"SSSR frame {self._core_done}/{len(self._job.core_frames)}")
             return {"RUNNING_MODAL"}
         self._thread.join()
         if self._error is None:

@@ -80,3 +80,17 @@ def test_a_copy_under_another_package_name_gets_its_own_folder(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     second = json.loads(r.stdout.strip().splitlines()[-1])
     assert second["dir"] != first["dir"] and second["misses"] == 1
+
+
+def test_cache_root_order(monkeypatch, tmp_path):
+    """NUMBA_CACHE_DIR (the user's explicit choice) first, then SSSR_KERNEL_CACHE (what the Blender
+    extension sets to its user folder), then the XDG default every command line shares."""
+    from core.kernel_cache import cache_root
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.delenv("SSSR_KERNEL_CACHE", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert cache_root() == tmp_path / "xdg" / "blender-sssr" / "numba"
+    monkeypatch.setenv("SSSR_KERNEL_CACHE", str(tmp_path / "ext"))
+    assert cache_root() == tmp_path / "ext"
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))
+    assert cache_root() == tmp_path / "mine"

@@ -17,6 +17,8 @@ division by zero gives Inf or NaN, which the kernels guard, instead of raising.
 """
 from __future__ import annotations
 
+import contextlib
+
 from numba import njit
 from numba.core import cpu, options
 
@@ -41,3 +43,33 @@ def helper(**options):
 def inlined(**options):
     """Decorator: a helper LLVM always inlines into its caller."""
     return njit(**_OPTIONS, forceinline=True, **options)
+
+
+@contextlib.contextmanager
+def compile_progress(report):
+    """While active, report(k, name) is called as Numba starts compiling the k-th function that
+    Python called (a kernel; the helpers it compiles on the way are not counted). Only real
+    compiles are reported: a kernel loaded from the cache fires no event."""
+    from numba.core import event
+
+    class _Listener(event.Listener):
+        def __init__(self):
+            self.depth = 0
+            self.count = 0
+
+        def on_start(self, ev):
+            if self.depth == 0:  # nested compiles run in the same thread under Numba's compiler lock
+                self.count += 1
+                fn = ev.data["dispatcher"].py_func
+                report(self.count, f"{fn.__module__.rsplit('.', 1)[-1]} {fn.__name__.strip('_')}")
+            self.depth += 1
+
+        def on_end(self, ev):
+            self.depth -= 1
+
+    listener = _Listener()
+    event.register("numba:compile", listener)
+    try:
+        yield listener
+    finally:
+        event.unregister("numba:compile", listener)

@@ -161,6 +161,8 @@ res["compositor"] = None if tree is None else {
     "links": [[l.from_node.name, l.from_socket.name, l.to_node.name, l.to_socket.name] for l in tree.links]}
 res["last_output"] = sc.sssr.last_output
 res["last_rays"] = sc.sssr.last_rays
+res["kernel_cache_env"] = os.environ.get("SSSR_KERNEL_CACHE")
+res["extension_user_dir"] = bpy.utils.extension_path_user("bl_ext.user_default.sssr")
 # the user's F12 after Render SSSR: unchanged
 res["f12_same_after_render"] = same(f12_before, f12("after"))
 res["compositor_after_render"] = None if sc.compositing_node_group is None else sc.compositing_node_group.name
@@ -268,6 +270,10 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
 
     ok, err, last = res["render"]
     assert ok == ["FINISHED"] and err is None, (err, last)
+    # Its kernels compile into the extension's user folder (removed with it), not into its own files
+    # (core/kernel_cache.py reads the variable; the test's NUMBA_CACHE_DIR, set to share the user's
+    # compiled kernels, takes precedence here: tests/test_kernel_cache.py checks the order).
+    assert res["kernel_cache_env"] == str(Path(res["extension_user_dir"]) / "numba"), res["kernel_cache_env"]
     assert "rays traced" in last
     assert Path(res["last_output"]).is_file() and Path(res["last_output"]).parent == out_dir
     assert res["image"]["size"] == [64, 36]

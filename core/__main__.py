@@ -125,15 +125,17 @@ def cmd_run(args) -> int:
 
 
 def cmd_settings(args) -> int:
-    from .config import PRESETS, describe
+    from .config import PRESET_DOCS, PRESETS, describe
     rows = describe()
     if args.json:
-        print(json.dumps({"settings": rows, "presets": PRESETS}, indent=2))
+        print(json.dumps({"settings": rows, "presets": PRESETS, "preset_docs": PRESET_DOCS}, indent=2))
         return 0
     for r in rows:
         rng = f"one of {r['choices']}" if r["choices"] else f"[{r['range'][0]}, {r['range'][1]}]"
         print(f"{r['name']} = {r['default']}  ({r['type']}, {rng})\n    {r['doc']}")
-    print("\npresets: " + "; ".join(f"{k}: {v or 'defaults'}" for k, v in PRESETS.items()))
+    print("\npresets:")
+    for k, v in PRESETS.items():
+        print(f"  {k}: {PRESET_DOCS.get(k, '')} ({', '.join(f'{a}={b}' for a, b in v.items()) or 'defaults'})")
     return 0
 
 

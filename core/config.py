@@ -203,6 +203,15 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# What each preset does, one line each (the add-on's preset tooltips and `python -m core settings`).
+PRESET_DOCS: dict[str, str] = {
+    "fast": "No spatial resolve (temporal accumulation and the blur only): the least time per frame",
+    "balanced": "FidelityFX's defaults without the final blur, which the noise-guided stops make nearly idle",
+    "high": "Two rays per quad and 256 Hi-Z steps: less noise, fewer misses on long reflections",
+    "reference": "A ray per pixel: for comparisons, the slowest",
+}
+
+
 def preset(name: str, **overrides: Any) -> SSSRConfig:
     if name not in PRESETS:
         raise SSSRConfigError(f"Unknown preset '{name}'; choose one of {', '.join(PRESETS)}.")

@@ -91,6 +91,33 @@ def presets() -> dict:
         return {"fast": {}, "balanced": {}, "high": {}, "reference": {}}
 
 
+def config_module():
+    """core.config, or None where even it cannot be imported (the panel must still draw)."""
+    try:
+        return importlib.import_module(f"{_vendored_name() or 'core'}.config")
+    except Exception:
+        return None
+
+
+def setting(name: str) -> dict:
+    """One setting's default, range, choices and doc from core.config.describe() (the add-on's
+    properties take theirs from here, so the two never disagree)."""
+    cfg = config_module()
+    if cfg is not None:
+        for row in cfg.describe():
+            if row["name"] == name:
+                return row
+    return {"name": name, "default": None, "range": [None, None], "choices": [], "doc": ""}
+
+
+def preset_items() -> list[tuple[str, str, str]]:
+    """(identifier, label, description) of every preset, for an EnumProperty."""
+    cfg = config_module()
+    names = list(cfg.PRESETS) if cfg is not None else ["fast", "balanced", "high", "reference"]
+    docs = getattr(cfg, "PRESET_DOCS", {}) if cfg is not None else {}
+    return [(n, n.capitalize(), docs.get(n, "")) for n in names]
+
+
 def default_config() -> dict:
     """Default value of every setting (for the add-on's property defaults)."""
     try:

@@ -5,12 +5,11 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 from . import core_bridge
 
 _DEFAULTS = core_bridge.default_config()
-_PRESET_ITEMS = [
-    ("fast", "Fast", "Fewest rays and traversal steps"),
-    ("balanced", "Balanced", "FidelityFX defaults"),
-    ("high", "High", "More rays per quad and traversal steps"),
-    ("reference", "Reference", "Most rays: for comparisons, slow"),
-]
+# Defaults, ranges, choices and descriptions come from core.config (one source for both)
+_ROUGHNESS = core_bridge.setting("roughness_threshold")
+_SPQ = core_bridge.setting("samples_per_quad")
+_TEMPORAL = core_bridge.setting("temporal_enabled")
+_SPQ_LABELS = {1: "One ray per 2x2 quad", 2: "Two rays per quad", 4: "A ray per pixel"}
 DEBUG_LAYERS = [
     ("Composite", "Composite", "Cycles' render with SSSR's reflections in place of its glossy indirect light"),
     ("Reflection", "Reflection", "The SSSR reflection alone (denoised)"),
@@ -39,17 +38,19 @@ def _show_debug_view(self, context):
 
 
 class SSSRSceneSettings(bpy.types.PropertyGroup):
-    preset: EnumProperty(name="Preset", items=_PRESET_ITEMS, default="balanced", update=_apply_preset,
+    preset: EnumProperty(name="Preset", items=core_bridge.preset_items(), default="balanced", update=_apply_preset,
                          description="Named set of SSSR and denoiser settings (the fields below override it)")
     samples_per_quad: EnumProperty(
         name="Samples per Quad", default=str(_DEFAULTS.get("samples_per_quad", 1)),
-        items=[("1", "1", "One ray per 2x2 quad"), ("2", "2", "Two rays per quad"), ("4", "4", "A ray per pixel")],
-        description="Rays per 2x2 pixel quad on glossy surfaces (mirrors always get one per pixel)")
+        items=[(str(c), str(c), _SPQ_LABELS.get(c, "")) for c in (_SPQ["choices"] or [1, 2, 4])],
+        description=_SPQ["doc"])
     roughness_threshold: FloatProperty(
-        name="Roughness Threshold", default=float(_DEFAULTS.get("roughness_threshold", 0.45)), min=0.0, max=1.0,
-        description="Surfaces rougher than this keep Cycles' own glossy light; smoother ones get SSSR rays")
+        name="Roughness Threshold", default=float(_DEFAULTS.get("roughness_threshold", 0.45)),
+        min=float(_ROUGHNESS["range"][0] if _ROUGHNESS["range"][0] is not None else 0.0),
+        max=float(_ROUGHNESS["range"][1] if _ROUGHNESS["range"][1] is not None else 1.0),
+        description=_ROUGHNESS["doc"])
     temporal: BoolProperty(name="Temporal Denoiser", default=bool(_DEFAULTS.get("temporal_enabled", True)),
-                           description="Accumulate reflections over frames (reprojected with the Vector pass)")
+                           description=_TEMPORAL["doc"])
     frames: EnumProperty(name="Frames", default="CURRENT",
                          items=[("CURRENT", "Current Frame", "Render SSSR for the current frame"),
                                 ("RANGE", "Frame Range", "Render SSSR for the scene's frame range")])

@@ -162,6 +162,11 @@ res["compositor"] = None if tree is None else {
 res["last_output"] = sc.sssr.last_output
 res["last_rays"] = sc.sssr.last_rays
 res["kernel_cache_env"] = os.environ.get("SSSR_KERNEL_CACHE")
+rna = sc.sssr.bl_rna.properties
+res["props"] = {n: {"description": rna[n].description,
+                    "range": [rna[n].hard_min, rna[n].hard_max] if rna[n].type == "FLOAT" else None,
+                    "items": [[i.identifier, i.description] for i in rna[n].enum_items] if rna[n].type == "ENUM" else None}
+                for n in ("preset", "samples_per_quad", "roughness_threshold", "temporal")}
 res["extension_user_dir"] = bpy.utils.extension_path_user("bl_ext.user_default.sssr")
 # the user's F12 after Render SSSR: unchanged
 res["f12_same_after_render"] = same(f12_before, f12("after"))
@@ -278,6 +283,15 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert Path(res["last_output"]).is_file() and Path(res["last_output"]).parent == out_dir
     assert res["image"]["size"] == [64, 36]
     assert res["image"]["finite"] and 0.0 < res["image"]["mean"] < 100.0
+    # The add-on's settings say what the core says: one source for ranges, choices and descriptions.
+    from core.config import PRESET_DOCS, describe
+    core_rows = {r["name"]: r for r in describe()}
+    props = res["props"]
+    assert props["roughness_threshold"]["description"] == core_rows["roughness_threshold"]["doc"]
+    assert props["roughness_threshold"]["range"] == pytest.approx(core_rows["roughness_threshold"]["range"])
+    assert props["temporal"]["description"] == core_rows["temporal_enabled"]["doc"]
+    assert [int(i) for i, _ in props["samples_per_quad"]["items"]] == core_rows["samples_per_quad"]["choices"]
+    assert dict(props["preset"]["items"]) == PRESET_DOCS
     # Never change what the user's own render produces: F12 before and after Render SSSR and after
     # uninstalling gives the same pixels, and the compositor is left alone.
     assert res["f12_same_after_render"] and res["f12_same_after_uninstall"]

@@ -111,16 +111,18 @@ def _frame_number(digits: str) -> int:
 
 
 def parse_frames(text: str, max_frames: int = DEFAULT_MAX_FRAMES) -> list[int]:
-    """'1-24', '1,3,5-8', '1..10': the frames in increasing order, each once. The count is taken
-    from the ranges before any list is built, so a huge range is refused at once."""
+    """'1-24', '1-24x2' (every second frame), '1,3,5-8', '1..10': the frames in increasing order,
+    each once. The count is taken from the ranges before any list is built, so a huge range is
+    refused at once."""
     spans = []
     for part in text.split(","):
         part = part.strip()
-        m = re.fullmatch(r"(-?\d+)(?:\s*(?:-|\.\.)\s*(-?\d+))?", part)
+        m = re.fullmatch(r"(-?\d+)(?:\s*(?:-|\.\.)\s*(-?\d+)(?:\s*[x:]\s*(\d+))?)?", part)
         if not m:
-            raise UsageError(f"--frames '{text}' is not a frame list like 1-24 or 1,3,5-8.")
+            raise UsageError(f"--frames '{text}' is not a frame list like 1-24, 1-24x2 or 1,3,5-8.")
         a = _frame_number(m.group(1))
         b = _frame_number(m.group(2)) if m.group(2) is not None else a
+        step = int(m.group(3)) if m.group(3) is not None and len(m.group(3)) <= 7 else (1 if m.group(3) is None else 0)
         for v in (a, b):
             if abs(v) > BLENDER_MAXFRAME:
                 shown = v if abs(v) < 10 ** 12 else part
@@ -128,35 +130,14 @@ def parse_frames(text: str, max_frames: int = DEFAULT_MAX_FRAMES) -> list[int]:
                                  f"(-{BLENDER_MAXFRAME} to {BLENDER_MAXFRAME}).")
         if b < a:
             raise UsageError(f"--frames range '{part}' ends before it starts.")
-        spans.append((a, b))
-    spans.sort()
-    merged = []
-    for a, b in spans:
-        if merged and a <= merged[-1][1] + 1:
-            merged[-1][1] = max(merged[-1][1], b)
-        else:
-            merged.append([a, b])
-    count = sum(b - a + 1 for a, b in merged)
+        if not 1 <= step <= BLENDER_MAXFRAME:
+            raise UsageError(f"--frames '{part}': the step must be a whole number from 1 to {BLENDER_MAXFRAME}.")
+        spans.append(range(a, b + 1, step))
+    count = sum(len(r) for r in spans)  # overlaps counted twice: an upper bound, enough for the cap
     if count > max_frames:
         raise UsageError(f"--frames '{text}' asks for {count:,} frames, more than the limit of {max_frames:,}: "
                          "split the job, or pass --max-frames N to raise the limit.")
-    return [f for a, b in merged for f in range(a, b + 1)]
-
-
-def parse_resolution(text: str):
-    t = text.strip().lower()
-    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*%", t)
-    if m:
-        pct = float(m.group(1))
-        if not 1 <= pct <= 10000:
-            raise UsageError(f"--resolution {text}: the percentage must be between 1% and 10000%.")
-        return int(round(pct))
-    m = re.fullmatch(r"(\d+)\s*x\s*(\d+)", t)
-    if m:
-        w, h = int(m.group(1)), int(m.group(2))
-        check_size(w, h, f"--resolution {text}")
-        return (w, h)
-    raise UsageError(f"--resolution '{text}' must be a percentage like 50% or a size like 640x360.")
+    return sorted(set().union(*spans))
 
 
 # Blender's largest render size per side (DNA: 65536 / 100 %), and the smallest frame the chain runs
@@ -211,7 +192,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("blend", nargs="?", help="the .blend to render (omit inside 'blender -b file.blend -P ...': "
                     "the open file's scene is used)")
-    ap.add_argument("--frames", help="frames to do, e.g. 1-24 or 1,3,5-8 (default: the scene's frame range)")
+    ap.add_argument("--frames", help="frames to do, e.g. 1-24, 1-24x2 (every second) or 1,3,5-8 (default: the "
+                    "scene's frame range and step)")
     ap.add_argument("--out", help="output folder (default out/sssr; with --demo out/demo)")
     ap.add_argument("--preset", default="balanced", help="fast, balanced, high or reference (default balanced)")
     ap.add_argument("--resolution", help="render size: a percentage of the scene's (50%%) or WxH (640x360); "

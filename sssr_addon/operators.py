@@ -63,9 +63,26 @@ def show_layer(context, result_exr, layer):
     return img, layer
 
 
+def _preset_items(self, context):
+    return [("", "Panel", "The preset and settings of the SSSR panel")] + core_bridge.preset_items()
+
+
 class _RenderSSSR:
     bl_options = {"REGISTER"}
     frames_mode = "CURRENT"
+
+    # Properties for scripts (bpy.ops.sssr.render_range(frame_start=1, frame_end=24, frame_step=2,
+    # preset="fast", output_dir="//shots/")); unset, the panel's settings and the scene's frames apply.
+    frame_start: bpy.props.IntProperty(name="Start", default=0, options={"SKIP_SAVE"},
+                                       description="First frame (with frame_end; default the scene's range)")
+    frame_end: bpy.props.IntProperty(name="End", default=-1, options={"SKIP_SAVE"},
+                                     description="Last frame; below frame_start means the scene's range")
+    frame_step: bpy.props.IntProperty(name="Step", default=0, min=0, options={"SKIP_SAVE"},
+                                      description="Every n-th frame (0: the scene's frame step)")
+    preset: bpy.props.EnumProperty(name="Preset", items=_preset_items, options={"SKIP_SAVE"},
+                                   description="A preset alone instead of the panel's settings")
+    output_dir: bpy.props.StringProperty(name="Output Folder", subtype="DIR_PATH", default="",
+                                         options={"SKIP_SAVE"}, description="Instead of the panel's folder")
 
     @classmethod
     def poll(cls, context):
@@ -73,15 +90,19 @@ class _RenderSSSR:
 
     # -- job --------------------------------------------------------------------------------
     def _frames(self, scene):
+        step = self.frame_step or max(1, scene.frame_step)
+        if self.frame_end >= self.frame_start:
+            return list(range(self.frame_start, self.frame_end + 1, step))
         if self.frames_mode == "RANGE":
-            return list(range(scene.frame_start, scene.frame_end + 1))
+            return list(range(scene.frame_start, scene.frame_end + 1, step))
         return [scene.frame_current]
 
     def _make_job(self, context):
         scene = context.scene
         props = scene.sssr
-        settings = jobmod.JobSettings(frames=self._frames(scene), out_dir=output_dir(scene),
-                                      preset=props.preset, overrides=props.core_overrides(),
+        out = Path(bpy.path.abspath(self.output_dir)) if self.output_dir else output_dir(scene)
+        preset, overrides = (self.preset, {}) if self.preset else (props.preset, props.core_overrides())
+        settings = jobmod.JobSettings(frames=self._frames(scene), out_dir=out, preset=preset, overrides=overrides,
                                       force=True, blend_path=bpy.data.filepath)
         return jobmod.Job(scene, settings, log=lambda m: None)
 
@@ -324,4 +345,22 @@ classes = (SSSR_OT_render_frame, SSSR_OT_render_range, SSSR_OT_show_layer, SSSR_
            SSSR_OT_remove_from_compositor)
 
 
-register, unregister = bpy.utils.register_classes_factory(classes)
+def _render_menu(self, context):
+    """Entries in the top bar's Render menu (also what F3 search finds)."""
+    layout = self.layout
+    layout.separator()
+    layout.operator(SSSR_OT_render_frame.bl_idname, icon="RENDER_STILL")
+    layout.operator(SSSR_OT_render_range.bl_idname, icon="RENDER_ANIMATION")
+
+
+_register_classes, _unregister_classes = bpy.utils.register_classes_factory(classes)
+
+
+def register():
+    _register_classes()
+    bpy.types.TOPBAR_MT_render.append(_render_menu)
+
+
+def unregister():
+    bpy.types.TOPBAR_MT_render.remove(_render_menu)
+    _unregister_classes()

@@ -1,4 +1,5 @@
-"""The SSSR panel in Render properties (shown when the render engine is Cycles)."""
+"""The SSSR panel in Render properties, for any render engine: the job renders its passes with Cycles
+itself (switching the engine for the SSSR render and back), and the panel says so."""
 import bpy
 
 from . import compositor, core_bridge
@@ -11,11 +12,10 @@ class RENDER_PT_sssr(bpy.types.Panel):
     bl_region_type = "WINDOW"
     bl_context = "render"
     bl_options = {"DEFAULT_CLOSED"}
-    COMPAT_ENGINES = {"CYCLES"}
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None and context.scene.render.engine in cls.COMPAT_ENGINES
+        return context.scene is not None
 
     def draw(self, context):
         layout = self.layout
@@ -24,6 +24,9 @@ class RENDER_PT_sssr(bpy.types.Panel):
         props = context.scene.sssr
 
         col = layout.column()
+        if context.scene.render.engine != "CYCLES":
+            col.label(text="The SSSR passes render with Cycles (the engine is switched for them and back)",
+                      icon="INFO")
         col.prop(props, "preset")
         exp = core_bridge.expected_for_preset(props.preset.lower())
         if exp and exp.get("rmse_band"):

@@ -213,6 +213,16 @@ sc = fresh(); sc.render.engine = "BLENDER_WORKBENCH"
 res["not_cycles"] = run_op("render_frame")
 res["engine_after"] = sc.render.engine
 
+# operators take their settings as properties (scripts), and sit in the Render menu
+sc = fresh()
+other = os.path.join(out_dir, "..", "ops_out")
+r = bpy.ops.sssr.render_range(frame_start=1, frame_end=3, frame_step=2, preset="fast", output_dir=other)
+res["op_props"] = {"result": sorted(r), "files": sorted(f for f in os.listdir(other) if f.endswith(".sssr.json")),
+                   "preset": json.load(open(os.path.join(other, "frame_0001.sssr.json")))["preset"]}
+res["render_menu"] = [getattr(f, "__name__", "") for f in bpy.types.TOPBAR_MT_render._dyn_ui_initialize()]
+sc.render.engine = "BLENDER_EEVEE"
+res["panel_for_eevee"] = bool(bpy.types.RENDER_PT_sssr.poll(bpy.context))
+
 # after uninstalling the extension the user's F12 is still what it was
 repo_index = next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default")
 res["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="sssr"))
@@ -292,6 +302,9 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert props["temporal"]["description"] == core_rows["temporal_enabled"]["doc"]
     assert [int(i) for i, _ in props["samples_per_quad"]["items"]] == core_rows["samples_per_quad"]["choices"]
     assert dict(props["preset"]["items"]) == PRESET_DOCS
+    assert res["op_props"] == {"result": ["FINISHED"], "files": ["frame_0001.sssr.json", "frame_0003.sssr.json"],
+                               "preset": "fast"}, res["op_props"]
+    assert "_render_menu" in res["render_menu"] and res["panel_for_eevee"]
     # Never change what the user's own render produces: F12 before and after Render SSSR and after
     # uninstalling gives the same pixels, and the compositor is left alone.
     assert res["f12_same_after_render"] and res["f12_same_after_uninstall"]
@@ -493,6 +506,16 @@ while state == {"RUNNING_MODAL"}:
     state = op.modal(ctx, event("TIMER"))
 res["cancelled"] = {"state": sorted(state), "reports": op.reports, "wm": ctx.window_manager.calls,
                     "files": sorted(str(p.relative_to(out_dir)) for p in Path(out_dir).rglob("*"))}
+# operators take their settings as properties (scripts), and sit in the Render menu
+sc = fresh()
+other = os.path.join(out_dir, "..", "ops_out")
+r = bpy.ops.sssr.render_range(frame_start=1, frame_end=3, frame_step=2, preset="fast", output_dir=other)
+res["op_props"] = {"result": sorted(r), "files": sorted(f for f in os.listdir(other) if f.endswith(".sssr.json")),
+                   "preset": json.load(open(os.path.join(other, "frame_0001.sssr.json")))["preset"]}
+res["render_menu"] = [getattr(f, "__name__", "") for f in bpy.types.TOPBAR_MT_render._dyn_ui_initialize()]
+sc.render.engine = "BLENDER_EEVEE"
+res["panel_for_eevee"] = bool(bpy.types.RENDER_PT_sssr.poll(bpy.context))
+
 # after uninstalling the extension the user's F12 is still what it was
 repo_index = next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default")
 res["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="sssr"))

@@ -35,6 +35,10 @@ def _one_sentence(stderr: str) -> str:
 def test_frame_lists_are_bounded_and_counted_before_they_are_built():
     assert batchmod.parse_frames("1-3,2-5,9") == [1, 2, 3, 4, 5, 9]
     assert batchmod.parse_frames("-2..1") == [-2, -1, 0, 1]
+    assert batchmod.parse_frames("1-10x3,4") == [1, 4, 7, 10]
+    assert batchmod.parse_frames("1-24:12") == [1, 13]
+    with pytest.raises(batchmod.UsageError, match="step"):
+        batchmod.parse_frames("1-10x0")
     t = time.perf_counter()
     with pytest.raises(batchmod.UsageError, match="asks for 1,000,000 frames, more than the limit of 10,000"):
         batchmod.parse_frames("1-1000000")

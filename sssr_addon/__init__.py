@@ -26,12 +26,46 @@ def _kernel_cache_in_user_folder():
         pass
 
 
+CLI_USAGE = """usage: blender -c sssr render [scene.blend] [batch options]   (same as python -m sssr_addon.batch)
+       blender -c sssr settings                             (every core setting: default, range, meaning)
+       blender -c sssr render --help                        (frames, outputs, resume, exit codes)"""
+
+
+def cli_command(argv) -> int:
+    """`blender -c sssr ...` (bpy.utils.register_cli_command): 'render' runs the batch, 'settings'
+    lists the core's settings; exit status as the batch's --help says."""
+    argv = list(argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(CLI_USAGE)
+        return 0 if argv else 2
+    if argv[0] == "render":
+        from . import batch
+        return batch.main(argv[1:])
+    if argv[0] == "settings":
+        from .core_bridge import core_module
+        return core_module("__main__").main(["settings", *argv[1:]])
+    print(f"blender -c sssr: unknown command '{argv[0]}'\n{CLI_USAGE}")
+    return 2
+
+
+_cli_handle = None
+
+
 def register():
+    global _cli_handle
     _kernel_cache_in_user_folder()
     for module in _modules:
         module.register()
+    import bpy
+    if hasattr(bpy.utils, "register_cli_command"):
+        _cli_handle = bpy.utils.register_cli_command("sssr", cli_command)
 
 
 def unregister():
+    global _cli_handle
+    if _cli_handle is not None:
+        import bpy
+        bpy.utils.unregister_cli_command(_cli_handle)
+        _cli_handle = None
     for module in reversed(_modules):
         module.unregister()

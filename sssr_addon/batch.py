@@ -140,6 +140,22 @@ def parse_frames(text: str, max_frames: int = DEFAULT_MAX_FRAMES) -> list[int]:
     return sorted(set().union(*spans))
 
 
+def parse_resolution(text: str):
+    t = text.strip().lower()
+    m = re.fullmatch(r"(\d+(?:\.\d+)?)\s*%", t)
+    if m:
+        pct = float(m.group(1))
+        if not 1 <= pct <= 10000:
+            raise UsageError(f"--resolution {text}: the percentage must be between 1% and 10000%.")
+        return int(round(pct))
+    m = re.fullmatch(r"(\d+)\s*x\s*(\d+)", t)
+    if m:
+        w, h = int(m.group(1)), int(m.group(2))
+        check_size(w, h, f"--resolution {text}")
+        return (w, h)
+    raise UsageError(f"--resolution '{text}' must be a percentage like 50% or a size like 640x360.")
+
+
 # Blender's largest render size per side (DNA: 65536 / 100 %), and the smallest frame the chain runs
 MAX_SIDE = 65536
 MIN_SIDE = 4

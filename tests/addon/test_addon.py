@@ -223,6 +223,19 @@ res["render_menu"] = [getattr(f, "__name__", "") for f in bpy.types.TOPBAR_MT_re
 sc.render.engine = "BLENDER_EEVEE"
 res["panel_for_eevee"] = bool(bpy.types.RENDER_PT_sssr.poll(bpy.context))
 
+# blender -c sssr ...: the command is registered, and its callback runs the batch
+ext = sys.modules[pkg]
+res["cli_registered"] = ext._cli_handle is not None
+cli_out = os.path.join(out_dir, "..", "cli_out")
+import contextlib, io
+err = io.StringIO()
+with contextlib.redirect_stderr(err):
+    res["cli_render"] = ext.cli_command(["render", blend, "--out", cli_out, "--frames", "2", "--resolution", "64x36",
+                                         "--samples", "4", "--quiet"])
+res["cli_stderr"] = err.getvalue()
+res["cli_files"] = sorted(f for f in os.listdir(cli_out) if f.endswith(".sssr.exr")) if os.path.isdir(cli_out) else []
+res["cli_bad"] = ext.cli_command(["frobnicate"])
+
 # after uninstalling the extension the user's F12 is still what it was
 repo_index = next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default")
 res["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="sssr"))
@@ -305,6 +318,9 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert res["op_props"] == {"result": ["FINISHED"], "files": ["frame_0001.sssr.json", "frame_0003.sssr.json"],
                                "preset": "fast"}, res["op_props"]
     assert "_render_menu" in res["render_menu"] and res["panel_for_eevee"]
+    assert res["cli_registered"] and res["cli_render"] == 0, res["cli_stderr"]
+    assert res["cli_files"] == ["frame_0002.sssr.exr"]
+    assert res["cli_bad"] == 2
     # Never change what the user's own render produces: F12 before and after Render SSSR and after
     # uninstalling gives the same pixels, and the compositor is left alone.
     assert res["f12_same_after_render"] and res["f12_same_after_uninstall"]
@@ -464,6 +480,7 @@ class Workspace:
 
 class Op(operators._RenderSSSR):  # the operator's logic, outside Blender's registration
     frames_mode = "RANGE"
+    frame_start, frame_end, frame_step, preset, output_dir = 0, -1, 0, "", ""  # the properties' defaults
     def __init__(self): self.reports = []
     def report(self, kind, msg): self.reports.append([sorted(kind), msg])
 
@@ -474,14 +491,13 @@ def context():
 def event(kind, value="NOTHING"):
     return types.SimpleNamespace(type=kind, value=value)
 
-def fresh(installed=True):
+def fresh():
     bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
     sc = bpy.context.scene
     sc.render.resolution_x, sc.render.resolution_y, sc.render.resolution_percentage = 64, 36, 100
     sc.cycles.samples = 4
     sc.frame_start, sc.frame_end = 1, 3
-    if installed:
-        sc.sssr.output_dir = out_dir
+    sc.sssr.output_dir = out_dir
     return sc
 
 res = {}
@@ -506,22 +522,6 @@ while state == {"RUNNING_MODAL"}:
     state = op.modal(ctx, event("TIMER"))
 res["cancelled"] = {"state": sorted(state), "reports": op.reports, "wm": ctx.window_manager.calls,
                     "files": sorted(str(p.relative_to(out_dir)) for p in Path(out_dir).rglob("*"))}
-# operators take their settings as properties (scripts), and sit in the Render menu
-sc = fresh()
-other = os.path.join(out_dir, "..", "ops_out")
-r = bpy.ops.sssr.render_range(frame_start=1, frame_end=3, frame_step=2, preset="fast", output_dir=other)
-res["op_props"] = {"result": sorted(r), "files": sorted(f for f in os.listdir(other) if f.endswith(".sssr.json")),
-                   "preset": json.load(open(os.path.join(other, "frame_0001.sssr.json")))["preset"]}
-res["render_menu"] = [getattr(f, "__name__", "") for f in bpy.types.TOPBAR_MT_render._dyn_ui_initialize()]
-sc.render.engine = "BLENDER_EEVEE"
-res["panel_for_eevee"] = bool(bpy.types.RENDER_PT_sssr.poll(bpy.context))
-
-# after uninstalling the extension the user's F12 is still what it was
-repo_index = next(i for i, r in enumerate(bpy.context.preferences.extensions.repos) if r.module == "user_default")
-res["uninstall"] = sorted(bpy.ops.extensions.package_uninstall(repo_index=repo_index, pkg_id="sssr"))
-sc = fresh(installed=False)
-res["f12_same_after_uninstall"] = same(f12_before, f12("uninstalled"))
-
 json.dump(res, open(result_path, "w"), indent=1)
 '''
 

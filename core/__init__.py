@@ -11,6 +11,6 @@ import os
 # user set wins.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-from . import kernel_cache  # noqa: E402
-
-kernel_cache.configure()  # before any kernel module is imported: Numba fixes a kernel's cache folder then
+# The kernel cache is configured by core/kernels/jit.py, which every module with kernels imports
+# first: importing the package itself loads no Numba (a command line starts, and can take a
+# signal, in milliseconds).

@@ -16,6 +16,14 @@ import traceback
 
 from .errors import SSSRError, SSSROutputError, SSSRResourceError
 
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+if __name__ == "__main__":  # before anything slow is imported: SIGTERM then ends a run as Ctrl-C does
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+
 EPILOG = """\
 examples:
   python -m core info render/frame_0001.exr
@@ -93,10 +101,6 @@ def main(argv=None) -> int:
         return 1
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
-
-
 def cmd_info(args) -> int:
     from .io.frame import info
     out = [info(p) for p in args.exr]
@@ -118,7 +122,7 @@ def cmd_run(args) -> int:
                   f"{report['total_ms']:.0f} ms ({ran})", flush=True)
 
     outs = run_files(args.frames, args.out, cfg, preset_name=args.preset, progress=progress,
-                     log=None if args.quiet else (lambda msg: print(msg, flush=True)))
+                     log=None if args.quiet else (lambda msg: print(msg, flush=True)), hold_signals_after=True)
     if not args.quiet:
         print(f"wrote {len(outs)} frame(s) to {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0
@@ -139,5 +143,16 @@ def cmd_settings(args) -> int:
     return 0
 
 
+def ignore_late_signals() -> None:
+    """For a command line that has finished its work: SIGINT and SIGTERM are ignored from here on.
+    The interpreter's shutdown puts the default action back for signals with a Python handler
+    while it waits for Numba's threads, so a signal then would kill a process whose results are
+    complete (exit -2 or -15 instead of the status earned); an ignored signal stays ignored."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    status = main()
+    ignore_late_signals()
+    sys.exit(status)

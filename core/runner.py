@@ -9,9 +9,12 @@ One run at a time per output folder (core.io.files.FolderLock).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -128,7 +131,11 @@ def remove_stale_staging(out_dir: Path) -> None:
 
 def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
               progress: Optional[Callable[[int, int, dict], None]] = None,
-              state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None) -> list[Path]:
+              state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None,
+              hold_signals_after: bool = False) -> list[Path]:
+    """Check, run every frame into a staging folder, publish (module doc). hold_signals_after: once
+    publishing starts, SIGINT and SIGTERM stay ignored after the return too (a command line that
+    is about to end: the run is complete, there is nothing left to interrupt)."""
     metas = [header_meta(p) for p in paths]
     check_sequence(metas)
     out_dir = Path(out_dir)
@@ -143,9 +150,28 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
         try:
             run_into(paths, staging, cfg, preset_name=preset_name, progress=progress, state=state, log=log,
                      final_dir=out_dir)
-            return _publish(staging, targets)
+            with _signals_held(restore=not hold_signals_after):
+                published = _publish(staging, targets)
+                shutil.rmtree(staging, ignore_errors=True)
+            return published
         finally:
             shutil.rmtree(staging, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def _signals_held(restore: bool = True):
+    """SIGINT and SIGTERM ignored while the results are moved into place, so publishing is never cut
+    in half (main thread only; elsewhere Python delivers no signals anyway)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, signal.SIG_IGN) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        if restore:
+            for s, h in old.items():
+                signal.signal(s, h)
 
 
 def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",

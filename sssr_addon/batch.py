@@ -15,7 +15,9 @@ if __name__ == "__main__" and not __package__:
     import importlib as _importlib
     _batch = _importlib.import_module(f"{_here.name}.batch")
     _argv = _sys.argv[_sys.argv.index("--") + 1:] if "--" in _sys.argv else _sys.argv[1:]
-    _sys.exit(_batch.main(_argv))
+    _status = _batch.main(_argv)
+    _batch.ignore_late_signals()
+    _sys.exit(_status)
 
 import argparse
 import json
@@ -471,5 +473,15 @@ def _main(args, guard) -> int:
         return EXIT_FAILED
 
 
+def ignore_late_signals() -> None:
+    """The job is over: SIGINT and SIGTERM are ignored through the interpreter's shutdown, which
+    would otherwise restore their default action and could kill a finished job (core/__main__.py)."""
+    import signal
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    _status = main()
+    ignore_late_signals()
+    sys.exit(_status)

@@ -28,6 +28,8 @@ import numpy as np
 from core.kernel_cache import cache_root
 
 STAGES = ("depth_pyramid", "classify", "intersect", "spatial", "temporal", "blur", "composite")
+# the trace's three kernels, from the report's trace statistics (rows shown when both versions have them)
+TRACE_PARTS = ("setup", "traverse", "validate")
 # every module of the core that holds kernels, imported eagerly: Numba fixes a function's cache
 # directory when the module is imported, and each version's __init__ points it at its own
 _KERNEL_MODULES = ("pipeline", "passes.depth_pyramid", "passes.classify", "passes.intersect", "passes.composite",
@@ -100,7 +102,8 @@ def main(argv=None) -> int:
         pipe.run_frame(frames[2], cfg, st)  # warm
         states[name] = (pipe, cfg, st)
         print(f"{name}: warm-up (compile or cache load) {time.perf_counter() - t:.1f} s", flush=True)
-    ms = {name: {s: [] for s in (*STAGES, "total")} for name in versions}
+    rows = (*STAGES, *(f"  {p}" for p in TRACE_PARTS), "total")
+    ms = {name: {s: [] for s in rows} for name in versions}
     for _ in range(args.repeats):
         for name in versions:
             pipe, cfg, st = states[name]
@@ -109,9 +112,15 @@ def main(argv=None) -> int:
             ms[name]["total"].append((time.perf_counter() - t) * 1e3)
             for s in STAGES:
                 ms[name][s].append(rep["stages"][s]["ms"] if rep["stages"][s]["ran"] else 0.0)
+            for p in TRACE_PARTS:
+                sec = rep.get("trace", {}).get(f"{p}_seconds")
+                if sec is not None:
+                    ms[name][f"  {p}"].append(sec * 1e3)
     print(f"\n{args.width}x{args.height}, {args.repeats} interleaved runs each, load {os.getloadavg()[0]:.2f}")
     print(f"{'stage':<14}{'A ms':>9}{'B ms':>9}{'B/A':>8}")
-    for s in (*STAGES, "total"):
+    for s in rows:
+        if not (ms["A"][s] and ms["B"][s]):
+            continue
         a, b = float(np.median(ms["A"][s])), float(np.median(ms["B"][s]))
         print(f"{s:<14}{a:9.1f}{b:9.1f}{(b / a if a > 0 else float('nan')):8.3f}")
     return 0

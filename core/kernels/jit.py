@@ -19,8 +19,12 @@ from __future__ import annotations
 
 import contextlib
 
-from numba import njit
-from numba.core import cpu, options
+from .. import kernel_cache
+
+kernel_cache.configure()  # before any kernel is defined: Numba fixes a kernel's cache folder then
+
+from numba import njit  # noqa: E402
+from numba.core import cpu, options  # noqa: E402
 
 # Numba has the flag (its parfor gufuncs set it) but no jit option for it: `noalias=True` marks
 # every pointer argument of the compiled function noalias, as a prange body gets

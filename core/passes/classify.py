@@ -24,7 +24,7 @@ import numpy as np
 
 from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SSSRConfig
-from ..kernels.jit import inlined, kernel
+from ..kernels.jit import kernel
 from ..kernels.schedule import balanced_order, parallel_for
 
 
@@ -176,110 +176,80 @@ class ClassifyOut(NamedTuple):
     var_count: np.ndarray
 
 
-@inlined()
-def _quad_flags(inp, par, qy, qx, out, g, nd, ins):
-    """Glossy (g), needs-denoiser (nd) and inside-the-image (ins) flags of quad (qy, qx), pixel
-    k = 2 * (y & 1) + (x & 1); writes alpha."""
-    h, w = inp.roughness.shape
-    for k in range(4):
-        g[k] = False
-        nd[k] = False
-        ins[k] = False
-        y = 2 * qy + (k >> 1)
-        x = 2 * qx + (k & 1)
-        if y < h and x < w:
-            ins[k] = True
-            r = inp.roughness[y, x]
-            a = r * r
-            out.alpha[y, x] = a
-            refl = (not inp.sky[y, x]) and (inp.normal[y, x, 0] != 0.0 or inp.normal[y, x, 1] != 0.0
-                                            or inp.normal[y, x, 2] != 0.0)
-            g[k] = refl and r < par.threshold
-            nd[k] = g[k] and not (a < par.mirror_alpha)
-
-
-@inlined()
-def _quad_base(spq, g, nd, base):
-    """The quad's base pixels (with the fallback described in the module doc)."""
-    for k in range(4):
-        base[k] = spq == 4
-    if spq == 2:
-        base[0] = g[0]
-        base[1] = (not g[0]) and nd[1]
-        base[3] = g[3]
-        base[2] = (not g[3]) and nd[2]
-    elif spq == 1:
-        if g[0]:
-            base[0] = True
-        elif nd[1]:
-            base[1] = True
-        elif nd[2]:
-            base[2] = True
-        elif nd[3]:
-            base[3] = True
-
-
-@inlined()
-def _quad_rays(inp, par, qy, qx, g, nd, base, ray):
-    """Which pixels of the quad trace: base pixels and mirrors, plus variance-guided extra rays.
-    Returns the number of extra rays."""
-    extra = 0
-    for k in range(4):
-        ray[k] = g[k] and ((not nd[k]) or base[k])
-        if par.use_var and nd[k] and not ray[k]:
-            v = inp.var[2 * qy + (k >> 1), 2 * qx + (k & 1)]
-            if v > par.var_threshold and v <= par.var_top:  # NaN (and, as float16 bits, NaN or < 0) fails
-                ray[k] = True
-                extra += 1
-    return extra
-
-
-@inlined()
-def _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out):
-    """The quad's flags, copy flags and tile counters into out."""
-    spq = par.spq
-    for k in range(4):
-        if not ins[k]:
-            continue
-        y = 2 * qy + (k >> 1)
-        x = 2 * qx + (k & 1)
-        out.glossy[y, x] = g[k]
-        out.mirror[y, x] = g[k] and not nd[k]
-        out.needs_den[y, x] = nd[k]
-        out.needs_ray[y, x] = ray[k]
-        b = base[k] and ray[k]
-        out.copy_h[y, x] = b and spq != 4 and nd[k ^ 1] and not ray[k ^ 1]
-        out.copy_v[y, x] = b and spq == 1 and nd[k ^ 2] and not ray[k ^ 2]
-        out.copy_d[y, x] = b and spq == 1 and nd[k ^ 3] and not ray[k ^ 3]
-        t = x >> 3
-        if g[k]:
-            out.tile_den[ty, t] = True
-        if ray[k]:
-            out.tile_count[ty, t] += 1
-
-
 @kernel()
 def _classify_kernel(b0, b1, rows, inp, par, out):
     """ClassifyTiles over the tile rows rows[b0 .. b1 - 1] (balanced order, kernels/schedule.py: the
-    sky rows at the top cost little), quad by quad. inp: ClassifyInputs; par: ClassifyParams; out:
-    ClassifyOut (written; tile_den, tile_count and var_count start at 0)."""
-    h, w = inp.roughness.shape
+    sky rows at the top cost little), quad by quad: glossy / needs-denoiser flags, the quad's base
+    pixels (with the fallback described in the module doc), mirrors and variance-guided extra rays,
+    copy flags and tile counters. inp: ClassifyInputs; par: ClassifyParams; out: ClassifyOut
+    (written; tile_den, tile_count and var_count start at 0). The tuples are unpacked once and
+    the quad steps written out in the loop: as helpers taking the tuples the kernel ran 1.25-1.6x
+    slower (tools/ab_stages.py)."""
+    sky, normal, roughness, var = inp
+    threshold, mirror_alpha, spq, use_var, var_threshold, var_top = par
+    glossy, mirror, needs_ray, needs_den, copy_h, copy_v, copy_d, alpha, tile_den, tile_count, var_count = out
+    h, w = roughness.shape
     for b in range(b0, b1):
         ty = rows[b]
-        # per-thread scratch for one quad (k = 2 * (y & 1) + (x & 1))
-        g = np.zeros(4, np.bool_)
+        g = np.zeros(4, np.bool_)  # per-thread scratch for one quad (k = 2 * (y & 1) + (x & 1))
         nd = np.zeros(4, np.bool_)
         ins = np.zeros(4, np.bool_)
         base = np.zeros(4, np.bool_)
         ray = np.zeros(4, np.bool_)
-        extra = 0
         for qy in range(4 * ty, min(4 * ty + 4, (h + 1) // 2)):
             for qx in range((w + 1) // 2):
-                _quad_flags(inp, par, qy, qx, out, g, nd, ins)
-                _quad_base(par.spq, g, nd, base)
-                extra += _quad_rays(inp, par, qy, qx, g, nd, base, ray)
-                _write_quad(par, qy, qx, ty, g, nd, ins, base, ray, out)
-        out.var_count[ty] = extra
+                for k in range(4):
+                    g[k] = nd[k] = ins[k] = base[k] = False
+                    y = 2 * qy + (k >> 1)
+                    x = 2 * qx + (k & 1)
+                    if y < h and x < w:
+                        ins[k] = True
+                        r = roughness[y, x]
+                        a = r * r
+                        alpha[y, x] = a
+                        refl = (not sky[y, x]) and (normal[y, x, 0] != 0.0 or normal[y, x, 1] != 0.0
+                                                    or normal[y, x, 2] != 0.0)
+                        g[k] = refl and r < threshold
+                        nd[k] = g[k] and not (a < mirror_alpha)
+                if spq == 4:
+                    base[:] = True
+                elif spq == 2:
+                    base[0] = g[0]
+                    base[1] = (not g[0]) and nd[1]
+                    base[3] = g[3]
+                    base[2] = (not g[3]) and nd[2]
+                elif g[0]:
+                    base[0] = True
+                elif nd[1]:
+                    base[1] = True
+                elif nd[2]:
+                    base[2] = True
+                elif nd[3]:
+                    base[3] = True
+                for k in range(4):
+                    ray[k] = g[k] and ((not nd[k]) or base[k])
+                    if use_var and nd[k] and not ray[k]:
+                        v = var[2 * qy + (k >> 1), 2 * qx + (k & 1)]
+                        if v > var_threshold and v <= var_top:  # NaN (and, as float16 bits, NaN or < 0) fails
+                            ray[k] = True
+                            var_count[ty] += 1
+                for k in range(4):
+                    if not ins[k]:
+                        continue
+                    y = 2 * qy + (k >> 1)
+                    x = 2 * qx + (k & 1)
+                    glossy[y, x] = g[k]
+                    mirror[y, x] = g[k] and not nd[k]
+                    needs_den[y, x] = nd[k]
+                    needs_ray[y, x] = ray[k]
+                    bk = base[k] and ray[k]
+                    copy_h[y, x] = bk and spq != 4 and nd[k ^ 1] and not ray[k ^ 1]
+                    copy_v[y, x] = bk and spq == 1 and nd[k ^ 2] and not ray[k ^ 2]
+                    copy_d[y, x] = bk and spq == 1 and nd[k ^ 3] and not ray[k ^ 3]
+                    if g[k]:
+                        tile_den[ty, x >> 3] = True
+                    if ray[k]:
+                        tile_count[ty, x >> 3] += 1
 
 
 @kernel()

@@ -504,30 +504,10 @@ def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
 
 
 @inlined()
-def _thickness_stop(hiz, surf, view, thickness, hix, hiy, p):
-    """1 - smoothstep(0, thickness, distance) for march point p (view space) at hit texel
-    (hix, hiy); 0 when the texel is sky (the confidence is its square). The distance is how far p lies behind the hit texel's
-    surface, along that surface's normal (its tangent plane through the texel centre). FFX
-    measures along the view ray, which at grazing angles exceeds any thickness within one pixel
-    and rejects valid floor hits in stripes; the plane distance is what "thickness" means."""
-    s0 = hiz.data[hiy * hiz.stride + hix]
-    if not s0 > hiz.sky_test:
-        return 0.0
-    px_, py_, pz_ = p
-    sx, sy, sz = _unproject(view.proj, hiz.ortho, hix + 0.5, hiy + 0.5, s0, view.width, view.height)
-    mx, my, mz = rotate3(view.n_to_view, surf.normal[hiy, hix, 0], surf.normal[hiy, hix, 1], surf.normal[hiy, hix, 2])
-    if mx * mx + my * my + mz * mz > 0.25:
-        dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
-    else:  # no usable normal at the hit: distance to the texel's surface point
-        dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
-    return 1.0 - smoothstep(0.0, thickness, dist)
-
-
-@inlined()
 def _vignette(hx, hy, fw, fh):
     """FFX's screen-edge fade: 1 inside a border of 5 % of the height on each side."""
-    u = hx * (1.0 / fw)
-    v = hy * (1.0 / fh)
+    u = hx / fw
+    v = hy / fh
     fx = _VIGNETTE * fh / fw
     fy = _VIGNETTE
     if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
@@ -537,67 +517,17 @@ def _vignette(hx, hy, fw, fh):
 
 
 @inlined()
-def _validate_hit(hiz, surf, view, par, origin, v, end):
-    """FFX_SSSR_ValidateHit for a march from origin (px, py) with view point v that stopped at end
-    (px, py, zm), on screen: 0 for a self-hit (within 2 pixels on both axes), a sky texel (mip 1,
-    as the SDK) or a back face; else vignette x thickness confidence."""
-    hx, hy, hz = end
-    hix = int(hx)  # on screen: hx >= 0
-    hiy = int(hy)
-    if abs(hx - origin[0]) < _SELF_HIT_PX and abs(hy - origin[1]) < _SELF_HIT_PX:
-        return 0.0
-    mip1 = 1 if hiz.levels > 1 else 0
-    if not hiz.data[hiz.offs[mip1] + (hiy >> mip1) * hiz.stride + (hix >> mip1)] > hiz.sky_test:
-        return 0.0
-    p = _unproject(view.proj, hiz.ortho, hx, hy, hz, view.width, view.height)
-    rx, ry, rz = rotate3(view.c2w, p[0] - v[0], p[1] - v[1], p[2] - v[2])
-    if surf.normal[hiy, hix, 0] * rx + surf.normal[hiy, hix, 1] * ry + surf.normal[hiy, hix, 2] * rz > 0.0:
-        return 0.0  # the back of a surface
-    c = _thickness_stop(hiz, surf, view, par.thickness, hix, hiy, p)
-    return _vignette(hx, hy, view.width, view.height) * c * c
-
-
-@inlined()
-def _ray_length(hiz, view, v, end):
+def _ray_length(proj, c2w, ortho, clip_end, fw, fh, v, hx, hy, hz):
     """World distance from view point v to where the march stopped, its depth clamped to the clip
     end (a miss that reached the sky plane would report 1e10); 0 if not finite."""
-    hx, hy, hz = end
-    if hiz.ortho:
-        zs = min(max(hz, -view.clip_end), -1e-6)
+    if ortho:
+        zs = min(max(hz, -clip_end), -1e-6)
     else:
-        zs = max(hz, 1.0 / view.clip_end)
-    tx_, ty_, tz_ = _unproject(view.proj, hiz.ortho, hx, hy, zs, view.width, view.height)
-    rx, ry, rz = rotate3(view.c2w, tx_ - v[0], ty_ - v[1], tz_ - v[2])
+        zs = max(hz, 1.0 / clip_end)
+    tx_, ty_, tz_ = _unproject(proj, ortho, hx, hy, zs, fw, fh)
+    rx, ry, rz = rotate3(c2w, tx_ - v[0], ty_ - v[1], tz_ - v[2])
     length = math.sqrt(rx * rx + ry * ry + rz * rz)
     return length if length < 3.0e38 else 0.0
-
-
-@inlined()
-def _write_pixel_and_copies(surf, row, col, rgb, length, conf, hit_px, out):
-    """The ray's result into its pixel and the quad neighbours it copies to (each target has
-    exactly one writer)."""
-    for c in range(4):
-        if c == 0:
-            tr, tc = row, col
-        elif c == 1:
-            if not surf.copy_h[row, col]:
-                continue
-            tr, tc = row, col ^ 1
-        elif c == 2:
-            if not surf.copy_v[row, col]:
-                continue
-            tr, tc = row ^ 1, col
-        else:
-            if not surf.copy_d[row, col]:
-                continue
-            tr, tc = row ^ 1, col ^ 1
-        out.rad[tr, tc, 0] = rgb[0]
-        out.rad[tr, tc, 1] = rgb[1]
-        out.rad[tr, tc, 2] = rgb[2]
-        out.length[tr, tc] = length
-        out.conf[tr, tc] = conf
-        out.hit[tr, tc, 0] = hit_px[0]
-        out.hit[tr, tc, 1] = hit_px[1]
 
 
 @njit(cache=True, parallel=True, error_model="numpy")
@@ -605,46 +535,100 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     """FFX_SSSR_ValidateHit, the environment blend, the ray length and the quad copies, per ray of
     the ray list, into TraceOut out. Returns the confident hit count.
 
-    The one prange kernel of the core (kernels/__init__.py): as a block kernel on parallel_for's
-    threads the same code runs 1.3-1.8x slower (measured in tools/ab_stages.py and alone; the
-    gufunc Numba makes of a prange body compiles to faster code here, for reasons not found), at
-    3 s more of compile. Runs in ray-list order, so each thread writes one contiguous part of the
-    screen. rays: (N, 2) int32 the ray list; slot[i]: ray i's index in the per-ray RaySetup rs and
-    Hits (in the traversal's balanced order). hiz: HiZ; surf: Surface; view: View; par:
-    TraceParams."""
+    The one prange kernel of the core (kernels/__init__.py): it runs in ray-list order, so each
+    thread writes one contiguous part of the screen. rays: (N, 2) int32 the ray list; slot[i]: ray
+    i's index in the per-ray RaySetup rs and Hits (in the traversal's balanced order). hiz: HiZ;
+    surf: Surface; view: View; par: TraceParams. Every buffer is taken out of its NamedTuple once,
+    before the loop (Numba 0.68's parfor lowering loses stores through a NamedTuple field inside a
+    prange loop), and the hit test is written out in the loop: as helpers that take the tuples, or
+    as one helper with early returns, the kernel ran 1.3-1.5x slower (tools/ab_stages.py).
+    The hit test (FFX_SSSR_ValidateHit): 0 for a self-hit (within 2 pixels on both axes), a sky
+    texel (mip 1, as the SDK) or a back face, else vignette x thickness confidence; the thickness
+    is how far the ray point lies behind the hit texel's surface along that surface's normal (FFX
+    measures along the view ray, which at grazing angles exceeds any thickness within one pixel
+    and rejects valid floor hits in stripes)."""
+    ray_o, ray_env = rs.o, rs.env
+    hit, iters, on_screen = hits.end, hits.iters, hits.on_screen
+    pyr, offs, stride, levels, ortho, sky_test = hiz.data, hiz.offs, hiz.stride, hiz.levels, hiz.ortho, hiz.sky_test
+    radiance, normal, copy_h, copy_v, copy_d = surf.radiance, surf.normal, surf.copy_h, surf.copy_v, surf.copy_d
+    proj, n_to_view, c2w, clip_end, fw, fh = view.proj, view.n_to_view, view.c2w, view.clip_end, view.width, view.height
+    thickness = par.thickness
+    out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit = out
     confident = 0
-    # the arrays the loop body stores into directly, unpacked: Numba 0.68's parfor lowering loses
-    # stores through a NamedTuple field inside a prange loop
-    out_iters, out_rayhit = out.iters, out.rayhit
+    mip1 = 1 if levels > 1 else 0
     for i in prange(rays.shape[0]):
         k = slot[i]
         row = rays[i, 0]
         col = rays[i, 1]
-        origin = (rs.o[k, 0], rs.o[k, 1])
-        v = _unproject(view.proj, hiz.ortho, rs.o[k, 0], rs.o[k, 1], rs.o[k, 2], view.width, view.height)
-        end = (hits.end[k, 0], hits.end[k, 1], hits.end[k, 2])
-        out_iters[i] = hits.iters[k]
-        out_rayhit[i, 0] = end[0]
-        out_rayhit[i, 1] = end[1]
-        out_rayhit[i, 2] = end[2]
-        conf = _validate_hit(hiz, surf, view, par, origin, v, end) if hits.on_screen[k] else 0.0
-        # shading: lerp(environment, hit texel, confidence)
-        er = rs.env[k, 0]
-        eg = rs.env[k, 1]
-        eb = rs.env[k, 2]
+        ox = ray_o[k, 0]
+        oy = ray_o[k, 1]
+        v = _unproject(proj, ortho, ox, oy, ray_o[k, 2], fw, fh)
+        hx = hit[k, 0]
+        hy = hit[k, 1]
+        hz = hit[k, 2]
+        out_iter[i] = iters[k]
+        out_rayhit[i, 0] = hx
+        out_rayhit[i, 1] = hy
+        out_rayhit[i, 2] = hz
+        conf = 0.0
+        if on_screen[k]:
+            hix = int(hx)
+            hiy = int(hy)
+            if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
+                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
+                if s1 > sky_test:
+                    px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
+                    rx, ry, rz = rotate3(c2w, px_ - v[0], py_ - v[1], pz_ - v[2])
+                    back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry + normal[hiy, hix, 2] * rz) > 0.0
+                    s0 = pyr[hiy * stride + hix]
+                    if (not back) and s0 > sky_test:
+                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
+                        mx, my, mz = rotate3(n_to_view, normal[hiy, hix, 0], normal[hiy, hix, 1], normal[hiy, hix, 2])
+                        if mx * mx + my * my + mz * mz > 0.25:
+                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
+                        else:
+                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+                        c = 1.0 - smoothstep(0.0, thickness, dist)
+                        conf = _vignette(hx, hy, fw, fh) * c * c
+        hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
         if conf > 0.0:
-            hix = int(end[0])
-            hiy = int(end[1])
-            hr = np.float64(surf.radiance[hiy, hix, 0])
-            hg = np.float64(surf.radiance[hiy, hix, 1])
-            hb = np.float64(surf.radiance[hiy, hix, 2])
-            rgb = (er + (hr - er) * conf, eg + (hg - eg) * conf, eb + (hb - eb) * conf)
-            hit_px = (end[0], end[1])
-        else:
-            rgb = (er + (0.0 - er) * conf, eg + (0.0 - eg) * conf, eb + (0.0 - eb) * conf)
-            hit_px = (np.nan, np.nan)
+            hit_r = radiance[int(hy), int(hx), 0]
+            hit_g = radiance[int(hy), int(hx), 1]
+            hit_b = radiance[int(hy), int(hx), 2]
+        # shading: lerp(environment, hit texel, confidence)
+        er = ray_env[k, 0]
+        eg = ray_env[k, 1]
+        eb = ray_env[k, 2]
+        cr = er + (hit_r - er) * conf
+        cg = eg + (hit_g - eg) * conf
+        cb = eb + (hit_b - eb) * conf
+        length = _ray_length(proj, c2w, ortho, clip_end, fw, fh, v, hx, hy, hz)
+        hpx = hx if conf > 0.0 else np.nan
+        hpy = hy if conf > 0.0 else np.nan
         confident += conf > 0.0
-        _write_pixel_and_copies(surf, row, col, rgb, _ray_length(hiz, view, v, end), conf, hit_px, out)
+        # the pixel and the quad neighbours it copies to (each target has exactly one writer)
+        for c in range(4):
+            if c == 0:
+                tr, tc = row, col
+            elif c == 1:
+                if not copy_h[row, col]:
+                    continue
+                tr, tc = row, col ^ 1
+            elif c == 2:
+                if not copy_v[row, col]:
+                    continue
+                tr, tc = row ^ 1, col
+            else:
+                if not copy_d[row, col]:
+                    continue
+                tr, tc = row ^ 1, col ^ 1
+            out_rad[tr, tc, 0] = cr
+            out_rad[tr, tc, 1] = cg
+            out_rad[tr, tc, 2] = cb
+            out_len[tr, tc] = length
+            out_conf[tr, tc] = conf
+            out_hit[tr, tc, 0] = hpx
+            out_hit[tr, tc, 1] = hpy
     return confident
 
 

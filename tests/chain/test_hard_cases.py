@@ -534,8 +534,9 @@ def test_runner_refuses_a_frame_with_an_unusable_camera_and_writes_nothing_for_i
     with pytest.raises(SSSRInputError, match="frame_0002.exr.*not finite or not invertible") as e:
         run_files([good, bad], out, CFG)
     assert "\n" not in str(e.value)
-    # the first frame is complete, the refused one left nothing (no partial or temporary file)
-    assert sorted(p.name for p in out.iterdir()) == ["frame_0001.sssr.exr", "frame_0001.sssr.json"]
+    # a run is all or nothing (core/runner.py): frame 1 was computed, but nothing was published,
+    # and no partial, temporary or staging file is left
+    assert sorted(p.name for p in out.iterdir()) == []
 
 
 def test_half_float_exr_files_with_inf_and_nan(tmp_path):

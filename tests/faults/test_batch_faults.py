@@ -109,9 +109,12 @@ def test_signal_during_cycles_render_stops_within_seconds_and_resume_is_identica
         proc = batch(DEMO, run, args=SLOW_ARGS, wait=False)
         passes = run / "passes"
         # first round: inside the first render; later rounds: a random moment after start-up
-        _wait_for(proc, lambda: (run / ".sssr-lock").exists(), "taking the folder")
+        deadline = time.time() + HANG_GUARD_S
+        while not (run / ".sssr-lock").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.02)
         time.sleep(0.5 if k == 0 else rng.uniform(0.2, 5.0))
-        if proc.poll() is not None:
+        if proc.poll() is not None:  # an earlier round left little to do: this one finished
+            assert proc.returncode == 0, proc.communicate()[1]
             break
         seconds, err = _signal_and_time(proc, sig)
         assert proc.returncode in (0, 130), err

@@ -141,39 +141,33 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
-def remove_stale_temporaries(folder) -> list[str]:
-    """Remove the hidden temporaries (atomic_output's names) that processes no longer alive left in
-    `folder`; a live process's temporaries are left alone. Returns the names removed."""
+def _remove_temporaries(folder, whose) -> list[str]:
+    """Remove the hidden temporaries (atomic_output's names) in `folder` whose process id passes
+    `whose(pid)`; returns the names removed."""
     folder = Path(folder)
     removed = []
     if not folder.is_dir():
         return removed
     for p in folder.iterdir():
         m = _TEMP_NAME.match(p.name)
-        if m and p.is_file() and int(m.group(1)) != os.getpid() and not pid_alive(int(m.group(1))):
+        if m and p.is_file() and whose(int(m.group(1))):
             try:
                 p.unlink()
                 removed.append(p.name)
             except OSError:
                 pass
     return removed
+
+
+def remove_stale_temporaries(folder) -> list[str]:
+    """Remove the temporaries that processes no longer alive left in `folder`; a live process's
+    are left alone."""
+    return _remove_temporaries(folder, lambda pid: pid != os.getpid() and not pid_alive(pid))
 
 
 def remove_own_temporaries(folder) -> list[str]:
-    """Remove this process's hidden temporaries in `folder` (on the way out of an interrupted run)."""
-    folder = Path(folder)
-    removed = []
-    if not folder.is_dir():
-        return removed
-    for p in folder.iterdir():
-        m = _TEMP_NAME.match(p.name)
-        if m and int(m.group(1)) == os.getpid():
-            try:
-                p.unlink()
-                removed.append(p.name)
-            except OSError:
-                pass
-    return removed
+    """Remove this process's temporaries in `folder` (on the way out of an interrupted run)."""
+    return _remove_temporaries(folder, lambda pid: pid == os.getpid())
 
 
 # -- one writer per folder -------------------------------------------------------------------------

@@ -153,12 +153,6 @@ if img is not None:
     px = np.empty(len(img.pixels), np.float32); img.pixels.foreach_get(px)
     res["image"] = {"size": list(img.size), "finite": bool(np.isfinite(px).all()),
                     "mean": float(px.reshape(-1, 4)[:, :3].mean()), "max": float(px.max())}
-tree = sc.compositing_node_group
-res["compositor"] = None if tree is None else {
-    "name": tree.name,
-    "nodes": {n.name: [bool(n.get("sssr_managed")), n.bl_idname, [o.name for o in n.outputs if o.enabled]]
-              for n in tree.nodes},
-    "links": [[l.from_node.name, l.from_socket.name, l.to_node.name, l.to_socket.name] for l in tree.links]}
 res["last_output"] = sc.sssr.last_output
 res["last_rays"] = sc.sssr.last_rays
 res["kernel_cache_env"] = os.environ.get("SSSR_KERNEL_CACHE")

@@ -146,3 +146,31 @@ def test_second_job_into_a_folder_in_use_refuses_naming_the_first(tmp_path):
     assert f"in use by process {first.pid}" in _one_sentence(second.stderr)
     seconds, err = _signal_and_time(first, signal.SIGTERM)
     assert first.returncode == 130 and seconds < GRACE_S + 3.0, err
+
+
+@pytest.mark.blender
+def test_a_size_beyond_memory_is_refused_before_cycles(tmp_path):
+    out = tmp_path / "o"
+    r = batch(DEMO, out, args=["--resolution", "60000x60000", "--frames", "1"])
+    msg = _one_sentence(r.stderr)
+    assert r.returncode == 1 and "60000x60000" in msg and "GiB" in msg, msg
+    assert "rendering passes" not in r.stdout and not out.exists()
+
+
+@pytest.mark.parametrize("exc, words", [
+    (MemoryError(), "out of memory"),
+    (OSError(28, "No space left on device", "/x/frame_0001.sssr.exr"), "the disk is full"),
+    (PermissionError(13, "Permission denied", "/x/passes"), "permission denied"),
+])
+def test_environment_errors_are_one_sentence_not_internal_errors(monkeypatch, capsys, exc, words):
+    """The batch's answer to what the environment throws mid-job: the user's problem in one
+    sentence (exit 1), not 'internal error'."""
+    from sssr_addon.interrupts import InterruptGuard
+
+    def fail(args, guard):
+        raise exc
+    monkeypatch.setattr(batchmod, "run", fail)
+    args = batchmod.build_parser().parse_args(["x.blend", "--out", "/x"])
+    rc = batchmod._main(args, InterruptGuard("interrupted"))
+    msg = _one_sentence(capsys.readouterr().err)
+    assert rc == 1 and words in msg and "internal error" not in msg, msg

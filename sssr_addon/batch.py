@@ -223,6 +223,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="override one core setting (repeatable); 'python -m core settings' lists them")
     ap.add_argument("--demo", action="store_true", help="small default resolution and samples, PNG previews of "
                     "passes and results, and a REPORT.md in the output folder")
+    ap.add_argument("--preroll", type=int, metavar="N",
+                    help="for a chunk that starts after the scene's first frame: run N earlier frames first "
+                    "(not written) so the temporal history matches a single run's (default: what the history "
+                    "needs, 20 frames with the default settings; 0: none)")
     ap.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, metavar="N",
                     help=f"refuse a job of more than N frames (default {DEFAULT_MAX_FRAMES})")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -267,6 +271,8 @@ def run(args, guard) -> int:
     log = _say(args.quiet)
     if args.max_frames < 1:
         raise UsageError("--max-frames must be at least 1.")
+    if args.preroll is not None and not 0 <= args.preroll <= 10000:
+        raise UsageError("--preroll must be between 0 and 10000 frames.")
     frames_given = parse_frames(args.frames, args.max_frames) if args.frames else None  # before Blender loads
     sets = parse_sets(args.set)
     check_settings(args.preset, sets)
@@ -293,7 +299,7 @@ def run(args, guard) -> int:
 
     settings = jobmod.JobSettings(frames=frames, out_dir=out, preset=args.preset, overrides=sets,
                                   resolution=resolution, samples=samples, force=args.force,
-                                  blend_path=blend_path)
+                                  blend_path=blend_path, preroll=args.preroll, scene_start=scene.frame_start)
     job = jobmod.Job(scene, settings, log=log)
     for folder in (job.out, job.passes):
         guard.watch_folder(folder)
@@ -306,7 +312,7 @@ def run(args, guard) -> int:
 
 
 def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
-    from . import core_bridge
+    from . import job as jobmod
     w, h = size
     t_start = time.perf_counter()
     job.prepare()
@@ -316,7 +322,7 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
         log(f"note: {note}")
     skipped = [f for f in frames if job.records[f].status == "skipped"]
     if skipped:
-        log(f"resume: {len(skipped)} frame(s) complete, skipped: {_ranges(skipped)}")
+        log(f"resume: {len(skipped)} frame(s) complete, skipped: {jobmod.frame_ranges(skipped)}")
     if job.to_render:
         log(f"rendering passes for {len(job.to_render)} frame(s) (Cycles, "
             f"{samples or scene.cycles.samples} samples) into {job.passes}")
@@ -332,6 +338,8 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
     def on_core(rec, i, n):
         if rec.status == "skipped":
             log(f"  sssr   frame {rec.frame:4d}  [{i + 1}/{n}]  replayed (complete, not rewritten)")
+        elif rec.status == "preroll":
+            log(f"  sssr   frame {rec.frame:4d}  [{i + 1}/{n}]  pre-roll (warms the temporal history, not written)")
         else:
             render = f"render {rec.render_s:.2f} s, " if rec.render_s is not None else ""
             log(f"  sssr   frame {rec.frame:4d}  [{i + 1}/{n}]  {render}core {(rec.core_ms or 0) / 1000:.2f} s, "
@@ -342,7 +350,7 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
     summary["command"] = "batch"
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 3)
     summary["resolution"] = [w, h]
-    core_bridge.core_module("io.files").write_json(out / "batch-report.json", summary)
+    jobmod.merge_report(out / "batch-report.json", summary)
     if args.demo:
         _demo_outputs(job, summary, log)
     log(f"done in {summary['wall_seconds']:.1f} s: {len(summary['rendered'])} rendered, {len(summary['ran'])} "
@@ -351,23 +359,9 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
     return EXIT_OK
 
 
-def _ranges(frames):
-    out, start, prev = [], None, None
-    for f in frames:
-        if start is None:
-            start = prev = f
-        elif f == prev + 1:
-            prev = f
-        else:
-            out.append(f"{start}-{prev}" if prev != start else f"{start}")
-            start = prev = f
-    if start is not None:
-        out.append(f"{start}-{prev}" if prev != start else f"{start}")
-    return ",".join(out)
-
-
 def _demo_outputs(job, summary, log) -> None:
     from . import core_bridge, previews
+    from .job import frame_ranges
     core = types.SimpleNamespace(frame=core_bridge.core_module("io.frame"), exr=core_bridge.core_module("io.exr"))
     pdir = job.out / "previews"
     n_png = 0
@@ -380,8 +374,8 @@ def _demo_outputs(job, summary, log) -> None:
              f"- resolution: {summary['resolution'][0]}x{summary['resolution'][1]}, Cycles samples: "
              f"{job.s.samples or job.scene.cycles.samples}, preset: `{job.s.preset}`",
              f"- wall time: {summary['wall_seconds']:.1f} s; rays traced (frames run): {summary['rays_traced']:,}",
-             f"- frames rendered: {_ranges(summary['rendered']) or 'none'}; run: {_ranges(summary['ran']) or 'none'}; "
-             f"skipped (complete): {_ranges(summary['skipped']) or 'none'}",
+             f"- frames rendered: {frame_ranges(summary['rendered']) or 'none'}; run: {frame_ranges(summary['ran']) or 'none'}; "
+             f"skipped (complete): {frame_ranges(summary['skipped']) or 'none'}",
              f"- passes: {', '.join(job.plan.passes)}",
              ""]
     mid = job.frames[len(job.frames) // 2]

@@ -16,14 +16,27 @@ what an uninterrupted run writes. Every file appears under its final name by an 
 interrupted frame leaves no partial file under a final name; stale hidden temporaries are removed at
 the next start. A folder made with other settings is refused unless ``force`` (which redoes all).
 
+Chunks (farms): a job of frames k..m whose range starts after the scene's first frame first runs
+``preroll`` earlier frames (rendered into passes/ like any other, their results discarded), so the
+temporal history it starts from is the one a single run would have had: with a pre-roll reaching
+back to the scene's first frame a chunk's frames equal a single run's exactly; a shorter one
+leaves a difference that decays with the history's weight (docs/farm.md). Several jobs may write
+into one folder at once: each claims its frames (``.sssr-claim.<host>.<pid>.json``, checked and written
+under a short folder mutex) and refuses frames another live job has claimed; each has its own work
+folder; pass EXRs are shared (deterministic, published by rename); batch-report.json is merged
+frame by frame.
+
 The job is split into steps (``prepare``, ``render_frame`` per frame, ``run_core``) so the modal
 operator can run them from a timer and stop between steps; ``run_all`` runs them in order.
 """
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
+import socket
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +48,11 @@ from .scene.export import expected_resolution, render_frames
 from .scene.plan import inspect_scene
 
 RUN_FILE = "sssr-run.json"
-WORK_DIR = ".sssr-work"
+# This machine's name in claims and work folders: a process id is only judged alive or dead by the
+# machine it runs on, so jobs on several machines sharing a network folder leave each other alone
+_HOST = re.sub(r"[^A-Za-z0-9_-]", "_", socket.gethostname()) or "host"
+WORK_PREFIX = ".sssr-work."
+CLAIM_PREFIX = ".sssr-claim."
 PASSES_DIR = "passes"
 SIGNATURE_VERSION = 1
 # Tests only: seconds to wait after each frame's outputs are published (so a test can kill a run
@@ -61,6 +78,8 @@ class JobSettings:
     samples: Optional[int] = None
     force: bool = False
     blend_path: str = ""             # for the resume signature
+    preroll: Optional[int] = None    # frames run before the first one; None: what the history needs
+    scene_start: Optional[int] = None  # the first frame a pre-roll may reach back to (the scene's)
 
 
 @dataclass
@@ -94,7 +113,7 @@ class Job:
         self.log = log
         self.out = Path(settings.out_dir)
         self.passes = self.out / PASSES_DIR
-        self.work = self.out / WORK_DIR
+        self.work = self.out / f"{WORK_PREFIX}{_HOST}.{os.getpid()}"
         self.records = {int(f): FrameRecord(int(f)) for f in settings.frames}
         self.frames = sorted(self.records)
         self.cfg = None
@@ -104,7 +123,8 @@ class Job:
         self.outputs: list[Path] = []
         self.started = time.perf_counter()
         self.notes: list[str] = []
-        self._lock = None
+        self.preroll_frames: list[int] = []
+        self._claim: Optional[Path] = None
 
     # -- paths --------------------------------------------------------------------------------
     def pass_path(self, frame) -> Path:
@@ -117,19 +137,32 @@ class Job:
         exr, js = self.result_paths(frame)
         return exr.is_file() and js.is_file()
 
-    # -- the output folder is ours for the length of the job ----------------------------------
+    # -- the frames are ours for the length of the job ----------------------------------------
     def lock(self) -> None:
-        """Take the output folder's lock (core.io.files.FolderLock): a second job into the same
-        folder refuses with this process's id instead of mixing its files with ours."""
-        if self._lock is None:
-            lock = core_bridge.core_module("io.files").FolderLock(self.out)
-            lock.__enter__()
-            self._lock = lock
+        """Claim this job's frames in the output folder: refused (JobError naming the process) when
+        a live job has claimed any of them; claims and work folders of dead processes go."""
+        if self._claim is not None:
+            return
+        files = core_bridge.core_module("io.files")
+        mine = set(self.frames)
+        with files.folder_mutex(self.out):
+            for other, host, pid, frames in _claims(self.out):
+                if host == _HOST and pid != os.getpid() and not files.pid_alive(pid):  # ours to judge
+                    other.unlink(missing_ok=True)
+                    shutil.rmtree(self.out / f"{WORK_PREFIX}{host}.{pid}", ignore_errors=True)
+                elif mine & frames:
+                    shared = sorted(mine & frames)
+                    where = "" if host == _HOST else f" on {host}"
+                    raise JobError(f"Frames {frame_ranges(shared)} of {self.out} are in use by process {pid}{where} "
+                                   "(another SSSR job): wait for it to finish, or give other frames or another folder.")
+            claim = self.out / f"{CLAIM_PREFIX}{_HOST}.{os.getpid()}.json"
+            files.write_json(claim, {"host": _HOST, "pid": os.getpid(), "frames": self.frames})
+            self._claim = claim
 
     def unlock(self) -> None:
-        if self._lock is not None:
-            self._lock.__exit__(None, None, None)
-            self._lock = None
+        if self._claim is not None:
+            self._claim.unlink(missing_ok=True)
+            self._claim = None
 
     # -- steps --------------------------------------------------------------------------------
     def prepare(self) -> None:
@@ -150,11 +183,11 @@ class Job:
         files.prepare_output_dir(self.out)
         self.lock()
         self.passes.mkdir(parents=True, exist_ok=True)
-        if self.work.exists():  # the lock is ours: no other run is using it
-            shutil.rmtree(self.work)
+        shutil.rmtree(self.work, ignore_errors=True)  # this process's own: left by nothing else
         for folder in (self.out, self.passes):
             files.remove_stale_temporaries(folder)
-        self._check_signature()
+        with files.folder_mutex(self.out):
+            self._check_signature()
 
         if self.s.force:
             incomplete = list(self.frames)
@@ -166,10 +199,28 @@ class Job:
                 self.records[f].note = "complete outputs exist"
         if incomplete:
             last = self.frames.index(incomplete[-1])
-            self.core_frames = self.frames[:last + 1]
+            self.preroll_frames = self._preroll()
+            for f in self.preroll_frames:
+                self.records.setdefault(f, FrameRecord(f, status="preroll", note="pre-roll (not written)"))
+            self.core_frames = self.preroll_frames + self.frames[:last + 1]
         need_pass = self.core_frames if self.s.force else [f for f in self.core_frames
                                                             if not self.pass_path(f).is_file()]
         self.to_render = list(need_pass)
+
+    def _preroll(self) -> list[int]:
+        """The frames before the first one that the temporal history is warmed up on: `preroll` of
+        them at the job's frame step (default: until the history weight reaches its cap,
+        1 / (1 - temporal_stability) frames, at most max_history_samples), never before the
+        scene's first frame; none without the temporal denoiser."""
+        if not self.cfg.temporal_enabled:
+            return []
+        n = self.s.preroll
+        if n is None:
+            n = min(self.cfg.max_history_samples, math.ceil(1.0 / max(1e-6, 1.0 - self.cfg.temporal_stability)))
+        step = self.frames[1] - self.frames[0] if len(self.frames) > 1 else 1
+        start = self.s.scene_start if self.s.scene_start is not None else int(self.scene.frame_start)
+        first = self.frames[0]
+        return [f for f in range(first - n * step, first, step) if f >= start]
 
     def _signature(self) -> dict:
         blend = {}
@@ -227,10 +278,11 @@ class Job:
             frame = self.core_frames[i]
             rec = self.records[frame]
             src_exr, src_json = runner.output_paths(self.work, paths[i])
-            if rec.status == "skipped":
+            if rec.status in ("skipped", "preroll"):
                 for p in (src_exr, src_json):
                     p.unlink(missing_ok=True)
-                rec.note = "complete outputs exist (replayed for the temporal history, not rewritten)"
+                if rec.status == "skipped":
+                    rec.note = "complete outputs exist (replayed for the temporal history, not rewritten)"
             else:
                 dst_exr, dst_json = self.result_paths(frame)
                 os.replace(src_exr, dst_exr)
@@ -239,7 +291,7 @@ class Job:
                 self.outputs.append(dst_exr)
             rec.core_ms = report.get("total_ms")
             rec.rays = int(report.get("rays_traced", 0))
-            if TEST_FRAME_DELAY and rec.status != "skipped":
+            if TEST_FRAME_DELAY and rec.status not in ("skipped", "preroll"):
                 time.sleep(TEST_FRAME_DELAY)  # tests only: widen the window for a kill between frames
             if progress is not None:
                 progress(rec, i, n)
@@ -272,6 +324,7 @@ class Job:
         rays = sum(r.rays or 0 for r in recs if r.status != "skipped")
         return {
             "frames": [r.__dict__ for r in recs],
+            "preroll": list(self.preroll_frames),
             "rendered": [r.frame for r in recs if r.render_s is not None],
             "ran": [r.frame for r in recs if r.status in ("ran", "rendered+ran")],
             "skipped": [r.frame for r in recs if r.status == "skipped"],
@@ -285,3 +338,49 @@ class Job:
     def result_for(self, frame: int) -> Optional[Path]:
         exr, js = self.result_paths(frame)
         return exr if exr.is_file() and js.is_file() else None
+
+
+def _claims(folder: Path):
+    """(path, host, pid, frames) of every job claim in `folder` (an unreadable one as this host's
+    pid 0: dead)."""
+    for p in folder.glob(f"{CLAIM_PREFIX}*.json"):
+        try:
+            data = json.loads(p.read_text())
+            yield p, str(data["host"]), int(data["pid"]), set(int(f) for f in data["frames"])
+        except (OSError, ValueError, KeyError, TypeError):
+            yield p, _HOST, 0, set()
+
+
+def frame_ranges(frames: list[int]) -> str:
+    out, start, prev = [], None, None
+    for f in frames:
+        if start is None:
+            start = prev = f
+        elif f == prev + 1:
+            prev = f
+        else:
+            out.append(f"{start}-{prev}" if prev != start else f"{start}")
+            start = prev = f
+    if start is not None:
+        out.append(f"{start}-{prev}" if prev != start else f"{start}")
+    return ",".join(out)
+
+
+def merge_report(path: Path, summary: dict) -> dict:
+    """batch-report.json as the union of every job's frames (this job's records replace older ones
+    of the same frames), so chunks writing into one folder never overwrite each other's."""
+    files = core_bridge.core_module("io.files")
+    with files.folder_mutex(path.parent):
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, ValueError):
+            old = {}
+        frames = {int(r["frame"]): r for r in old.get("frames", []) if isinstance(r, dict) and "frame" in r}
+        frames.update({int(r["frame"]): r for r in summary["frames"]})
+        merged = dict(summary)
+        merged["frames"] = [frames[f] for f in sorted(frames)]
+        merged["jobs"] = old.get("jobs", []) + [{k: summary[k] for k in ("rendered", "ran", "skipped", "preroll",
+                                                                            "seconds") if k in summary}]
+        files.write_json(path, merged)
+    return merged
+

@@ -216,6 +216,43 @@ class FolderLock:
         return False
 
 
+@contextlib.contextmanager
+def folder_mutex(folder, name: str = ".sssr-mutex", timeout_s: float = 30.0):
+    """A short exclusive section among the processes writing into `folder` (checking and writing
+    the jobs' frame claims, merging a report): a file created exclusively, holding the process id,
+    removed on the way out; one left by a process that died is taken over. Waits up to timeout_s
+    for the others, then raises SSSROutputError naming the folder."""
+    import time
+    path = Path(folder) / name
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            break
+        except FileExistsError:
+            try:
+                holder = int(path.read_text().strip() or 0)
+            except (OSError, ValueError):
+                holder = 0
+            if holder and not pid_alive(holder):
+                with contextlib.suppress(OSError):
+                    path.unlink()
+                continue
+            if time.monotonic() > deadline:
+                raise SSSROutputError(f"The output folder {folder} stayed busy for {timeout_s:.0f} s (process "
+                                      f"{holder or 'unknown'} holds it): try again, or choose another folder.")
+            time.sleep(0.02)
+        except OSError as e:
+            raise SSSROutputError(os_error_sentence(e, folder, "write into the output folder")) from None
+    try:
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            path.unlink()
+
+
 def _try_lock(fh) -> bool:
     try:
         import fcntl

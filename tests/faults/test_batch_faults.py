@@ -84,6 +84,11 @@ def test_output_path_under_a_file_is_refused_before_blender_loads(tmp_path):
 
 # -- signals and concurrent jobs (real Cycles renders) -----------------------------------------
 
+def _claimed(folder):
+    """Whether a job has claimed frames in `folder` (sssr_addon/job.py): it is past its set-up."""
+    return folder.is_dir() and any(folder.glob(".sssr-claim.*.json"))
+
+
 def _wait_for(proc, predicate, what):
     deadline = time.time() + HANG_GUARD_S
     while not predicate() and proc.poll() is None and time.time() < deadline:
@@ -105,12 +110,13 @@ def test_signal_during_cycles_render_stops_within_seconds_and_resume_is_identica
     assert r.returncode == 0, r.stderr
     rng = random.Random(20261220)
     run = tmp_path / "run"
+    interrupted = 0
     for k, sig in enumerate((signal.SIGTERM, signal.SIGINT, signal.SIGTERM)):
         proc = batch(DEMO, run, args=SLOW_ARGS, wait=False)
         passes = run / "passes"
         # first round: inside the first render; later rounds: a random moment after start-up
         deadline = time.time() + HANG_GUARD_S
-        while not (run / ".sssr-lock").exists() and proc.poll() is None and time.time() < deadline:
+        while not _claimed(run) and proc.poll() is None and time.time() < deadline:
             time.sleep(0.02)
         time.sleep(0.5 if k == 0 else rng.uniform(0.2, 5.0))
         if proc.poll() is not None:  # an earlier round left little to do: this one finished
@@ -119,12 +125,14 @@ def test_signal_during_cycles_render_stops_within_seconds_and_resume_is_identica
         seconds, err = _signal_and_time(proc, sig)
         assert proc.returncode in (0, 130), err
         if proc.returncode == 130:
+            interrupted += 1
             assert seconds < GRACE_S + 3.0, f"took {seconds:.1f} s to stop"
             assert "interrupted" in err and "Traceback" not in err, err
         hidden = [p.name for p in run.rglob("*") if p.name.startswith(".")]
         assert hidden == [], f"temporaries or lock left: {hidden}"
         for p in visible_files(passes):  # every pass EXR that exists is complete
             assert read_exr(p), p
+    assert interrupted >= 1, "no round was interrupted"
     r = batch(DEMO, run, args=SLOW_ARGS)
     assert r.returncode == 0, r.stderr
     assert [p.relative_to(run) for p in visible_files(run) if p.name != "batch-report.json"] == \
@@ -140,7 +148,7 @@ def test_signal_during_cycles_render_stops_within_seconds_and_resume_is_identica
 def test_second_job_into_a_folder_in_use_refuses_naming_the_first(tmp_path):
     out = tmp_path / "o"
     first = batch(DEMO, out, args=SLOW_ARGS, wait=False)
-    _wait_for(first, lambda: (out / ".sssr-lock").exists(), "the first job taking the folder")
+    _wait_for(first, lambda: _claimed(out), "the first job claiming its frames")
     second = batch(DEMO, out, args=SLOW_ARGS)
     assert second.returncode == 1
     assert f"in use by process {first.pid}" in _one_sentence(second.stderr)

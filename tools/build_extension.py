@@ -5,12 +5,13 @@ Stages build/extension/ with:
   __init__.py, operators.py, ... the add-on (sssr_addon/*.py) at the extension root
   scene/                         its scene subpackage (sssr_addon/scene/, recursively)
   core/                          a vendored copy of the core (imported relatively by core_bridge)
-  wheels/*.whl                   numba, llvmlite, OpenEXR for Blender's Python 3.11 (linux x86_64)
-then runs Blender's own ``blender_ext.py validate`` and ``build`` (found inside the bpy wheel) to
-write dist/sssr-<version>.zip.
+  wheels/*.whl                   numba, llvmlite, OpenEXR for Blender's Python 3.11, every platform
+then runs Blender's own ``blender_ext.py validate`` and ``build --split-platforms`` (found inside
+the bpy wheel) to write one zip per platform, dist/sssr-<version>-<platform>.zip, each holding only
+its platform's wheels.
 
 Wheels are downloaded once into ~/.cache/blender-sssr/wheels (outside the repo) with
-``pip download --only-binary=:all: --python-version 3.11 --platform manylinux_2_28_x86_64``;
+``pip download --only-binary=:all: --python-version 3.11 --platform <tag>`` per platform;
 versions come from requirements.lock and must match the manifest's ``wheels`` list.
 Exit status 0 on success; 1 with one sentence on failure.
 """
@@ -26,9 +27,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 WHEEL_PACKAGES = ("numba", "llvmlite", "OpenEXR")
-# Blender 4.2+ for Linux is built against glibc 2.28 (VFX platform 2024): manylinux_2_28 wheels fit,
-# and pip also accepts older manylinux tags for this platform.
-PLATFORM = "manylinux_2_28_x86_64"
+# The pip platform tag of each Blender platform in the manifest. Blender 5.0 for Linux is built
+# against glibc 2.28: manylinux_2_28 wheels fit (pip also accepts older manylinux tags); Numba's
+# macOS arm64 wheels are tagged for macOS 12.
+PIP_PLATFORMS = {"linux-x64": "manylinux_2_28_x86_64", "windows-x64": "win_amd64", "macos-arm64": "macosx_12_0_arm64"}
 CACHE = Path.home() / ".cache" / "blender-sssr" / "wheels"
 
 
@@ -68,17 +70,20 @@ def fetch_wheels(manifest: dict) -> list[Path]:
     wanted = [Path(w).name for w in manifest.get("wheels", [])]
     CACHE.mkdir(parents=True, exist_ok=True)
     missing = [w for w in wanted if not (CACHE / w).is_file()]
-    if missing:
-        print(f"downloading wheels for Blender's Python 3.11 into {CACHE}: {', '.join(specs)}", flush=True)
+    for platform in manifest.get("platforms", ["linux-x64"]) if missing else ():
+        tag = PIP_PLATFORMS.get(platform)
+        if tag is None:
+            raise BuildError(f"blender_manifest.toml names platform {platform}, which this build does not know.")
+        print(f"downloading {platform} wheels for Blender's Python 3.11 into {CACHE}: {', '.join(specs)}", flush=True)
         cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
-               "--platform", PLATFORM, "--no-deps", "-q", "-d", str(CACHE), *specs]
+               "--implementation", "cp", "--platform", tag, "--no-deps", "-q", "-d", str(CACHE), *specs]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
             last = (r.stderr.strip().splitlines() or ["pip failed"])[-1]
-            raise BuildError(f"pip could not download the wheels ({last}).")
+            raise BuildError(f"pip could not download the {platform} wheels ({last}).")
     for spec in specs:
         name, version = spec.split("==")
-        if not any(w.lower().startswith(f"{name.lower()}-{version}-") for w in wanted):
+        if not any(w.lower().startswith(f"{name.lower()}-{version}-") for w in wanted):  # every platform below
             raise BuildError(f"blender_manifest.toml 'wheels' has no {name} {version} wheel "
                              "(requirements.lock and the manifest disagree).")
     still = [w for w in wanted if not (CACHE / w).is_file()]
@@ -142,13 +147,16 @@ def main(argv=None) -> int:
         script = blender_ext_script()
         print(run_tool(script, "validate", str(staging)))
         out_dir.mkdir(parents=True, exist_ok=True)
-        zip_path = out_dir / f"{manifest['id']}-{manifest['version']}.zip"
-        if zip_path.exists():
-            zip_path.unlink()
-        run_tool(script, "build", "--source-dir", str(staging), "--output-dir", str(out_dir))
-        if not zip_path.is_file():
-            raise BuildError(f"blender_ext.py build did not write {zip_path}.")
-        print(f"built {zip_path} ({zip_path.stat().st_size / 2**20:.1f} MiB)")
+        zips = [out_dir / f"{manifest['id']}-{manifest['version']}-{p.replace('-', '_')}.zip"
+                for p in manifest["platforms"]]
+        for z in zips:
+            z.unlink(missing_ok=True)
+        run_tool(script, "build", "--split-platforms", "--source-dir", str(staging), "--output-dir", str(out_dir))
+        for z in zips:
+            if not z.is_file():
+                raise BuildError(f"blender_ext.py build did not write {z} (it wrote: "
+                                 f"{', '.join(p.name for p in out_dir.glob('*.zip')) or 'nothing'}).")
+            print(f"built {z} ({z.stat().st_size / 2**20:.1f} MiB)")
         return 0
     except BuildError as e:
         print(f"error: {e}", file=sys.stderr)

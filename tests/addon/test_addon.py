@@ -240,31 +240,56 @@ json.dump(res, open(result_path, "w"), indent=1)
 '''
 
 
+PLATFORM_WHEEL_TAGS = {"linux_x64": ("manylinux", "_x86_64.whl"), "windows_x64": ("win_amd64", ".whl"),
+                       "macos_arm64": ("macosx_", "_arm64.whl")}
+
+
 @pytest.fixture(scope="module")
-def built_zip(tmp_path_factory) -> Path:
+def built_zips(tmp_path_factory) -> dict:
+    """platform -> the extension zip `make extension` builds for it."""
     tmp = tmp_path_factory.mktemp("ext")
     t0 = time.time()
     r = subprocess.run([PY, str(ROOT / "tools" / "build_extension.py"), "--staging", str(tmp / "staging"),
                         "--output-dir", str(tmp / "dist")], capture_output=True, text=True, env=_env(), timeout=HANG_GUARD_S)
     assert r.returncode == 0, r.stdout + r.stderr
-    zips = list((tmp / "dist").glob("*.zip"))
-    assert len(zips) == 1, zips
-    print(f"built {zips[0].name}: {zips[0].stat().st_size / 2**20:.1f} MiB in {time.time() - t0:.1f} s")
-    return zips[0]
+    zips = {z.stem.split("-")[-1]: z for z in (tmp / "dist").glob("*.zip")}
+    print(f"built {', '.join(f'{z.name} {z.stat().st_size / 2**20:.1f} MiB' for z in zips.values())} "
+          f"in {time.time() - t0:.1f} s")
+    return zips
 
 
-def test_extension_builds_and_validates(built_zip):
+@pytest.fixture(scope="module")
+def built_zip(built_zips) -> Path:
+    return built_zips["linux_x64"]  # the machine the tests run on
+
+
+def test_extension_builds_and_validates(built_zips):
+    """One zip per platform Blender 5.0 ships on (that Numba has wheels for), each valid, each with
+    exactly its platform's cp311 wheels and a manifest naming that platform only."""
+    import tomllib
     import zipfile
     script = next((Path(sys.prefix) / "lib").glob(
         "python3*/site-packages/bpy/*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
-    names = zipfile.ZipFile(built_zip).namelist()
-    for need in ("blender_manifest.toml", "__init__.py", "operators.py", "batch.py", "scene/export.py",
-                 "core/runner.py"):
-        assert need in names, need
-    assert sum(n.startswith("wheels/") and n.endswith(".whl") for n in names) == 3
-    assert not any("__pycache__" in n for n in names)
-    r = subprocess.run([PY, str(script), "validate", str(built_zip)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert sorted(built_zips) == sorted(PLATFORM_WHEEL_TAGS)
+    for platform, zip_path in built_zips.items():
+        zf = zipfile.ZipFile(zip_path)
+        names = zf.namelist()
+        for need in ("blender_manifest.toml", "__init__.py", "operators.py", "batch.py", "scene/export.py",
+                     "core/runner.py", "LICENSE"):
+            assert need in names, (platform, need)
+        wheels = [n for n in names if n.startswith("wheels/") and n.endswith(".whl")]
+        assert len(wheels) == 3, (platform, wheels)
+        head, tail = PLATFORM_WHEEL_TAGS[platform]
+        for w in wheels:
+            assert "-cp311-cp311-" in w and head in w and w.endswith(tail), (platform, w)
+        assert not any("__pycache__" in n for n in names)
+        manifest = tomllib.loads(zf.read("blender_manifest.toml").decode())
+        generated = manifest["build"]["generated"]  # what blender_ext.py build --split-platforms writes
+        assert generated["platforms"] == [platform.replace("_", "-")]
+        assert sorted(Path(w).name for w in generated["wheels"]) == sorted(Path(w).name for w in wheels)
+        assert manifest["blender_version_min"] == "5.0.0" and manifest["blender_version_max"] == "5.1.0"
+        r = subprocess.run([PY, str(script), "validate", str(zip_path)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stdout + r.stderr
 
 
 def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):

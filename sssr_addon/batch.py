@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preset", default="balanced", help="fast, balanced, high or reference (default balanced)")
     ap.add_argument("--resolution", help="render size: a percentage of the scene's (50%%) or WxH (640x360); "
                     "default the scene's (with --demo 320x180)")
-    ap.add_argument("--samples", type=int, help="Cycles samples per pixel (default the scene's; --demo 32)")
+    ap.add_argument("--samples", type=int, help="Cycles samples per pixel (default or 0: the scene's; --demo 32)")
     ap.add_argument("--scene", help="scene name in the .blend (default the active scene)")
     ap.add_argument("--force", action="store_true", help="redo every frame even if complete outputs exist")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -226,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--preroll", type=int, metavar="N",
                     help="for a chunk that starts after the scene's first frame: run N earlier frames first "
                     "(not written) so the temporal history matches a single run's (default: what the history "
-                    "needs, 20 frames with the default settings; 0: none)")
+                    "needs, 20 frames with the default settings, also -1; 0: none)")
     ap.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, metavar="N",
                     help=f"refuse a job of more than N frames (default {DEFAULT_MAX_FRAMES})")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -271,15 +271,17 @@ def run(args, guard) -> int:
     log = _say(args.quiet)
     if args.max_frames < 1:
         raise UsageError("--max-frames must be at least 1.")
-    if args.preroll is not None and not 0 <= args.preroll <= 10000:
-        raise UsageError("--preroll must be between 0 and 10000 frames.")
+    if args.preroll is not None and not -1 <= args.preroll <= 10000:
+        raise UsageError("--preroll must be between 0 and 10000 frames (or -1 for the default).")
+    if args.preroll == -1:
+        args.preroll = None
     frames_given = parse_frames(args.frames, args.max_frames) if args.frames else None  # before Blender loads
     sets = parse_sets(args.set)
     check_settings(args.preset, sets)
     resolution = parse_resolution(args.resolution) if args.resolution else None
-    samples = args.samples
-    if samples is not None and samples < 1:
-        raise UsageError("--samples must be at least 1.")
+    samples = args.samples or None  # 0: the scene's (what a job template passes for "unset")
+    if samples is not None and samples < 0:
+        raise UsageError("--samples must be at least 1 (or 0 for the scene's).")
     if args.demo:
         resolution = resolution if resolution is not None else DEMO_RESOLUTION
         samples = samples if samples is not None else DEMO_SAMPLES

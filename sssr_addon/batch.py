@@ -227,6 +227,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="for a chunk that starts after the scene's first frame: run N earlier frames first "
                     "(not written) so the temporal history matches a single run's (default: what the history "
                     "needs, 20 frames with the default settings, also -1; 0: none)")
+    ap.add_argument("--scheduler", metavar="ADDRESS", help="run the frames as chunks on a Dask cluster "
+                    "(tcp://host:8786; needs --frames): each worker renders and runs its chunks into the shared "
+                    "--out folder, a lost worker's chunk runs again elsewhere (docs/farm.md)")
+    ap.add_argument("--chunk", type=int, default=12, metavar="N", help="frames per chunk with --scheduler (default 12)")
     ap.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES, metavar="N",
                     help=f"refuse a job of more than N frames (default {DEFAULT_MAX_FRAMES})")
     ap.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -286,6 +290,8 @@ def run(args, guard) -> int:
         resolution = resolution if resolution is not None else DEMO_RESOLUTION
         samples = samples if samples is not None else DEMO_SAMPLES
     out = Path(args.out or ("out/demo" if args.demo else "out/sssr"))
+    if args.scheduler:
+        return _run_on_dask(args, frames_given, resolution, samples, out, log)
 
     core_bridge.check_dependencies()
     files = core_bridge.core_module("io.files")
@@ -311,6 +317,30 @@ def run(args, guard) -> int:
         return _run_job(args, guard, job, scene, frames, (w, h), samples, out, log)
     finally:
         job.unlock()
+
+
+def _run_on_dask(args, frames, resolution, samples, out, log) -> int:
+    """--scheduler: the same batch, chunk by chunk, on a Dask cluster's workers (dask_runner.py)."""
+    from . import dask_runner
+    if frames is None:
+        raise UsageError("--scheduler needs --frames (the client does not open the scene).")
+    if args.chunk < 1:
+        raise UsageError("--chunk must be at least 1.")
+    if not args.blend:
+        raise UsageError("--scheduler needs the .blend path (the workers open it).")
+    argv = [str(Path(args.blend).resolve()), "--out", str(out.resolve()), "--preset", args.preset]
+    if resolution is not None:
+        argv += ["--resolution", f"{resolution[0]}x{resolution[1]}" if isinstance(resolution, tuple) else f"{resolution}%"]
+    if samples is not None:
+        argv += ["--samples", str(samples)]
+    for item in args.set:
+        argv += ["--set", item]
+    for flag, value in (("--preroll", args.preroll), ("--scene", args.scene)):
+        if value is not None:
+            argv += [flag, str(value)]
+    if args.force:
+        argv.append("--force")
+    return dask_runner.run_on_dask(args.scheduler, argv, frames, args.chunk, log)
 
 
 def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:

@@ -395,10 +395,12 @@ def _demo_outputs(job, summary, log) -> None:
     from . import core_bridge, previews
     from .job import frame_ranges
     core = types.SimpleNamespace(frame=core_bridge.core_module("io.frame"), exr=core_bridge.core_module("io.exr"))
+    from .scene.colour import scene_display
+    display = scene_display(job.scene)  # the previews look like the user's render (AgX by default)
     pdir = job.out / "previews"
     n_png = 0
     for f in job.frames:
-        written = previews.frame_previews(job.pass_path(f), job.result_for(f), pdir, core)
+        written = previews.frame_previews(job.pass_path(f), job.result_for(f), pdir, core, display=display)
         n_png += len(written)
     log(f"previews: {n_png} PNG files in {pdir}")
     lines = ["# SSSR demo report", "",
@@ -437,7 +439,7 @@ def _demo_outputs(job, summary, log) -> None:
         lines += ["", "Notes:"] + [f"- {n}" for n in summary["notes"]]
     lines += ["", "Files: `passes/` (rendered EXRs), `frame_NNNN.sssr.exr/.json` (results, reports), "
               "`previews/` (PNG: combined, depth, normal, roughness, glossy passes, SSSR reflection, composite, "
-              "tile classes, confidence; radiance shown with Blender's Standard view: clamp + sRGB), "
+              "tile classes, confidence; radiance through the scene's colour management, as its render shows it), "
               "`batch-report.json`."]
     path = job.out / "REPORT.md"
     with core_bridge.core_module("io.files").atomic_output(path) as tmp:

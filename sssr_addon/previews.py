@@ -1,7 +1,8 @@
 """PNG previews of passes and results (NumPy + zlib only; no bpy, no new dependency).
 
-Tone mapping: radiance is shown like Blender's "Standard" view: exposure (default 0 EV), clamp to
-[0, 1], then the sRGB transfer curve. Data passes get fixed mappings: depth as 1 / (1 + d / median)
+Tone mapping: radiance goes through the function the caller gives (the batch gives the scene's own
+colour management, sssr_addon/scene/colour.py, so previews look like the user's render); without
+one, like Blender's "Standard" view: exposure (default 0 EV), clamp to [0, 1], the sRGB curve. Data passes get fixed mappings: depth as 1 / (1 + d / median)
 (near = bright, sky = black), normals as n * 0.5 + 0.5, roughness/confidence as grey, tile classes
 as a palette. Files are written to a temporary name and renamed.
 """
@@ -87,28 +88,31 @@ def layer_rgb(channels: dict, layer: str) -> np.ndarray | None:
     return None
 
 
-def frame_previews(pass_exr, result_exr, out_dir, core) -> list[Path]:
-    """PNG previews of one frame's inputs and results; returns the files written."""
+def frame_previews(pass_exr, result_exr, out_dir, core, display=None) -> list[Path]:
+    """PNG previews of one frame's inputs and results; returns the files written. display: linear
+    radiance -> uint8 (scene/colour.py scene_display: the scene's own colour management); default
+    the Standard view (tonemap)."""
+    tonemap_ = display or tonemap
     out_dir = Path(out_dir)
     stem = Path(pass_exr).stem
     written = []
     frame = core.frame.read_frame(str(pass_exr))
     items = {
-        "combined": tonemap(frame.radiance),
+        "combined": tonemap_(frame.radiance),
         "depth": depth_preview(frame.depth),
         "normal": normal_preview(frame.normal),
         "roughness": grey_preview(frame.roughness),
     }
     if frame.glossy_color is not None:
-        items["glossy_color"] = tonemap(frame.glossy_color)
+        items["glossy_color"] = tonemap_(frame.glossy_color)
     if frame.glossy_indirect is not None:
-        items["glossy_indirect"] = tonemap(frame.glossy_indirect)
+        items["glossy_indirect"] = tonemap_(frame.glossy_indirect)
     if result_exr is not None and Path(result_exr).is_file():
         channels, _ = core.exr.read_channels(str(result_exr))
         for layer, key in (("Reflection", "sssr_reflection"), ("Composite", "sssr_composite")):
             rgb = layer_rgb(channels, layer)
             if rgb is not None:
-                items[key] = tonemap(rgb)
+                items[key] = tonemap_(rgb)
         tc = layer_rgb(channels, "TileClass")
         if tc is not None:
             items["sssr_tileclass"] = tile_preview(tc[..., 0])

@@ -7,8 +7,9 @@ imported side by side under the names core_a and core_b (their imports inside co
 each with all its kernels compiled or loaded from the cache first. The frames are the benchmark's
 (tools/bench.py bench_chain: frame 3 of a slow camera move over the demo layout, so the temporal
 stage reprojects), built once with the installed core; each version carries its own history over
-frames 1 and 2. Then frame 3 is run A, B, A, B, ... `repeats` times each and the per-stage
-milliseconds of the reports are compared: medians, and B's median over A's.
+frames 1 and 2. Then frame 3 is run A, B, B, A, A, B, ... (`repeats` times each, the order
+alternating, since the second of a pair is favoured or penalised) and the per-stage milliseconds
+of the reports are compared: medians, and B's median over A's.
 
 On a shared machine whose speed drifts, only such interleaved runs in one process compare two
 versions fairly; separate benchmark processes minutes apart do not.
@@ -104,8 +105,10 @@ def main(argv=None) -> int:
         print(f"{name}: warm-up (compile or cache load) {time.perf_counter() - t:.1f} s", flush=True)
     rows = (*STAGES, *(f"  {p}" for p in TRACE_PARTS), "total")
     ms = {name: {s: [] for s in rows} for name in versions}
-    for _ in range(args.repeats):
-        for name in versions:
+    for r in range(args.repeats):
+        # A, B then B, A: whichever runs second after the other measured faster or slower on this
+        # machine (the same code loaded twice read 1.18x on one stage in A-then-B order)
+        for name in (list(versions) if r % 2 == 0 else list(versions)[::-1]):
             pipe, cfg, st = states[name]
             t = time.perf_counter()
             rep = pipe.run_frame(frames[2], cfg, st).report

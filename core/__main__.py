@@ -39,7 +39,8 @@ all or nothing: every input is checked and the output folder proved writable bef
   so a failure or an interrupt leaves DIR as it was. One run at a time per DIR.
 exit status: 0 done, 2 bad command line or input, 3 output folder / disk / memory, 130
   interrupted, 1 internal error.
-output per frame: DIR/<stem>.sssr.exr with layers Reflection, Composite, TileClass,
+output per frame: DIR/<stem>.sssr.exr with layers Reflection, Composite (RGBA where Combined has
+  alpha: film transparent stays transparent), TileClass,
   RaysPerPixel, Confidence, HitDistance (and Variance with the temporal denoiser), plus
   DIR/<stem>.sssr.json, the report (stage times, what ran or was skipped and why, rays).
 Numba compiles its kernels on first use (tens of seconds); the cache lives in

@@ -160,7 +160,8 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
     layers = {"Reflection": reflection}
     if comp is not None:
-        layers["Composite"] = comp
+        # the finished frame keeps Combined's alpha (film transparent: sky and background at 0)
+        layers["Composite"] = comp if frame.alpha is None else np.concatenate([comp, frame.alpha[..., None]], -1)
     layers.update(debug_layers(frame, cls, trace, variance))
 
     tiles = cls.tile_needs_denoiser

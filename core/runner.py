@@ -28,9 +28,10 @@ from .io.frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
 DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
-# Uncompressed size of one frame's result EXR per pixel (Reflection and Composite float32 RGB, the
-# debug layers), an upper bound for the free-space check: EXR compression only makes it smaller.
-OUTPUT_BYTES_PER_PIXEL = 48
+# Uncompressed size of one frame's result EXR per pixel (Reflection float32 RGB 12, Composite RGBA
+# 16, five float32 debug layers 20, and room for the header), an upper bound for the free-space
+# check: EXR compression only makes it smaller.
+OUTPUT_BYTES_PER_PIXEL = 56
 # Memory one frame needs per pixel, for the check before a run. Measured with tracemalloc on frame 3
 # of a camera move at 960x540: 232 B/px at the peak (the passes 78, last frame's history 24, the
 # chain's buffers 131); the estimate adds the EXR reader's decoded channels and allocator slack.

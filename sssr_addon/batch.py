@@ -75,8 +75,8 @@ limits (checked before anything is rendered)
   --frames: at most --max-frames frames (default 10000), each within Blender's -1048574..1048574.
   Render size: at least 4x4, at most 65536 per side, and within the memory the machine has
   (about 420 bytes per pixel for the chain). Output folder: writable, with room for the passes and
-  results (about 144 bytes per pixel per frame, uncompressed). One job at a time per folder: a
-  second one refuses, naming the process that holds it.
+  results (about 152 bytes per pixel per frame, uncompressed). Jobs with disjoint frames (farm
+  chunks) may share a folder; one whose frames another live job holds refuses, naming it.
 
 exit status
   0 success; 1 the job failed (one sentence on stderr says why: no camera, nothing glossy,

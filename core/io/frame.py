@@ -54,6 +54,7 @@ class Frame:
     environment: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float32))  # world colour
     path: str = ""
     glossy_split: str = ""
+    alpha: Optional[np.ndarray] = None  # (H, W) Combined's alpha (film transparent), [0, 1]; None: opaque
     sanitized: dict = field(default_factory=dict)  # pass -> {"nonfinite": n, "replaced": n}
     sky: np.ndarray = None     # (H, W) bool, derived
 
@@ -96,6 +97,12 @@ class Frame:
                 kw[key] = _sanitize_radiance(_shaped(kw[key], shape, 3, key), radiance_clamp, report, key)
         if kw.get("motion") is not None:
             kw["motion"] = _sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
+        if kw.get("alpha") is not None:  # NaN -> opaque, clipped to [0, 1]
+            a = _shaped(kw["alpha"], shape, None, "alpha")
+            bad = ~np.isfinite(a)
+            if bad.any():
+                report["alpha"] = {"nonfinite": int(bad.sum()), "replaced": int(bad.sum())}
+            kw["alpha"] = np.clip(np.where(bad, 1.0, a), 0.0, 1.0).astype(np.float32)
         env = np.asarray(kw.pop("environment", np.zeros(3)), np.float64).reshape(-1)[:3]
         env = np.clip(np.nan_to_num(env, nan=0.0, posinf=radiance_clamp, neginf=0.0), 0.0, radiance_clamp)
         camera.check(kw.get('path') or 'frame')
@@ -213,12 +220,14 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         motion = np.stack([vec[..., 0], -vec[..., 1]], axis=-1)
     frame_number = int(header.get("sssrFrame", header.get("Frame", 0)) or 0)
     env = header.get("sssrWorldColor", (0.0, 0.0, 0.0))
+    alpha_name = found.get("combined", {}).get("R", "")[:-1] + "A" if "combined" in found else ""
+    alpha = channels[alpha_name] if alpha_name in channels else None  # Blender writes Combined as RGBA
     return Frame.from_arrays(
         depth=stack("depth")[..., 0], normal=stack("normal"), roughness=stack("roughness")[..., 0],
         radiance=stack("combined"), camera=camera, radiance_clamp=radiance_clamp, frame_number=frame_number,
         motion=motion, glossy_color=stack("glossy_color"), glossy_direct=stack("glossy_direct"),
         glossy_indirect=stack("glossy_indirect"), environment=np.asarray(env, np.float32), path=path,
-        glossy_split=str(header.get("sssrGlossySplit", "")))
+        glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha)
 
 
 def info(path) -> dict:

@@ -426,3 +426,25 @@ def test_bad_inputs_get_one_sentence_errors(tmp_path):
     camera.data.type = "PANO"
     with pytest.raises(RenderSetupError, match="panoramic"):
         render_frames(scene, [1], tmp_path / "out")
+
+
+def test_film_transparent_alpha_reaches_the_composite(out_dir):
+    """Film transparent: the pass render keeps the user's setting, the core reads Combined's alpha
+    and the Composite carries it (sky 0, the floor 1)."""
+    from core.config import SSSRConfig
+    from core.io.frame import read_frame
+    from core.pipeline import run_frame
+    scene = bs.reset_scene(48, 27)
+    bs.set_world(scene, (0.2, 0.3, 0.5), 1.0)
+    bs.add_camera(scene, (0.0, -6.0, 1.0), (85.0, 0.0, 0.0))  # floor below, sky above the horizon
+    bs.add_plane(scene, "Floor", 10, material=bs.principled("Gloss", roughness=0.1, metallic=1.0))
+    scene.render.film_transparent = True
+    [path] = render_frames(scene, [1], out_dir)
+    assert scene.render.film_transparent  # restored as the user set it
+    frame = read_frame(path)
+    assert frame.alpha is not None and frame.sky.any() and (~frame.sky).any()
+    comp = run_frame(frame, SSSRConfig()).layers["Composite"]
+    assert comp.shape[-1] == 4
+    passes, _, _ = read_exr(path)
+    np.testing.assert_array_equal(comp[..., 3], np.clip(passes["Combined"][..., 3], 0.0, 1.0))
+    assert np.all(comp[0, :, 3] < 0.01) and np.all(comp[-1, :, 3] > 0.99)  # sky row, floor row

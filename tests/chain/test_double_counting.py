@@ -71,7 +71,8 @@ def test_composite_matches_cycles_combined_where_the_reflection_is_on_screen(tmp
     assert np.abs(frame.glossy_indirect[floor_px]).max() < 1e-3
 
     res = run_frame(frame, SSSRConfig())
-    comp = res.layers["Composite"].astype(np.float64)
+    comp = res.layers["Composite"][..., :3].astype(np.float64)  # RGB (A is Combined's alpha)
+    assert res.layers["Composite"].shape[-1] == 4 and np.all(res.layers["Composite"][..., 3] == 1.0)
     conf = res.layers["Confidence"]
     on_screen = erode(floor_px & (conf > 0.95), 1)
     assert on_screen.sum() > 50, "the wall's reflection must be on screen in this scene"

@@ -203,6 +203,10 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
             what = (["camera"] if camera_moves else []) + sorted(moving) + sorted(deforming)
             passes.append("Vector")
             pass_reasons["Vector"] = "temporal reprojection: moves in frame range: " + ", ".join(what)
+            if scene.render.use_motion_blur:
+                warnings.append("Motion blur is off for the SSSR pass render: Cycles writes no Vector pass with "
+                                "motion blur on, and the temporal denoiser needs it. For blur on the finished "
+                                "frame, add a Vector Blur node after the SSSR Composite in the compositor.")
         else:
             pass_reasons["Vector"] = "not requested: nothing moves in the frame range"
     return ScenePlan(frame_start, frame_end, float(roughness_threshold), bool(glossy), passes,

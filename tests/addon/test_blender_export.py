@@ -246,6 +246,9 @@ def test_moving_object_alone_requests_vector():
     assert not plan.camera_moves and plan.moving_objects == ["Ball"] and "Vector" in plan.passes
     assert scene.frame_current == 3  # inspection restores the frame
     assert inspect_scene(scene, 5, 9).moving_objects == []  # after the last key nothing moves
+    assert not any("Motion blur" in w for w in plan.warnings)
+    scene.render.use_motion_blur = True  # the pass render turns it off (no Vector pass with it): said
+    assert any("Vector Blur" in w for w in inspect_scene(scene).warnings)
 
 
 def test_diffuse_only_scene_requests_no_sssr_passes_and_renders_nothing(out_dir):

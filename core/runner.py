@@ -23,7 +23,8 @@ import OpenEXR
 from .config import SSSRConfig
 from .errors import SSSRInputError, SSSROutputError, SSSRResourceError
 from .io.exr import EXR_MAGIC, write_layers
-from .io.files import FolderLock, os_error_sentence, prepare_output_dir, remove_stale_temporaries, write_json
+from .io.files import (FolderLock, os_error_sentence, pid_alive, prepare_output_dir, remove_stale_temporaries,
+                       write_json)
 from .io.frame import read_frame
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
@@ -120,7 +121,6 @@ def plan_outputs(paths, out_dir) -> list[tuple[Path, Path]]:
 
 def remove_stale_staging(out_dir: Path) -> None:
     """Staging folders of runs that were killed (their process is gone) are removed."""
-    from .io.files import pid_alive
     for d in out_dir.glob(STAGING_PREFIX + "*"):
         try:
             pid = int(d.name[len(STAGING_PREFIX):].split(".")[0])
@@ -152,9 +152,7 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
             run_into(paths, staging, cfg, preset_name=preset_name, progress=progress, state=state, log=log,
                      final_dir=out_dir)
             with _signals_held(restore=not hold_signals_after):
-                published = _publish(staging, targets)
-                shutil.rmtree(staging, ignore_errors=True)
-            return published
+                return _publish(staging, targets)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 

@@ -124,7 +124,7 @@ def parse_frames(text: str, max_frames: int = DEFAULT_MAX_FRAMES) -> list[int]:
             raise UsageError(f"--frames '{text}' is not a frame list like 1-24, 1-24x2 or 1,3,5-8.")
         a = _frame_number(m.group(1))
         b = _frame_number(m.group(2)) if m.group(2) is not None else a
-        step = int(m.group(3)) if m.group(3) is not None and len(m.group(3)) <= 7 else (1 if m.group(3) is None else 0)
+        step = 1 if m.group(3) is None else (int(m.group(3)) if len(m.group(3)) <= 7 else 0)  # 0: refused below
         for v in (a, b):
             if abs(v) > BLENDER_MAXFRAME:
                 shown = v if abs(v) < 10 ** 12 else part

@@ -113,7 +113,7 @@ class Job:
         self.log = log
         self.out = Path(settings.out_dir)
         self.passes = self.out / PASSES_DIR
-        self.work = self.out / f"{WORK_PREFIX}{_HOST}.{os.getpid()}"
+        self.work = _work_dir(self.out, _HOST, os.getpid())
         self.records = {int(f): FrameRecord(int(f)) for f in settings.frames}
         self.frames = sorted(self.records)
         self.cfg = None
@@ -149,7 +149,7 @@ class Job:
             for other, host, pid, frames in _claims(self.out):
                 if host == _HOST and pid != os.getpid() and not files.pid_alive(pid):  # ours to judge
                     other.unlink(missing_ok=True)
-                    shutil.rmtree(self.out / f"{WORK_PREFIX}{host}.{pid}", ignore_errors=True)
+                    shutil.rmtree(_work_dir(self.out, host, pid), ignore_errors=True)
                 elif mine & frames:
                     shared = sorted(mine & frames)
                     where = "" if host == _HOST else f" on {host}"
@@ -338,6 +338,11 @@ class Job:
     def result_for(self, frame: int) -> Optional[Path]:
         exr, js = self.result_paths(frame)
         return exr if exr.is_file() and js.is_file() else None
+
+
+def _work_dir(out: Path, host: str, pid: int) -> Path:
+    """The work folder of job `pid` on machine `host` in output folder `out`."""
+    return out / f"{WORK_PREFIX}{host}.{pid}"
 
 
 def _claims(folder: Path):

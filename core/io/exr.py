@@ -21,8 +21,6 @@ from .files import atomic_output
 EXR_MAGIC = b"\x76\x2f\x31\x01"
 
 
-
-
 def read_channels(path) -> tuple[dict[str, np.ndarray], dict]:
     """All channels of all parts as {full channel name: (H, W) array}, and the first part's header
     merged with the custom attributes of the others."""

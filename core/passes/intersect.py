@@ -506,8 +506,8 @@ def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
 @inlined()
 def _vignette(hx, hy, fw, fh):
     """FFX's screen-edge fade: 1 inside a border of 5 % of the height on each side."""
-    u = hx / fw
-    v = hy / fh
+    u = hx * (1.0 / fw)
+    v = hy * (1.0 / fh)
     fx = _VIGNETTE * fh / fw
     fy = _VIGNETTE
     if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:

@@ -105,6 +105,14 @@ class SSSRConfig:
         0.001, 0.0, 1.0, "Blur roughness edge stop: full weight below this |r_c - r_q|.")
     blur_roughness_sigma_max: float = _f(
         0.01, 0.0, 1.0, "Blur roughness edge stop: zero weight above this |r_c - r_q|.")
+    # ---- composite -----------------------------------------------------------------------
+    light_denoiser: str = _f(
+        "scene", None, None,
+        "Intel Open Image Denoise on the Composite's light that SSSR does not supply (diffuse, "
+        "emission, lamp highlights; the reflections have their own denoiser): 'scene' as the "
+        "scene's own render does (Cycles' denoiser on or off, its quality), 'oidn' always, 'off' "
+        "never. Needs the pyoidn package; the Reflection layer never changes.",
+        choices=("scene", "oidn", "off"))
 
     # ------------------------------------------------------------------------------------------
     def __post_init__(self):
@@ -133,7 +141,7 @@ class SSSRConfig:
 
 
 def _type_of(f) -> type:
-    return {"float": float, "int": int, "bool": bool}.get(f.type, f.type) if isinstance(f.type, str) else f.type
+    return {"float": float, "int": int, "bool": bool, "str": str}.get(f.type, f.type) if isinstance(f.type, str) else f.type
 
 
 def _parse(f, text: str):
@@ -157,6 +165,11 @@ def _check(f, value):
     if t is bool:
         if not isinstance(value, (bool,)):
             raise SSSRConfigError(f"Setting '{f.name}' must be true or false, got {value!r}.")
+        return
+    if t is str:
+        if not isinstance(value, str) or value not in f.metadata.get("choices", (value,)):
+            raise SSSRConfigError(f"Setting '{f.name}' must be one of {list(f.metadata.get('choices', ()))}, "
+                                  f"got {value!r}.")
         return
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SSSRConfigError(f"Setting '{f.name}' must be a number, got {value!r}.")

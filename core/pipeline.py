@@ -25,7 +25,7 @@ from .kernels.schedule import parallel_for
 from .errors import SSSRInputError
 from .io.frame import Frame
 
-STAGES = ("depth_pyramid", "classify", "intersect", "spatial", "temporal", "blur", "composite")
+STAGES = ("depth_pyramid", "classify", "intersect", "spatial", "temporal", "blur", "composite", "light_denoise")
 
 # Camera cut heuristic: history is dropped when the view turns more than this between frames...
 CUT_ANGLE_DEG = 30.0
@@ -158,6 +158,10 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
+    if comp is not None:
+        comp = _denoise_light(timer, frame, cfg, comp, reflection, cls, env)
+    else:
+        timer.skip("light_denoise", "no Composite to denoise")
     layers = {"Reflection": reflection}
     if comp is not None:
         # the finished frame keeps Combined's alpha (film transparent: sky and background at 0)
@@ -182,6 +186,24 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     new_state = SequenceState(history=keep_history, variance=variance, frame_number=frame.frame_number,
                               camera=frame.camera, frames_done=state.frames_done + 1)
     return FrameResult(layers, report, new_state, cls, trace)
+
+
+def _denoise_light(timer, frame, cfg, comp, reflection, cls, env):
+    """The Composite with the light SSSR does not supply denoised (passes/light_denoise.py) where the
+    light_denoiser setting and the scene ask for it; the stage is reported ran or skipped, with why."""
+    from .passes import light_denoise
+    want, why = light_denoise.wanted(frame, cfg.light_denoiser)
+    if not want:
+        timer.skip("light_denoise", why)
+        return comp
+    quality = frame.denoise_quality if frame.denoise_quality in light_denoise.QUALITIES else "high"
+    out, stats = timer.run("light_denoise", light_denoise.denoise_composite, frame, reflection, cls, env, quality,
+                           pixels=frame.width * frame.height)
+    if out is None:
+        timer.stages["light_denoise"].update(ran=False, reason=stats["reason"])
+        return comp
+    timer.stages["light_denoise"].update(stats)
+    return out
 
 
 @kernel()

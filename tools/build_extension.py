@@ -26,11 +26,13 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-WHEEL_PACKAGES = ("numba", "llvmlite", "OpenEXR")
-# The pip platform tag of each Blender platform in the manifest. Blender 5.0 for Linux is built
-# against glibc 2.28: manylinux_2_28 wheels fit (pip also accepts older manylinux tags); Numba's
-# macOS arm64 wheels are tagged for macOS 12.
-PIP_PLATFORMS = {"linux-x64": "manylinux_2_28_x86_64", "windows-x64": "win_amd64", "macos-arm64": "macosx_12_0_arm64"}
+WHEEL_PACKAGES = ("numba", "llvmlite", "OpenEXR", "pyoidn", "cffi", "pycparser")
+# The pip platform tags of each Blender platform in the manifest. Blender 5.0 for Linux is built
+# against glibc 2.28: manylinux_2_28 wheels fit, and so do older ones, which pip takes only when
+# named (pyoidn's and cffi's are manylinux2014); Numba's and pyoidn's macOS arm64 wheels are tagged
+# for macOS 12.
+PIP_PLATFORMS = {"linux-x64": ("manylinux_2_28_x86_64", "manylinux2014_x86_64"), "windows-x64": ("win_amd64",),
+                 "macos-arm64": ("macosx_12_0_arm64",)}
 CACHE = Path.home() / ".cache" / "blender-sssr" / "wheels"
 
 
@@ -71,12 +73,13 @@ def fetch_wheels(manifest: dict) -> list[Path]:
     CACHE.mkdir(parents=True, exist_ok=True)
     missing = [w for w in wanted if not (CACHE / w).is_file()]
     for platform in manifest.get("platforms", ["linux-x64"]) if missing else ():
-        tag = PIP_PLATFORMS.get(platform)
-        if tag is None:
+        tags = PIP_PLATFORMS.get(platform)
+        if tags is None:
             raise BuildError(f"blender_manifest.toml names platform {platform}, which this build does not know.")
         print(f"downloading {platform} wheels for Blender's Python 3.11 into {CACHE}: {', '.join(specs)}", flush=True)
         cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--python-version", "3.11",
-               "--implementation", "cp", "--platform", tag, "--no-deps", "-q", "-d", str(CACHE), *specs]
+               "--implementation", "cp", *(a for t in tags for a in ("--platform", t)), "--no-deps", "-q",
+               "-d", str(CACHE), *specs]
         r = subprocess.run(cmd, capture_output=True, text=True)
         if r.returncode != 0:
             last = (r.stderr.strip().splitlines() or ["pip failed"])[-1]

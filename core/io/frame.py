@@ -9,6 +9,7 @@ Sanitising rule (applied to every frame, analytic or read from disk; counts are 
 - radiance-like passes (Combined, Glossy *): NaN -> 0, negative -> 0, +Inf and anything above
   radiance_clamp -> radiance_clamp.
 - motion: non-finite -> 1e9 px (off screen: that pixel's history is rejected); clipped to +-1e9.
+- denoising guides: NaN -> 0; albedo clipped to [0, 1], normal to [-1, 1] (what OIDN accepts).
 """
 from __future__ import annotations
 
@@ -35,6 +36,10 @@ PASSES = {
     "glossy_color": (("Glossy Color", "GlossCol"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Color"),
     "glossy_direct": (("Glossy Direct", "GlossDir"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Direct"),
     "glossy_indirect": (("Glossy Indirect", "GlossInd"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Indirect"),
+    # guides of the non-SSSR light's denoiser (passes/light_denoise.py); Cycles writes them with
+    # View Layer > Passes > Data > Denoising Data
+    "denoise_albedo": (("Denoising Albedo",), ("R", "G", "B"), "enable View Layer > Passes > Data > Denoising Data"),
+    "denoise_normal": (("Denoising Normal",), ("X", "Y", "Z"), "enable View Layer > Passes > Data > Denoising Data"),
 }
 REQUIRED = ("combined", "depth", "normal", "roughness")
 
@@ -55,6 +60,10 @@ class Frame:
     path: str = ""
     glossy_split: str = ""
     alpha: Optional[np.ndarray] = None  # (H, W) Combined's alpha (film transparent), [0, 1]; None: opaque
+    denoise_albedo: Optional[np.ndarray] = None  # (H, W, 3) Cycles' Denoising Albedo, [0, 1]
+    denoise_normal: Optional[np.ndarray] = None  # (H, W, 3) Cycles' Denoising Normal, [-1, 1]
+    scene_denoise: bool = False   # the scene's own render denoises (header sssrDenoise)
+    denoise_quality: str = ""     # its Cycles denoising quality, lower case (header sssrDenoiseQuality)
     sanitized: dict = field(default_factory=dict)  # pass -> {"nonfinite": n, "replaced": n}
     sky: np.ndarray = None     # (H, W) bool, derived
 
@@ -97,6 +106,9 @@ class Frame:
                 kw[key] = _sanitize_radiance(_shaped(kw[key], shape, 3, key), radiance_clamp, report, key)
         if kw.get("motion") is not None:
             kw["motion"] = _sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
+        for key, lo in (("denoise_albedo", 0.0), ("denoise_normal", -1.0)):
+            if kw.get(key) is not None:
+                kw[key] = _sanitize_guide(_shaped(kw[key], shape, 3, key), lo, report, key)
         if kw.get("alpha") is not None:  # NaN -> opaque, clipped to [0, 1]
             a = _shaped(kw["alpha"], shape, None, "alpha")
             bad = ~np.isfinite(a)
@@ -165,6 +177,13 @@ def _sanitize_radiance(c, clamp, report, key):
     return out
 
 
+def _sanitize_guide(g, lo, report, key):
+    finite = np.isfinite(g)
+    out = np.clip(np.where(finite, g, 0.0), lo, 1.0).astype(np.float32)
+    _count(report, key, np.count_nonzero(~finite), np.count_nonzero(~finite | (g < lo) | (g > 1.0)))
+    return out
+
+
 def _sanitize_motion(m, report):
     finite = np.isfinite(m)
     out = np.clip(np.where(finite, m, MOTION_INVALID), -MOTION_INVALID, MOTION_INVALID).astype(np.float32)
@@ -227,7 +246,10 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         radiance=stack("combined"), camera=camera, radiance_clamp=radiance_clamp, frame_number=frame_number,
         motion=motion, glossy_color=stack("glossy_color"), glossy_direct=stack("glossy_direct"),
         glossy_indirect=stack("glossy_indirect"), environment=np.asarray(env, np.float32), path=path,
-        glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha)
+        glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha,
+        denoise_albedo=stack("denoise_albedo"), denoise_normal=stack("denoise_normal"),
+        scene_denoise=bool(int(header.get("sssrDenoise", 0) or 0)),
+        denoise_quality=str(header.get("sssrDenoiseQuality", "") or "").lower())
 
 
 def info(path) -> dict:
@@ -251,7 +273,8 @@ def info(path) -> dict:
     except SSSRInputError as e:
         out["camera"] = None
         out["camera_error"] = str(e)
-    for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType"):
+    for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType", "sssrDenoise",
+              "sssrDenoiseQuality"):
         if k in header:
             v = header[k]
             out[k] = v.tolist() if hasattr(v, "tolist") else v

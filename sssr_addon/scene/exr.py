@@ -20,7 +20,7 @@ def _matrix_rows(matrix):
     return [[float(matrix[r][c]) for c in range(4)] for r in range(4)]
 
 
-def frame_header(scene, depsgraph, frame, width, height, scene_moves) -> dict:
+def frame_header(scene, depsgraph, frame, width, height, scene_moves, plan=None) -> dict:
     """Header attributes of docs/conventions.md for the camera as evaluated in `depsgraph`.
 
     Matrices are Imath row-vector form (transpose of Blender's column form), float32 4x4, which the
@@ -43,6 +43,9 @@ def frame_header(scene, depsgraph, frame, width, height, scene_moves) -> dict:
         "sssrGlossySplit": GLOSSY_SPLIT,
         "sssrCameraType": str(camera.data.type),
         "sssrSceneMoves": int(bool(scene_moves)),
+        # the scene's own denoiser setting (the pass render turns it off): core/passes/light_denoise.py
+        "sssrDenoise": int(bool(plan is not None and plan.scene_denoise)),
+        "sssrDenoiseQuality": str(plan.denoise_quality if plan is not None else ""),
     }
 
 

@@ -30,6 +30,7 @@ ROUGHNESS_AOV = "Roughness"
 
 SSSR_PASSES = ("Combined", "Depth", "Normal", ROUGHNESS_AOV,
                "Glossy Color", "Glossy Indirect", "Glossy Direct")
+DENOISING_PASSES = ("Denoising Albedo", "Denoising Normal")
 
 
 @dataclass
@@ -52,6 +53,10 @@ class ScenePlan:
     world_visible_fraction: float | None
     engine_note: str
     warnings: list[str] = field(default_factory=list)
+    # the scene's own render denoises (Cycles' denoiser on) and with which quality: the core then
+    # denoises the Composite's non-SSSR light the same way (core/passes/light_denoise.py)
+    scene_denoise: bool = False
+    denoise_quality: str = ""
 
     @property
     def scene_moves(self) -> bool:
@@ -82,6 +87,7 @@ class ScenePlan:
                       "visible_to_camera_fraction": self.world_visible_fraction},
             "engine": self.engine_note,
             "glossy_split": GLOSSY_SPLIT,
+            "scene_denoise": self.scene_denoise,
             "warnings": list(self.warnings),
         }
 
@@ -209,7 +215,22 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
                                 "frame, add a Vector Blur node after the SSSR Composite in the compositor.")
         else:
             pass_reasons["Vector"] = "not requested: nothing moves in the frame range"
+    denoise = bool(getattr(scene.cycles, "use_denoising", False)) if engine == "CYCLES" else False
+    if glossy:
+        _plan_denoising_guides(denoise, passes, pass_reasons)
     return ScenePlan(frame_start, frame_end, float(roughness_threshold), bool(glossy), passes,
                      pass_reasons, materials, without_material, emissive_objects, camera_moves,
                      sorted(moving), deforming, colour, world_used, world_reason, visible,
-                     engine_note, warnings)
+                     engine_note, warnings, scene_denoise=denoise,
+                     denoise_quality=str(getattr(scene.cycles, "denoising_quality", "")) if denoise else "")
+
+
+def _plan_denoising_guides(denoise, passes, pass_reasons):
+    """Cycles' Denoising Albedo and Normal when the scene's own render denoises: the guides of the
+    core's denoiser for the non-SSSR light (the pass render itself is never denoised)."""
+    if denoise:
+        passes.extend(DENOISING_PASSES)
+        for p in DENOISING_PASSES:
+            pass_reasons[p] = "guides Open Image Denoise on the non-SSSR light, as the scene's render denoises"
+    else:
+        pass_reasons["Denoising Data"] = "not requested: the scene renders without Cycles' denoiser"

@@ -5,7 +5,8 @@ and ``restore()`` undoes them in reverse order, so the scene is left as it was; 
 is never written. For a plan, ``prepare_scene`` sets up:
 
 * Cycles, with its own denoiser off: a denoised Combined would not match the noisy Glossy passes
-  the composite subtracts. Motion blur is off when Vector is requested (Cycles needs that). Stamp
+  the composite subtracts. When the scene's render denoises, the denoising guides (albedo, normal)
+  are written instead, and the core denoises the non-SSSR light itself. Motion blur is off when Vector is requested (Cycles needs that). Stamp
   burn-in, border crop, compositing and sequencer are off so the file holds the raw passes at the
   full frame. Output is a lossless float32 multilayer EXR (``set_float_exr_output``).
 * Only the rendered view layer, with exactly the planned passes switched on (``PASS_SWITCHES``)
@@ -181,7 +182,8 @@ def prepare_scene(stash, scene, view_layer, plan: ScenePlan, samples):
             name = prop.identifier
             if name.startswith("use_pass_") and not prop.is_readonly:
                 stash.set(owner, name, name in wanted)
-    stash.set(view_layer.cycles, "denoising_store_passes", False)
+    # Cycles writes the denoising guides with its denoiser off; Denoising Depth is dropped later
+    stash.set(view_layer.cycles, "denoising_store_passes", "Denoising Albedo" in plan.passes)
 
     aov = view_layer.aovs.get(ROUGHNESS_AOV)
     if aov is None:

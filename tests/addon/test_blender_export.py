@@ -88,6 +88,7 @@ def floor_scene(width=64, height=36):
 
 def test_depth_normal_roughness_and_exact_passes_of_a_static_floor(out_dir):
     scene = floor_scene()
+    scene.cycles.use_denoising = False  # the scene's render does not denoise: no denoising guides
     plan = inspect_scene(scene)
     assert plan.needs_sssr and not plan.scene_moves
     assert "Vector" not in plan.passes and "nothing moves" in plan.pass_reasons["Vector"]
@@ -113,6 +114,35 @@ def test_depth_normal_roughness_and_exact_passes_of_a_static_floor(out_dir):
     assert np.allclose(rough[left], 0.25, atol=1e-4)
     assert np.allclose(rough[right], world[..., 0][right] / 20.0, atol=0.01)
     assert rough[right].max() - rough[right].min() > 0.1  # the texture really varies
+
+
+def test_a_denoising_scene_gets_the_guides_and_says_so(out_dir):
+    """The scene's own render denoises: the pass render stays noisy (so the composite's subtraction
+    cancels) but writes Cycles' denoising guides and the scene's setting, for the core's OIDN."""
+    scene = floor_scene()
+    scene.cycles.use_denoising = True
+    scene.cycles.denoising_quality = "BALANCED"
+    plan = inspect_scene(scene)
+    assert plan.scene_denoise and "Denoising Albedo" in plan.pass_reasons
+    [path] = render_frames(scene, [1], out_dir)
+    passes, header, _ = read_exr(path)
+    assert set(passes) == SSSR_PASSES | {"Denoising Albedo", "Denoising Normal"}  # no Denoising Depth
+    assert header["sssrDenoise"] == 1 and header["sssrDenoiseQuality"] == "BALANCED"
+    assert scene.cycles.use_denoising  # restored
+    from core.io.frame import read_frame
+    f = read_frame(path)
+    assert f.scene_denoise and f.denoise_quality == "balanced"
+    assert f.denoise_albedo.shape == (36, 64, 3) and np.isfinite(f.denoise_normal).all()
+    # a floor seen from above: the guide normal has one direction everywhere
+    n = f.denoise_normal.reshape(-1, 3)
+    assert np.allclose(n, n[0], atol=1e-3) and abs(np.linalg.norm(n[0]) - 1) < 1e-3
+
+    scene.cycles.use_denoising = False
+    plan = inspect_scene(scene)
+    assert not plan.scene_denoise and "Denoising Albedo" not in plan.passes
+    [path] = render_frames(scene, [1], out_dir)
+    passes, header, _ = read_exr(path)
+    assert set(passes) == SSSR_PASSES and header["sssrDenoise"] == 0
 
 
 def test_header_matches_camera_and_scene(out_dir):

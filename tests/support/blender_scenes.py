@@ -7,14 +7,16 @@ import math
 import bpy
 
 
-def reset_scene(width=64, height=36, samples=4):
-    """Empty factory scene set up for a tiny Cycles render; returns the scene."""
+def reset_scene(width=64, height=36, samples=4, denoise=False):
+    """Empty factory scene set up for a tiny Cycles render; returns the scene. Cycles' denoiser is
+    off unless `denoise` (the factory default is on): the tests compare raw renders."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = samples
     scene.cycles.use_adaptive_sampling = False
+    scene.cycles.use_denoising = bool(denoise)
     scene.render.resolution_x = width
     scene.render.resolution_y = height
     scene.render.resolution_percentage = 100

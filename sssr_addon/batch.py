@@ -59,6 +59,11 @@ where outputs go (DIR = --out)
   DIR/sssr-run.json             the settings the folder was made with
   DIR/batch-report.json         this run's summary (per-frame times, rays, rendered/ran/skipped)
   with --demo also DIR/previews/*.png and DIR/REPORT.md
+  with --scene-output also each finished frame (the Composite) where the scene's Output
+                                properties say: its path ('//' = next to the .blend, '#' = the
+                                zero-padded frame), file format and colour management, as
+                                'blender -b scene.blend -a' saves a frame (Overwrite off keeps
+                                files that exist)
 
 resume
   A frame whose DIR/frame_NNNN.sssr.exr and .sssr.json both exist is complete and is skipped
@@ -219,6 +224,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--samples", type=int, help="Cycles samples per pixel (default or 0: the scene's; --demo 32)")
     ap.add_argument("--scene", help="scene name in the .blend (default the active scene)")
     ap.add_argument("--force", action="store_true", help="redo every frame even if complete outputs exist")
+    ap.add_argument("--scene-output", action="store_true", help="also save each finished frame (the Composite) "
+                    "where the scene's Output properties say, in their file format and colour management")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="override one core setting (repeatable); 'python -m core settings' lists them")
     ap.add_argument("--demo", action="store_true", help="small default resolution and samples, PNG previews of "
@@ -307,7 +314,8 @@ def run(args, guard) -> int:
 
     settings = jobmod.JobSettings(frames=frames, out_dir=out, preset=args.preset, overrides=sets,
                                   resolution=resolution, samples=samples, force=args.force,
-                                  blend_path=blend_path, preroll=args.preroll, scene_start=scene.frame_start)
+                                  blend_path=blend_path, preroll=args.preroll, scene_start=scene.frame_start,
+                                  scene_output=args.scene_output)
     job = jobmod.Job(scene, settings, log=log)
     for folder in (job.out, job.passes):
         guard.watch_folder(folder)
@@ -340,6 +348,8 @@ def _run_on_dask(args, frames, resolution, samples, out, log) -> int:
             argv += [flag, str(value)]
     if args.force:
         argv.append("--force")
+    if args.scene_output:
+        argv.append("--scene-output")
     return dask_runner.run_on_dask(args.scheduler, argv, frames, args.chunk, log)
 
 
@@ -378,6 +388,9 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
                 f"{rec.rays:,} rays")
 
     job.run_core(on_core, log=log)
+    saved = job.save_finished_frames()
+    if saved:
+        log(f"finished frames: {len(saved)} saved at the scene's Output path ({saved[0].parent})")
     summary = job.summary()
     summary["command"] = "batch"
     summary["wall_seconds"] = round(time.perf_counter() - t_start, 3)

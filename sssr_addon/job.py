@@ -7,6 +7,10 @@ Layout of an output folder DIR::
     DIR/frame_NNNN.sssr.json         per-frame report (stage times, rays traced, ...)
     DIR/sssr-run.json                the settings the folder was made with (resume check)
 
+With ``scene_output`` each finished frame (the Composite) is also saved where the scene's Output
+properties say, in its file format and colour management (scene/output.py), as Render Animation
+would save it.
+
 Resume: a frame whose .sssr.exr and .sssr.json both exist is complete and is not written again;
 a frame whose pass EXR exists is not rendered again. The denoiser's temporal history runs from frame
 to frame, so the core is replayed from the first frame up to the last incomplete one, from the kept
@@ -41,6 +45,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Optional
+
+import numpy as np
 
 from . import core_bridge
 from .scene.errors import NothingToReflect, RenderSetupError
@@ -80,6 +86,7 @@ class JobSettings:
     blend_path: str = ""             # for the resume signature
     preroll: Optional[int] = None    # frames run before the first one; None: what the history needs
     scene_start: Optional[int] = None  # the first frame a pre-roll may reach back to (the scene's)
+    scene_output: bool = False       # also save each finished frame where the scene's Output says
 
 
 @dataclass
@@ -90,6 +97,7 @@ class FrameRecord:
     rays: Optional[int] = None
     status: str = "pending"               # rendered/ran/skipped
     note: str = ""
+    finished_frame: Optional[str] = None  # the Composite saved at the scene's Output path
 
 
 def frame_name(frame: int) -> str:
@@ -304,6 +312,32 @@ class Job:
         finally:
             shutil.rmtree(self.work, ignore_errors=True)
 
+    def save_finished_frames(self) -> list[Path]:
+        """With settings.scene_output, each frame this job published saved as the finished frame
+        where the scene's Output properties say (scene/output.py); on Blender's main thread (bpy)."""
+        if not self.s.scene_output:
+            return []
+        from .scene.output import finished_frame_path, save_finished_frame
+        exr = core_bridge.core_module("io.exr")
+        saved = []
+        for frame in self.frames:
+            rec = self.records[frame]
+            if rec.status not in ("ran", "rendered+ran"):
+                continue
+            channels, _ = exr.read_channels(str(self.result_paths(frame)[0]))
+            names = [f"Composite.{c}" for c in "RGBA" if f"Composite.{c}" in channels]
+            if len(names) < 3:
+                rec.note = "no Composite layer (no Glossy passes): finished frame not saved"
+                continue
+            path = save_finished_frame(self.scene, frame, np.stack([channels[n] for n in names], axis=-1))
+            if path is None:
+                rec.note = (f"{finished_frame_path(self.scene, frame)} exists and the scene's Output "
+                            "Overwrite is off: not replaced")
+                continue
+            rec.finished_frame = str(path)
+            saved.append(path)
+        return saved
+
     def run_all(self, on_render=None, on_core=None, cancelled=None) -> dict:
         try:
             self.prepare()
@@ -314,6 +348,7 @@ class Job:
                 if on_render is not None:
                     on_render(frame, i, len(self.to_render), seconds)
             self.run_core(on_core, cancelled)
+            self.save_finished_frames()
             return self.summary()
         finally:
             self.unlock()

@@ -102,8 +102,10 @@ class _RenderSSSR:
         props = scene.sssr
         out = Path(bpy.path.abspath(self.output_dir)) if self.output_dir else output_dir(scene)
         preset, overrides = (self.preset, {}) if self.preset else (props.preset, props.core_overrides())
+        # like Render Animation (and not F12), an animation run saves its frames at the Output path
+        save = props.save_frames and (self.frames_mode == "RANGE" or self.frame_end >= self.frame_start)
         settings = jobmod.JobSettings(frames=self._frames(scene), out_dir=out, preset=preset, overrides=overrides,
-                                      force=True, blend_path=bpy.data.filepath)
+                                      force=True, blend_path=bpy.data.filepath, scene_output=save)
         return jobmod.Job(scene, settings, log=lambda m: None)
 
     def _fail(self, context, exc):
@@ -135,6 +137,7 @@ class _RenderSSSR:
     def _finish(self, context, job):
         scene = context.scene
         props = scene.sssr
+        saved = job.save_finished_frames()  # bpy: here, on the main thread
         summary = job.summary()
         shown = scene.frame_current if scene.frame_current in job.frames else job.frames[-1]
         path = job.result_for(shown)
@@ -146,7 +149,8 @@ class _RenderSSSR:
             show_layer(context, path, props.debug_view)
         notes = "; ".join(job.notes)
         msg = (f"SSSR: {len(summary['ran'])} frame(s) in {summary['seconds']:.1f} s, "
-               f"{summary['rays_traced']:,} rays traced" + (f" ({notes})" if notes else ""))
+               f"{summary['rays_traced']:,} rays traced" + (f", saved to {saved[0].parent}" if saved else "")
+               + (f" ({notes})" if notes else ""))
         props.last_message = msg
         self.report({"WARNING"} if job.notes else {"INFO"}, msg)
         return {"FINISHED"}

@@ -42,6 +42,7 @@ class RENDER_PT_sssr(bpy.types.Panel):
         col.separator()
         col.prop(props, "frames")
         col.prop(props, "output_dir")
+        col.prop(props, "save_frames")
 
         row = layout.row()
         row.scale_y = 1.4

@@ -57,6 +57,11 @@ class SSSRSceneSettings(bpy.types.PropertyGroup):
     output_dir: StringProperty(name="Output Folder", subtype="DIR_PATH", default="//sssr/",
                                description="Where the passes and results are written ('//' = next to the "
                                            ".blend; an unsaved file uses the temporary folder)")
+    save_frames: BoolProperty(name="Save Finished Frames", default=True,
+                              description="Render SSSR Animation also saves each finished frame (the Composite) "
+                                          "where the Output properties say, in their file format and colour "
+                                          "management, as Render Animation does (Overwrite off keeps existing "
+                                          "files). Render SSSR Frame, like F12, only shows it")
     debug_view: EnumProperty(name="Show", items=DEBUG_LAYERS, default="Composite",
                              update=_show_debug_view,
                              description="Which result layer the SSSR Result image shows")

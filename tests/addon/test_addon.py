@@ -173,7 +173,10 @@ res["compositor_after_render"] = None if sc.compositing_node_group is None else 
 # asked for: the SSSR group reads the result of the frame being rendered
 sc = fresh()
 sc.frame_end = sc.frame_start + 1  # two frames are enough to tell them apart
+finished_dir = os.path.join(out_dir, "finished")
+sc.render.filepath = finished_dir + "/f_####"  # Render SSSR Animation saves there, as Render Animation does
 res["render_range"] = run_op("render_range")
+res["finished_frames"] = sorted(os.listdir(finished_dir)) if os.path.isdir(finished_dir) else []
 res["add_to_compositor"] = sorted(bpy.ops.sssr.add_to_compositor())
 tree = sc.compositing_node_group
 res["compositor"] = None if tree is None else {
@@ -357,6 +360,7 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert res["uninstall"] == ["FINISHED"]
     # Asked for: the group reads the result sequence, so F12 on each frame shows that frame's Composite.
     assert res["render_range"][0] == ["FINISHED"], res["render_range"]
+    assert res["finished_frames"] == ["f_0001.png", "f_0002.png"], res["finished_frames"]
     assert res["add_to_compositor"] == ["FINISHED"]
     comp = res["compositor"]
     assert comp is not None and comp["name"] == "SSSR"

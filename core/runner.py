@@ -18,6 +18,8 @@ import threading
 from pathlib import Path
 from typing import Callable, Optional
 
+import numpy as np
+
 import OpenEXR
 
 from .config import SSSRConfig
@@ -201,14 +203,31 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
         report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
         report["config"] = cfg.to_dict()
         report["output"] = str(final_dir / exr_path.name)
+        layers, channel_names = pass_through(res.layers, frame, report)
         try:
-            write_layers(exr_path, res.layers, header)
+            write_layers(exr_path, layers, header, channel_names)
             write_json(json_path, report)
         except OSError as e:
             raise SSSROutputError(os_error_sentence(e, final_dir, "write the results into")) from None
         if progress is not None:
             progress(i, len(paths), report)
     return state
+
+
+def pass_through(layers: dict, frame, report: dict) -> tuple[dict, dict]:
+    """The result layers plus the frame's pass-through layers (the scene's AOVs, light groups, ...)
+    unchanged, with their channel letters; one whose name an SSSR layer has is written as
+    'Input <name>'. report["pass_through"] lists each with its non-finite count."""
+    out, names, listed = dict(layers), {}, {}
+    for name, (letters, arr) in frame.pass_through.items():
+        target = name if name not in out else f"Input {name}"
+        out[target] = arr
+        names[target] = letters
+        listed[target] = {"pass": name, "channels": "".join(letters),
+                          "nonfinite": int(np.count_nonzero(~np.isfinite(arr)))}
+    if listed:
+        report["pass_through"] = listed
+    return out, names
 
 
 def _publish(staging: Path, targets) -> list[Path]:

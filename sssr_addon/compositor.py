@@ -13,6 +13,10 @@ ones it ever changes or removes (*Remove SSSR from Compositor*):
 * the scene already has one (the user's, or ours from an earlier run): only our tagged nodes are
   added or updated (the Image node, and in a group we made the link to its Group Output); the user's
   nodes and links are never deleted or rewired.
+
+Motion blur: the pass render turns it off (Cycles writes no Vector pass with it on), so for a scene
+with motion blur on the results carry Vector and Depth, and a tagged Vector Blur node (the scene's
+shutter) takes the Composite; in a group we made it feeds the Group Output.
 """
 import bpy
 
@@ -87,10 +91,36 @@ def add(scene, first_exr) -> bpy.types.NodeTree:
             out[TAG] = True
             out.location = (0.0, 0.0)
         composite = node.outputs.get("Composite") or node.outputs.get("Reflection")
+        blur = _vector_blur(tree, node, scene)
+        if blur is not None:
+            composite = blur.outputs["Image"]
         target = out.inputs.get("Image")
-        if composite is not None and target is not None and not target.is_linked:
+        if composite is not None and target is not None and (not target.is_linked or blur is not None):
             tree.links.new(composite, target)
+    else:
+        _vector_blur(tree, node, scene)
     return tree
+
+
+def _vector_blur(tree, image_node, scene):
+    """The tagged Vector Blur on the Composite when the scene has motion blur on and the results carry
+    Vector and Depth (else None; an earlier one is removed when motion blur is off)."""
+    blur = _tagged(tree, "CompositorNodeVecBlur")
+    sockets = [image_node.outputs.get(n) for n in ("Composite", "Vector", "Depth")]
+    if not scene.render.use_motion_blur or any(s is None for s in sockets):
+        if blur is not None:
+            tree.nodes.remove(blur)
+        return None
+    if blur is None:
+        blur = tree.nodes.new("CompositorNodeVecBlur")
+        blur[TAG] = True
+        blur.name = "SSSR Vector Blur"
+        blur.label = "SSSR Vector Blur (motion blur, managed by the SSSR add-on)"
+        blur.location = (-200.0, 0.0)
+    for src, dst in zip(sockets, ("Image", "Speed", "Z")):
+        tree.links.new(src, blur.inputs[dst])
+    blur.inputs["Shutter"].default_value = float(scene.render.motion_blur_shutter)
+    return blur
 
 
 def remove(scene) -> bool:

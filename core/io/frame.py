@@ -64,6 +64,9 @@ class Frame:
     denoise_normal: Optional[np.ndarray] = None  # (H, W, 3) Cycles' Denoising Normal, [-1, 1]
     scene_denoise: bool = False   # the scene's own render denoises (header sssrDenoise)
     denoise_quality: str = ""     # its Cycles denoising quality, lower case (header sssrDenoiseQuality)
+    # layers copied unchanged into the result (header sssrPassThrough: the scene's AOVs and light
+    # groups, Vector and Depth for a Vector Blur): name -> (channel letters, (H, W, C) float32)
+    pass_through: dict = field(default_factory=dict)
     sanitized: dict = field(default_factory=dict)  # pass -> {"nonfinite": n, "replaced": n}
     sky: np.ndarray = None     # (H, W) bool, derived
 
@@ -216,6 +219,35 @@ def find_passes(channels: dict[str, np.ndarray]) -> dict[str, dict[str, str]]:
     return found
 
 
+def pass_through_layers(channels: dict, found: dict, header: dict, path: str) -> dict:
+    """The layers the header's sssrPassThrough (a JSON list of pass names) names, from the view layer
+    the SSSR passes were found in: name -> (channel letters, (H, W, C) float32). They are the user's
+    data and are copied as they are (non-finite values too: the report counts them). A name the
+    file lacks is an input error."""
+    import json
+    raw = header.get("sssrPassThrough", "")
+    if not raw:
+        return {}
+    try:
+        names = [str(n) for n in json.loads(raw)]
+    except (TypeError, ValueError):
+        raise SSSRInputError(f"{path}: header sssrPassThrough is not a JSON list of pass names.") from None
+    depth_channel = found["depth"]["Z"]
+    layer = depth_channel[:-len(".Depth.Z")] if depth_channel.endswith(".Depth.Z") else ""
+    prefix = f"{layer}." if layer else ""
+    out = {}
+    for name in names:
+        sel = sorted((full[len(prefix) + len(name) + 1:], full) for full in channels
+                     if full.startswith(f"{prefix}{name}.") and "." not in full[len(prefix) + len(name) + 1:])
+        if not sel:
+            raise SSSRInputError(f"{path} names pass '{name}' to pass through but has no such layer; render it again "
+                                 "with the SSSR add-on.")
+        order = "RGBAXYZW"
+        sel.sort(key=lambda lc: (order.index(lc[0]) if lc[0] in order else len(order), lc[0]))
+        out[name] = (tuple(c for c, _ in sel), np.stack([channels[f] for _, f in sel], -1).astype(np.float32))
+    return out
+
+
 def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False) -> Frame:
     """Read one frame; raises SSSRInputError with one sentence on any problem."""
     path = str(path)
@@ -249,7 +281,8 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha,
         denoise_albedo=stack("denoise_albedo"), denoise_normal=stack("denoise_normal"),
         scene_denoise=bool(int(header.get("sssrDenoise", 0) or 0)),
-        denoise_quality=str(header.get("sssrDenoiseQuality", "") or "").lower())
+        denoise_quality=str(header.get("sssrDenoiseQuality", "") or "").lower(),
+        pass_through=pass_through_layers(channels, found, header, path))
 
 
 def info(path) -> dict:
@@ -274,7 +307,7 @@ def info(path) -> dict:
         out["camera"] = None
         out["camera_error"] = str(e)
     for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType", "sssrDenoise",
-              "sssrDenoiseQuality"):
+              "sssrDenoiseQuality", "sssrPassThrough"):
         if k in header:
             v = header[k]
             out[k] = v.tolist() if hasattr(v, "tolist") else v

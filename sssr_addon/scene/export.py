@@ -78,7 +78,8 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
                 raise RenderSetupError(f"Cycles did not write frame {frame} (render cancelled or failed).")
             width, height = exr_size(blender_tmp)
             header = frame_header(scene, view_layer.depsgraph, frame, width, height, plan.scene_moves, plan)
-            rewrite_exr(blender_tmp, final, header, plan.passes, layer_name)
+            rewrite_exr(blender_tmp, final, header, list(dict.fromkeys([*plan.passes, *plan.pass_through])),
+                        layer_name)
             blender_tmp.unlink()
             written.append(final)
             if progress is not None:

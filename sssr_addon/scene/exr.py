@@ -4,11 +4,13 @@ Blender writes the multilayer EXR; ``rewrite_exr`` reopens it with OpenEXR (impo
 extension bundles it as a wheel), adds the header attributes of docs/conventions.md to every part
 (``frame_header``: the camera matrices, clip range, frame, resolution, world colour, glossy split,
 camera type and whether the scene moves), drops the parts Blender wrote that are not in the plan
-(user AOVs, light groups) so each EXR holds exactly the planned passes, and publishes the file
+(Denoising Depth, passes the scene enables that SSSR neither needs nor passes through) so each
+EXR holds exactly the planned passes and the scene's AOVs and light groups, and publishes the file
 under its final name by one atomic rename.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 from .errors import RenderSetupError
@@ -46,6 +48,8 @@ def frame_header(scene, depsgraph, frame, width, height, scene_moves, plan=None)
         # the scene's own denoiser setting (the pass render turns it off): core/passes/light_denoise.py
         "sssrDenoise": int(bool(plan is not None and plan.scene_denoise)),
         "sssrDenoiseQuality": str(plan.denoise_quality if plan is not None else ""),
+        # layers the core copies unchanged into the results (a JSON list of pass names)
+        "sssrPassThrough": json.dumps(list(plan.pass_through) if plan is not None else []),
     }
 
 

@@ -57,6 +57,9 @@ class ScenePlan:
     # denoises the Composite's non-SSSR light the same way (core/passes/light_denoise.py)
     scene_denoise: bool = False
     denoise_quality: str = ""
+    # rendered and copied unchanged into the results (core reads header sssrPassThrough): the view
+    # layer's own AOVs and light groups, and Vector + Depth for a Vector Blur when motion blur is on
+    pass_through: list[str] = field(default_factory=list)
 
     @property
     def scene_moves(self) -> bool:
@@ -88,6 +91,7 @@ class ScenePlan:
             "engine": self.engine_note,
             "glossy_split": GLOSSY_SPLIT,
             "scene_denoise": self.scene_denoise,
+            "pass_through": list(self.pass_through),
             "warnings": list(self.warnings),
         }
 
@@ -211,18 +215,36 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
             pass_reasons["Vector"] = "temporal reprojection: moves in frame range: " + ", ".join(what)
             if scene.render.use_motion_blur:
                 warnings.append("Motion blur is off for the SSSR pass render: Cycles writes no Vector pass with "
-                                "motion blur on, and the temporal denoiser needs it. For blur on the finished "
-                                "frame, add a Vector Blur node after the SSSR Composite in the compositor.")
+                                "motion blur on, and the temporal denoiser needs it. The results carry Vector and "
+                                "Depth, and Add SSSR to Compositor puts a Vector Blur (the scene's shutter) on "
+                                "the Composite.")
         else:
             pass_reasons["Vector"] = "not requested: nothing moves in the frame range"
     denoise = bool(getattr(scene.cycles, "use_denoising", False)) if engine == "CYCLES" else False
+    through = []
     if glossy:
         _plan_denoising_guides(denoise, passes, pass_reasons)
+        through = _plan_pass_through(scene, view_layer, passes, pass_reasons)
     return ScenePlan(frame_start, frame_end, float(roughness_threshold), bool(glossy), passes,
                      pass_reasons, materials, without_material, emissive_objects, camera_moves,
                      sorted(moving), deforming, colour, world_used, world_reason, visible,
                      engine_note, warnings, scene_denoise=denoise,
-                     denoise_quality=str(getattr(scene.cycles, "denoising_quality", "")) if denoise else "")
+                     denoise_quality=str(getattr(scene.cycles, "denoising_quality", "")) if denoise else "",
+                     pass_through=through)
+
+
+def _plan_pass_through(scene, view_layer, passes, pass_reasons) -> list[str]:
+    """The view layer's AOVs (but the add-on's Roughness) and light groups (Cycles names their passes
+    Combined_<group>), and Vector + Depth when motion blur is on and Vector is rendered: the
+    results carry them, so the compositor has them beside the Composite (a Vector Blur needs the
+    last two)."""
+    through = [a.name for a in view_layer.aovs if a.name != ROUGHNESS_AOV]
+    through += [f"Combined_{g.name}" for g in getattr(view_layer, "lightgroups", ())]
+    for name in through:
+        pass_reasons[name] = "the scene's own pass: copied unchanged into the results"
+    if scene.render.use_motion_blur and "Vector" in passes:
+        through += ["Vector", "Depth"]
+    return through
 
 
 def _plan_denoising_guides(denoise, passes, pass_reasons):

@@ -213,3 +213,38 @@ def test_cli_run_writes_results_and_reports(tmp_path):
                                                      "frame_0002.sssr.exr", "frame_0002.sssr.json"]
     r = _cli("run", str(paths[1]), str(paths[0]), "--out", str(tmp_path / "o2"))
     assert r.returncode == 2 and "increasing order" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_pass_through_layers_reach_the_result_unchanged(tmp_path):
+    """Layers the header names in sssrPassThrough (the scene's AOVs and light groups) are read from
+    the SSSR view layer and written into the result as they are, NaN included (the report counts it)."""
+    from core.io.exr import read_channels
+    from core.runner import run_files
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    passes = blender_like_passes(moving=False)
+    mask = np.random.default_rng(3).random((12, 20, 1))
+    mask[0, 0, 0] = np.nan
+    passes["Mask"] = (("X",), mask)
+    passes["Combined_Key"] = (("R", "G", "B"), np.full((12, 20, 3), 0.5))
+    passes["Reflection"] = (("R", "G", "B"), np.full((12, 20, 3), 2.0))  # a user AOV named like an SSSR layer
+    src = write_blender_like_exr(tmp_path / "f.exr", passes,
+                                 extra_header={"sssrPassThrough": json.dumps(["Mask", "Combined_Key", "Reflection"])})
+    frame = read_frame(src)
+    assert list(frame.pass_through) == ["Mask", "Combined_Key", "Reflection"]
+    assert frame.pass_through["Combined_Key"][0] == ("R", "G", "B")
+    run_files([str(src)], tmp_path / "out", SSSRConfig())
+    ch, _ = read_channels(str(tmp_path / "out" / "f.sssr.exr"))
+    np.testing.assert_array_equal(ch["Mask.X"], mask[..., 0].astype(np.float32))
+    np.testing.assert_array_equal(ch["Combined_Key.G"], np.full((12, 20), 0.5, np.float32))
+    np.testing.assert_array_equal(ch["Input Reflection.R"], np.full((12, 20), 2.0, np.float32))
+    assert not np.array_equal(ch["Reflection.R"], ch["Input Reflection.R"])  # SSSR's own layer kept its name
+    report = json.loads((tmp_path / "out" / "f.sssr.json").read_text())
+    assert report["pass_through"]["Mask"] == {"pass": "Mask", "channels": "X", "nonfinite": 1}
+
+
+@pytest.mark.parametrize("header, says", [('["Missing"]', "has no such layer"), ("not json", "not a JSON list")])
+def test_a_bad_pass_through_list_is_one_sentence(tmp_path, header, says):
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    src = write_blender_like_exr(tmp_path / "f.exr", blender_like_passes(), extra_header={"sssrPassThrough": header})
+    with pytest.raises(SSSRInputError, match=says):
+        read_frame(src)

@@ -27,7 +27,7 @@ from .errors import SSSRInputError, SSSROutputError, SSSRResourceError
 from .io.exr import EXR_MAGIC, write_layers
 from .io.files import (FolderLock, os_error_sentence, pid_alive, prepare_output_dir, remove_stale_temporaries,
                        write_json)
-from .io.frame import read_frame
+from .io.frame import read_layers
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
 DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
@@ -178,11 +178,15 @@ def _signals_held(restore: bool = True):
 def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
              progress: Optional[Callable[[int, int, dict], None]] = None,
              state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None,
-             final_dir=None) -> SequenceState:
+             final_dir=None) -> dict[str, SequenceState]:
     """Run every frame in order, writing each one's results into `folder` (under output_paths'
     names) before `progress(i, n, report)` is called; no checks, no staging (run_files does those,
     the add-on's job publishes frame by frame). `final_dir`: where the results will end up, for
-    the reports' "output" field (default `folder`)."""
+    the reports' "output" field (default `folder`).
+
+    A file with several SSSR view layers (a scene that renders several) runs each as its own
+    sequence, history included; its results are written as '<view layer>.<layer>' (one layer: the
+    plain layer names). Returns the last state of each view layer ('' for an unnamed one)."""
     folder = Path(folder)
     final_dir = Path(final_dir) if final_dir is not None else folder
     if log is not None:
@@ -190,20 +194,29 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
     warm_s = warm_up(cfg, None if log is None else (lambda k, name: log(f"  compiling kernel {k}: {name}")))
     if log is not None:
         log(f"kernels ready in {warm_s:.1f} s")
+    states: dict[str, SequenceState] = {}
     for i, p in enumerate(paths):
-        frame = read_frame(p, radiance_clamp=cfg.radiance_clamp)
-        res = run_frame(frame, cfg, state)
-        state = res.state
+        frames = read_layers(p, radiance_clamp=cfg.radiance_clamp)
+        layers, channel_names, reports = {}, {}, {}
+        for frame in frames:  # each view layer is its own sequence, with its own history
+            res = run_frame(frame, cfg, states.get(frame.view_layer, state))
+            states[frame.view_layer] = res.state
+            rep = dict(res.report)
+            out, names = pass_through(res.layers, frame, rep)
+            prefix = f"{frame.view_layer}." if len(frames) > 1 else ""
+            layers.update({prefix + k: v for k, v in out.items()})
+            channel_names.update({prefix + k: v for k, v in names.items()})
+            reports[frame.view_layer] = rep
+        frame = frames[0]
         exr_path, json_path = output_paths(folder, p)
         header = frame.camera.to_header()
         header["sssrFrame"] = int(frame.frame_number)
-        report = dict(res.report)
+        report = dict(reports[frame.view_layer]) if len(frames) == 1 else _layers_report(reports)
         report["preset"] = preset_name
         report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
         report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
         report["config"] = cfg.to_dict()
         report["output"] = str(final_dir / exr_path.name)
-        layers, channel_names = pass_through(res.layers, frame, report)
         try:
             write_layers(exr_path, layers, header, channel_names)
             write_json(json_path, report)
@@ -211,7 +224,17 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
             raise SSSROutputError(os_error_sentence(e, final_dir, "write the results into")) from None
         if progress is not None:
             progress(i, len(paths), report)
-    return state
+    return states
+
+
+def _layers_report(reports: dict) -> dict:
+    """One frame's report over several view layers: each layer's report under "view_layers", and the
+    totals a progress line needs (rays, time) at the top."""
+    first = next(iter(reports.values()))
+    return {"file": first["file"], "frame": first["frame"], "width": first["width"], "height": first["height"],
+            "rays_traced": sum(int(r["rays_traced"]) for r in reports.values()),
+            "total_ms": round(sum(float(r["total_ms"]) for r in reports.values()), 3),
+            "view_layers": reports}
 
 
 def pass_through(layers: dict, frame, report: dict) -> tuple[dict, dict]:

@@ -14,6 +14,10 @@ ones it ever changes or removes (*Remove SSSR from Compositor*):
   added or updated (the Image node, and in a group we made the link to its Group Output); the user's
   nodes and links are never deleted or rewired.
 
+A scene that renders several view layers has results per layer ('<view layer>.<layer>'): the Image
+node reads the first view layer (the scene's order) and one more tagged Image node per further layer
+reads its own.
+
 Motion blur: the pass render turns it off (Cycles writes no Vector pass with it on), so for a scene
 with motion blur on the results carry Vector and Depth, and a tagged Vector Blur node (the scene's
 shutter) takes the Composite; in a group we made it feeds the Group Output.
@@ -21,15 +25,18 @@ shutter) takes the Composite; in a group we made it feeds the Group Output.
 import bpy
 
 TAG = "sssr_managed"
+LAYER_TAG = "sssr_view_layer"  # on the Image nodes of further view layers: which one
 GROUP_NAME = "SSSR"
 IMAGE_NODE = "SSSR Result"
 RESULT_IMAGE = "SSSR Result EXR"
 
 
 def _tagged(tree, bl_idname):
+    """Our node of that type (for Image nodes: the main one, not a further view layer's)."""
     for node in tree.nodes:
         if node.get(TAG) and node.bl_idname == bl_idname:
-            return node
+            if not node.get(LAYER_TAG):
+                return node
     return None
 
 
@@ -80,6 +87,10 @@ def add(scene, first_exr) -> bpy.types.NodeTree:
         node.location = (-400.0, 0.0)
     node.image = img
     _follow_frames(node, scene)
+    layers = result_view_layers(first_exr)
+    if layers:
+        node.layer = layers[0]
+    _extra_layer_nodes(tree, img, scene, layers[1:])
 
     if ours:
         if not any(s.in_out == "OUTPUT" and s.name == "Image" for s in tree.interface.items_tree
@@ -100,6 +111,36 @@ def add(scene, first_exr) -> bpy.types.NodeTree:
     else:
         _vector_blur(tree, node, scene)
     return tree
+
+
+def result_view_layers(result_exr) -> list[str]:
+    """The view layers of a result of a scene rendering several ('<view layer>.<layer>' parts), in
+    the file's order (the scene's); [] for a one-layer result (plain layer names)."""
+    import OpenEXR
+    with OpenEXR.File(str(result_exr), header_only=True) as exr:
+        names = [p.name() for p in exr.parts]
+    return list(dict.fromkeys(n.rsplit(".", 1)[0] for n in names if n.endswith((".Composite", ".Reflection"))))
+
+
+def _extra_layer_nodes(tree, img, scene, layers):
+    """One more tagged Image node per further view layer (reading the same sequence, set to that
+    layer), so every layer's Composite is at hand; ones for layers no longer there are removed."""
+    have = {n.get(LAYER_TAG): n for n in tree.nodes if n.get(TAG) and n.get(LAYER_TAG)}
+    for layer, node in have.items():
+        if layer not in layers:
+            tree.nodes.remove(node)
+    for i, layer in enumerate(layers):
+        node = have.get(layer)
+        if node is None:
+            node = tree.nodes.new("CompositorNodeImage")
+            node[TAG] = True
+            node[LAYER_TAG] = layer
+            node.name = f"{IMAGE_NODE} ({layer})"
+            node.label = f"SSSR Result, view layer {layer} (managed by the SSSR add-on)"
+            node.location = (-400.0, -300.0 * (i + 1))
+        node.image = img
+        _follow_frames(node, scene)
+        node.layer = layer
 
 
 def _vector_blur(tree, image_node, scene):

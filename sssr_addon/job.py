@@ -9,7 +9,8 @@ Layout of an output folder DIR::
 
 With ``scene_output`` each finished frame (the Composite) is also saved where the scene's Output
 properties say, in its file format and colour management (scene/output.py), as Render Animation
-would save it.
+would save it. A scene that renders several view layers gets SSSR on each (results
+'<view layer>.<layer>'); its finished frame is the first view layer's (the scene's order).
 
 Resume: a frame whose .sssr.exr and .sssr.json both exist is complete and is not written again;
 a frame whose pass EXR exists is not rendered again. The denoiser's temporal history runs from frame
@@ -317,6 +318,7 @@ class Job:
         where the scene's Output properties say (scene/output.py); on Blender's main thread (bpy)."""
         if not self.s.scene_output:
             return []
+        from . import previews
         from .scene.output import finished_frame_path, save_finished_frame
         exr = core_bridge.core_module("io.exr")
         saved = []
@@ -325,7 +327,8 @@ class Job:
             if rec.status not in ("ran", "rendered+ran"):
                 continue
             channels, _ = exr.read_channels(str(self.result_paths(frame)[0]))
-            names = [f"Composite.{c}" for c in "RGBA" if f"Composite.{c}" in channels]
+            layer = previews.result_layer(channels, "Composite")  # several view layers: the first's
+            names = [f"{layer}.{c}" for c in "RGBA" if f"{layer}.{c}" in channels]
             if len(names) < 3:
                 rec.note = "no Composite layer (no Glossy passes): finished frame not saved"
                 continue

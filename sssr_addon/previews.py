@@ -76,8 +76,19 @@ def tile_preview(tile_class: np.ndarray) -> np.ndarray:
     return to8(srgb_encode(TILE_PALETTE[idx]))
 
 
+def result_layer(channels: dict, layer: str) -> str:
+    """The full name of result layer `layer`: itself, or in a result of several view layers
+    ('<view layer>.<layer>.<c>') the first view layer's (the file's order: the scene's)."""
+    if any(k.startswith(f"{layer}.") and k.count(".") == layer.count(".") + 1 for k in channels):
+        return layer
+    nested = [k[:-2] for k in channels if k.endswith((f".{layer}.R", f".{layer}.X", f".{layer}.V"))]
+    return nested[0] if nested else layer
+
+
 def layer_rgb(channels: dict, layer: str) -> np.ndarray | None:
-    """(H, W, 3) float array of layer '<layer>.R/G/B' (or a single channel repeated)."""
+    """(H, W, 3) float array of layer '<layer>.R/G/B' (or a single channel repeated); of the first
+    view layer's in a result of several (result_layer)."""
+    layer = result_layer(channels, layer)
     rgb = [channels.get(f"{layer}.{c}") for c in "RGB"]
     if all(c is not None for c in rgb):
         return np.stack(rgb, axis=-1).astype(np.float32)

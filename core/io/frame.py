@@ -67,6 +67,7 @@ class Frame:
     # layers copied unchanged into the result (header sssrPassThrough: the scene's AOVs and light
     # groups, Vector and Depth for a Vector Blur): name -> (channel letters, (H, W, C) float32)
     pass_through: dict = field(default_factory=dict)
+    view_layer: str = ""          # the file's view layer this frame was read from ('' if unnamed)
     sanitized: dict = field(default_factory=dict)  # pass -> {"nonfinite": n, "replaced": n}
     sky: np.ndarray = None     # (H, W) bool, derived
 
@@ -195,20 +196,17 @@ def _sanitize_motion(m, report):
 
 
 # ---- reading the add-on's EXR ----------------------------------------------------------------
-def find_passes(channels: dict[str, np.ndarray]) -> dict[str, dict[str, str]]:
-    """Map pass key -> {channel letter: full channel name}, discovering the view layer from the file.
-
-    Channel names are '<layer>.<pass>.<c>' (multilayer) or '<pass>.<c>'. When several view layers
-    hold a pass, the one that has Depth wins (then the first in name order)."""
+def _parse_channels(channels) -> list[tuple[str, str, str, str]]:
+    """(view layer, pass, channel letter, full name) of every '<layer>.<pass>.<c>' or '<pass>.<c>'."""
     parsed = []
     for full in channels:
         bits = full.split(".")
-        if len(bits) < 2:
-            continue
-        parsed.append((".".join(bits[:-2]), bits[-2], bits[-1], full))
-    layers = sorted({p[0] for p in parsed})
-    depth_layers = [l for l in layers if any(p[0] == l and p[1] in PASSES["depth"][0] for p in parsed)]
-    layer = depth_layers[0] if depth_layers else (layers[0] if layers else "")
+        if len(bits) >= 2:
+            parsed.append((".".join(bits[:-2]), bits[-2], bits[-1], full))
+    return parsed
+
+
+def _passes_of_layer(parsed, layer) -> dict[str, dict[str, str]]:
     found: dict[str, dict[str, str]] = {}
     for key, (names, chans, _) in PASSES.items():
         for pname in names:
@@ -219,21 +217,41 @@ def find_passes(channels: dict[str, np.ndarray]) -> dict[str, dict[str, str]]:
     return found
 
 
-def pass_through_layers(channels: dict, found: dict, header: dict, path: str) -> dict:
-    """The layers the header's sssrPassThrough (a JSON list of pass names) names, from the view layer
-    the SSSR passes were found in: name -> (channel letters, (H, W, C) float32). They are the user's
-    data and are copied as they are (non-finite values too: the report counts them). A name the
-    file lacks is an input error."""
+def sssr_layers(channels: dict) -> list[str]:
+    """The view layers of a file that hold every required pass, in the file's order (Blender writes
+    the scene's; '' for a file whose channels carry no layer name). A scene that renders several
+    view layers gets SSSR on each."""
+    parsed = _parse_channels(channels)
+    layers = list(dict.fromkeys(p[0] for p in parsed))
+    return [l for l in layers if all(k in _passes_of_layer(parsed, l) for k in REQUIRED)]
+
+
+def find_passes(channels: dict[str, np.ndarray], layer: Optional[str] = None) -> dict[str, dict[str, str]]:
+    """Map pass key -> {channel letter: full channel name} in view layer `layer`; by default the
+    file's first layer with every required pass (else the first with Depth, else the first)."""
+    parsed = _parse_channels(channels)
+    if layer is None:
+        layers = list(dict.fromkeys(p[0] for p in parsed))
+        complete = sssr_layers(channels)
+        depth_layers = [l for l in layers if any(p[0] == l and p[1] in PASSES["depth"][0] for p in parsed)]
+        layer = (complete or depth_layers or layers or [""])[0]
+    return _passes_of_layer(parsed, layer)
+
+
+def pass_through_layers(channels: dict, layer: str, header: dict, path: str) -> dict:
+    """The layers the header's sssrPassThrough names for view layer `layer` (a JSON object
+    {view layer: [pass names]}, or a list for every layer): name -> (channel letters, (H, W, C)
+    float32). They are the user's data and are copied as they are (non-finite values too: the
+    report counts them). A name the file lacks is an input error."""
     import json
     raw = header.get("sssrPassThrough", "")
     if not raw:
         return {}
     try:
-        names = [str(n) for n in json.loads(raw)]
-    except (TypeError, ValueError):
+        listed = json.loads(raw)
+        names = [str(n) for n in (listed.get(layer, []) if isinstance(listed, dict) else listed)]
+    except (TypeError, ValueError, AttributeError):
         raise SSSRInputError(f"{path}: header sssrPassThrough is not a JSON list of pass names.") from None
-    depth_channel = found["depth"]["Z"]
-    layer = depth_channel[:-len(".Depth.Z")] if depth_channel.endswith(".Depth.Z") else ""
     prefix = f"{layer}." if layer else ""
     out = {}
     for name in names:
@@ -248,15 +266,35 @@ def pass_through_layers(channels: dict, found: dict, header: dict, path: str) ->
     return out
 
 
-def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False) -> Frame:
-    """Read one frame; raises SSSRInputError with one sentence on any problem."""
+def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False,
+               layer: Optional[str] = None) -> Frame:
+    """Read one frame (view layer `layer`, default find_passes'); raises SSSRInputError with one
+    sentence on any problem."""
     path = str(path)
     channels, header = read_channels(path)
-    found = find_passes(channels)
+    return frame_from_channels(channels, header, path, radiance_clamp=radiance_clamp,
+                               require_motion=require_motion, layer=layer)
+
+
+def read_layers(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False) -> list[Frame]:
+    """Every SSSR view layer of one file as a Frame (the file is read once); at least one, or the
+    SSSRInputError that names the missing pass."""
+    path = str(path)
+    channels, header = read_channels(path)
+    layers = sssr_layers(channels) or [None]
+    return [frame_from_channels(channels, header, path, radiance_clamp=radiance_clamp,
+                                require_motion=require_motion, layer=l) for l in layers]
+
+
+def frame_from_channels(channels, header, path, *, radiance_clamp, require_motion, layer) -> Frame:
+    found = find_passes(channels, layer)
     for key in REQUIRED + (("vector",) if require_motion else ()):
         if key not in found:
             names, _, how = PASSES[key]
-            raise SSSRInputError(f"{path} has no {names[0]} pass; {how}.")
+            where = f" in view layer '{layer}'" if layer else ""
+            raise SSSRInputError(f"{path} has no {names[0]} pass{where}; {how}.")
+    depth_channel = found["depth"]["Z"]
+    layer = depth_channel.rsplit(".", 2)[0] if depth_channel.count(".") >= 2 else ""
 
     def stack(key):
         if key not in found:
@@ -282,7 +320,7 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         denoise_albedo=stack("denoise_albedo"), denoise_normal=stack("denoise_normal"),
         scene_denoise=bool(int(header.get("sssrDenoise", 0) or 0)),
         denoise_quality=str(header.get("sssrDenoiseQuality", "") or "").lower(),
-        pass_through=pass_through_layers(channels, found, header, path))
+        pass_through=pass_through_layers(channels, layer, header, path), view_layer=layer)
 
 
 def info(path) -> dict:
@@ -296,6 +334,7 @@ def info(path) -> dict:
     out = {"file": str(path), "width": int(any_ch.shape[1]), "height": int(any_ch.shape[0]),
            "passes": {k: list(v.values()) for k, v in found.items()},
            "missing_required": [PASSES[k][0][0] for k in REQUIRED if k not in found],
+           "view_layers": sssr_layers(channels),
            "nonfinite": nonfinite,
            "frame": int(header.get("sssrFrame", header.get("Frame", 0)) or 0)}
     try:

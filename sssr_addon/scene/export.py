@@ -24,7 +24,7 @@ import bpy
 
 from .errors import NothingToReflect, RenderSetupError
 from .exr import exr_size, frame_header, rewrite_exr
-from .objects import render_view_layer
+from .objects import rendered_view_layers
 from .plan import DEFAULT_ROUGHNESS_THRESHOLD, ScenePlan, inspect_scene
 from .setup import SceneRestorer, prepare_scene, set_resolution
 
@@ -49,14 +49,16 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
                                f"threshold {plan.roughness_threshold:.2f}: nothing to render for SSSR.")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    view_layer = render_view_layer(scene)
-    layer_name = view_layer.name
+    view_layers = rendered_view_layers(scene)
+    view_layer = view_layers[0]
+    keep = {layer.name: list(dict.fromkeys([*plan.passes, *plan.pass_through.get(layer.name, [])]))
+            for layer in view_layers}
     original_frame, original_sub = scene.frame_current, scene.frame_subframe
     stash = SceneRestorer()
     written: list[Path] = []
     blender_tmp = None
     try:
-        prepare_scene(stash, scene, view_layer, plan, samples)
+        prepare_scene(stash, scene, view_layers, plan, samples)
         set_resolution(stash, scene.render, resolution)
         old_filepath = scene.render.filepath
         stash.on_restore(lambda: setattr(scene.render, "filepath", old_filepath))
@@ -78,8 +80,7 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
                 raise RenderSetupError(f"Cycles did not write frame {frame} (render cancelled or failed).")
             width, height = exr_size(blender_tmp)
             header = frame_header(scene, view_layer.depsgraph, frame, width, height, plan.scene_moves, plan)
-            rewrite_exr(blender_tmp, final, header, list(dict.fromkeys([*plan.passes, *plan.pass_through])),
-                        layer_name)
+            rewrite_exr(blender_tmp, final, header, keep)
             blender_tmp.unlink()
             written.append(final)
             if progress is not None:

@@ -49,17 +49,22 @@ def frame_header(scene, depsgraph, frame, width, height, scene_moves, plan=None)
         "sssrDenoise": int(bool(plan is not None and plan.scene_denoise)),
         "sssrDenoiseQuality": str(plan.denoise_quality if plan is not None else ""),
         # layers the core copies unchanged into the results (a JSON list of pass names)
-        "sssrPassThrough": json.dumps(list(plan.pass_through) if plan is not None else []),
+        "sssrPassThrough": json.dumps(dict(plan.pass_through) if plan is not None else {}),
     }
 
 
-def _pass_of_part(part_name, layer_name):
-    prefix = layer_name + "."
-    return part_name[len(prefix):] if part_name.startswith(prefix) else part_name
+def _layer_and_pass(part_name, layers):
+    """(view layer, pass) of a part Blender wrote ('<view layer>.<pass>'), the layer being one of
+    `layers` (names may hold dots); (None, name) for any other part."""
+    for layer in sorted(layers, key=len, reverse=True):
+        if part_name.startswith(layer + "."):
+            return layer, part_name[len(layer) + 1:]
+    return None, part_name
 
 
-def rewrite_exr(blender_path: Path, final_path: Path, header: dict, keep_passes, layer_name):
-    """Add header attributes, drop unplanned parts, publish atomically (core.io.files.atomic_output)."""
+def rewrite_exr(blender_path: Path, final_path: Path, header: dict, keep: dict):
+    """Add header attributes, keep the parts `keep` ({view layer: [pass names]}) names and drop the
+    rest, publish atomically (core.io.files.atomic_output)."""
     try:
         import OpenEXR
     except ImportError:
@@ -68,12 +73,15 @@ def rewrite_exr(blender_path: Path, final_path: Path, header: dict, keep_passes,
     from ..core_bridge import core_module
     with core_module("io.files").atomic_output(final_path, suffix=".tmp.exr") as tmp_path, \
             OpenEXR.File(str(blender_path), separate_channels=True) as exr:
-        parts = [p for p in exr.parts if _pass_of_part(p.name(), layer_name) in keep_passes]
-        found = {_pass_of_part(p.name(), layer_name) for p in parts}
-        missing = [p for p in keep_passes if p not in found]
+        parts, found = [], set()
+        for part in exr.parts:
+            layer, name = _layer_and_pass(part.name(), keep)
+            if layer is not None and name in keep[layer]:
+                parts.append(part)
+                found.add((layer, name))
+        missing = [f"{name} ({layer})" for layer, names in keep.items() for name in names if (layer, name) not in found]
         if missing:
-            raise RenderSetupError(f"Blender's EXR {blender_path.name} lacks pass(es) "
-                                   f"{', '.join(missing)}.")
+            raise RenderSetupError(f"Blender's EXR {blender_path.name} lacks pass(es) {', '.join(missing)}.")
         for part in parts:
             part.header.update(header)
         OpenEXR.File(parts).write(str(tmp_path))

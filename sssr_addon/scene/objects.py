@@ -22,6 +22,15 @@ def render_view_layer(scene) -> "bpy.types.ViewLayer":
     return scene.view_layers[0]
 
 
+def rendered_view_layers(scene) -> list:
+    """Every view layer the scene's render renders (Use for Rendering on; only the one SSSR would
+    render with Render Single Layer on, as Blender does), in the scene's order; at least one."""
+    if scene.render.use_single_layer:
+        return [render_view_layer(scene)]
+    used = [layer for layer in scene.view_layers if layer.use]
+    return used or [render_view_layer(scene)]
+
+
 def rendered_objects(scene, view_layer) -> list:
     """Objects the render will show: not hidden for render, in a non-excluded collection, plus
     members of instanced collections (an estimate of what Cycles sees; sorted by name)."""

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from .errors import RenderSetupError
 from .materials import MaterialInfo, analyse_material
 from .motion import camera_state, deform_reason, differs, matrix_values
-from .objects import RENDERABLE_TYPES, render_view_layer, rendered_objects
+from .objects import RENDERABLE_TYPES, rendered_objects, rendered_view_layers
 from .world import sky_fraction, world_color, world_color_textured
 
 # Same default and strict test (r < threshold) as core.config.SSSRConfig.roughness_threshold;
@@ -57,9 +57,12 @@ class ScenePlan:
     # denoises the Composite's non-SSSR light the same way (core/passes/light_denoise.py)
     scene_denoise: bool = False
     denoise_quality: str = ""
-    # rendered and copied unchanged into the results (core reads header sssrPassThrough): the view
-    # layer's own AOVs and light groups, and Vector + Depth for a Vector Blur when motion blur is on
-    pass_through: list[str] = field(default_factory=list)
+    # per view layer, rendered and copied unchanged into the results (core reads header
+    # sssrPassThrough): the layer's own AOVs and light groups, and Vector + Depth for a Vector Blur
+    # when motion blur is on
+    pass_through: dict[str, list[str]] = field(default_factory=dict)
+    # every view layer the scene renders (each gets SSSR), in the scene's order
+    view_layers: list[str] = field(default_factory=list)
 
     @property
     def scene_moves(self) -> bool:
@@ -91,7 +94,8 @@ class ScenePlan:
             "engine": self.engine_note,
             "glossy_split": GLOSSY_SPLIT,
             "scene_denoise": self.scene_denoise,
-            "pass_through": list(self.pass_through),
+            "pass_through": {k: list(v) for k, v in self.pass_through.items()},
+            "view_layers": list(self.view_layers),
             "warnings": list(self.warnings),
         }
 
@@ -112,8 +116,13 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
     if camera.data.type == "PANO":
         raise RenderSetupError("SSSR needs a perspective or orthographic camera; "
                                f"'{camera.name}' is panoramic.")
-    view_layer = render_view_layer(scene)
-    objects = rendered_objects(scene, view_layer)
+    view_layers = rendered_view_layers(scene)
+    view_layer = view_layers[0]
+    layer_of = {}  # every object any rendered view layer shows -> the first such layer
+    for layer in view_layers:
+        for obj in rendered_objects(scene, layer):
+            layer_of.setdefault(obj.name, (obj, layer))
+    objects = [layer_of[n][0] for n in sorted(layer_of)]
     warnings: list[str] = []
 
     materials: dict[str, MaterialInfo] = {}
@@ -155,7 +164,7 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
             scene.frame_set(frame)
             depsgraph = view_layer.depsgraph
             cam_state = camera_state(scene, camera, depsgraph)
-            states = {o.name: matrix_values(o, depsgraph) for o in movers}
+            states = {o.name: matrix_values(o, layer_of[o.name][1].depsgraph) for o in movers}
             if first is None:
                 first_cam, first = cam_state, states
             else:
@@ -221,16 +230,16 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
         else:
             pass_reasons["Vector"] = "not requested: nothing moves in the frame range"
     denoise = bool(getattr(scene.cycles, "use_denoising", False)) if engine == "CYCLES" else False
-    through = []
+    through = {}
     if glossy:
         _plan_denoising_guides(denoise, passes, pass_reasons)
-        through = _plan_pass_through(scene, view_layer, passes, pass_reasons)
+        through = {layer.name: _plan_pass_through(scene, layer, passes, pass_reasons) for layer in view_layers}
     return ScenePlan(frame_start, frame_end, float(roughness_threshold), bool(glossy), passes,
                      pass_reasons, materials, without_material, emissive_objects, camera_moves,
                      sorted(moving), deforming, colour, world_used, world_reason, visible,
                      engine_note, warnings, scene_denoise=denoise,
                      denoise_quality=str(getattr(scene.cycles, "denoising_quality", "")) if denoise else "",
-                     pass_through=through)
+                     pass_through=through, view_layers=[layer.name for layer in view_layers])
 
 
 def _plan_pass_through(scene, view_layer, passes, pass_reasons) -> list[str]:

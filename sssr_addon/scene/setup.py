@@ -9,8 +9,8 @@ is never written. For a plan, ``prepare_scene`` sets up:
   are written instead, and the core denoises the non-SSSR light itself. Motion blur is off when Vector is requested (Cycles needs that). Stamp
   burn-in, border crop, compositing and sequencer are off so the file holds the raw passes at the
   full frame. Output is a lossless float32 multilayer EXR (``set_float_exr_output``).
-* Only the rendered view layer, with exactly the planned passes switched on (``PASS_SWITCHES``)
-  and a value AOV named Roughness.
+* The view layers the scene renders (objects.rendered_view_layers), each with exactly the planned
+  passes switched on (``PASS_SWITCHES``) and a value AOV named Roughness.
 * The glossy split (docs/conventions.md "Who supplies which reflected light"): objects with an
   emissive material and the world are invisible to glossy rays during the render; lamps stay
   visible.
@@ -159,23 +159,8 @@ def _add_roughness_aov(stash, material, info: MaterialInfo):
         tree.links.new(feed[1], value)
 
 
-def prepare_scene(stash, scene, view_layer, plan: ScenePlan, samples):
-    render = scene.render
-    stash.set(render, "engine", "CYCLES")
-    stash.set(render, "use_border", False)
-    stash.set(render, "use_stamp", False)
-    stash.set(render, "use_compositing", False)
-    stash.set(render, "use_sequencer", False)
-    stash.set(render, "use_file_extension", True)
-    stash.set(scene.cycles, "use_denoising", False)
-    if samples is not None:
-        stash.set(scene.cycles, "samples", int(samples))
-    if "Vector" in plan.passes:
-        stash.set(render, "use_motion_blur", False)  # Cycles writes no Vector pass with blur on
-    set_float_exr_output(stash, render.image_settings)
-
-    for layer in scene.view_layers:
-        stash.set(layer, "use", layer == view_layer)
+def _prepare_view_layer(stash, view_layer, plan: ScenePlan):
+    """Exactly the planned passes on one view layer, and the Roughness value AOV."""
     wanted = {PASS_SWITCHES[p] for p in plan.passes if p in PASS_SWITCHES}
     for owner in (view_layer, view_layer.cycles):
         for prop in owner.bl_rna.properties:
@@ -198,10 +183,31 @@ def prepare_scene(stash, scene, view_layer, plan: ScenePlan, samples):
         stash.on_restore(remove_aov)
     stash.set(aov, "type", "VALUE")
 
+
+def prepare_scene(stash, scene, view_layers, plan: ScenePlan, samples):
+    render = scene.render
+    stash.set(render, "engine", "CYCLES")
+    stash.set(render, "use_border", False)
+    stash.set(render, "use_stamp", False)
+    stash.set(render, "use_compositing", False)
+    stash.set(render, "use_sequencer", False)
+    stash.set(render, "use_file_extension", True)
+    stash.set(scene.cycles, "use_denoising", False)
+    if samples is not None:
+        stash.set(scene.cycles, "samples", int(samples))
+    if "Vector" in plan.passes:
+        stash.set(render, "use_motion_blur", False)  # Cycles writes no Vector pass with blur on
+    set_float_exr_output(stash, render.image_settings)
+
+    for layer in scene.view_layers:
+        stash.set(layer, "use", layer in view_layers)
+    for layer in view_layers:
+        _prepare_view_layer(stash, layer, plan)
+
     # Glossy split: emitters and the world are reflected by SSSR, not by Cycles' glossy rays.
     if scene.world is not None:
         stash.set(scene.world.cycles_visibility, "glossy", False)
-    objects = rendered_objects(scene, view_layer)
+    objects = {o.name: o for layer in view_layers for o in rendered_objects(scene, layer)}.values()
     for name in plan.emissive_objects:
         obj = scene.objects.get(name) or bpy.data.objects.get(name)
         if obj is not None:

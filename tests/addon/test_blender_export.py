@@ -425,7 +425,12 @@ def test_blend_file_and_scene_settings_are_untouched(tmp_path, out_dir):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["passes", "user.blend"]  # no .blend1
 
     passes, header, _ = read_exr(paths[1])
-    assert set(passes) == SSSR_PASSES | {"Vector"}  # user's Mask AOV, mist, diffuse dropped
+    # the user's Mask AOV is kept (passed through to the results), mist and diffuse colour dropped;
+    # the scene renders both view layers, each with the SSSR passes
+    assert set(passes) == SSSR_PASSES | {"Vector", "Mask"}
+    assert plan.view_layers == ["ViewLayer", "Other"] and plan.pass_through["ViewLayer"][0] == "Mask"
+    with OpenEXR.File(str(paths[1]), header_only=True) as exr:
+        assert {p.name() for p in exr.parts if p.name().startswith("Other.")} == {f"Other.{p}" for p in SSSR_PASSES | {"Vector"}}
     assert passes["Combined"].shape[:2] == (27, 48)
     rough = passes["Roughness"][..., 0]
     assert np.isclose(rough.max(), 1.0)  # the bare and emissive spheres: fallback 1.0

@@ -59,9 +59,9 @@ def test_aovs_and_light_groups_are_copied_unchanged(tmp_path):
     lamp.lightgroup = "Key"
     job = jobmod.Job(scene, jobmod.JobSettings(frames=[1], out_dir=tmp_path, force=True), log=lambda m: None)
     summary = job.run_all()
-    assert job.plan.pass_through == ["Mask", "Tint", "Combined_Key"]
+    assert job.plan.pass_through == {"ViewLayer": ["Mask", "Tint", "Combined_Key"]}
     src, out = _layers(job.pass_path(1)), _layers(job.result_paths(1)[0])
-    for name in job.plan.pass_through:
+    for name in job.plan.pass_through["ViewLayer"]:
         assert sorted(out[name]) == sorted(src[name]), name
         for c in src[name]:
             np.testing.assert_array_equal(out[name][c], src[name][c])
@@ -112,7 +112,7 @@ def test_motion_blur_is_offered_as_a_vector_blur_on_the_composite(tmp_path):
                      log=lambda m: None)
     job.run_all()
     assert scene.render.use_motion_blur  # restored after the pass render
-    assert job.plan.pass_through == ["Vector", "Depth"]
+    assert job.plan.pass_through == {"ViewLayer": ["Vector", "Depth"]}
     assert any("Vector Blur" in w for w in job.plan.warnings)
     out = _layers(job.result_paths(2)[0])
     assert sorted(out["Vector"]) == ["W", "X", "Y", "Z"] and np.abs(out["Vector"]["X"]).max() > 1.0

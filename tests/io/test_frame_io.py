@@ -248,3 +248,31 @@ def test_a_bad_pass_through_list_is_one_sentence(tmp_path, header, says):
     src = write_blender_like_exr(tmp_path / "f.exr", blender_like_passes(), extra_header={"sssrPassThrough": header})
     with pytest.raises(SSSRInputError, match=says):
         read_frame(src)
+
+
+def test_every_view_layer_is_its_own_sequence(tmp_path):
+    """Two view layers in one file (a scene rendering both): each gets SSSR with its own history,
+    its results as '<view layer>.<layer>', equal to running that layer alone."""
+    from core.io.exr import read_channels
+    from core.runner import run_files
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    both, alone = [], {"A": [], "B": []}
+    for f in (1, 2):
+        a, b = blender_like_passes(seed=f), blender_like_passes(seed=10 + f)
+        both.append(write_blender_like_exr(tmp_path / f"both_{f}.exr", None, frame=f,
+                                           layers={"A": a, "B": b}))
+        for name, passes in (("A", a), ("B", b)):
+            alone[name].append(write_blender_like_exr(tmp_path / f"{name}_{f}.exr", None, frame=f, layers={name: passes}))
+    assert info(both[0])["view_layers"] == ["A", "B"]
+    run_files([str(p) for p in both], tmp_path / "both", SSSRConfig())
+    for name in ("A", "B"):
+        run_files([str(p) for p in alone[name]], tmp_path / name, SSSRConfig())
+        for f in (1, 2):
+            got, _ = read_channels(str(tmp_path / "both" / f"both_{f}.sssr.exr"))
+            ref, _ = read_channels(str(tmp_path / name / f"{name}_{f}.sssr.exr"))
+            for k, v in ref.items():
+                np.testing.assert_array_equal(got[f"{name}.{k}"], v, err_msg=f"{name} frame {f} {k}")
+    report = json.loads((tmp_path / "both" / "both_2.sssr.json").read_text())
+    assert sorted(report["view_layers"]) == ["A", "B"]
+    assert report["rays_traced"] == sum(r["rays_traced"] for r in report["view_layers"].values()) > 0
+    assert report["view_layers"]["A"]["stages"]["temporal"]["reason"] == "ran"  # frame 2 had its history

@@ -27,8 +27,11 @@ def blender_like_passes(h=12, w=20, seed=0, moving=True):
 
 
 def write_blender_like_exr(path, passes, camera: Camera | None = None, frame=1, extra_header=None,
-                           sizes=None):
-    """sizes: optional {pass: (h, w)} to make parts disagree (bad input tests)."""
+                           sizes=None, layers=None):
+    """sizes: optional {pass: (h, w)} to make parts disagree (bad input tests). layers: optional
+    {view layer: passes} for a scene rendering several view layers (then `passes` is ignored)."""
+    layers = layers or {LAYER: passes}
+    passes = next(iter(layers.values()))
     any_arr = next(iter(passes.values()))[1]
     h, w = any_arr.shape[:2]
     camera = camera or look_at_camera((0, -10, 2), (0, 0, 1), width=w, height=h)
@@ -38,14 +41,14 @@ def write_blender_like_exr(path, passes, camera: Camera | None = None, frame=1, 
                    "sssrGlossySplit": "emitters-world-glossy-invisible"})
     header.update(extra_header or {})
     parts = []
-    for pname, (chans, arr) in passes.items():
+    for layer, pname, (chans, arr) in ((l, n, v) for l, ps in layers.items() for n, v in ps.items()):
         ph = dict(header)
         if sizes and pname in sizes:
             arr = np.zeros((*sizes[pname], len(chans)))
             # Same display window (OpenEXR insists), smaller data window: what a broken writer makes.
             ph["displayWindow"] = (np.array([0, 0], np.int32), np.array([w - 1, h - 1], np.int32))
             ph["dataWindow"] = (np.array([0, 0], np.int32), np.array([sizes[pname][1] - 1, sizes[pname][0] - 1], np.int32))
-        ch = {f"{LAYER}.{pname}.{c}": np.ascontiguousarray(arr[..., i], np.float32) for i, c in enumerate(chans)}
-        parts.append(OpenEXR.Part(ph, ch, name=f"{LAYER}.{pname}"))
+        ch = {f"{layer}.{pname}.{c}": np.ascontiguousarray(arr[..., i], np.float32) for i, c in enumerate(chans)}
+        parts.append(OpenEXR.Part(ph, ch, name=f"{layer}.{pname}"))
     OpenEXR.File(parts).write(str(path))
     return path

@@ -77,6 +77,26 @@ def bench_chain(width=1920, height=1080, repeats=5) -> dict:
             "denoised_pixels": rep["denoised_pixels"]}
 
 
+def bench_light_denoise(width=1920, height=1080, repeats=3) -> dict | None:
+    """Open Image Denoise on the Composite's non-SSSR light (passes/light_denoise.py), per quality,
+    on the analytic frame with albedo and normal guides; None without pyoidn."""
+    from . import analytic as an
+    from core.passes import light_denoise
+    from core.pipeline import run_frame
+    if light_denoise.oidn_module() is None:
+        return None
+    f = an.demo_frame(width, height, frame_number=1)
+    f = type(f).from_arrays(depth=f.depth, normal=f.normal, roughness=f.roughness, radiance=f.radiance,
+                            camera=f.camera, glossy_color=f.glossy_color, glossy_direct=f.glossy_direct,
+                            glossy_indirect=f.glossy_indirect, environment=f.environment, frame_number=1,
+                            denoise_albedo=np.clip(f.glossy_color, 0, 1), denoise_normal=f.normal)
+    res = run_frame(f, SSSRConfig(light_denoiser="off"))
+    env = f.environment_light(1.0, 65504.0)
+    return {q: _median_ms(lambda: light_denoise.denoise_composite(f, res.layers["Reflection"], res.classification,
+                                                                   env, q), repeats)
+            for q in light_denoise.QUALITIES}
+
+
 def bench_reflective_share(width=1920, height=1080, repeats=3, shares=(0.0, 0.1, 0.5, 1.0)) -> list[dict]:
     """run_frame time when only a share of the pixels is glossy (the rest rough: no rays, no denoiser)."""
     from . import analytic as an
@@ -151,6 +171,10 @@ def main(args) -> int:
     out["chain"] = c
     print(f"whole chain (frame 3 of a camera move): {c['total_ms']:.1f} ms (bar 400); {c['rays']} rays "
           f"({c['variance_rays']} added by variance-guided tracing)")
+    od = bench_light_denoise(w, h, repeats=max(3, n // 2))
+    out["light_denoise_ms"] = od
+    print("light denoiser (OIDN on the non-SSSR light, the scene's quality; only where the scene denoises): "
+          + (", ".join(f"{q} {ms:.0f} ms" for q, ms in od.items()) if od else "pyoidn not installed"))
     rows = bench_reflective_share(w, h, repeats=max(3, n // 2))
     out["reflective_share"] = rows
     print("cost vs reflective share: " + ", ".join(f"{r['glossy_share']:.0%}: {r['total_ms']:.0f} ms ({r['rays']} rays)"

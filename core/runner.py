@@ -98,14 +98,23 @@ def available_memory() -> int | None:
         return None
 
 
-def check_memory(width: int, height: int, what: str = "frames") -> None:
-    """Refuse a resolution whose estimated peak memory exceeds what the machine has, with the numbers."""
-    need = PEAK_BYTES_PER_PIXEL * int(width) * int(height)
+def check_memory(width: int, height: int, what: str = "frames", view_layers: int = 1) -> None:
+    """Refuse a resolution whose estimated peak memory exceeds what the machine has, with the numbers
+    (each view layer holds its own frame and history)."""
+    need = PEAK_BYTES_PER_PIXEL * int(width) * int(height) * max(1, int(view_layers))
     have = available_memory()
     if have is not None and need > have:
+        layers = f" with {view_layers} view layers" if view_layers > 1 else ""
         raise SSSRResourceError(
-            f"{what} of {width}x{height} need about {need / 2**30:.1f} GiB of memory for the SSSR chain but "
+            f"{what} of {width}x{height}{layers} need about {need / 2**30:.1f} GiB of memory for the SSSR chain but "
             f"{have / 2**30:.1f} GiB are available: use a smaller resolution or free memory.")
+
+
+def view_layer_count(path) -> int:
+    """How many view layers of a pass EXR carry a Depth part (header only; at least 1)."""
+    with OpenEXR.File(str(path), header_only=True) as f:
+        names = [p.name() for p in f.parts]
+    return max(1, sum(1 for n in names if n == "Depth" or n.endswith(".Depth")))
 
 
 def plan_outputs(paths, out_dir) -> list[tuple[Path, Path]]:
@@ -144,7 +153,7 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
     out_dir = Path(out_dir)
     targets = plan_outputs(paths, out_dir)
     w, h = metas[0][2], metas[0][3]
-    check_memory(w, h, f"{metas[0][0]} and the frames")
+    check_memory(w, h, f"{metas[0][0]} and the frames", view_layer_count(metas[0][0]))
     prepare_output_dir(out_dir, OUTPUT_BYTES_PER_PIXEL * w * h * len(paths))
     with FolderLock(out_dir):
         remove_stale_temporaries(out_dir)

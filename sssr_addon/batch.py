@@ -309,7 +309,8 @@ def run(args, guard) -> int:
     w, h = expected_resolution(scene, resolution)
     check_size(w, h, "the render size" if resolution is None else f"--resolution {args.resolution}")
     runner = core_bridge.core_module("runner")
-    runner.check_memory(w, h, "frames")
+    from .scene.objects import rendered_view_layers
+    runner.check_memory(w, h, "frames", len(rendered_view_layers(scene)))
     files.prepare_output_dir(out, (PASS_BYTES_PER_PIXEL + runner.OUTPUT_BYTES_PER_PIXEL) * w * h * len(frames))
 
     settings = jobmod.JobSettings(frames=frames, out_dir=out, preset=args.preset, overrides=sets,

@@ -129,6 +129,20 @@ def test_resolution_beyond_memory_is_refused_with_the_numbers(tmp_path, monkeypa
     assert rc == 3 and "20x12" in msg and "GiB" in msg and not (tmp_path / "o").exists()
 
 
+def test_memory_check_counts_every_view_layer(tmp_path, monkeypatch, capsys):
+    """Each view layer holds its own frame and history: what fits for one layer does not for three."""
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    one = write_blender_like_exr(tmp_path / "one.exr", blender_like_passes())
+    three = write_blender_like_exr(tmp_path / "three.exr", None,
+                                   layers={n: blender_like_passes(seed=i) for i, n in enumerate("ABC")})
+    assert runner.view_layer_count(one) == 1 and runner.view_layer_count(three) == 3
+    budget = runner.PEAK_BYTES_PER_PIXEL * 20 * 12 * 2  # room for two layers' worth
+    monkeypatch.setattr(runner, "available_memory", lambda: budget)
+    assert cli.main(["run", str(one), "--out", str(tmp_path / "o1"), "--quiet"]) == 0
+    rc, msg = _main(capsys, three, "--out", tmp_path / "o3")
+    assert rc == 3 and "3 view layers" in msg and not (tmp_path / "o3").exists()
+
+
 # -- all or nothing ----------------------------------------------------------------------------
 
 def test_truncated_second_frame_writes_nothing(tmp_path):

@@ -23,7 +23,9 @@ the stage is skipped and says so.
 
 Numerics: inputs are the sanitised frame's (finite, >= 0, <= radiance_clamp). OIDN's HDR mode
 takes any non-negative float; its output is checked anyway: a non-finite or negative denoised value
-falls back to the noisy `base` at that pixel, and the count is reported.
+falls back to the noisy `base` at that pixel (the count is reported), and no denoised value exceeds
+the brightest `base` value of the frame (a denoiser redistributes light, it does not make more), so
+the Composite stays within max(base) + sssr at every pixel.
 """
 from __future__ import annotations
 
@@ -95,6 +97,7 @@ def denoise_composite(frame: Frame, reflection: np.ndarray, cls: Classification,
     bad = ~np.isfinite(out) | (out < 0.0)
     if bad.any():
         out = np.where(bad, base, out)
+    out = np.minimum(out, base.max(initial=0.0))
     comp = np.minimum(out.astype(np.float64) + sssr, _F32_MAX).astype(np.float32)
     guides = [name for name, g in (("albedo", albedo), ("normal", normal)) if g is not None]
     return comp, {"guides": guides, "fallback_pixels": int(np.count_nonzero(bad.any(axis=-1))), "quality": quality}

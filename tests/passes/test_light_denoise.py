@@ -139,3 +139,18 @@ def test_guides_are_used_and_extreme_light_stays_finite():
     assert st["ran"] and st["guides"] == ["albedo", "normal"]
     comp = res.layers["Composite"]
     assert np.isfinite(comp).all() and (comp >= 0).all() and comp.max() <= 65504.0 * 2
+
+
+def test_a_denoiser_cannot_make_light(monkeypatch):
+    """Whatever OIDN returns, the non-SSSR light stays within the frame's brightest input value."""
+    class Overshoot:
+        @staticmethod
+        def denoise(color, albedo=None, normal=None, **kw):
+            return color * 10.0 + 1.0
+    monkeypatch.setattr(light_denoise, "oidn_module", lambda: Overshoot)
+    _, f = _frames()
+    res = run_frame(f, SSSRConfig(light_denoiser="oidn"))
+    base, sssr = light_denoise.split_sssr_light(f, res.layers["Reflection"], res.classification,
+                                                f.environment_light(1.0, 65504.0))
+    comp = res.layers["Composite"]
+    assert np.all(comp <= base.max() + sssr + 1e-4) and np.isclose((comp - sssr).max(), base.max(), rtol=1e-5)

@@ -253,12 +253,22 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
         comp = res.layers["Composite"]
         finite("Composite", comp)
         assert comp.min() >= 0
-        top = f.radiance.astype(np.float64) + f.glossy_color.astype(np.float64) * refl.astype(np.float64)
-        assert np.all(comp <= top * (1 + 1e-5) + 1e-30), "Composite above Combined + GlossyColor x Reflection"
-        # sky and pixels without a usable normal keep Combined; where SSSR adds light it never darkens
-        assert np.array_equal(comp[~f.reflective], f.radiance[~f.reflective])
-        adds = f.reflective[..., None] & (refl >= gi)
-        assert np.all(comp[adds] >= f.radiance[adds] * (1 - 1e-6)), "Composite darker than Combined where light is added"
+        if res.report["stages"]["light_denoise"]["ran"]:
+            # OIDN moves the non-SSSR light between pixels (sky and diffuse ones too): every pixel
+            # within the frame's brightest such light plus what SSSR adds there, exactly that added
+            # light where nothing else is
+            from core.passes.light_denoise import split_sssr_light
+            base, sssr = split_sssr_light(f, refl, res.classification, env)
+            top = base.max(initial=0.0) + sssr.astype(np.float64)
+            assert np.all(comp[..., :3] <= top * (1 + 1e-5) + 1e-30), "Composite above max(base) + SSSR's light"
+            assert np.all(comp[..., :3] >= sssr * (1 - 1e-6)), "Composite below the light SSSR supplies"
+        else:
+            top = f.radiance.astype(np.float64) + f.glossy_color.astype(np.float64) * refl.astype(np.float64)
+            assert np.all(comp <= top * (1 + 1e-5) + 1e-30), "Composite above Combined + GlossyColor x Reflection"
+            # sky and pixels without a usable normal keep Combined; where SSSR adds light it never darkens
+            assert np.array_equal(comp[~f.reflective], f.radiance[~f.reflective])
+            adds = f.reflective[..., None] & (refl >= gi)
+            assert np.all(comp[adds] >= f.radiance[adds] * (1 - 1e-6)), "Composite darker than Combined where light is added"
     for name, a in res.layers.items():
         finite(name, a)
         assert a.shape[:2] == (h, w)

@@ -59,8 +59,14 @@ class SSSRConfig:
         "confidence (1 - smoothstep(0, thickness, distance))^2. FFX's 0.015 is for its sample's "
         "scene scale; Blender scenes are in metres, where 5 cm keeps grazing hits.")
     environment_intensity: float = _f(
-        1.0, 0.0, 1000.0, "Multiplier on the environment (world colour) used where a ray misses "
+        1.0, 0.0, 1000.0, "Multiplier on the environment (world colour or captured map) used where a ray misses "
         "or has low confidence (SDK iblFactor).")
+    environment_ray_prefilter: float = _f(
+        0.5, 0.0, 1.0,
+        "Where a traced ray falls back to a captured world map (core/passes/environment.py), its "
+        "lookup at the ray's jittered direction is prefiltered by this fraction of the pixel's GGX "
+        "alpha. The rays already sample the lobe, so 1 (FFX: mip by roughness) blurs about twice, "
+        "0 reads the raw map (a bright sun then turns into fireflies); 0.5 widens the lobe by ~12 %.")
     seed: int = _f(0, 0, 2**31 - 1, "Added to the frame number before the golden-ratio "
                    "blue-noise shift; same seed and frame give the same rays.")
     radiance_clamp: float = _f(

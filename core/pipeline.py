@@ -17,6 +17,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .passes import composite as compositing
+from .passes import environment
 from .buffers import Classification
 from .config import SSSRConfig
 from .kernels.float_codecs import f16_to_f32
@@ -97,7 +98,6 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape
-    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp)
 
     cut = camera_cut(frame, state)
     history = None if cut else state.history
@@ -155,6 +155,8 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                 timer.skip("blur", "switched off (blur_enabled=false)")
 
     t0 = time.perf_counter()
+    # the rough reflective pixels' share of the world (the sky the glossy split hides from them)
+    env = environment.mirror_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
     reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}

@@ -13,7 +13,10 @@ Sanitising rule (applied to every frame, analytic or read from disk; counts are 
 from __future__ import annotations
 
 import functools
+import json
+import os
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Optional
 
 import numpy as np
@@ -52,6 +55,10 @@ class Frame:
     glossy_direct: Optional[np.ndarray] = None
     glossy_indirect: Optional[np.ndarray] = None
     environment: np.ndarray = field(default_factory=lambda: np.zeros(3, np.float32))  # world colour
+    # (h, w, 3) float32 equirect of the world (core/passes/environment.py), sanitised; None: flat world
+    environment_map: Optional[np.ndarray] = None
+    environment_key: str = ""     # content hash of environment_map ("" = computed when needed)
+    environment_source: str = ""  # the file the map was read from
     path: str = ""
     glossy_split: str = ""
     alpha: Optional[np.ndarray] = None  # (H, W) Combined's alpha (film transparent), [0, 1]; None: opaque
@@ -103,6 +110,13 @@ class Frame:
             if bad.any():
                 report["alpha"] = {"nonfinite": int(bad.sum()), "replaced": int(bad.sum())}
             kw["alpha"] = np.clip(np.where(bad, 1.0, a), 0.0, 1.0).astype(np.float32)
+        if kw.get("environment_map") is not None:
+            from ..passes.environment import sanitize_map
+            try:
+                kw["environment_map"], bad = sanitize_map(kw["environment_map"])
+            except ValueError as e:
+                raise SSSRInputError(f"{kw.get('path') or 'frame'}: {e}.") from None
+            _count(report, "environment_map", bad, bad)
         env = np.asarray(kw.pop("environment", np.zeros(3)), np.float64).reshape(-1)[:3]
         env = np.clip(np.nan_to_num(env, nan=0.0, posinf=radiance_clamp, neginf=0.0), 0.0, radiance_clamp)
         camera.check(kw.get('path') or 'frame')
@@ -220,6 +234,7 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         motion = np.stack([vec[..., 0], -vec[..., 1]], axis=-1)
     frame_number = int(header.get("sssrFrame", header.get("Frame", 0)) or 0)
     env = header.get("sssrWorldColor", (0.0, 0.0, 0.0))
+    world = world_map_for(path)
     alpha_name = found.get("combined", {}).get("R", "")[:-1] + "A" if "combined" in found else ""
     alpha = channels[alpha_name] if alpha_name in channels else None  # Blender writes Combined as RGBA
     return Frame.from_arrays(
@@ -227,7 +242,72 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         radiance=stack("combined"), camera=camera, radiance_clamp=radiance_clamp, frame_number=frame_number,
         motion=motion, glossy_color=stack("glossy_color"), glossy_direct=stack("glossy_direct"),
         glossy_indirect=stack("glossy_indirect"), environment=np.asarray(env, np.float32), path=path,
-        glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha)
+        glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha,
+        environment_map=None if world is None else world[0], environment_key="" if world is None else world[1],
+        environment_source="" if world is None else world[2])
+
+
+# ---- the world capture the add-on writes beside a frame ----------------------------------------
+WORLD_SIDECAR_SUFFIX = ".world.json"
+_world_maps: dict = {}  # (path, mtime_ns, size) -> (texels, content hash): a static world is read once
+
+
+def world_sidecar(path) -> Path:
+    """The sidecar naming frame `path`'s world capture: frame_0001.exr -> frame_0001.world.json."""
+    p = Path(path)
+    return p.with_name(p.stem + WORLD_SIDECAR_SUFFIX)
+
+
+def read_world_sidecar(path) -> Optional[dict]:
+    """The sidecar's content ({"map": file name relative to the sidecar, ...}) or None without one."""
+    side = world_sidecar(path)
+    if not side.is_file():
+        return None
+    try:
+        data = json.loads(side.read_text())
+        if not isinstance(data, dict) or not isinstance(data.get("map"), str) or not data["map"]:
+            raise ValueError
+    except (OSError, ValueError):
+        raise SSSRInputError(f"{side} (the world capture of {path}) is unreadable; render the frame again.") from None
+    return data
+
+
+def read_world_map(map_path) -> tuple[np.ndarray, str]:
+    """(texels, content hash) of an equirect EXR (any R, G, B channels), sanitised."""
+    from ..passes.environment import content_hash, sanitize_map
+    st = os.stat(map_path)
+    key = (str(map_path), st.st_mtime_ns, st.st_size)
+    if key in _world_maps:
+        return _world_maps[key]
+    channels, _ = read_channels(map_path)
+    pick = {}
+    for name in sorted(channels):
+        c = name.rsplit(".", 1)[-1]
+        if c in "RGB" and len(c) == 1 and c not in pick:
+            pick[c] = channels[name]
+    if len(pick) < 3:
+        raise SSSRInputError(f"{map_path} (a world capture) has no R, G and B channels; render the frame again.")
+    try:
+        texels, _ = sanitize_map(np.stack([pick[c] for c in "RGB"], -1))
+    except ValueError as e:
+        raise SSSRInputError(f"{map_path}: {e}.") from None
+    value = (texels, content_hash(texels))
+    _world_maps.clear()  # one map held: frames come in order, each world state once
+    _world_maps[key] = value
+    return value
+
+
+def world_map_for(path) -> Optional[tuple[np.ndarray, str, str]]:
+    """(texels, hash, map path) of frame `path`'s world capture, or None (flat world: no sidecar)."""
+    data = read_world_sidecar(path)
+    if data is None:
+        return None
+    map_path = world_sidecar(path).parent / data["map"]
+    if not map_path.is_file():
+        raise SSSRInputError(f"{path}: its world capture {map_path} is missing; render the frame again "
+                             f"(or delete the sidecar {world_sidecar(path).name} to use the world colour).")
+    texels, key = read_world_map(map_path)
+    return texels, key, str(map_path)
 
 
 def info(path) -> dict:
@@ -251,6 +331,9 @@ def info(path) -> dict:
     except SSSRInputError as e:
         out["camera"] = None
         out["camera_error"] = str(e)
+    side = read_world_sidecar(path)
+    if side is not None:
+        out["world_map"] = dict(side, path=str(world_sidecar(path).parent / side["map"]))
     for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType"):
         if k in header:
             v = header[k]

@@ -10,7 +10,9 @@ the missing part:
 - glossy pixels (roughness < threshold): Reflection = the traced, denoised result;
 - reflective pixels rougher than the threshold: Reflection = GlossyIndirect + environment, i.e.
   Cycles keeps its indirect glossy light and the world adds what the invisible-to-glossy render
-  left out (FFX classify does the same environment fallback for non-glossy pixels);
+  left out (FFX classify does the same environment fallback for non-glossy pixels); the environment
+  is the prefiltered world along the pixel's mirror direction at its roughness
+  (core/passes/environment.py mirror_fill), or the world colour;
 - sky and pixels without a surface: Reflection = 0, Composite = Combined.
 """
 from __future__ import annotations
@@ -27,7 +29,8 @@ from ..kernels.schedule import parallel_for
 
 def reflection_layer(frame: Frame, traced: np.ndarray | None, classification: Classification | None,
                      environment: np.ndarray) -> np.ndarray:
-    """The Reflection layer over the whole frame (H, W, 3), in glossy-light units (before x Color)."""
+    """The Reflection layer over the whole frame (H, W, 3), in glossy-light units (before x Color);
+    environment: (3,) or (H, W, 3) world light of the rough pixels."""
     h, w = frame.depth.shape
     refl = np.zeros((h, w, 3), np.float32)
     rough = frame.reflective
@@ -35,7 +38,8 @@ def reflection_layer(frame: Frame, traced: np.ndarray | None, classification: Cl
         rough = rough & ~classification.glossy
     gi = frame.glossy_indirect if frame.glossy_indirect is not None else 0.0
     # float64 sum, kept within float32 (both terms may sit at a radiance_clamp near the float32 limit)
-    rough_light = np.broadcast_to(gi, (h, w, 3))[rough].astype(np.float64) + np.asarray(environment, np.float64)[None, :]
+    env = np.broadcast_to(np.asarray(environment, np.float64), (h, w, 3))[rough]
+    rough_light = np.broadcast_to(gi, (h, w, 3))[rough].astype(np.float64) + env
     refl[rough] = np.minimum(rough_light, float(np.finfo(np.float32).max)).astype(np.float32)
     if traced is not None and classification is not None:
         g = classification.glossy
@@ -81,7 +85,8 @@ class CompositeFlags(NamedTuple):
 @kernel()
 def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
     """Rows y0 .. y1 - 1 of Reflection (refl_out) and, with flags.has_comp, Composite (comp_out);
-    env: (3,) float64 world light for reflective pixels rougher than the threshold."""
+    env: (H, W, 3) float32 world light of reflective pixels rougher than the threshold
+    (environment.mirror_fill)."""
     w = inp.reflective.shape[1]
     for y in range(y0, y1):
         for x in range(w):
@@ -92,7 +97,7 @@ def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
                 if g:
                     r = inp.traced[y, x, c] if flags.has_traced else 0.0
                 elif refl_px:
-                    r = min(float(gi) + env[c], _F32_MAX)  # float64 sum kept within float32
+                    r = min(float(gi) + float(env[y, x, c]), _F32_MAX)  # float64 sum kept within float32
                 else:
                     r = 0.0
                 refl_out[y, x, c] = r
@@ -118,7 +123,10 @@ def reflection_and_composite(frame: Frame, traced: np.ndarray | None, classifica
                           frame.glossy_indirect if frame.glossy_indirect is not None else dummy,
                           frame.reflective, classification.glossy, traced if traced is not None else dummy)
     flags = CompositeFlags(traced is not None, frame.glossy_indirect is not None, has_comp)
-    parallel_for(_composite_kernel, h, inp, flags, np.asarray(environment, np.float64).reshape(3), refl, comp)
+    env = np.asarray(environment, np.float32)
+    if env.shape != (h, w, 3):
+        env = np.ascontiguousarray(np.broadcast_to(env.reshape(-1)[:3] if env.size == 3 else env, (h, w, 3)))
+    parallel_for(_composite_kernel, h, inp, flags, env, refl, comp)
     if not has_comp:
         return refl, *composite(frame, refl)
     return refl, comp, "ran"

@@ -28,6 +28,9 @@ Deviations from the SDK, each for robustness on arbitrary frames:
 - Ray length (world units) uses the stop point with its depth clamped to the clip end (misses that
   reached the sky plane would otherwise report 1e10).
 - environment * environment_intensity is clamped to cfg.radiance_clamp (float32/half stay finite).
+- The environment (core/passes/environment.py: the prefiltered world map, or the world colour) is
+  read at the ray's jittered direction with a prefilter of cfg.environment_ray_prefilter x the
+  ray's alpha (FFX: the full roughness, which blurs the lobe twice).
 
 Outputs (core/buffers.py TraceResult): radiance = lerp(environment, hit texel, confidence) on traced
 pixels and their quad copies, 0 elsewhere; ray_length likewise (0 untraced); hit_pixel = continuous
@@ -52,6 +55,7 @@ from ..kernels.jit import helper, inlined, kernel
 from ..kernels.schedule import balanced_block_starts, balanced_order, parallel_for
 from .blue_noise import blue_noise_for_frame
 from .depth_pyramid import MAX_TRAVERSAL_MIP, DepthPyramid
+from .environment import for_frame as environment_for_frame, ray_sample
 from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
@@ -127,10 +131,10 @@ class TraceOut(NamedTuple):
 
 
 @helper()
-def environment_radiance(env, dx, dy, dz):
-    """World light along world direction d. Constant world colour for now (the one place an
-    equirectangular lookup slots in)."""
-    return env[0], env[1], env[2]
+def environment_radiance(env, dx, dy, dz, alpha):
+    """World light along world direction d for a ray of GGX alpha (environment.ray_sample: the
+    prefiltered world map, or the world colour)."""
+    return ray_sample(env, dx, dy, dz, alpha)
 
 
 @helper()
@@ -291,7 +295,8 @@ def _setup_scatter(k0, m, G, env, out):
         out.d[k, 0] = G[_G_DX * _C + j]
         out.d[k, 1] = G[_G_DY * _C + j]
         out.d[k, 2] = G[_G_DZ * _C + j]
-        er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j])
+        er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j],
+                                          G[_G_A * _C + j])
         out.env[k, 0] = er
         out.env[k, 1] = eg
         out.env[k, 2] = eb
@@ -303,7 +308,7 @@ def _ray_setup_kernel(c0, c1, rays, hiz, view, surf, noise, env, par, out):
     order): per ray the screen-space origin and direction (px, py, zm), start mip, and the
     environment light along the sampled reflection (needed only on a miss, but its direction is
     known only here), into RaySetup out. hiz: HiZ; view: View; surf: Surface; noise: (128, 128, 2)
-    disk table (vndf.disk_table); env: (3,) float64 world light; par: TraceParams."""
+    disk table (vndf.disk_table); env: environment.EnvironmentMap; par: TraceParams."""
     n = rays.shape[0]
     G = np.empty(_SETUP_ROWS * _C)
     for c in range(c0, c1):
@@ -682,8 +687,8 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     out_conf = np.empty((h, w), np.float32)
     out_hit = np.empty((h, w, 2), np.float32)
     parallel_for(_clear, h, out_rad, out_len, out_conf, out_hit)
-    # clamped like the input radiance so the result stays finite in float32/half (intensity up to 1000)
-    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp).astype(np.float64)
+    # lookups are clamped like the input radiance so the result stays finite in float32/half
+    env = environment_for_frame(frame, cfg)
     max_mip = min(MAX_TRAVERSAL_MIP, pyramid.levels - 1)
     hiz = HiZ(pyramid.data, pyramid.offsets, int(pyramid.row_stride), float(pyramid.stack_rows), int(pyramid.levels),
               bool(pyramid.orthographic), float(pyramid.sky_test_zm))

@@ -20,7 +20,7 @@ from .errors import RenderSetupError
 from .materials import MaterialInfo, analyse_material
 from .motion import camera_state, deform_reason, differs, matrix_values
 from .objects import RENDERABLE_TYPES, render_view_layer, rendered_objects
-from .world import sky_fraction, world_color, world_color_textured
+from .world import sky_fraction, world_color, world_is_flat
 
 # Same default and strict test (r < threshold) as core.config.SSSRConfig.roughness_threshold;
 # the batch passes the core's value, this only serves callers that give none.
@@ -175,9 +175,8 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
         world_used = True
         world_reason = (f"glossy materials exist: rays that leave the screen fall back to the world "
                         f"colour; camera sees the sky in ~{100 * (visible or 0):.0f}% of sample rays")
-        if world_color_textured(world):
-            warnings.append("The world Background colour is textured; the environment fallback uses "
-                            "its unlinked colour value as an approximation.")
+        if not world_is_flat(world):
+            world_reason += "; the world is not one colour, so it is captured as an equirect map"
 
     engine = scene.render.engine
     engine_note = ("Cycles" if engine == "CYCLES" else

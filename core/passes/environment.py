@@ -14,9 +14,9 @@ Prefilter (Karis 2013, "Real Shading in Unreal Engine 4", split-sum environment 
 filtered importance sampling, Krivanek and Colbert 2008, GPU Gems 3 ch. 20): LEVELS roughness
 levels, level k at perceptual roughness k / (LEVELS - 1) and resolution (w >> k, h >> k) (at least
 32 x 16, at most the map's own). Level 0 is the map itself. Level k > 0 at direction N averages
-PREFILTER_SAMPLES GGX samples L (Hammersley points, half vectors from the GGX distribution of
+PREFILTER_SAMPLES x 2^(k-1) GGX samples L (Hammersley points, half vectors from the GGX distribution of
 alpha = roughness^2), weight N.L, each fetched from a mip of the source whose texel solid angle
-matches the sample's share of the lobe (0.5 log2(omega_sample / omega_texel) + 1), so a one-texel
+matches the sample's share of the lobe (0.5 log2(omega_sample / omega_texel)), so a one-texel
 sun is integrated, not hit or missed. The source mips are area averages weighted by the solid
 angle of the equirect rows (sin theta).
 
@@ -48,7 +48,7 @@ from ..kernels.jit import helper, kernel
 from ..kernels.schedule import parallel_for
 
 LEVELS = 6                 # roughness levels 0, 0.2, ..., 1.0
-PREFILTER_SAMPLES = 128    # GGX samples per prefiltered texel
+PREFILTER_SAMPLES = 128    # GGX samples per texel of level 1, doubling per level (level k: 128 2^(k-1))
 MIN_LEVEL_SIZE = (32, 16)  # smallest (w, h) of a prefiltered level (or the map's own size)
 TEXEL_MAX = 1.0e30         # sanitised texels stay below this: float64 sums of a map never overflow
 CACHE_VERSION = 1          # part of the disk cache key: bump when the prefilter changes
@@ -314,7 +314,7 @@ def _prefilter_texel(src, alpha, nx, ny, nz, samples, texel_omega):
         den = (a2 - 1.0) * cos_h * cos_h + 1.0
         pdf = a2 / (math.pi * den * den) * 0.25  # D(h) N.H / (4 V.H) with N = V
         omega = 1.0 / (samples * max(pdf, 1e-30))
-        lod = 0.5 * math.log2(max(omega / texel_omega, 1e-30)) + 1.0
+        lod = 0.5 * math.log2(max(omega / texel_omega, 1e-30))
         r, g, b = _source_fetch(src, lod, lx, ly, lz)
         acc_r += r * n_dot_l
         acc_g += g * n_dot_l
@@ -354,7 +354,8 @@ def prefilter_levels(texels: np.ndarray, samples: int = PREFILTER_SAMPLES) -> li
         lw, lh = level_size(w, h, k)
         out = np.empty((lh, lw, 3), np.float32)
         alpha = level_roughness(k) ** 2
-        parallel_for(_prefilter_rows, lh, src, float(alpha), int(samples), float(texel_omega), out)
+        n = int(samples) << min(k - 1, 4)  # wider lobes on smaller levels: same cost per level
+        parallel_for(_prefilter_rows, lh, src, float(alpha), n, float(texel_omega), out)
         levels.append(out)
     return levels
 

@@ -67,6 +67,11 @@ class SSSRConfig:
         "lookup at the ray's jittered direction is prefiltered by this fraction of the pixel's GGX "
         "alpha. The rays already sample the lobe, so 1 (FFX: mip by roughness) blurs about twice, "
         "0 reads the raw map (a bright sun then turns into fireflies); 0.5 widens the lobe by ~12 %.")
+    environment_mirror_fallback: bool = _f(
+        False, False, True,
+        "Where a traced ray falls back to a captured world map: read it along the pixel's mirror "
+        "direction, prefiltered by the whole GGX lobe (the lobe's expected light, no sampling noise "
+        "from a bright sun), instead of at the ray's jittered direction (FFX).")
     seed: int = _f(0, 0, 2**31 - 1, "Added to the frame number before the golden-ratio "
                    "blue-noise shift; same seed and frame give the same rays.")
     radiance_clamp: float = _f(

@@ -12,11 +12,13 @@ v = acos(z) / pi; texel centres at ((col + 0.5) / w, (row + 0.5) / h).
 
 Prefilter (Karis 2013, "Real Shading in Unreal Engine 4", split-sum environment prefilter, N = V = R;
 filtered importance sampling, Krivanek and Colbert 2008, GPU Gems 3 ch. 20): LEVELS roughness
-levels, level k at perceptual roughness k / (LEVELS - 1) and resolution (w >> k, h >> k) (at least
-32 x 16, at most the map's own). Level 0 is the map itself. Level k > 0 at direction N averages
-PREFILTER_SAMPLES x 2^(k-1) GGX samples L (Hammersley points, half vectors from the GGX distribution of
-alpha = roughness^2), weight N.L, each fetched from a mip of the source whose texel solid angle
-matches the sample's share of the lobe (0.5 log2(omega_sample / omega_texel)), so a one-texel
+levels, level k at perceptual roughness k / (LEVELS - 1) and resolution (w >> (k + 1), h >> (k + 1))
+(at least 32 x 16, at most the map's own; level 1's lobe, alpha 0.04, spans about 3 of its
+texels). Level 0 is the map itself. Level k > 0 at direction N averages max(PREFILTER_SAMPLES x
+2^(k-1), SAMPLE_BUDGET / its texel count) (at most MAX_SAMPLES) GGX samples L (Hammersley points,
+half vectors from the GGX distribution of alpha = roughness^2), weight N.L, each fetched from a mip
+of the source whose texel solid angle matches the sample's share of the lobe
+(0.5 log2(omega_sample / omega_texel)), so a one-texel
 sun is integrated, not hit or missed. The source mips are area averages weighted by the solid
 angle of the equirect rows (sin theta).
 
@@ -48,7 +50,9 @@ from ..kernels.jit import helper, kernel
 from ..kernels.schedule import parallel_for
 
 LEVELS = 6                 # roughness levels 0, 0.2, ..., 1.0
-PREFILTER_SAMPLES = 128    # GGX samples per texel of level 1, doubling per level (level k: 128 2^(k-1))
+PREFILTER_SAMPLES = 64     # GGX samples per texel of level 1, doubling per level (level k: 64 2^(k-1)) ...
+SAMPLE_BUDGET = 1 << 20    # ... or this many per level over its texels, up to MAX_SAMPLES per texel
+MAX_SAMPLES = 4096
 MIN_LEVEL_SIZE = (32, 16)  # smallest (w, h) of a prefiltered level (or the map's own size)
 TEXEL_MAX = 1.0e30         # sanitised texels stay below this: float64 sums of a map never overflow
 CACHE_VERSION = 1          # part of the disk cache key: bump when the prefilter changes
@@ -66,6 +70,7 @@ class EnvironmentMap(NamedTuple):
     clamp: float         # lookups are clamped to [0, clamp] (radiance_clamp)
     ray_prefilter: float  # fraction of a ray's GGX alpha its lookup is prefiltered by
     constant: bool       # one colour: lookups return data[0:3] x scale
+    mirror_fallback: bool  # rays fall back along the mirror direction (ray_sample)
 
 
 # ---- direction <-> equirect --------------------------------------------------------------------
@@ -165,10 +170,31 @@ def sample(env, dx, dy, dz, roughness):
 
 
 @helper()
-def ray_sample(env, dx, dy, dz, alpha):
-    """The lookup of one traced ray of GGX `alpha` at its jittered direction d: prefiltered by
-    env.ray_prefilter x alpha (the ray already samples the lobe; module doc of intersect.py)."""
-    return sample(env, dx, dy, dz, math.sqrt(max(alpha, 0.0) * env.ray_prefilter))
+def mirror_direction(view, ortho, px, py, nx, ny, nz):
+    """World mirror direction of the view ray through continuous pixel (px, py) about world normal
+    n (unit). view: any tuple with proj (view -> clip), c2w (camera -> world 3x3), width, height."""
+    if ortho:
+        vx, vy, vz = 0.0, 0.0, -1.0
+    else:
+        vx, vy, vz = unproject_point(view.proj, px, py, 1.0, view.width, view.height)
+    dx, dy, dz = rotate3(view.c2w, vx, vy, vz)
+    dn = dx * nx + dy * ny + dz * nz
+    return dx - 2.0 * dn * nx, dy - 2.0 * dn * ny, dz - 2.0 * dn * nz
+
+
+@helper()
+def ray_sample(env, view, ortho, px, py, nx, ny, nz, lx, ly, lz, alpha):
+    """The environment light one traced ray of GGX `alpha` falls back to. With env.mirror_fallback
+    (``mirror``): the map prefiltered by the whole lobe along the pixel's (px, py, world normal n)
+    mirror direction, the lobe's expected light without sampling noise. Otherwise (FFX): at the
+    ray's jittered world direction l, prefiltered by env.ray_prefilter x alpha (the ray already
+    samples the lobe)."""
+    if env.constant:
+        return sample(env, lx, ly, lz, 0.0)
+    if env.mirror_fallback:
+        rx, ry, rz = mirror_direction(view, ortho, px, py, nx, ny, nz)
+        return sample(env, rx, ry, rz, math.sqrt(max(alpha, 0.0)))
+    return sample(env, lx, ly, lz, math.sqrt(max(alpha, 0.0) * env.ray_prefilter))
 
 
 @kernel()
@@ -233,7 +259,8 @@ def _pole_values(img: np.ndarray) -> np.ndarray:
     return np.stack([img[0].astype(np.float64).mean(0), img[-1].astype(np.float64).mean(0)]).astype(np.float32)
 
 
-def pack(levels: list, scale=1.0, clamp=3.0e38, ray_prefilter=1.0, constant=False) -> EnvironmentMap:
+def pack(levels: list, scale=1.0, clamp=3.0e38, ray_prefilter=1.0, constant=False,
+         mirror_fallback=False) -> EnvironmentMap:
     """Levels ((h_k, w_k, 3) arrays, roughness k / (len - 1)) as the kernels read them."""
     sizes = [lv.shape[0] * lv.shape[1] * 3 for lv in levels]
     offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
@@ -241,7 +268,7 @@ def pack(levels: list, scale=1.0, clamp=3.0e38, ray_prefilter=1.0, constant=Fals
     return EnvironmentMap(data, offs, np.array([lv.shape[1] for lv in levels], np.int64),
                           np.array([lv.shape[0] for lv in levels], np.int64),
                           np.stack([_pole_values(lv) for lv in levels]), float(scale), float(clamp),
-                          float(ray_prefilter), bool(constant))
+                          float(ray_prefilter), bool(constant), bool(mirror_fallback))
 
 
 def level_roughness(k: int) -> float:
@@ -250,18 +277,7 @@ def level_roughness(k: int) -> float:
 
 def level_size(w: int, h: int, k: int) -> tuple[int, int]:
     """(w, h) of prefiltered level k of a w x h map (module doc)."""
-    return max(min(w, MIN_LEVEL_SIZE[0]), w >> k), max(min(h, MIN_LEVEL_SIZE[1]), h >> k)
-
-
-@helper()
-def _hammersley(i, n):
-    bits = i
-    bits = ((bits << 16) | (bits >> 16)) & 0xFFFFFFFF
-    bits = ((bits & 0x55555555) << 1) | ((bits & 0xAAAAAAAA) >> 1)
-    bits = ((bits & 0x33333333) << 2) | ((bits & 0xCCCCCCCC) >> 2)
-    bits = ((bits & 0x0F0F0F0F) << 4) | ((bits & 0xF0F0F0F0) >> 4)
-    bits = ((bits & 0x00FF00FF) << 8) | ((bits & 0xFF00FF00) >> 8)
-    return (i + 0.5) / n, bits * 2.3283064365386963e-10
+    return max(min(w, MIN_LEVEL_SIZE[0]), w >> (k + 1)), max(min(h, MIN_LEVEL_SIZE[1]), h >> (k + 1))
 
 
 @helper()
@@ -281,61 +297,70 @@ def _source_fetch(src, lod, dx, dy, dz):
     return r, g, b
 
 
+def _hammersley(n: int) -> tuple[np.ndarray, np.ndarray]:
+    i = np.arange(n, dtype=np.uint32)
+    bits = (i << 16) | (i >> 16)
+    bits = ((bits & 0x55555555) << 1) | ((bits & 0xAAAAAAAA) >> 1)
+    bits = ((bits & 0x33333333) << 2) | ((bits & 0xCCCCCCCC) >> 2)
+    bits = ((bits & 0x0F0F0F0F) << 4) | ((bits & 0xF0F0F0F0) >> 4)
+    bits = ((bits & 0x00FF00FF) << 8) | ((bits & 0xFF00FF00) >> 8)
+    return (np.arange(n) + 0.5) / n, bits.astype(np.float64) * 2.0 ** -32
+
+
+def sample_table(alpha: float, n: int, texel_omega: float) -> np.ndarray:
+    """(m, 5) float64 per GGX sample with N.L > 0, the same for every texel: the half vector in the
+    texel's tangent frame (hx, hy, hz = N.H), the source mip (0.5 log2(omega_sample / texel_omega),
+    omega_sample = 1 / (n pdf), pdf = D(h) / 4 with N = V) and the weight N.L = 2 hz^2 - 1."""
+    e1, e2 = _hammersley(n)
+    a2 = alpha * alpha
+    cos_h = np.sqrt((1.0 - e1) / (1.0 + (a2 - 1.0) * e1))
+    sin_h = np.sqrt(np.maximum(0.0, 1.0 - cos_h * cos_h))
+    den = (a2 - 1.0) * cos_h * cos_h + 1.0
+    pdf = a2 / (np.pi * den * den) * 0.25
+    lod = 0.5 * np.log2(np.maximum(1.0 / (n * np.maximum(pdf, 1e-30)) / texel_omega, 1e-30))
+    table = np.stack([sin_h * np.cos(2 * np.pi * e2), sin_h * np.sin(2 * np.pi * e2), cos_h, lod,
+                      2.0 * cos_h * cos_h - 1.0], -1)
+    return np.ascontiguousarray(table[table[:, 4] > 0.0])
+
+
 @helper()
-def _prefilter_texel(src, alpha, nx, ny, nz, samples, texel_omega):
-    """GGX-prefiltered radiance around unit direction n (N = V = R), module doc."""
-    # tangent frame around n
-    if abs(nz) < 0.999:
+def _prefilter_texel(src, table, nx, ny, nz):
+    """GGX-prefiltered radiance around unit direction n (N = V = R) from the sample table (module doc)."""
+    if abs(nz) < 0.999:  # tangent frame around n
         tx, ty, tz = -ny, nx, 0.0
     else:
         tx, ty, tz = 0.0, -nz, ny
     tl = math.sqrt(tx * tx + ty * ty + tz * tz)
     tx, ty, tz = tx / tl, ty / tl, tz / tl
     bx, by, bz = ny * tz - nz * ty, nz * tx - nx * tz, nx * ty - ny * tx
-    a2 = alpha * alpha
     acc_r = acc_g = acc_b = 0.0
     wsum = 0.0
-    for i in range(samples):
-        e1, e2 = _hammersley(i, samples)
-        cos_h = math.sqrt((1.0 - e1) / (1.0 + (a2 - 1.0) * e1))
-        sin_h = math.sqrt(max(0.0, 1.0 - cos_h * cos_h))
-        phi = 2.0 * math.pi * e2
-        hx = sin_h * math.cos(phi)
-        hy = sin_h * math.sin(phi)
-        wx = tx * hx + bx * hy + nx * cos_h
-        wy = ty * hx + by * hy + ny * cos_h
-        wz = tz * hx + bz * hy + nz * cos_h
-        n_dot_l = 2.0 * cos_h * cos_h - 1.0
-        if n_dot_l <= 0.0:
-            continue
-        lx = 2.0 * cos_h * wx - nx
-        ly = 2.0 * cos_h * wy - ny
-        lz = 2.0 * cos_h * wz - nz
-        den = (a2 - 1.0) * cos_h * cos_h + 1.0
-        pdf = a2 / (math.pi * den * den) * 0.25  # D(h) N.H / (4 V.H) with N = V
-        omega = 1.0 / (samples * max(pdf, 1e-30))
-        lod = 0.5 * math.log2(max(omega / texel_omega, 1e-30))
-        r, g, b = _source_fetch(src, lod, lx, ly, lz)
-        acc_r += r * n_dot_l
-        acc_g += g * n_dot_l
-        acc_b += b * n_dot_l
-        wsum += n_dot_l
+    for i in range(table.shape[0]):
+        hx, hy, hz = table[i, 0], table[i, 1], table[i, 2]
+        wx = tx * hx + bx * hy + nx * hz
+        wy = ty * hx + by * hy + ny * hz
+        wz = tz * hx + bz * hy + nz * hz
+        r, g, b = _source_fetch(src, table[i, 3], 2.0 * hz * wx - nx, 2.0 * hz * wy - ny, 2.0 * hz * wz - nz)
+        wt = table[i, 4]
+        acc_r += r * wt
+        acc_g += g * wt
+        acc_b += b * wt
+        wsum += wt
     inv = 1.0 / wsum if wsum > 0.0 else 0.0
     return acc_r * inv, acc_g * inv, acc_b * inv
 
 
 @kernel()
-def _prefilter_rows(y0, y1, src, alpha, samples, texel_omega, out):
+def _prefilter_rows(y0, y1, src, table, out):
     """Rows y0 .. y1 - 1 of one prefiltered level out ((h, w, 3) float32) from the source mip chain
-    src (EnvironmentMap), GGX alpha, `samples` samples per texel, texel_omega: the solid angle of a
-    source texel at the equator (sr)."""
+    src (EnvironmentMap) with the level's GGX sample table (sample_table)."""
     h, w = out.shape[0], out.shape[1]
     for y in range(y0, y1):
         theta = (y + 0.5) / h * math.pi
         st, ct = math.sin(theta), math.cos(theta)
         for x in range(w):
             phi = (0.5 - (x + 0.5) / w) * 2.0 * math.pi
-            r, g, b = _prefilter_texel(src, alpha, st * math.cos(phi), st * math.sin(phi), ct, samples, texel_omega)
+            r, g, b = _prefilter_texel(src, table, st * math.cos(phi), st * math.sin(phi), ct)
             out[y, x, 0] = r
             out[y, x, 1] = g
             out[y, x, 2] = b
@@ -353,9 +378,9 @@ def prefilter_levels(texels: np.ndarray, samples: int = PREFILTER_SAMPLES) -> li
     for k in range(1, LEVELS):
         lw, lh = level_size(w, h, k)
         out = np.empty((lh, lw, 3), np.float32)
-        alpha = level_roughness(k) ** 2
-        n = int(samples) << min(k - 1, 4)  # wider lobes on smaller levels: same cost per level
-        parallel_for(_prefilter_rows, lh, src, float(alpha), n, float(texel_omega), out)
+        # wider lobes on smaller levels; small levels get more samples for the same cost
+        n = max(int(samples) << min(k - 1, 4), min(MAX_SAMPLES, SAMPLE_BUDGET // (lw * lh)))
+        parallel_for(_prefilter_rows, lh, src, sample_table(level_roughness(k) ** 2, n, texel_omega), out)
         levels.append(out)
     return levels
 
@@ -436,7 +461,7 @@ def for_frame(frame, cfg) -> EnvironmentMap:
     if getattr(frame, "environment_map", None) is None:
         return constant(frame.environment, scale, clamp)
     levels, _ = prefiltered(frame.environment_map, getattr(frame, "environment_key", None) or None)
-    return pack(levels, scale, clamp, float(cfg.environment_ray_prefilter), False)
+    return pack(levels, scale, clamp, float(cfg.environment_ray_prefilter), False, bool(cfg.environment_mirror_fallback))
 
 
 # ---- the fill of reflective pixels the trace does not cover -------------------------------------
@@ -447,6 +472,8 @@ class FillInputs(NamedTuple):
     mask: np.ndarray       # (H, W) bool: pixels to fill
     proj: np.ndarray       # (4, 4) float64 view -> clip
     c2w: np.ndarray        # (3, 3) float64 camera -> world rotation
+    width: float
+    height: float
     ortho: bool
 
 
@@ -463,14 +490,9 @@ def _fill_rows(y0, y1, inp, env, out):
                 out[y, x, 1] = 0.0
                 out[y, x, 2] = 0.0
                 continue
-            if inp.ortho:
-                vx, vy, vz = 0.0, 0.0, -1.0
-            else:
-                vx, vy, vz = unproject_point(inp.proj, x + 0.5, y + 0.5, 1.0, float(w), float(h))
-            dx, dy, dz = rotate3(inp.c2w, vx, vy, vz)
-            nx, ny, nz = inp.normal[y, x, 0], inp.normal[y, x, 1], inp.normal[y, x, 2]
-            dn = dx * nx + dy * ny + dz * nz
-            r, g, b = sample(env, dx - 2.0 * dn * nx, dy - 2.0 * dn * ny, dz - 2.0 * dn * nz, inp.roughness[y, x])
+            rx, ry, rz = mirror_direction(inp, inp.ortho, x + 0.5, y + 0.5, inp.normal[y, x, 0], inp.normal[y, x, 1],
+                                          inp.normal[y, x, 2])
+            r, g, b = sample(env, rx, ry, rz, inp.roughness[y, x])
             out[y, x, 0] = r
             out[y, x, 1] = g
             out[y, x, 2] = b
@@ -485,6 +507,7 @@ def mirror_fill(frame, env: EnvironmentMap, mask: np.ndarray) -> np.ndarray:
     cam = frame.camera
     inp = FillInputs(frame.normal, frame.roughness, np.ascontiguousarray(mask, np.bool_),
                      np.ascontiguousarray(cam.projection, np.float64),
-                     np.ascontiguousarray(cam.camera_to_world[:3, :3], np.float64), bool(cam.is_orthographic))
+                     np.ascontiguousarray(cam.camera_to_world[:3, :3], np.float64), float(w), float(h),
+                     bool(cam.is_orthographic))
     parallel_for(_fill_rows, h, inp, env, out)
     return out

@@ -28,9 +28,10 @@ Deviations from the SDK, each for robustness on arbitrary frames:
 - Ray length (world units) uses the stop point with its depth clamped to the clip end (misses that
   reached the sky plane would otherwise report 1e10).
 - environment * environment_intensity is clamped to cfg.radiance_clamp (float32/half stay finite).
-- The environment (core/passes/environment.py: the prefiltered world map, or the world colour) is
-  read at the ray's jittered direction with a prefilter of cfg.environment_ray_prefilter x the
-  ray's alpha (FFX: the full roughness, which blurs the lobe twice).
+- The environment (core/passes/environment.py ray_sample: the prefiltered world map, or the world
+  colour) is read at the ray's jittered direction with a prefilter of cfg.environment_ray_prefilter
+  x the ray's alpha (FFX: the full roughness, which blurs the lobe twice), or with
+  cfg.environment_mirror_fallback along the pixel's mirror direction prefiltered by the whole lobe.
 
 Outputs (core/buffers.py TraceResult): radiance = lerp(environment, hit texel, confidence) on traced
 pixels and their quad copies, 0 elsewhere; ray_length likewise (0 untraced); hit_pixel = continuous
@@ -130,11 +131,6 @@ class TraceOut(NamedTuple):
     rayhit: np.ndarray  # (N, 3) float32 raw traversal end
 
 
-@helper()
-def environment_radiance(env, dx, dy, dz, alpha):
-    """World light along world direction d for a ray of GGX alpha (environment.ray_sample: the
-    prefiltered world map, or the world colour)."""
-    return ray_sample(env, dx, dy, dz, alpha)
 
 
 @helper()
@@ -285,8 +281,8 @@ def _setup_compute(m, view, ortho, G):
 
 
 @inlined()
-def _setup_scatter(k0, m, G, env, out):
-    """The chunk's origins, directions and environment light into RaySetup out."""
+def _setup_scatter(k0, m, G, env, view, ortho, out):
+    """The chunk's origins, directions and environment light (environment.ray_sample) into RaySetup out."""
     for j in range(m):
         k = k0 + j
         out.o[k, 0] = G[_G_OX * _C + j]
@@ -295,8 +291,9 @@ def _setup_scatter(k0, m, G, env, out):
         out.d[k, 0] = G[_G_DX * _C + j]
         out.d[k, 1] = G[_G_DY * _C + j]
         out.d[k, 2] = G[_G_DZ * _C + j]
-        er, eg, eb = environment_radiance(env, G[_G_GX * _C + j], G[_G_GY * _C + j], G[_G_GZ * _C + j],
-                                          G[_G_A * _C + j])
+        er, eg, eb = ray_sample(env, view, ortho, G[_G_OX * _C + j], G[_G_OY * _C + j], G[_G_NX * _C + j],
+                                G[_G_NY * _C + j], G[_G_NZ * _C + j], G[_G_GX * _C + j], G[_G_GY * _C + j],
+                                G[_G_GZ * _C + j], G[_G_A * _C + j])
         out.env[k, 0] = er
         out.env[k, 1] = eg
         out.env[k, 2] = eb
@@ -316,7 +313,7 @@ def _ray_setup_kernel(c0, c1, rays, hiz, view, surf, noise, env, par, out):
         m = min(n, k0 + _C) - k0
         _setup_gather(rays, k0, m, hiz, surf, noise, par, G, out.md)
         _setup_compute(m, view, hiz.ortho, G)
-        _setup_scatter(k0, m, G, env, out)
+        _setup_scatter(k0, m, G, env, view, hiz.ortho, out)
 
 
 # The traversal's lanes (struct of arrays: row r of the flat lane state S is S[r * LANES + lane]).

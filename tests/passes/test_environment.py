@@ -198,6 +198,23 @@ def test_mirror_floor_reflects_the_map_along_its_mirror_directions():
     assert np.allclose(flat[hit], 0.3)
 
 
+def test_mirror_fallback_reads_the_whole_lobe_along_the_mirror_direction():
+    """environment_mirror_fallback: a glossy ray that misses returns the map prefiltered at the
+    pixel's roughness along its mirror direction (no jitter: every pixel its own ray, no denoiser)."""
+    from core.pipeline import run_frame
+    img = smooth_map(32, 64, seed=9)
+    f, mirror, hit = floor_frame(roughness=0.3, env_map=img)
+    cfg = SSSRConfig().with_overrides(environment_mirror_fallback=True, samples_per_quad=4, spatial_enabled=False,
+                                      temporal_enabled=False, blur_enabled=False)
+    res = run_frame(f, cfg)
+    ok = hit & (res.layers["Confidence"] == 0)
+    assert ok.sum() > 0.9 * hit.sum()
+    env = pack(prefilter_levels(sanitize_map(img)[0]), 1.0, 65504.0)
+    assert np.allclose(res.layers["Reflection"][ok], lookup(env, mirror[ok], 0.3), rtol=1e-4, atol=1e-5)
+    jittered = run_frame(f, cfg.with_overrides(environment_mirror_fallback=False)).layers["Reflection"]
+    assert not np.allclose(jittered[ok], res.layers["Reflection"][ok], rtol=1e-3)
+
+
 def test_rough_pixels_get_the_prefiltered_map_along_their_mirror_direction():
     from core.pipeline import run_frame
     img = smooth_map(32, 64, seed=8)

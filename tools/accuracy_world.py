@@ -116,11 +116,24 @@ def run_core(paths, with_map: bool, cfg):
     return frames[-1], results[-1]
 
 
+def _tonemap(x):
+    x = np.maximum(np.asarray(x, np.float64), 0.0)
+    return x / (1.0 + x)
+
+
 def errors(refl, ref, mask) -> dict:
+    """RMSE, PSNR (peak = the reference's maximum: the sun's highlight), PSNR of x / (1 + x) (peak
+    1: every pixel counts, not only the sun's) and the mean absolute error over mask."""
     from tools import metrics
     return {"rmse": metrics.rmse(refl, ref, mask), "psnr_db": metrics.psnr(refl, ref, mask),
+            "psnr_tonemapped_db": metrics.psnr(_tonemap(refl), _tonemap(ref), mask, peak=1.0),
             "mean_abs": float(np.abs(np.asarray(refl, np.float64) - ref)[mask].mean()),
             "pixels": int(mask.sum())}
+
+
+VARIANTS = [("jittered, prefilter 0.25 x alpha", {"environment_ray_prefilter": 0.25}),
+            ("jittered, prefilter 1 x alpha (FFX)", {"environment_ray_prefilter": 1.0}),
+            ("mirror direction, whole lobe", {"environment_mirror_fallback": True})]
 
 
 def prefilter_seconds(capture_path) -> dict:
@@ -176,6 +189,15 @@ def sheet(ref, before, after, mask, path):
     write_png(path, img)
 
 
+def _row(name, e) -> str:
+    return (f"| {name} | {e['rmse']:.4f} | {e['psnr_db']:.2f} | {e['psnr_tonemapped_db']:.2f} | "
+            f"{e['mean_abs']:.4f} |")
+
+
+def _sets(over) -> str:
+    return " ".join(f"--set {k}={str(v).lower()}" for k, v in over.items())
+
+
 def write_page(res: dict, out_dir: Path, image_name: str):
     b, a = res["before"], res["after"]
     c = res["cost"]
@@ -196,10 +218,22 @@ def write_page(res: dict, out_dir: Path, image_name: str):
         "",
         f"## Reflection vs Cycles, all {a['pixels']} glossy pixels",
         "",
-        "| fallback | RMSE | PSNR (dB, peak = reference max) | mean abs error |",
-        "|---|---|---|---|",
-        f"| world colour (before) | {b['rmse']:.4f} | {b['psnr_db']:.2f} | {b['mean_abs']:.4f} |",
-        f"| captured world, prefiltered (after) | {a['rmse']:.4f} | {a['psnr_db']:.2f} | {a['mean_abs']:.4f} |",
+        "| fallback | RMSE | PSNR (dB, peak = reference max) | PSNR of x/(1+x) (dB) | mean abs error |",
+        "|---|---|---|---|---|",
+        _row("world colour (before)", b),
+        _row("captured world, prefiltered (after; default: jittered, prefilter 0.5 x alpha)", a),
+        *[_row(f"after, {v['name']} (`{_sets(v['overrides'])}`)", v) for v in res["variants"]],
+        "",
+        f"The {res['after_mirror']['pixels']} mirror pixels alone: RMSE {res['before_mirror']['rmse']:.4f} before, "
+        f"{res['after_mirror']['rmse']:.4f} after; PSNR of x/(1+x) {res['before_mirror']['psnr_tonemapped_db']:.2f} dB "
+        f"before, {res['after_mirror']['psnr_tonemapped_db']:.2f} dB after.",
+        "",
+        "RMSE and the PSNR against the reference's peak are dominated by a few dozen pixels of the sun's "
+        "highlight on the glossy sphere (values in the thousands, sub-pixel in Cycles' reference, one normal "
+        "per pixel in screen space); the PSNR of x/(1+x) weighs every pixel alike. What remains after: the "
+        "mirror's lower half reflects the floor behind the camera, which is off screen, so it shows the "
+        "HDRI's ground instead; the floor and the sphere's lower half reflect on-screen glossy surfaces whose "
+        "Combined lacks their own reflection of the sky (the glossy split: docs/conventions.md).",
         "",
         f"![reference, before, after]({'images/' + image_name})",
         "",
@@ -240,8 +274,14 @@ def main(argv=None) -> int:
     frame, after = run_core(cyc["passes"], True, cfg)
     _, before = run_core(cyc["passes"], False, cfg)
     mask = after.classification.glossy
+    mirror = after.classification.mirror
     res = {"settings": p, "cycles": cyc, "machine": machine(), "levels": env.LEVELS,
-           "before": errors(before.layers["Reflection"], ref, mask), "after": errors(after.layers["Reflection"], ref, mask)}
+           "before": errors(before.layers["Reflection"], ref, mask), "after": errors(after.layers["Reflection"], ref, mask),
+           "before_mirror": errors(before.layers["Reflection"], ref, mirror),
+           "after_mirror": errors(after.layers["Reflection"], ref, mirror), "variants": []}
+    for name, over in VARIANTS:
+        _, v = run_core(cyc["passes"], True, cfg.with_overrides(**over))
+        res["variants"].append(dict(errors(v.layers["Reflection"], ref, mask), name=name, overrides=over))
     res["prefilter"] = prefilter_seconds(frame.environment_source)
     res["cost"] = fallback_cost(frame.environment_source, p["bench"], p["bench_repeats"])
     out = Path(args.out)

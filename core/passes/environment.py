@@ -46,7 +46,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from ..io.camera import rotate3, unproject_point
-from ..kernels.jit import helper, kernel
+from ..kernels.jit import helper, inlined, kernel
 from ..kernels.schedule import parallel_for
 
 LEVELS = 6                 # roughness levels 0, 0.2, ..., 1.0
@@ -74,7 +74,7 @@ class EnvironmentMap(NamedTuple):
 
 
 # ---- direction <-> equirect --------------------------------------------------------------------
-@helper()
+@inlined()
 def direction_to_uv(dx, dy, dz):
     """Equirect (u, v) in [0, 1) x [0, 1] of a world direction (any length); a zero or non-finite
     direction gives the +X horizon (0.5, 0.5)."""
@@ -97,7 +97,7 @@ def uv_to_direction(u, v):
     return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
 
 
-@helper()
+@inlined()
 def _bilinear(env, k, u, v):
     """Level k at (u, v): bilinear, wrapped in u, towards the pole value within half a row of a pole."""
     w = env.widths[k]
@@ -106,8 +106,9 @@ def _bilinear(env, k, u, v):
     x = u * w - 0.5
     fx0 = math.floor(x)
     fx = x - fx0
-    x0 = int(fx0) % w
-    x1 = (x0 + 1) % w
+    x0 = int(fx0)  # in [-1, w - 1] for u in [0, 1): wrapped without a division
+    x0 = x0 + w if x0 < 0 else (x0 - w if x0 >= w else x0)
+    x1 = x0 + 1 if x0 + 1 < w else 0
     y = v * h - 0.5
     pole = 0
     t = 0.0    # weight of the pole value: 1 at the pole, 0 from the first / last row's centre on
@@ -142,7 +143,7 @@ def _bilinear(env, k, u, v):
     return r, g, b
 
 
-@helper()
+@inlined()
 def sample(env, dx, dy, dz, roughness):
     """Environment light along world direction d for a lobe of perceptual `roughness` (module doc):
     one or two bilinear fetches, x env.scale, clamped to [0, env.clamp]."""
@@ -169,7 +170,7 @@ def sample(env, dx, dy, dz, roughness):
     return r, g, b
 
 
-@helper()
+@inlined()
 def mirror_direction(view, ortho, px, py, nx, ny, nz):
     """World mirror direction of the view ray through continuous pixel (px, py) about world normal
     n (unit). view: any tuple with proj (view -> clip), c2w (camera -> world 3x3), width, height."""
@@ -182,7 +183,7 @@ def mirror_direction(view, ortho, px, py, nx, ny, nz):
     return dx - 2.0 * dn * nx, dy - 2.0 * dn * ny, dz - 2.0 * dn * nz
 
 
-@helper()
+@inlined()
 def ray_sample(env, view, ortho, px, py, nx, ny, nz, lx, ly, lz, alpha):
     """The environment light one traced ray of GGX `alpha` falls back to. With env.mirror_fallback
     (``mirror``): the map prefiltered by the whole lobe along the pixel's (px, py, world normal n)
@@ -280,7 +281,7 @@ def level_size(w: int, h: int, k: int) -> tuple[int, int]:
     return max(min(w, MIN_LEVEL_SIZE[0]), w >> (k + 1)), max(min(h, MIN_LEVEL_SIZE[1]), h >> (k + 1))
 
 
-@helper()
+@inlined()
 def _source_fetch(src, lod, dx, dy, dz):
     """The source mip chain at fractional mip lod (linear between two mips)."""
     top = src.offs.shape[0] - 1

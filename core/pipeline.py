@@ -156,7 +156,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
 
     t0 = time.perf_counter()
     # the rough reflective pixels' share of the world (the sky the glossy split hides from them)
-    env = environment.mirror_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
+    env = environment.rough_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
     reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
@@ -175,6 +175,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         "mirror_pixels": int(np.count_nonzero(cls.mirror)),
         "tiles_total": int(tiles.size), "tiles_needing_denoiser": int(np.count_nonzero(tiles)),
         "sanitized_inputs": frame.sanitized,
+        "environment": environment.describe(frame),
         "camera_cut": cut,
         "total_ms": round((time.perf_counter() - t_start) * 1e3, 3),
     }

@@ -81,8 +81,8 @@ class Frame:
 
     def environment_light(self, intensity: float, radiance_clamp: float) -> np.ndarray:
         """(3,) float32 world colour x environment_intensity, clamped to [0, radiance_clamp] like every
-        radiance input (the scaled colour could otherwise overflow float32). Every pass that falls
-        back to the environment uses this."""
+        radiance input (the scaled colour could otherwise overflow float32): a flat world's
+        environment (core/passes/environment.py for_frame)."""
         env = np.asarray(self.environment, np.float64).reshape(3) * float(intensity)
         return np.clip(np.nan_to_num(env, nan=0.0), 0.0, float(radiance_clamp)).astype(np.float32)
 

@@ -12,7 +12,7 @@ the missing part:
   Cycles keeps its indirect glossy light and the world adds what the invisible-to-glossy render
   left out (FFX classify does the same environment fallback for non-glossy pixels); the environment
   is the prefiltered world along the pixel's mirror direction at its roughness
-  (core/passes/environment.py mirror_fill), or the world colour;
+  (core/passes/environment.py rough_fill), or the world colour;
 - sky and pixels without a surface: Reflection = 0, Composite = Combined.
 """
 from __future__ import annotations
@@ -86,10 +86,12 @@ class CompositeFlags(NamedTuple):
 def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
     """Rows y0 .. y1 - 1 of Reflection (refl_out) and, with flags.has_comp, Composite (comp_out);
     env: (H, W, 3) float32 world light of reflective pixels rougher than the threshold
-    (environment.mirror_fill)."""
+    (environment.rough_fill), or (1, 1, 3) for every such pixel."""
     w = inp.reflective.shape[1]
+    per_pixel = env.shape[0] > 1 or env.shape[1] > 1
     for y in range(y0, y1):
         for x in range(w):
+            ey, ex = (y, x) if per_pixel else (0, 0)
             refl_px = inp.reflective[y, x]
             g = inp.glossy[y, x]
             for c in range(3):
@@ -97,7 +99,7 @@ def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
                 if g:
                     r = inp.traced[y, x, c] if flags.has_traced else 0.0
                 elif refl_px:
-                    r = min(float(gi) + float(env[y, x, c]), _F32_MAX)  # float64 sum kept within float32
+                    r = min(float(gi) + float(env[ey, ex, c]), _F32_MAX)  # float64 sum kept within float32
                 else:
                     r = 0.0
                 refl_out[y, x, c] = r
@@ -123,9 +125,8 @@ def reflection_and_composite(frame: Frame, traced: np.ndarray | None, classifica
                           frame.glossy_indirect if frame.glossy_indirect is not None else dummy,
                           frame.reflective, classification.glossy, traced if traced is not None else dummy)
     flags = CompositeFlags(traced is not None, frame.glossy_indirect is not None, has_comp)
-    env = np.asarray(environment, np.float32)
-    if env.shape != (h, w, 3):
-        env = np.ascontiguousarray(np.broadcast_to(env.reshape(-1)[:3] if env.size == 3 else env, (h, w, 3)))
+    env = np.asarray(environment, np.float32)  # world light is float32 (Frame.environment_light)
+    env = np.ascontiguousarray(env.reshape(1, 1, 3) if env.size == 3 else env)
     parallel_for(_composite_kernel, h, inp, flags, env, refl, comp)
     if not has_comp:
         return refl, *composite(frame, refl)

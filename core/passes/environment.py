@@ -74,19 +74,45 @@ class EnvironmentMap(NamedTuple):
 
 
 # ---- direction <-> equirect --------------------------------------------------------------------
+# atan(t) on [0, 1]: odd least-squares polynomial of degree 17 on Chebyshev nodes, within 7e-9 rad
+# (a millionth of a texel of a 1024-wide map); libm's atan2 and acos are most of a lookup's cost
+_ATAN = (0.9999998711420851, -0.33332523886426335, 0.1998488289610951, -0.14154793771253737,
+         0.10477494888114912, -0.0719429431010612, 0.03934437200548147, -0.014151713435117693,
+         0.0023979803622544496)
+
+
+@inlined()
+def _atan2(y, x):
+    """atan2(y, x) within 7e-9 rad for finite y, x (0 for (0, 0))."""
+    ax = abs(x)
+    ay = abs(y)
+    hi = max(ax, ay)
+    if not hi > 0.0:
+        return 0.0
+    t = min(ax, ay) / hi
+    t2 = t * t
+    c = _ATAN
+    a = t * (c[0] + t2 * (c[1] + t2 * (c[2] + t2 * (c[3] + t2 * (c[4] + t2 * (c[5] + t2 * (c[6] + t2 * (
+        c[7] + t2 * c[8]))))))))
+    if ay > ax:
+        a = 0.5 * math.pi - a
+    if x < 0.0:
+        a = math.pi - a
+    return -a if y < 0.0 else a
+
+
 @inlined()
 def direction_to_uv(dx, dy, dz):
     """Equirect (u, v) in [0, 1) x [0, 1] of a world direction (any length); a zero or non-finite
     direction gives the +X horizon (0.5, 0.5)."""
-    length = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if not (length > 1e-30 and length < 1e300):
+    rxy = math.sqrt(dx * dx + dy * dy)
+    if not (rxy + abs(dz) > 1e-30 and rxy + abs(dz) < 1e300):
         return 0.5, 0.5
-    z = min(1.0, max(-1.0, dz / length))
-    u = 0.5 - math.atan2(dy, dx) * (0.5 / math.pi)
+    u = 0.5 - _atan2(dy, dx) * (0.5 / math.pi)
     u -= math.floor(u)
     if not u < 1.0:  # u just below 0 rounds to 1.0 after the floor
         u = 0.0
-    return u, math.acos(z) / math.pi
+    return u, _atan2(rxy, dz) * (1.0 / math.pi)
 
 
 def uv_to_direction(u, v):
@@ -455,12 +481,22 @@ def constant(colour, scale: float = 1.0, clamp: float = 65504.0) -> EnvironmentM
     return pack([c], scale, clamp, 1.0, True)
 
 
+def describe(frame) -> dict:
+    """The frame's environment for its report: the captured map (file name, size, content hash) or
+    the world colour."""
+    if getattr(frame, "environment_map", None) is None:
+        return {"world_colour": [float(c) for c in np.asarray(frame.environment).reshape(-1)[:3]]}
+    h, w = frame.environment_map.shape[:2]
+    return {"map": os.path.basename(frame.environment_source) or "(in memory)", "size": [int(w), int(h)],
+            "content_hash": frame.environment_key or content_hash(frame.environment_map)}
+
+
 def for_frame(frame, cfg) -> EnvironmentMap:
     """The frame's environment as the passes sample it: its prefiltered map (frame.environment_map)
     or its world colour, x cfg.environment_intensity, clamped to cfg.radiance_clamp."""
     scale, clamp = float(cfg.environment_intensity), float(cfg.radiance_clamp)
     if getattr(frame, "environment_map", None) is None:
-        return constant(frame.environment, scale, clamp)
+        return constant(frame.environment_light(scale, clamp), 1.0, clamp)
     levels, _ = prefiltered(frame.environment_map, getattr(frame, "environment_key", None) or None)
     return pack(levels, scale, clamp, float(cfg.environment_ray_prefilter), False, bool(cfg.environment_mirror_fallback))
 
@@ -512,3 +548,12 @@ def mirror_fill(frame, env: EnvironmentMap, mask: np.ndarray) -> np.ndarray:
                      bool(cam.is_orthographic))
     parallel_for(_fill_rows, h, inp, env, out)
     return out
+
+
+def rough_fill(frame, env: EnvironmentMap, mask: np.ndarray) -> np.ndarray:
+    """What composite.py adds for the rough reflective pixels: mirror_fill, or for a flat world its
+    colour as one (1, 1, 3) texel (no per-pixel work)."""
+    if env.constant:
+        c = np.clip(np.nan_to_num(env.data[:3].astype(np.float64) * env.scale, nan=0.0), 0.0, env.clamp)
+        return c.astype(np.float32).reshape(1, 1, 3)
+    return mirror_fill(frame, env, mask)

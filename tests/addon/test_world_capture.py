@@ -153,3 +153,30 @@ def test_pass_frames_carry_the_capture(tmp_path):
     assert frame.environment_map is not None and frame.environment_map.shape == (16, 32, 3)
     assert frame.environment_source.endswith(sw.STATIC_MAP)
     assert info(path)["world_map"]["map"] == sw.STATIC_MAP
+
+
+def test_batch_captures_an_hdri_world_once_and_the_core_uses_it(tmp_path):
+    """The command-line batch on a saved .blend with an HDRI world: one static capture at
+    --world-map's size, a sidecar per frame, and every frame's report names the map."""
+    import json
+    from tests.support.batch_runs import batch
+    scene = bs.reset_scene(width=64, height=36)
+    hdri_world(scene, write_hdri(tmp_path / "sky.exr", procedural_hdri(32, 16)))
+    bs.add_camera(scene, (0.0, -4.0, 1.0), (80.0, 0.0, 0.0))
+    bs.add_plane(scene, "Floor", 6.0, material=bs.principled("Metal", roughness=0.0, metallic=1.0))
+    blend = tmp_path / "hdri.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    out = tmp_path / "out"
+    run = batch(blend, out, "--world-map", "32x16", args=["--frames", "1-2", "--resolution", "64x36",
+                                                             "--samples", "4", "--preset", "fast"])
+    assert run.returncode == 0, run.stderr
+    passes = out / "passes"
+    assert sorted(p.name for p in passes.glob("world*.exr")) == [sw.STATIC_MAP]
+    assert read_map(passes / sw.STATIC_MAP).shape == (16, 32, 3)
+    for f in (1, 2):
+        side = json.loads((passes / f"frame_{f:04d}.world.json").read_text())
+        assert side["map"] == sw.STATIC_MAP and side["resolution"] == [32, 16]
+        report = json.loads((out / f"frame_{f:04d}.sssr.json").read_text())
+        assert report["environment"]["map"] == sw.STATIC_MAP and report["environment"]["size"] == [32, 16]
+    bad = batch(blend, tmp_path / "bad", "--world-map", "big")
+    assert bad.returncode == 2 and "--world-map" in bad.stderr

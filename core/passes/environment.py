@@ -170,6 +170,22 @@ def _bilinear(env, k, u, v):
 
 
 @inlined()
+def _between_levels(env, t, u, v):
+    """Linear between levels floor(t) and floor(t) + 1 at (u, v); t clamped to the levels (NaN: 0)."""
+    top = env.offs.shape[0] - 1
+    t = min(t, float(top)) if t > 0.0 else 0.0
+    k = int(t)
+    f = t - k
+    r, g, b = _bilinear(env, k, u, v)
+    if f > 0.0 and k < top:
+        r1, g1, b1 = _bilinear(env, k + 1, u, v)
+        r += (r1 - r) * f
+        g += (g1 - g) * f
+        b += (b1 - b) * f
+    return r, g, b
+
+
+@inlined()
 def sample(env, dx, dy, dz, roughness):
     """Environment light along world direction d for a lobe of perceptual `roughness` (module doc):
     one or two bilinear fetches, x env.scale, clamped to [0, env.clamp]."""
@@ -177,17 +193,7 @@ def sample(env, dx, dy, dz, roughness):
         r, g, b = env.data[0], env.data[1], env.data[2]
     else:
         u, v = direction_to_uv(dx, dy, dz)
-        top = env.offs.shape[0] - 1
-        t = roughness * top if roughness > 0.0 else 0.0
-        t = min(t, float(top))
-        k0 = int(t)
-        f = t - k0
-        r, g, b = _bilinear(env, k0, u, v)
-        if f > 0.0 and k0 < top:
-            r1, g1, b1 = _bilinear(env, k0 + 1, u, v)
-            r += (r1 - r) * f
-            g += (g1 - g) * f
-            b += (b1 - b) * f
+        r, g, b = _between_levels(env, roughness * (env.offs.shape[0] - 1), u, v)
     s = env.scale
     hi = env.clamp
     r = min(max(r * s, 0.0), hi)  # NaN (0 x an infinite scale cannot occur: scale <= 1000) -> 0
@@ -310,18 +316,8 @@ def level_size(w: int, h: int, k: int) -> tuple[int, int]:
 @inlined()
 def _source_fetch(src, lod, dx, dy, dz):
     """The source mip chain at fractional mip lod (linear between two mips)."""
-    top = src.offs.shape[0] - 1
-    lod = min(max(lod, 0.0), float(top))
-    m = int(lod)
-    f = lod - m
     u, v = direction_to_uv(dx, dy, dz)
-    r, g, b = _bilinear(src, m, u, v)
-    if f > 0.0 and m < top:
-        r1, g1, b1 = _bilinear(src, m + 1, u, v)
-        r += (r1 - r) * f
-        g += (g1 - g) * f
-        b += (b1 - b) * f
-    return r, g, b
+    return _between_levels(src, lod, u, v)
 
 
 def _hammersley(n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -15,7 +15,7 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 import tests.support.blender_scenes as bs  # noqa: E402
-from tests.support.hdri import procedural_hdri, write_hdri  # noqa: E402
+from tests.support.hdri import hdri_world, procedural_hdri, write_hdri  # noqa: E402
 from sssr_addon.scene import world as sw  # noqa: E402
 
 pytestmark = pytest.mark.blender
@@ -32,16 +32,6 @@ def direction_world(scene):
     fma.inputs[2].default_value = (0.5, 0.5, 0.5)
     tree.links.new(coords.outputs["Generated"], fma.inputs[0])
     tree.links.new(fma.outputs[0], tree.nodes["Background"].inputs["Color"])
-    scene.world = world
-    return world
-
-
-def hdri_world(scene, path):
-    world = bpy.data.worlds.new("HDRI")
-    tree = world.node_tree
-    tex = tree.nodes.new("ShaderNodeTexEnvironment")
-    tex.image = bpy.data.images.load(str(path))
-    tree.links.new(tex.outputs["Color"], tree.nodes["Background"].inputs["Color"])
     scene.world = world
     return world
 

@@ -3,7 +3,8 @@
 ``procedural_hdri(width, height)`` -> (height, width, 3) float32: a blue-to-warm sky, a horizon band
 of coloured blocks (so a mirror's reflection of the world has structure to compare), a checkered
 ground and a sun disc of ``sun_radiance`` (2e4 by default: HDRIs hold their sun at 1e4-1e6).
-``write_hdri(path, texels)`` writes it as a plain RGB EXR that Blender's Environment Texture reads.
+``write_hdri(path, texels)`` writes it as a plain RGB EXR that Blender's Environment Texture reads;
+``hdri_world(scene, path)`` makes it the scene's world.
 """
 from __future__ import annotations
 
@@ -47,3 +48,15 @@ def write_hdri(path, texels: np.ndarray) -> Path:
     header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     OpenEXR.File(header, chans).write(str(path))
     return path
+
+
+def hdri_world(scene, path):
+    """A world whose Background colour is the Environment Texture of equirect EXR `path` (bpy)."""
+    import bpy
+    world = bpy.data.worlds.new("HDRI")
+    tree = world.node_tree
+    tex = tree.nodes.new("ShaderNodeTexEnvironment")
+    tex.image = bpy.data.images.load(str(path))
+    tree.links.new(tex.outputs["Color"], tree.nodes["Background"].inputs["Color"])
+    scene.world = world
+    return world

@@ -271,6 +271,8 @@ def _warm_up(cfg: SSSRConfig) -> float:
         f = Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.full((h, w, 3), 0.5),
                               camera=cam, glossy_color=np.full((h, w, 3), 0.5),
                               glossy_indirect=np.zeros((h, w, 3)), motion=np.zeros((h, w, 2)),
-                              environment=(0.2, 0.3, 0.5), frame_number=k + 1)
+                              environment=(0.2, 0.3, 0.5), frame_number=k + 1,
+                              # the second frame with a world map: the prefilter and its lookups compile too
+                              environment_map=np.full((4, 8, 3), 0.4) if k else None)
         state = run_frame(f, cfg, state).state
     return time.perf_counter() - t0

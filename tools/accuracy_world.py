@@ -172,13 +172,13 @@ def fallback_cost(capture_path, size, repeats) -> dict:
 
 # ---- the page -------------------------------------------------------------------------------
 def sheet(ref, before, after, mask, path):
-    """Reference | before | after (tone-mapped, -1 EV), and below |error| of each (x4)."""
+    """Reference | before | after (tone-mapped, -1 EV), and below |error| of each (-1 EV too)."""
     from sssr_addon.previews import tonemap, write_png
     blank = np.zeros_like(ref)
     top = np.concatenate([tonemap(x, -1.0) for x in (ref, before, after)], 1)
     err = [np.where(mask[..., None], np.abs(x - ref), 0.0) for x in (blank, before, after)]
     err[0] = np.repeat(np.where(mask[..., None], 0.15, 0.0), 3, -1)  # the measured pixels
-    bottom = np.concatenate([tonemap(e, 2.0) for e in err], 1)
+    bottom = np.concatenate([tonemap(e, -1.0) for e in err], 1)
     img = np.concatenate([top, bottom], 0)
     img = np.repeat(np.repeat(img, 2, 0), 2, 1)
     write_png(path, img)
@@ -235,7 +235,7 @@ def write_page(res: dict, out_dir: Path, image_name: str):
         f"![reference, before, after]({'images/' + image_name})",
         "",
         "Top: Cycles' reference, SSSR's Reflection with the world colour, with the captured world (-1 EV). "
-        "Bottom: the measured pixels, then |Reflection - reference| before and after (+2 EV).",
+        "Bottom: the measured pixels, then |Reflection - reference| before and after (-1 EV).",
         "",
         "## Costs",
         "",

@@ -137,7 +137,7 @@ def capture_world(scene, frame, path, resolution=CAPTURE_RESOLUTION, samples=CAP
         cap.world = scene.world
         cap.frame_start, cap.frame_end = scene.frame_start, scene.frame_end
         cap.frame_set(int(frame))
-        _capture_settings(cap, width, height, samples)
+        _capture_settings(scene, cap, width, height, samples)
         with core_module("io.files").atomic_output(path, suffix=".tmp.exr") as tmp:
             cap.render.filepath = str(tmp)
             try:
@@ -155,7 +155,7 @@ def capture_world(scene, frame, path, resolution=CAPTURE_RESOLUTION, samples=CAP
     return time.perf_counter() - t0
 
 
-def _capture_settings(cap, width, height, samples):
+def _capture_settings(scene, cap, width, height, samples):
     r = cap.render
     r.engine = "CYCLES"
     r.resolution_x, r.resolution_y, r.resolution_percentage = width, height, 100
@@ -170,7 +170,7 @@ def _capture_settings(cap, width, height, samples):
     r.image_settings.color_mode = "RGB"
     r.image_settings.exr_codec = "ZIP"
     c = cap.cycles
-    c.device = "CPU"
+    c.device = scene.cycles.device if scene.render.engine == "CYCLES" else "CPU"  # the user's choice of device
     c.samples = int(samples)
     c.use_adaptive_sampling = False
     c.use_denoising = False

@@ -60,7 +60,8 @@ def test_no_crack_at_the_seam_or_the_poles():
     for eps in (1e-3, 1e-6):
         left, right = uv_to_direction(1.0 - eps, v), uv_to_direction(eps, v)
         a, b = lookup(env, left, 0.0), lookup(env, right, 0.0)
-        assert np.abs(a - b).max() < 2e-3 * 32 * eps * 1e3 + 1e-5
+        # 2 eps apart in u, bilinear slope at most w x (the largest texel difference, < 1) = 32
+        assert np.abs(a - b).max() < 2 * eps * 32 + 1e-5
     exact = lookup(env, uv_to_direction(0.0, v), 0.0)
     assert np.allclose(exact, ref.bilinear(img, uv_to_direction(0.0, v)), atol=1e-5)
     # at the poles: every azimuth reads the pole value, close to it the values converge

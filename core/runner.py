@@ -18,6 +18,8 @@ import threading
 from pathlib import Path
 from typing import Callable, Optional
 
+import numpy as np
+
 import OpenEXR
 
 from .config import SSSRConfig
@@ -25,7 +27,7 @@ from .errors import SSSRInputError, SSSROutputError, SSSRResourceError
 from .io.exr import EXR_MAGIC, write_layers
 from .io.files import (FolderLock, os_error_sentence, pid_alive, prepare_output_dir, remove_stale_temporaries,
                        write_json)
-from .io.frame import read_frame
+from .io.frame import read_layers
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
 DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
@@ -96,14 +98,23 @@ def available_memory() -> int | None:
         return None
 
 
-def check_memory(width: int, height: int, what: str = "frames") -> None:
-    """Refuse a resolution whose estimated peak memory exceeds what the machine has, with the numbers."""
-    need = PEAK_BYTES_PER_PIXEL * int(width) * int(height)
+def check_memory(width: int, height: int, what: str = "frames", view_layers: int = 1) -> None:
+    """Refuse a resolution whose estimated peak memory exceeds what the machine has, with the numbers
+    (each view layer holds its own frame and history)."""
+    need = PEAK_BYTES_PER_PIXEL * int(width) * int(height) * max(1, int(view_layers))
     have = available_memory()
     if have is not None and need > have:
+        layers = f" with {view_layers} view layers" if view_layers > 1 else ""
         raise SSSRResourceError(
-            f"{what} of {width}x{height} need about {need / 2**30:.1f} GiB of memory for the SSSR chain but "
+            f"{what} of {width}x{height}{layers} need about {need / 2**30:.1f} GiB of memory for the SSSR chain but "
             f"{have / 2**30:.1f} GiB are available: use a smaller resolution or free memory.")
+
+
+def view_layer_count(path) -> int:
+    """How many view layers of a pass EXR carry a Depth part (header only; at least 1)."""
+    with OpenEXR.File(str(path), header_only=True) as f:
+        names = [p.name() for p in f.parts]
+    return max(1, sum(1 for n in names if n == "Depth" or n.endswith(".Depth")))
 
 
 def plan_outputs(paths, out_dir) -> list[tuple[Path, Path]]:
@@ -142,7 +153,7 @@ def run_files(paths, out_dir, cfg: SSSRConfig, *, preset_name: str = "custom",
     out_dir = Path(out_dir)
     targets = plan_outputs(paths, out_dir)
     w, h = metas[0][2], metas[0][3]
-    check_memory(w, h, f"{metas[0][0]} and the frames")
+    check_memory(w, h, f"{metas[0][0]} and the frames", view_layer_count(metas[0][0]))
     prepare_output_dir(out_dir, OUTPUT_BYTES_PER_PIXEL * w * h * len(paths))
     with FolderLock(out_dir):
         remove_stale_temporaries(out_dir)
@@ -176,11 +187,15 @@ def _signals_held(restore: bool = True):
 def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
              progress: Optional[Callable[[int, int, dict], None]] = None,
              state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None,
-             final_dir=None) -> SequenceState:
+             final_dir=None) -> dict[str, SequenceState]:
     """Run every frame in order, writing each one's results into `folder` (under output_paths'
     names) before `progress(i, n, report)` is called; no checks, no staging (run_files does those,
     the add-on's job publishes frame by frame). `final_dir`: where the results will end up, for
-    the reports' "output" field (default `folder`)."""
+    the reports' "output" field (default `folder`).
+
+    A file with several SSSR view layers (a scene that renders several) runs each as its own
+    sequence, history included; its results are written as '<view layer>.<layer>' (one layer: the
+    plain layer names). Returns the last state of each view layer ('' for an unnamed one)."""
     folder = Path(folder)
     final_dir = Path(final_dir) if final_dir is not None else folder
     if log is not None:
@@ -188,27 +203,63 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
     warm_s = warm_up(cfg, None if log is None else (lambda k, name: log(f"  compiling kernel {k}: {name}")))
     if log is not None:
         log(f"kernels ready in {warm_s:.1f} s")
+    states: dict[str, SequenceState] = {}
     for i, p in enumerate(paths):
-        frame = read_frame(p, radiance_clamp=cfg.radiance_clamp)
-        res = run_frame(frame, cfg, state)
-        state = res.state
+        frames = read_layers(p, radiance_clamp=cfg.radiance_clamp)
+        layers, channel_names, reports = {}, {}, {}
+        for frame in frames:  # each view layer is its own sequence, with its own history
+            res = run_frame(frame, cfg, states.get(frame.view_layer, state))
+            states[frame.view_layer] = res.state
+            rep = dict(res.report)
+            out, names = pass_through(res.layers, frame, rep)
+            prefix = f"{frame.view_layer}." if len(frames) > 1 else ""
+            layers.update({prefix + k: v for k, v in out.items()})
+            channel_names.update({prefix + k: v for k, v in names.items()})
+            reports[frame.view_layer] = rep
+        frame = frames[0]
         exr_path, json_path = output_paths(folder, p)
         header = frame.camera.to_header()
         header["sssrFrame"] = int(frame.frame_number)
-        report = dict(res.report)
+        report = dict(reports[frame.view_layer]) if len(frames) == 1 else _layers_report(reports)
         report["preset"] = preset_name
         report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
         report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
         report["config"] = cfg.to_dict()
         report["output"] = str(final_dir / exr_path.name)
         try:
-            write_layers(exr_path, res.layers, header)
+            write_layers(exr_path, layers, header, channel_names)
             write_json(json_path, report)
         except OSError as e:
             raise SSSROutputError(os_error_sentence(e, final_dir, "write the results into")) from None
         if progress is not None:
             progress(i, len(paths), report)
-    return state
+    return states
+
+
+def _layers_report(reports: dict) -> dict:
+    """One frame's report over several view layers: each layer's report under "view_layers", and the
+    totals a progress line needs (rays, time) at the top."""
+    first = next(iter(reports.values()))
+    return {"file": first["file"], "frame": first["frame"], "width": first["width"], "height": first["height"],
+            "rays_traced": sum(int(r["rays_traced"]) for r in reports.values()),
+            "total_ms": round(sum(float(r["total_ms"]) for r in reports.values()), 3),
+            "view_layers": reports}
+
+
+def pass_through(layers: dict, frame, report: dict) -> tuple[dict, dict]:
+    """The result layers plus the frame's pass-through layers (the scene's AOVs, light groups, ...)
+    unchanged, with their channel letters; one whose name an SSSR layer has is written as
+    'Input <name>'. report["pass_through"] lists each with its non-finite count."""
+    out, names, listed = dict(layers), {}, {}
+    for name, (letters, arr) in frame.pass_through.items():
+        target = name if name not in out else f"Input {name}"
+        out[target] = arr
+        names[target] = letters
+        listed[target] = {"pass": name, "channels": "".join(letters),
+                          "nonfinite": int(np.count_nonzero(~np.isfinite(arr)))}
+    if listed:
+        report["pass_through"] = listed
+    return out, names
 
 
 def _publish(staging: Path, targets) -> list[Path]:

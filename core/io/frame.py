@@ -9,6 +9,7 @@ Sanitising rule (applied to every frame, analytic or read from disk; counts are 
 - radiance-like passes (Combined, Glossy *): NaN -> 0, negative -> 0, +Inf and anything above
   radiance_clamp -> radiance_clamp.
 - motion: non-finite -> 1e9 px (off screen: that pixel's history is rejected); clipped to +-1e9.
+- denoising guides: NaN -> 0; albedo clipped to [0, 1], normal to [-1, 1] (what OIDN accepts).
 """
 from __future__ import annotations
 
@@ -38,6 +39,10 @@ PASSES = {
     "glossy_color": (("Glossy Color", "GlossCol"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Color"),
     "glossy_direct": (("Glossy Direct", "GlossDir"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Direct"),
     "glossy_indirect": (("Glossy Indirect", "GlossInd"), ("R", "G", "B"), "enable View Layer > Passes > Light > Glossy > Indirect"),
+    # guides of the non-SSSR light's denoiser (passes/light_denoise.py); Cycles writes them with
+    # View Layer > Passes > Data > Denoising Data
+    "denoise_albedo": (("Denoising Albedo",), ("R", "G", "B"), "enable View Layer > Passes > Data > Denoising Data"),
+    "denoise_normal": (("Denoising Normal",), ("X", "Y", "Z"), "enable View Layer > Passes > Data > Denoising Data"),
 }
 REQUIRED = ("combined", "depth", "normal", "roughness")
 
@@ -62,6 +67,14 @@ class Frame:
     path: str = ""
     glossy_split: str = ""
     alpha: Optional[np.ndarray] = None  # (H, W) Combined's alpha (film transparent), [0, 1]; None: opaque
+    denoise_albedo: Optional[np.ndarray] = None  # (H, W, 3) Cycles' Denoising Albedo, [0, 1]
+    denoise_normal: Optional[np.ndarray] = None  # (H, W, 3) Cycles' Denoising Normal, [-1, 1]
+    scene_denoise: bool = False   # the scene's own render denoises (header sssrDenoise)
+    denoise_quality: str = ""     # its Cycles denoising quality, lower case (header sssrDenoiseQuality)
+    # layers copied unchanged into the result (header sssrPassThrough: the scene's AOVs and light
+    # groups, Vector and Depth for a Vector Blur): name -> (channel letters, (H, W, C) float32)
+    pass_through: dict = field(default_factory=dict)
+    view_layer: str = ""          # the file's view layer this frame was read from ('' if unnamed)
     sanitized: dict = field(default_factory=dict)  # pass -> {"nonfinite": n, "replaced": n}
     sky: np.ndarray = None     # (H, W) bool, derived
 
@@ -104,6 +117,9 @@ class Frame:
                 kw[key] = _sanitize_radiance(_shaped(kw[key], shape, 3, key), radiance_clamp, report, key)
         if kw.get("motion") is not None:
             kw["motion"] = _sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
+        for key, lo in (("denoise_albedo", 0.0), ("denoise_normal", -1.0)):
+            if kw.get(key) is not None:
+                kw[key] = _sanitize_guide(_shaped(kw[key], shape, 3, key), lo, report, key)
         if kw.get("alpha") is not None:  # NaN -> opaque, clipped to [0, 1]
             a = _shaped(kw["alpha"], shape, None, "alpha")
             bad = ~np.isfinite(a)
@@ -179,6 +195,13 @@ def _sanitize_radiance(c, clamp, report, key):
     return out
 
 
+def _sanitize_guide(g, lo, report, key):
+    finite = np.isfinite(g)
+    out = np.clip(np.where(finite, g, 0.0), lo, 1.0).astype(np.float32)
+    _count(report, key, np.count_nonzero(~finite), np.count_nonzero(~finite | (g < lo) | (g > 1.0)))
+    return out
+
+
 def _sanitize_motion(m, report):
     finite = np.isfinite(m)
     out = np.clip(np.where(finite, m, MOTION_INVALID), -MOTION_INVALID, MOTION_INVALID).astype(np.float32)
@@ -187,20 +210,17 @@ def _sanitize_motion(m, report):
 
 
 # ---- reading the add-on's EXR ----------------------------------------------------------------
-def find_passes(channels: dict[str, np.ndarray]) -> dict[str, dict[str, str]]:
-    """Map pass key -> {channel letter: full channel name}, discovering the view layer from the file.
-
-    Channel names are '<layer>.<pass>.<c>' (multilayer) or '<pass>.<c>'. When several view layers
-    hold a pass, the one that has Depth wins (then the first in name order)."""
+def _parse_channels(channels) -> list[tuple[str, str, str, str]]:
+    """(view layer, pass, channel letter, full name) of every '<layer>.<pass>.<c>' or '<pass>.<c>'."""
     parsed = []
     for full in channels:
         bits = full.split(".")
-        if len(bits) < 2:
-            continue
-        parsed.append((".".join(bits[:-2]), bits[-2], bits[-1], full))
-    layers = sorted({p[0] for p in parsed})
-    depth_layers = [l for l in layers if any(p[0] == l and p[1] in PASSES["depth"][0] for p in parsed)]
-    layer = depth_layers[0] if depth_layers else (layers[0] if layers else "")
+        if len(bits) >= 2:
+            parsed.append((".".join(bits[:-2]), bits[-2], bits[-1], full))
+    return parsed
+
+
+def _passes_of_layer(parsed, layer) -> dict[str, dict[str, str]]:
     found: dict[str, dict[str, str]] = {}
     for key, (names, chans, _) in PASSES.items():
         for pname in names:
@@ -211,15 +231,84 @@ def find_passes(channels: dict[str, np.ndarray]) -> dict[str, dict[str, str]]:
     return found
 
 
-def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False) -> Frame:
-    """Read one frame; raises SSSRInputError with one sentence on any problem."""
+def sssr_layers(channels: dict) -> list[str]:
+    """The view layers of a file that hold every required pass, in the file's order (Blender writes
+    the scene's; '' for a file whose channels carry no layer name). A scene that renders several
+    view layers gets SSSR on each."""
+    parsed = _parse_channels(channels)
+    layers = list(dict.fromkeys(p[0] for p in parsed))
+    return [l for l in layers if all(k in _passes_of_layer(parsed, l) for k in REQUIRED)]
+
+
+def find_passes(channels: dict[str, np.ndarray], layer: Optional[str] = None) -> dict[str, dict[str, str]]:
+    """Map pass key -> {channel letter: full channel name} in view layer `layer`; by default the
+    file's first layer with every required pass (else the first with Depth, else the first)."""
+    parsed = _parse_channels(channels)
+    if layer is None:
+        layers = list(dict.fromkeys(p[0] for p in parsed))
+        complete = sssr_layers(channels)
+        depth_layers = [l for l in layers if any(p[0] == l and p[1] in PASSES["depth"][0] for p in parsed)]
+        layer = (complete or depth_layers or layers or [""])[0]
+    return _passes_of_layer(parsed, layer)
+
+
+def pass_through_layers(channels: dict, layer: str, header: dict, path: str) -> dict:
+    """The layers the header's sssrPassThrough names for view layer `layer` (a JSON object
+    {view layer: [pass names]}, or a list for every layer): name -> (channel letters, (H, W, C)
+    float32). They are the user's data and are copied as they are (non-finite values too: the
+    report counts them). A name the file lacks is an input error."""
+    import json
+    raw = header.get("sssrPassThrough", "")
+    if not raw:
+        return {}
+    try:
+        listed = json.loads(raw)
+        names = [str(n) for n in (listed.get(layer, []) if isinstance(listed, dict) else listed)]
+    except (TypeError, ValueError, AttributeError):
+        raise SSSRInputError(f"{path}: header sssrPassThrough is not a JSON list of pass names.") from None
+    prefix = f"{layer}." if layer else ""
+    out = {}
+    for name in names:
+        sel = sorted((full[len(prefix) + len(name) + 1:], full) for full in channels
+                     if full.startswith(f"{prefix}{name}.") and "." not in full[len(prefix) + len(name) + 1:])
+        if not sel:
+            raise SSSRInputError(f"{path} names pass '{name}' to pass through but has no such layer; render it again "
+                                 "with the SSSR add-on.")
+        order = "RGBAXYZW"
+        sel.sort(key=lambda lc: (order.index(lc[0]) if lc[0] in order else len(order), lc[0]))
+        out[name] = (tuple(c for c, _ in sel), np.stack([channels[f] for _, f in sel], -1).astype(np.float32))
+    return out
+
+
+def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False,
+               layer: Optional[str] = None) -> Frame:
+    """Read one frame (view layer `layer`, default find_passes'); raises SSSRInputError with one
+    sentence on any problem."""
     path = str(path)
     channels, header = read_channels(path)
-    found = find_passes(channels)
+    return frame_from_channels(channels, header, path, radiance_clamp=radiance_clamp,
+                               require_motion=require_motion, layer=layer)
+
+
+def read_layers(path, *, radiance_clamp: float = 65504.0, require_motion: bool = False) -> list[Frame]:
+    """Every SSSR view layer of one file as a Frame (the file is read once); at least one, or the
+    SSSRInputError that names the missing pass."""
+    path = str(path)
+    channels, header = read_channels(path)
+    layers = sssr_layers(channels) or [None]
+    return [frame_from_channels(channels, header, path, radiance_clamp=radiance_clamp,
+                                require_motion=require_motion, layer=l) for l in layers]
+
+
+def frame_from_channels(channels, header, path, *, radiance_clamp, require_motion, layer) -> Frame:
+    found = find_passes(channels, layer)
     for key in REQUIRED + (("vector",) if require_motion else ()):
         if key not in found:
             names, _, how = PASSES[key]
-            raise SSSRInputError(f"{path} has no {names[0]} pass; {how}.")
+            where = f" in view layer '{layer}'" if layer else ""
+            raise SSSRInputError(f"{path} has no {names[0]} pass{where}; {how}.")
+    depth_channel = found["depth"]["Z"]
+    layer = depth_channel.rsplit(".", 2)[0] if depth_channel.count(".") >= 2 else ""
 
     def stack(key):
         if key not in found:
@@ -243,6 +332,10 @@ def read_frame(path, *, radiance_clamp: float = 65504.0, require_motion: bool = 
         motion=motion, glossy_color=stack("glossy_color"), glossy_direct=stack("glossy_direct"),
         glossy_indirect=stack("glossy_indirect"), environment=np.asarray(env, np.float32), path=path,
         glossy_split=str(header.get("sssrGlossySplit", "")), alpha=alpha,
+        denoise_albedo=stack("denoise_albedo"), denoise_normal=stack("denoise_normal"),
+        scene_denoise=bool(int(header.get("sssrDenoise", 0) or 0)),
+        denoise_quality=str(header.get("sssrDenoiseQuality", "") or "").lower(),
+        pass_through=pass_through_layers(channels, layer, header, path), view_layer=layer,
         environment_map=None if world is None else world[0], environment_key="" if world is None else world[1],
         environment_source="" if world is None else world[2])
 
@@ -321,6 +414,7 @@ def info(path) -> dict:
     out = {"file": str(path), "width": int(any_ch.shape[1]), "height": int(any_ch.shape[0]),
            "passes": {k: list(v.values()) for k, v in found.items()},
            "missing_required": [PASSES[k][0][0] for k in REQUIRED if k not in found],
+           "view_layers": sssr_layers(channels),
            "nonfinite": nonfinite,
            "frame": int(header.get("sssrFrame", header.get("Frame", 0)) or 0)}
     try:
@@ -334,7 +428,8 @@ def info(path) -> dict:
     side = read_world_sidecar(path)
     if side is not None:
         out["world_map"] = dict(side, path=str(world_sidecar(path).parent / side["map"]))
-    for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType"):
+    for k in ("sssrWorldColor", "sssrGlossySplit", "sssrSceneMoves", "sssrCameraType", "sssrDenoise",
+              "sssrDenoiseQuality", "sssrPassThrough"):
         if k in header:
             v = header[k]
             out[k] = v.tolist() if hasattr(v, "tolist") else v

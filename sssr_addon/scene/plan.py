@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from .errors import RenderSetupError
 from .materials import MaterialInfo, analyse_material
 from .motion import camera_state, deform_reason, differs, matrix_values
-from .objects import RENDERABLE_TYPES, render_view_layer, rendered_objects
+from .objects import RENDERABLE_TYPES, rendered_objects, rendered_view_layers
 from .world import sky_fraction, world_color, world_is_flat
 
 # Same default and strict test (r < threshold) as core.config.SSSRConfig.roughness_threshold;
@@ -30,6 +30,7 @@ ROUGHNESS_AOV = "Roughness"
 
 SSSR_PASSES = ("Combined", "Depth", "Normal", ROUGHNESS_AOV,
                "Glossy Color", "Glossy Indirect", "Glossy Direct")
+DENOISING_PASSES = ("Denoising Albedo", "Denoising Normal")
 
 
 @dataclass
@@ -52,6 +53,16 @@ class ScenePlan:
     world_visible_fraction: float | None
     engine_note: str
     warnings: list[str] = field(default_factory=list)
+    # the scene's own render denoises (Cycles' denoiser on) and with which quality: the core then
+    # denoises the Composite's non-SSSR light the same way (core/passes/light_denoise.py)
+    scene_denoise: bool = False
+    denoise_quality: str = ""
+    # per view layer, rendered and copied unchanged into the results (core reads header
+    # sssrPassThrough): the layer's own AOVs and light groups, and Vector + Depth for a Vector Blur
+    # when motion blur is on
+    pass_through: dict[str, list[str]] = field(default_factory=dict)
+    # every view layer the scene renders (each gets SSSR), in the scene's order
+    view_layers: list[str] = field(default_factory=list)
 
     @property
     def scene_moves(self) -> bool:
@@ -82,6 +93,9 @@ class ScenePlan:
                       "visible_to_camera_fraction": self.world_visible_fraction},
             "engine": self.engine_note,
             "glossy_split": GLOSSY_SPLIT,
+            "scene_denoise": self.scene_denoise,
+            "pass_through": {k: list(v) for k, v in self.pass_through.items()},
+            "view_layers": list(self.view_layers),
             "warnings": list(self.warnings),
         }
 
@@ -102,8 +116,13 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
     if camera.data.type == "PANO":
         raise RenderSetupError("SSSR needs a perspective or orthographic camera; "
                                f"'{camera.name}' is panoramic.")
-    view_layer = render_view_layer(scene)
-    objects = rendered_objects(scene, view_layer)
+    view_layers = rendered_view_layers(scene)
+    view_layer = view_layers[0]
+    layer_of = {}  # every object any rendered view layer shows -> the first such layer
+    for layer in view_layers:
+        for obj in rendered_objects(scene, layer):
+            layer_of.setdefault(obj.name, (obj, layer))
+    objects = [layer_of[n][0] for n in sorted(layer_of)]
     warnings: list[str] = []
 
     materials: dict[str, MaterialInfo] = {}
@@ -145,7 +164,7 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
             scene.frame_set(frame)
             depsgraph = view_layer.depsgraph
             cam_state = camera_state(scene, camera, depsgraph)
-            states = {o.name: matrix_values(o, depsgraph) for o in movers}
+            states = {o.name: matrix_values(o, layer_of[o.name][1].depsgraph) for o in movers}
             if first is None:
                 first_cam, first = cam_state, states
             else:
@@ -204,11 +223,44 @@ def inspect_scene(scene, frame_start=None, frame_end=None,
             pass_reasons["Vector"] = "temporal reprojection: moves in frame range: " + ", ".join(what)
             if scene.render.use_motion_blur:
                 warnings.append("Motion blur is off for the SSSR pass render: Cycles writes no Vector pass with "
-                                "motion blur on, and the temporal denoiser needs it. For blur on the finished "
-                                "frame, add a Vector Blur node after the SSSR Composite in the compositor.")
+                                "motion blur on, and the temporal denoiser needs it. The results carry Vector and "
+                                "Depth, and Add SSSR to Compositor puts a Vector Blur (the scene's shutter) on "
+                                "the Composite.")
         else:
             pass_reasons["Vector"] = "not requested: nothing moves in the frame range"
+    denoise = bool(getattr(scene.cycles, "use_denoising", False)) if engine == "CYCLES" else False
+    through = {}
+    if glossy:
+        _plan_denoising_guides(denoise, passes, pass_reasons)
+        through = {layer.name: _plan_pass_through(scene, layer, passes, pass_reasons) for layer in view_layers}
     return ScenePlan(frame_start, frame_end, float(roughness_threshold), bool(glossy), passes,
                      pass_reasons, materials, without_material, emissive_objects, camera_moves,
                      sorted(moving), deforming, colour, world_used, world_reason, visible,
-                     engine_note, warnings)
+                     engine_note, warnings, scene_denoise=denoise,
+                     denoise_quality=str(getattr(scene.cycles, "denoising_quality", "")) if denoise else "",
+                     pass_through=through, view_layers=[layer.name for layer in view_layers])
+
+
+def _plan_pass_through(scene, view_layer, passes, pass_reasons) -> list[str]:
+    """The view layer's AOVs (but the add-on's Roughness) and light groups (Cycles names their passes
+    Combined_<group>), and Vector + Depth when motion blur is on and Vector is rendered: the
+    results carry them, so the compositor has them beside the Composite (a Vector Blur needs the
+    last two)."""
+    through = [a.name for a in view_layer.aovs if a.name != ROUGHNESS_AOV]
+    through += [f"Combined_{g.name}" for g in getattr(view_layer, "lightgroups", ())]
+    for name in through:
+        pass_reasons[name] = "the scene's own pass: copied unchanged into the results"
+    if scene.render.use_motion_blur and "Vector" in passes:
+        through += ["Vector", "Depth"]
+    return through
+
+
+def _plan_denoising_guides(denoise, passes, pass_reasons):
+    """Cycles' Denoising Albedo and Normal when the scene's own render denoises: the guides of the
+    core's denoiser for the non-SSSR light (the pass render itself is never denoised)."""
+    if denoise:
+        passes.extend(DENOISING_PASSES)
+        for p in DENOISING_PASSES:
+            pass_reasons[p] = "guides Open Image Denoise on the non-SSSR light, as the scene's render denoises"
+    else:
+        pass_reasons["Denoising Data"] = "not requested: the scene renders without Cycles' denoiser"

@@ -5,11 +5,12 @@ and ``restore()`` undoes them in reverse order, so the scene is left as it was; 
 is never written. For a plan, ``prepare_scene`` sets up:
 
 * Cycles, with its own denoiser off: a denoised Combined would not match the noisy Glossy passes
-  the composite subtracts. Motion blur is off when Vector is requested (Cycles needs that). Stamp
+  the composite subtracts. When the scene's render denoises, the denoising guides (albedo, normal)
+  are written instead, and the core denoises the non-SSSR light itself. Motion blur is off when Vector is requested (Cycles needs that). Stamp
   burn-in, border crop, compositing and sequencer are off so the file holds the raw passes at the
   full frame. Output is a lossless float32 multilayer EXR (``set_float_exr_output``).
-* Only the rendered view layer, with exactly the planned passes switched on (``PASS_SWITCHES``)
-  and a value AOV named Roughness.
+* The view layers the scene renders (objects.rendered_view_layers), each with exactly the planned
+  passes switched on (``PASS_SWITCHES``) and a value AOV named Roughness.
 * The glossy split (docs/conventions.md "Who supplies which reflected light"): objects with an
   emissive material and the world are invisible to glossy rays during the render; lamps stay
   visible.
@@ -158,7 +159,32 @@ def _add_roughness_aov(stash, material, info: MaterialInfo):
         tree.links.new(feed[1], value)
 
 
-def prepare_scene(stash, scene, view_layer, plan: ScenePlan, samples):
+def _prepare_view_layer(stash, view_layer, plan: ScenePlan):
+    """Exactly the planned passes on one view layer, and the Roughness value AOV."""
+    wanted = {PASS_SWITCHES[p] for p in plan.passes if p in PASS_SWITCHES}
+    for owner in (view_layer, view_layer.cycles):
+        for prop in owner.bl_rna.properties:
+            name = prop.identifier
+            if name.startswith("use_pass_") and not prop.is_readonly:
+                stash.set(owner, name, name in wanted)
+    # Cycles writes the denoising guides with its denoiser off; Denoising Depth is dropped later
+    stash.set(view_layer.cycles, "denoising_store_passes", "Denoising Albedo" in plan.passes)
+
+    aov = view_layer.aovs.get(ROUGHNESS_AOV)
+    if aov is None:
+        aov = view_layer.aovs.add()
+        aov.name = ROUGHNESS_AOV
+        aov_name = aov.name
+
+        def remove_aov():
+            found = view_layer.aovs.get(aov_name)
+            if found is not None:
+                view_layer.aovs.remove(found)
+        stash.on_restore(remove_aov)
+    stash.set(aov, "type", "VALUE")
+
+
+def prepare_scene(stash, scene, view_layers, plan: ScenePlan, samples):
     render = scene.render
     stash.set(render, "engine", "CYCLES")
     stash.set(render, "use_border", False)
@@ -174,32 +200,14 @@ def prepare_scene(stash, scene, view_layer, plan: ScenePlan, samples):
     set_float_exr_output(stash, render.image_settings)
 
     for layer in scene.view_layers:
-        stash.set(layer, "use", layer == view_layer)
-    wanted = {PASS_SWITCHES[p] for p in plan.passes if p in PASS_SWITCHES}
-    for owner in (view_layer, view_layer.cycles):
-        for prop in owner.bl_rna.properties:
-            name = prop.identifier
-            if name.startswith("use_pass_") and not prop.is_readonly:
-                stash.set(owner, name, name in wanted)
-    stash.set(view_layer.cycles, "denoising_store_passes", False)
-
-    aov = view_layer.aovs.get(ROUGHNESS_AOV)
-    if aov is None:
-        aov = view_layer.aovs.add()
-        aov.name = ROUGHNESS_AOV
-        aov_name = aov.name
-
-        def remove_aov():
-            found = view_layer.aovs.get(aov_name)
-            if found is not None:
-                view_layer.aovs.remove(found)
-        stash.on_restore(remove_aov)
-    stash.set(aov, "type", "VALUE")
+        stash.set(layer, "use", layer in view_layers)
+    for layer in view_layers:
+        _prepare_view_layer(stash, layer, plan)
 
     # Glossy split: emitters and the world are reflected by SSSR, not by Cycles' glossy rays.
     if scene.world is not None:
         stash.set(scene.world.cycles_visibility, "glossy", False)
-    objects = rendered_objects(scene, view_layer)
+    objects = {o.name: o for layer in view_layers for o in rendered_objects(scene, layer)}.values()
     for name in plan.emissive_objects:
         obj = scene.objects.get(name) or bpy.data.objects.get(name)
         if obj is not None:

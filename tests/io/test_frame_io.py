@@ -213,3 +213,66 @@ def test_cli_run_writes_results_and_reports(tmp_path):
                                                      "frame_0002.sssr.exr", "frame_0002.sssr.json"]
     r = _cli("run", str(paths[1]), str(paths[0]), "--out", str(tmp_path / "o2"))
     assert r.returncode == 2 and "increasing order" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_pass_through_layers_reach_the_result_unchanged(tmp_path):
+    """Layers the header names in sssrPassThrough (the scene's AOVs and light groups) are read from
+    the SSSR view layer and written into the result as they are, NaN included (the report counts it)."""
+    from core.io.exr import read_channels
+    from core.runner import run_files
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    passes = blender_like_passes(moving=False)
+    mask = np.random.default_rng(3).random((12, 20, 1))
+    mask[0, 0, 0] = np.nan
+    passes["Mask"] = (("X",), mask)
+    passes["Combined_Key"] = (("R", "G", "B"), np.full((12, 20, 3), 0.5))
+    passes["Reflection"] = (("R", "G", "B"), np.full((12, 20, 3), 2.0))  # a user AOV named like an SSSR layer
+    src = write_blender_like_exr(tmp_path / "f.exr", passes,
+                                 extra_header={"sssrPassThrough": json.dumps(["Mask", "Combined_Key", "Reflection"])})
+    frame = read_frame(src)
+    assert list(frame.pass_through) == ["Mask", "Combined_Key", "Reflection"]
+    assert frame.pass_through["Combined_Key"][0] == ("R", "G", "B")
+    run_files([str(src)], tmp_path / "out", SSSRConfig())
+    ch, _ = read_channels(str(tmp_path / "out" / "f.sssr.exr"))
+    np.testing.assert_array_equal(ch["Mask.X"], mask[..., 0].astype(np.float32))
+    np.testing.assert_array_equal(ch["Combined_Key.G"], np.full((12, 20), 0.5, np.float32))
+    np.testing.assert_array_equal(ch["Input Reflection.R"], np.full((12, 20), 2.0, np.float32))
+    assert not np.array_equal(ch["Reflection.R"], ch["Input Reflection.R"])  # SSSR's own layer kept its name
+    report = json.loads((tmp_path / "out" / "f.sssr.json").read_text())
+    assert report["pass_through"]["Mask"] == {"pass": "Mask", "channels": "X", "nonfinite": 1}
+
+
+@pytest.mark.parametrize("header, says", [('["Missing"]', "has no such layer"), ("not json", "not a JSON list")])
+def test_a_bad_pass_through_list_is_one_sentence(tmp_path, header, says):
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    src = write_blender_like_exr(tmp_path / "f.exr", blender_like_passes(), extra_header={"sssrPassThrough": header})
+    with pytest.raises(SSSRInputError, match=says):
+        read_frame(src)
+
+
+def test_every_view_layer_is_its_own_sequence(tmp_path):
+    """Two view layers in one file (a scene rendering both): each gets SSSR with its own history,
+    its results as '<view layer>.<layer>', equal to running that layer alone."""
+    from core.io.exr import read_channels
+    from core.runner import run_files
+    from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+    both, alone = [], {"A": [], "B": []}
+    for f in (1, 2):
+        a, b = blender_like_passes(seed=f), blender_like_passes(seed=10 + f)
+        both.append(write_blender_like_exr(tmp_path / f"both_{f}.exr", None, frame=f,
+                                           layers={"A": a, "B": b}))
+        for name, passes in (("A", a), ("B", b)):
+            alone[name].append(write_blender_like_exr(tmp_path / f"{name}_{f}.exr", None, frame=f, layers={name: passes}))
+    assert info(both[0])["view_layers"] == ["A", "B"]
+    run_files([str(p) for p in both], tmp_path / "both", SSSRConfig())
+    for name in ("A", "B"):
+        run_files([str(p) for p in alone[name]], tmp_path / name, SSSRConfig())
+        for f in (1, 2):
+            got, _ = read_channels(str(tmp_path / "both" / f"both_{f}.sssr.exr"))
+            ref, _ = read_channels(str(tmp_path / name / f"{name}_{f}.sssr.exr"))
+            for k, v in ref.items():
+                np.testing.assert_array_equal(got[f"{name}.{k}"], v, err_msg=f"{name} frame {f} {k}")
+    report = json.loads((tmp_path / "both" / "both_2.sssr.json").read_text())
+    assert sorted(report["view_layers"]) == ["A", "B"]
+    assert report["rays_traced"] == sum(r["rays_traced"] for r in report["view_layers"].values()) > 0
+    assert report["view_layers"]["A"]["stages"]["temporal"]["reason"] == "ran"  # frame 2 had its history

@@ -61,7 +61,8 @@ def split_sssr_light(frame: Frame, reflection: np.ndarray, cls: Classification,
     gcol = frame.glossy_color.astype(np.float64)
     glossy = cls.glossy[..., None]
     rough = (frame.reflective & ~cls.glossy)[..., None]
-    env = np.asarray(environment, np.float64).reshape(1, 1, 3)
+    env = np.asarray(environment, np.float64)  # (3,) / (1, 1, 3) world colour or (H, W, 3) environment.rough_fill
+    env = env.reshape(1, 1, 3) if env.size == 3 else env
     sssr = np.where(glossy, gcol * reflection, np.where(rough, gcol * env, 0.0))
     base = frame.radiance - np.where(glossy, gcol * frame.glossy_indirect, 0.0)
     return (np.clip(base, 0.0, _F32_MAX).astype(np.float32),

@@ -227,6 +227,17 @@ def test_rough_pixels_get_the_prefiltered_map_along_their_mirror_direction():
     assert np.allclose(res.layers["Reflection"][hit], want, rtol=1e-4, atol=1e-5)
 
 
+def test_light_denoiser_takes_the_rough_pixels_map_fill():
+    """The Composite's light denoiser (passes/light_denoise.py) splits off SSSR's light, the rough
+    pixels' share of the world included: with a captured map that share is an image, not a colour."""
+    from core.pipeline import run_frame
+    img = smooth_map(32, 64, seed=10)
+    f, mirror, hit = floor_frame(roughness=0.8, env_map=img)
+    res = run_frame(f, SSSRConfig().with_overrides(light_denoiser="oidn"))
+    assert res.report["stages"]["light_denoise"]["ran"]
+    assert np.isfinite(res.layers["Composite"]).all()
+
+
 def test_a_1e6_sun_stays_finite_and_bounded_through_the_history():
     from core.pipeline import SequenceState, run_frame
     img = np.full((32, 64, 3), 0.5, np.float32)

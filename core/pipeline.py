@@ -17,6 +17,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from .passes import composite as compositing
+from .passes import environment
 from .buffers import Classification
 from .config import SSSRConfig
 from .kernels.float_codecs import f16_to_f32
@@ -97,7 +98,6 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape
-    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp)
 
     cut = camera_cut(frame, state)
     history = None if cut else state.history
@@ -155,6 +155,8 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                 timer.skip("blur", "switched off (blur_enabled=false)")
 
     t0 = time.perf_counter()
+    # the rough reflective pixels' share of the world (the sky the glossy split hides from them)
+    env = environment.rough_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
     reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
@@ -177,6 +179,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         "mirror_pixels": int(np.count_nonzero(cls.mirror)),
         "tiles_total": int(tiles.size), "tiles_needing_denoiser": int(np.count_nonzero(tiles)),
         "sanitized_inputs": frame.sanitized,
+        "environment": environment.describe(frame),
         "camera_cut": cut,
         "total_ms": round((time.perf_counter() - t_start) * 1e3, 3),
     }
@@ -290,6 +293,8 @@ def _warm_up(cfg: SSSRConfig) -> float:
         f = Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.full((h, w, 3), 0.5),
                               camera=cam, glossy_color=np.full((h, w, 3), 0.5),
                               glossy_indirect=np.zeros((h, w, 3)), motion=np.zeros((h, w, 2)),
-                              environment=(0.2, 0.3, 0.5), frame_number=k + 1)
+                              environment=(0.2, 0.3, 0.5), frame_number=k + 1,
+                              # the second frame with a world map: the prefilter and its lookups compile too
+                              environment_map=np.full((4, 8, 3), 0.4) if k else None)
         state = run_frame(f, cfg, state).state
     return time.perf_counter() - t0

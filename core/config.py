@@ -58,6 +58,17 @@ class SSSRConfig:
         "Assumed thickness of the depth buffer in metres (view-space units) for the hit "
         "confidence (1 - smoothstep(0, thickness, distance))^2. FFX's 0.015 is for its sample's "
         "scene scale; Blender scenes are in metres, where 5 cm keeps grazing hits.")
+    screen_edge_fade: float = _f(
+        0.0, 0.0, 0.5,
+        "Width of FFX's screen-edge fade of the hit confidence, as a share of the frame height on "
+        "each side (FFX 0.05). 0 = no fade: a hit near the border is as valid as any other (the march "
+        "stops at the border, it never clamps onto it), and FFX's 5 % turned 2.6x the screen-space "
+        "limit's error on mirrors into the environment (docs/accuracy.md).")
+    hit_refinement: bool = _f(
+        True, False, True,
+        "Refine each hit inside its texel (the ray cut with the texel's tangent plane) and fetch the "
+        "hit radiance bilinearly there, with no weight across a depth discontinuity (FFX samples the "
+        "lit frame bilinearly); off: the hit texel's own radiance.")
     environment_intensity: float = _f(
         1.0, 0.0, 1000.0, "Multiplier on the environment (world colour) used where a ray misses "
         "or has low confidence (SDK iblFactor).")

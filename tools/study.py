@@ -46,6 +46,12 @@ def scene_and_camera(name: str, width: int, height: int):
     an = analytic
     if name == "demo":
         return an.demo_scene(), an.demo_camera(width, height)
+    if name == "demo_mirror":               # demo with a mirror floor (tools/study_limit.py)
+        sc = an.demo_scene()
+        floor = sc.objects[0]
+        mat = dataclasses.replace(floor.material, roughness=0.0)
+        sc = dataclasses.replace(sc, objects=[dataclasses.replace(floor, material=mat)] + sc.objects[1:])
+        return sc, an.demo_camera(width, height)
     if name == "mirror_wall":
         return an.mirror_wall_scene(), an.mirror_wall_camera(width, height)
     if name.startswith("floor_r"):          # a single floor of roughness r before a tall wall (tests)

@@ -56,7 +56,7 @@ from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
 _SELF_HIT_PX = 2.0
-_VIGNETTE = 0.05
+_SELF_PLANE = 0.25  # a hit texel within this many pixel footprints of the origin's plane is its own surface
 _UV_OFFSET = 0.005
 _MIN_HORIZON_COS = 0.01  # reflected rays leave the surface at >= ~0.6 degrees
 
@@ -89,6 +89,10 @@ class TraceParams(NamedTuple):
     max_iter: int        # max_traversal_iterations
     mirror_alpha: float  # MIRROR_ALPHA: mirrors march from mip 0
     thickness: float     # depth_thickness
+    edge_fade: float     # screen_edge_fade: FFX's vignette border, share of the height (0 = none)
+    refine: bool         # hit_refinement: sub-pixel hit and depth-aware bilinear radiance
+    footprint0: float    # world size of one pixel at view depth d: footprint0 + footprint1 d
+    footprint1: float
 
 
 class RaySetup(NamedTuple):
@@ -504,16 +508,96 @@ def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
 
 
 @inlined()
-def _vignette(hx, hy, fw, fh):
-    """FFX's screen-edge fade: 1 inside a border of 5 % of the height on each side."""
+def _vignette(hx, hy, fw, fh, fade):
+    """FFX's screen-edge fade: 1 inside a border of `fade` x the height on each side (FFX 0.05);
+    fade <= 0: no fade."""
+    if fade <= 0.0:
+        return 1.0
     u = hx * (1.0 / fw)
     v = hy * (1.0 / fh)
-    fx = _VIGNETTE * fh / fw
-    fy = _VIGNETTE
+    fx = fade * fh / fw
+    fy = fade
     if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
         return 1.0  # inside the border: every smoothstep factor is 1
     return (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
             * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
+
+
+@inlined()
+def _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row):
+    """Mip-0 texel (col, row) as a planar facet: its centre's view point and its unit view normal
+    (0 where the normal is unusable), and its march depth."""
+    s0 = pyr[row * stride + col]
+    sx, sy, sz = _unproject(proj, ortho, col + 0.5, row + 0.5, s0, fw, fh)
+    mx, my, mz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
+    ml = math.sqrt(mx * mx + my * my + mz * mz)
+    r = 1.0 / ml if ml > 0.5 else 0.0
+    return s0, sx, sy, sz, mx * r, my * r, mz * r
+
+
+@inlined()
+def _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj, ortho, fw, fh):
+    """Sub-pixel hit: the ray from v through the march's end point cut with the hit texel's
+    tangent plane (exact for planar surfaces; the march itself stops where the ray meets the
+    texel's constant depth). Kept where the cut lies in front of the camera and within one pixel
+    of the march's end; else the end point. Returns (hx, hy, x, y, z) screen and view point."""
+    dx = px_ - v[0]
+    dy = py_ - v[1]
+    dz = pz_ - v[2]
+    den = mx * dx + my * dy + mz * dz
+    if abs(den) > 1e-12:
+        t = (mx * (sx - v[0]) + my * (sy - v[1]) + mz * (sz - v[2])) / den
+        if t > 0.0 and t < 2.0:
+            qx = v[0] + t * dx
+            qy = v[1] + t * dy
+            qz = v[2] + t * dz
+            cw = proj[3, 0] * qx + proj[3, 1] * qy + proj[3, 2] * qz + proj[3, 3]
+            if cw > 1e-12:
+                qpx, qpy, _ = _project(proj, ortho, qx, qy, qz, fw, fh)
+                if abs(qpx - hx) <= 1.0 and abs(qpy - hy) <= 1.0 and _on_screen(qpx, qpy, fw, fh):
+                    return qpx, qpy, qx, qy, qz
+    return hx, hy, px_, py_, pz_
+
+
+@inlined()
+def _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh, sky_test, qpx, qpy,
+                       qx, qy, qz, tol, hix, hiy):
+    """Radiance at the sub-pixel hit (qpx, qpy) (view point q): bilinear over the four nearest texel
+    centres (as FFX's SampleLevel on the lit frame), a texel's weight kept only where its facet
+    passes within tol (one pixel footprint) of q, i.e. never across a depth discontinuity; the
+    hit texel's radiance where no weight is left."""
+    gx = qpx - 0.5
+    gy = qpy - 0.5
+    x0 = math.floor(gx)
+    y0 = math.floor(gy)
+    fx = gx - x0
+    fy = gy - y0
+    ar = 0.0
+    ag = 0.0
+    ab = 0.0
+    ws = 0.0
+    for k in range(4):
+        cx = int(x0) + (k & 1)
+        cy = int(y0) + (k >> 1)
+        wb = (fx if k & 1 else 1.0 - fx) * (fy if k >> 1 else 1.0 - fy)
+        if wb <= 0.0 or cx < 0 or cy < 0 or cx >= int(fw) or cy >= int(fh):
+            continue
+        s, sx, sy, sz, mx, my, mz = _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, cx, cy)
+        if s <= sky_test:
+            continue
+        if mx != 0.0 or my != 0.0 or mz != 0.0:
+            dist = abs(mx * (qx - sx) + my * (qy - sy) + mz * (qz - sz))
+        else:
+            dist = math.sqrt((qx - sx) ** 2 + (qy - sy) ** 2 + (qz - sz) ** 2)
+        if dist <= tol:
+            ar += wb * radiance[cy, cx, 0]
+            ag += wb * radiance[cy, cx, 1]
+            ab += wb * radiance[cy, cx, 2]
+            ws += wb
+    if ws > 1e-6:
+        r = 1.0 / ws
+        return ar * r, ag * r, ab * r
+    return radiance[hiy, hix, 0], radiance[hiy, hix, 1], radiance[hiy, hix, 2]
 
 
 @inlined()
@@ -552,7 +636,7 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     pyr, offs, stride, levels, ortho, sky_test = hiz.data, hiz.offs, hiz.stride, hiz.levels, hiz.ortho, hiz.sky_test
     radiance, normal, copy_h, copy_v, copy_d = surf.radiance, surf.normal, surf.copy_h, surf.copy_v, surf.copy_d
     proj, n_to_view, c2w, clip_end, fw, fh = view.proj, view.n_to_view, view.c2w, view.clip_end, view.width, view.height
-    thickness = par.thickness
+    thickness, edge_fade, refine, fp0, fp1 = par.thickness, par.edge_fade, par.refine, par.footprint0, par.footprint1
     out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit = out
     confident = 0
     mip1 = 1 if levels > 1 else 0
@@ -571,27 +655,37 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         out_rayhit[i, 1] = hy
         out_rayhit[i, 2] = hz
         conf = 0.0
+        qpx, qpy, qx, qy, qz = hx, hy, 0.0, 0.0, 0.0
         if on_screen[k]:
             hix = int(hx)
             hiy = int(hy)
-            if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
-                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
-                if s1 > sky_test:
-                    px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
-                    rx, ry, rz = rotate3(c2w, px_ - v[0], py_ - v[1], pz_ - v[2])
-                    back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry + normal[hiy, hix, 2] * rz) > 0.0
-                    s0 = pyr[hiy * stride + hix]
-                    if (not back) and s0 > sky_test:
-                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
-                        mx, my, mz = rotate3(n_to_view, normal[hiy, hix, 0], normal[hiy, hix, 1], normal[hiy, hix, 2])
-                        if mx * mx + my * my + mz * mz > 0.25:
-                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
-                        else:
-                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
-                        c = 1.0 - smoothstep(0.0, thickness, dist)
-                        conf = _vignette(hx, hy, fw, fh) * c * c
+            s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
+            if s1 > sky_test:
+                px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
+                rx, ry, rz = rotate3(c2w, px_ - v[0], py_ - v[1], pz_ - v[2])
+                back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry + normal[hiy, hix, 2] * rz) > 0.0
+                s0, sx, sy, sz, mx, my, mz = _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, hix, hiy)
+                own = abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX
+                if own:  # within the guard: a self-hit only where the texel lies on the origin's plane
+                    nx, ny, nz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
+                    own = abs(nx * (sx - v[0]) + ny * (sy - v[1]) + nz * (sz - v[2])) <= (
+                        _SELF_PLANE * (fp0 + fp1 * max(-sz, 0.0)) * math.sqrt(nx * nx + ny * ny + nz * nz))
+                if (not own) and (not back) and s0 > sky_test:
+                    if mx != 0.0 or my != 0.0 or mz != 0.0:
+                        dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
+                    else:
+                        dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+                    c = 1.0 - smoothstep(0.0, thickness, dist)
+                    conf = _vignette(hx, hy, fw, fh, edge_fade) * c * c
+                    if refine:
+                        qpx, qpy, qx, qy, qz = _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj,
+                                                           ortho, fw, fh)
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
-        if conf > 0.0:
+        if conf > 0.0 and refine:
+            tol = fp0 + fp1 * max(-qz, 0.0)
+            hit_r, hit_g, hit_b = _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh,
+                                                     sky_test, qpx, qpy, qx, qy, qz, tol, int(hx), int(hy))
+        elif conf > 0.0:
             hit_r = radiance[int(hy), int(hx), 0]
             hit_g = radiance[int(hy), int(hx), 1]
             hit_b = radiance[int(hy), int(hx), 2]
@@ -603,8 +697,8 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         cg = eg + (hit_g - eg) * conf
         cb = eb + (hit_b - eb) * conf
         length = _ray_length(proj, c2w, ortho, clip_end, fw, fh, v, hx, hy, hz)
-        hpx = hx if conf > 0.0 else np.nan
-        hpy = hy if conf > 0.0 else np.nan
+        hpx = qpx if conf > 0.0 else np.nan
+        hpy = qpy if conf > 0.0 else np.nan
         confident += conf > 0.0
         # the pixel and the quad neighbours it copies to (each target has exactly one writer)
         for c in range(4):
@@ -659,6 +753,15 @@ def _matrices(camera):
     return proj, n_to_view, c2w3
 
 
+def _footprint(camera, ortho):
+    """(a, b): the world width of one pixel at view depth d is a + b d, measured at the image
+    centre (perspective: a = 0; orthographic: b = 0)."""
+    cx, cy = 0.5 * camera.width, 0.5 * camera.height
+    p = camera.unproject(np.array([cx, cx + 1.0]), np.array([cy, cy]), np.ones(2))
+    size = float(np.linalg.norm(p[1] - p[0]))
+    return (size, 0.0) if ortho else (0.0, size)
+
+
 def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, frame_index: int = 0,
               debug: bool = False) -> TraceResult:
     """Trace every ray of classification.ray_list. Deterministic for a given (frame_index, cfg.seed).
@@ -688,8 +791,9 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     hiz = HiZ(pyramid.data, pyramid.offsets, int(pyramid.row_stride), float(pyramid.stack_rows), int(pyramid.levels),
               bool(pyramid.orthographic), float(pyramid.sky_test_zm))
     view = View(proj, n_to_view, c2w3, float(w), float(h), float(cam.clip_end))
+    fp0, fp1 = _footprint(cam, bool(pyramid.orthographic))
     par = TraceParams(int(cfg.most_detailed_mip), int(max_mip), int(cfg.max_traversal_iterations), float(MIRROR_ALPHA),
-                      float(cfg.depth_thickness))
+                      float(cfg.depth_thickness), float(cfg.screen_edge_fade), bool(cfg.hit_refinement), fp0, fp1)
     surf = Surface(classification.alpha, frame.normal, frame.radiance, classification.copy_h, classification.copy_v,
                    classification.copy_d)
     rs = RaySetup(np.empty((n, 3), np.float64), np.empty((n, 3), np.float64), np.empty(n, np.int64),

@@ -1,0 +1,296 @@
+"""SSSR against the screen-space limit (tools/limit_tracer.py) and against Cycles.
+
+    python -m tools.study_limit [--quick] [--no-cycles] [--out docs]
+
+For each scene: the frame SSSR reads, a reference Reflection, and per method the RMSE over the
+measured pixels (tools/study.measured_mask) split two ways:
+- **on-screen**: pixels whose lobe lands on screen according to the limit tracer (its hit share
+  > 1/2): the error a screen-space method is answerable for;
+- **all glossy**: every measured pixel.
+Methods: SSSR on the first frame with the denoiser off (mirrors have one exact ray: nothing to
+denoise); SSSR after 8 static frames with the defaults (1 ray per quad; glossy pixels); the limit
+(mirror ray, K G1-weighted VNDF rays for glossy pixels); Cycles' own Glossy Direct + Indirect at 1,
+4 and 16 spp (Cycles scenes). Mirror and glossy pixels are also reported apart (the targets differ).
+
+Scenes: analytic (tools/analytic.py, tools/study.py: exact mirror / lobe references) mirror_wall,
+demo_mirror (demo with a mirror floor) and demo (floor roughness ramp 0-0.6); Cycles
+(tools/study_limit_cycles.py, rendered in a subprocess, cached in ~/.cache/blender-sssr/limit/):
+mirror_room and glossy_ramp, reference = Glossy Direct + Glossy Indirect at 256 spp.
+
+Writes docs/accuracy_limit.json, one picture per scene (docs/accuracy_limit_<scene>.png:
+reference / SSSR / limit / SSSR error / limit error) and the "screen-space limit" section of
+docs/accuracy.md (between the markers LIMIT_BEGIN / LIMIT_END; tools/study.py keeps it when it
+rewrites the rest).
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from core.config import MIRROR_ALPHA, SSSRConfig
+from core.io.files import atomic_output, write_json
+from tools import limit_tracer, metrics, study
+
+ROOT = Path(__file__).resolve().parents[1]
+CACHE = Path(os.environ.get("SSSR_LIMIT_CACHE", Path.home() / ".cache" / "blender-sssr" / "limit"))
+ANALYTIC = ("mirror_wall", "demo_mirror", "demo")
+STATIC_FRAMES = 8
+MARK_BEGIN, MARK_END = "<!-- LIMIT_BEGIN -->", "<!-- LIMIT_END -->"
+FULL = {"resolution": (480, 270), "limit_samples": 32, "ref_samples": 256}
+QUICK = {"resolution": (96, 54), "limit_samples": 4, "ref_samples": 16}
+
+
+def _frame_hash(frame) -> str:
+    h = hashlib.sha1()
+    for a in (frame.depth, frame.normal, frame.roughness, frame.radiance, frame.environment,
+              frame.camera.world_to_ndc, frame.camera.world_to_camera):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(Path(limit_tracer.__file__).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cached_limit(frame, mask, samples, thickness) -> dict:
+    """limit_tracer.trace_frame, cached under CACHE by the frame's content and the tracer's source."""
+    key = f"limit_{_frame_hash(frame)}_{hashlib.sha1(mask.tobytes()).hexdigest()[:8]}_k{samples}_t{thickness:g}"
+    path = CACHE / f"{key}.npz"
+    if path.exists():
+        with np.load(path) as z:
+            return {k: (z[k] if z[k].ndim else z[k].item()) for k in z.files}
+    res = limit_tracer.trace_frame(frame, mask, samples=samples, thickness=thickness)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, **res)
+    os.replace(tmp, path)
+    return res
+
+
+def sssr_reflection(frame, frames: int, denoise: bool):
+    """SSSR's Reflection after `frames` static frames (denoiser on) or of the first frame (off)."""
+    from core.pipeline import SequenceState, run_frame
+    cfg = SSSRConfig() if denoise else SSSRConfig(spatial_enabled=False, temporal_enabled=False,
+                                                 blur_enabled=False)
+    state = SequenceState()
+    for i in range(frames if denoise else 1):
+        res = run_frame(dataclasses.replace(frame, frame_number=i), cfg, state)
+        state = res.state
+    return res.layers["Reflection"]
+
+
+def _errors(img, ref, mask, on_screen, mirror) -> dict:
+    out = {}
+    for part, sel in (("all", mask), ("mirror", mask & mirror), ("glossy", mask & ~mirror)):
+        out[f"{part}_pixels"] = int(sel.sum())
+        out[f"{part}_onscreen_pixels"] = int((sel & on_screen).sum())
+        out[f"{part}_rmse"] = metrics.rmse(img, ref, sel)
+        out[f"{part}_rmse_onscreen"] = metrics.rmse(img, ref, sel & on_screen)
+    return out
+
+
+def evaluate(name, frame, ref, p, cycles_curve=(), log=print) -> dict:
+    """One scene: every method's errors and the images for its picture."""
+    mask = study.measured_mask(frame)
+    mirror = (frame.roughness.astype(np.float64) ** 2) < MIRROR_ALPHA
+    t0 = time.perf_counter()
+    lim = cached_limit(frame, mask, p["limit_samples"], SSSRConfig().depth_thickness)
+    log(f"  {name}: limit in {time.perf_counter() - t0:.1f} s")
+    on = lim["on_screen"] & mask
+    imgs = {"reference": ref, "limit": lim["radiance"],
+            "sssr": sssr_reflection(frame, 1, denoise=False)}
+    rows = [{"method": "SSSR, first frame, no denoiser", **_errors(imgs["sssr"], ref, mask, on, mirror)}]
+    if (mask & ~mirror).any():
+        imgs["sssr_8"] = sssr_reflection(frame, STATIC_FRAMES, denoise=True)
+        rows.append({"method": f"SSSR, {STATIC_FRAMES} static frames, defaults",
+                     **_errors(imgs["sssr_8"], ref, mask, on, mirror)})
+    rows.append({"method": f"limit (K = {p['limit_samples']})", **_errors(lim["radiance"], ref, mask, on, mirror)})
+    for c in cycles_curve:
+        rows.append({"method": f"Cycles {c['samples']} spp", "seconds": c["seconds"],
+                     **_errors(c["glossy"], ref, mask, on, mirror)})
+    return {"scene": name, "width": frame.width, "height": frame.height, "rows": rows,
+            "onscreen_share": float(on.sum() / max(1, mask.sum())), "images": imgs, "mask": mask}
+
+
+def analytic_scene(name, p, log=print) -> dict:
+    w, h = p["resolution"]
+    frame = study.analytic_frame(name, w, h)
+    ref = study.lobe_reference(name, w, h, samples=p["ref_samples"])["radiance"]
+    return evaluate(name, frame, ref, p, log=log)
+
+
+def cycles_scenes(p, quick, log=print) -> list[dict]:
+    """Render (or reuse) the Cycles scenes in a subprocess (bpy stays out of this process)."""
+    from core.io.frame import read_frame
+    with tempfile.TemporaryDirectory() as td:
+        man = Path(td) / "manifest.json"
+        cmd = [sys.executable, "-m", "tools.study_limit_cycles", "--manifest", str(man)] + (["--quick"] if quick else [])
+        proc = subprocess.run(cmd, cwd=str(ROOT), capture_output=True, text=True)
+        if proc.returncode != 0 or not man.exists():
+            tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+            log("cycles scenes failed, the study continues without them: " + " / ".join(tail))
+            return []
+        manifest = json.loads(man.read_text())
+    out = []
+    for name, e in manifest["scenes"].items():
+        frame = read_frame(e["passes"]["file"])
+        with np.load(e["reference"]) as z:
+            ref = z["glossy"].astype(np.float32)
+        curve = []
+        for c in e["curve"]:
+            with np.load(c["path"]) as z:
+                curve.append({"samples": c["samples"], "seconds": c["seconds"], "glossy": z["glossy"]})
+        r = evaluate(name, frame, ref, p, curve, log)
+        r.update(reference_samples=manifest["reference_samples"], pass_samples=e["pass_samples"],
+                 blender=manifest["blender"])
+        out.append(r)
+    return out
+
+
+def picture(scene: dict, path: Path) -> None:
+    """reference / SSSR / limit / |SSSR - reference| / |limit - reference| side by side."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    im = scene["images"]
+    ref, mask = im["reference"], scene["mask"]
+    sssr = im.get("sssr_8", im["sssr"]) if not (scene["rows"][0]["mirror_pixels"] > scene["rows"][0]["glossy_pixels"]) \
+        else im["sssr"]
+    tone = lambda x: np.clip(np.where(mask[..., None], x, 0.0) / (1.0 + np.where(mask[..., None], x, 0.0)), 0, 1) ** (1 / 2.2)
+    err = lambda x: np.where(mask, metrics.luminance(np.abs(x - ref)), np.nan)
+    e_s, e_l = err(sssr), err(im["limit"])
+    vmax = float(np.nanpercentile(np.concatenate([e_s[mask], e_l[mask]]), 99)) if mask.any() else 1.0
+    fig, axes = plt.subplots(1, 5, figsize=(20, 2.9))
+    for ax, (title, img) in zip(axes, (("reference", tone(ref)), ("SSSR", tone(sssr)), ("limit", tone(im["limit"])))):
+        ax.imshow(img)
+        ax.set_title(title)
+    for ax, (title, e) in zip(axes[3:], (("|SSSR - reference|", e_s), ("|limit - reference|", e_l))):
+        ax.imshow(e, cmap="magma", vmin=0.0, vmax=max(vmax, 1e-6))
+        ax.set_title(title)
+    for ax in axes:
+        ax.axis("off")
+    fig.suptitle(f"{scene['scene']} ({scene['width']}x{scene['height']}; tone-mapped x/(1+x), error = luminance, "
+                 f"0..{vmax:.3g})", fontsize=10)
+    fig.tight_layout()
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
+    plt.close(fig)
+
+
+def _f(v, nd=4):
+    return "-" if v is None or not np.isfinite(v) else f"{v:.{nd}f}"
+
+
+def _ratio(a, b):
+    return a / b if b > 0 else float("nan")
+
+
+def markdown(result: dict) -> str:
+    L = [MARK_BEGIN, "## SSSR against the screen-space limit and Cycles", "",
+         f"Regenerate with `python -m tools.study_limit` (or `make study-limit`; renders cached in "
+         f"`~/.cache/blender-sssr/limit/`); this run took {result['seconds'] / 60:.1f} minutes on "
+         f"{result['machine']}.", "",
+         "- **The limit** (`tools/limit_tracer.py`): per pixel the exact mirror ray, or K VNDF rays "
+         "weighted by Smith G1, walked texel by texel through the depth buffer seen as per-texel planar "
+         "facets with a slab of `depth_thickness` behind each, the hit solved exactly in its texel, "
+         "radiance bilinear at the sub-pixel hit with no weight across a depth discontinuity, misses to "
+         "the world colour: what a screen-space method can reach from these passes.",
+         "- **on-screen**: measured pixels whose lobe lands on screen per the limit tracer (hit share > 1/2); "
+         "**all**: every measured pixel. `mirror` and `glossy` split the measured pixels at "
+         f"alpha = {MIRROR_ALPHA:g}.",
+         f"- **SSSR first frame**: one frame, denoiser off (a mirror has one exact ray); **SSSR {STATIC_FRAMES} "
+         "static frames**: the defaults, 1 ray per quad, history carried.",
+         "- References: analytic scenes, the exact mirror / the 256-sample analytic lobe integral "
+         "(`tools/study.py`); Cycles scenes, Glossy Direct + Glossy Indirect of a 256-spp render "
+         "(lamp-free; world and emitters visible to glossy rays); Cycles rows are that split at N spp.", ""]
+    hdr = ["scene", "method", "mirror RMSE on-screen", "mirror RMSE all", "glossy RMSE on-screen",
+           "glossy RMSE all", "RMSE on-screen", "RMSE all"]
+    body, verdict = [], []
+    for sc in result["scenes"]:
+        for r in sc["rows"]:
+            body.append([sc["scene"], r["method"], _f(r["mirror_rmse_onscreen"]) if r["mirror_pixels"] else "-",
+                         _f(r["mirror_rmse"]) if r["mirror_pixels"] else "-",
+                         _f(r["glossy_rmse_onscreen"]) if r["glossy_pixels"] else "-",
+                         _f(r["glossy_rmse"]) if r["glossy_pixels"] else "-",
+                         _f(r["all_rmse_onscreen"]), _f(r["all_rmse"])])
+        lim = next(r for r in sc["rows"] if r["method"].startswith("limit"))
+        first = sc["rows"][0]
+        if first["mirror_onscreen_pixels"]:
+            verdict.append((sc["scene"], "mirror", _ratio(first["mirror_rmse_onscreen"], lim["mirror_rmse_onscreen"])))
+        s8 = next((r for r in sc["rows"] if "static" in r["method"]), None)
+        if s8 is not None and s8["glossy_onscreen_pixels"]:
+            verdict.append((sc["scene"], "glossy", _ratio(s8["glossy_rmse_onscreen"], lim["glossy_rmse_onscreen"])))
+    L += [study._md_table(hdr, body), ""]
+    mir = [v for _, k, v in verdict if k == "mirror" and np.isfinite(v)]
+    glo = [v for _, k, v in verdict if k == "glossy" and np.isfinite(v)]
+    L += ["**Targets** (on-screen RMSE, SSSR / limit): "
+          + "; ".join(f"{s} {k} {v:.3f}" for s, k, v in verdict) + "."
+          + (f" Mirrors, first frame: median {np.median(mir):.3f} (target <= 1.10)." if mir else "")
+          + (f" Glossy, {STATIC_FRAMES} frames: median {np.median(glo):.3f} (target <= 1.20; the limit here has "
+             f"K = {result['limit_samples']} rays a pixel, so it carries its own noise)." if glo else ""), ""]
+    for sc in result["scenes"]:
+        L += [f"![{sc['scene']}](accuracy_limit_{sc['scene']}.png)", ""]
+    L.append(MARK_END)
+    return "\n".join(L)
+
+
+def splice(md_path: Path, section: str) -> None:
+    """Put `section` between the markers of md_path (appended if they are not there yet)."""
+    text = md_path.read_text() if md_path.exists() else ""
+    if MARK_BEGIN in text and MARK_END in text:
+        a = text.index(MARK_BEGIN)
+        b = text.index(MARK_END) + len(MARK_END)
+        text = text[:a] + section + text[b:]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section + "\n"
+    with atomic_output(md_path) as tmp:
+        Path(tmp).write_text(text)
+
+
+def run(quick=False, cycles=True, out_dir: Path | None = None, log=print) -> dict:
+    t0 = time.perf_counter()
+    p = QUICK if quick else FULL
+    out_dir = Path(out_dir or (ROOT / ("out/study-limit-quick" if quick else "docs")))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scenes = []
+    for name in ANALYTIC:
+        log(f"analytic: {name}")
+        scenes.append(analytic_scene(name, p, log))
+    if cycles:
+        scenes += cycles_scenes(p, quick, log)
+    m = study.machine_info()
+    result = {"limit_samples": p["limit_samples"], "resolution": list(p["resolution"]),
+              "machine": f"{m['cpu']}, {m['cores']} cores, Python {m['python']}, Numba {m['numba']}",
+              "scenes": scenes, "seconds": time.perf_counter() - t0}
+    for sc in scenes:
+        picture(sc, out_dir / f"accuracy_limit_{sc['scene']}.png")
+    splice(out_dir / "accuracy.md", markdown(result))
+    write_json(out_dir / "accuracy_limit.json",
+               {**result, "scenes": [{k: v for k, v in s.items() if k not in ("images", "mask")} for s in scenes]},
+               indent=1)
+    return result
+
+
+def cli(argv=None) -> int:
+    import argparse
+    ap = argparse.ArgumentParser(prog="python -m tools.study_limit", description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="tiny sizes into out/study-limit-quick/")
+    ap.add_argument("--no-cycles", action="store_true", help="analytic scenes only")
+    ap.add_argument("--out", default=None, help="output folder (default docs/)")
+    args = ap.parse_args(argv)
+    res = run(args.quick, not args.no_cycles, args.out)
+    for sc in res["scenes"]:
+        for r in sc["rows"]:
+            print(f"{sc['scene']:12s} {r['method']:34s} on-screen {r['all_rmse_onscreen']:.4f}  all {r['all_rmse']:.4f}"
+                  f"  mirror on-screen {r['mirror_rmse_onscreen']:.4f}  glossy on-screen {r['glossy_rmse_onscreen']:.4f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(cli())

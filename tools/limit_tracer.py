@@ -23,8 +23,9 @@ What any screen-space method can reach from the same passes (depth, normal, roug
   "fixed small step refined by bisection" taken to its limit: the step is one texel boundary and
   the refinement is the closed-form root. The origin's own texel is skipped.
 - **The radiance fetch.** Bilinear over the four texel centres around the sub-pixel hit, each
-  weight kept only where that texel's facet passes within one pixel footprint of the hit point (no
-  weight across a depth discontinuity); if none qualifies, the hit texel's radiance.
+  weight kept only where that texel's facet passes within one pixel footprint of the hit point and
+  its normal lies within ~45 degrees of the hit texel's (no weight across a depth discontinuity or a
+  crease such as the base of a wall); if none qualifies, the hit texel's radiance.
 - **Misses** (the ray leaves the screen or the clip range without a hit) return the frame's
   environment (Frame.environment_light(1, clamp): the world colour).
 
@@ -46,6 +47,7 @@ import numpy as np
 
 from core.config import MIRROR_ALPHA
 
+_SAME_SURFACE_COS = 0.7      # bilinear neighbours must face within ~45 degrees of the hit texel
 _CHUNK_ELEMENTS = 1_500_000   # rays x texel crossings evaluated at once (memory ~ 40 arrays of this)
 
 
@@ -199,13 +201,14 @@ def march(fac, o, r, own, thickness):
 def fetch_radiance(fac, p_hit, texel):
     """Radiance (N, 3) at view points p_hit on the surface of hit texels (N, 2): bilinear over the four
     nearest texel centres, each kept only where its facet passes within one pixel footprint of the
-    point (module doc); the hit texel's own radiance where none qualifies."""
+    point and faces within ~45 degrees of the hit texel's (module doc); the hit texel's own radiance where none qualifies."""
     if len(p_hit) == 0:
         return np.zeros((0, 3))
     px, py, _ = fac.project(p_hit)
     px = np.where(np.isfinite(px), px, texel[:, 1] + 0.5)
     py = np.where(np.isfinite(py), py, texel[:, 0] + 0.5)
     tol = fac.footprint(p_hit)
+    n_hit = fac.N[texel[:, 0], texel[:, 1]]
     gx, gy = px - 0.5, py - 0.5
     x0, y0 = np.floor(gx), np.floor(gy)
     fx, fy = gx - x0, gy - y0
@@ -217,7 +220,8 @@ def fetch_radiance(fac, p_hit, texel):
         inside = (c >= 0) & (c < fac.w) & (rr >= 0) & (rr < fac.h)
         c, rr = np.clip(c, 0, fac.w - 1), np.clip(rr, 0, fac.h - 1)
         dist = np.abs(np.einsum("nc,nc->n", fac.N[rr, c], p_hit - fac.C[rr, c]))
-        w = np.where(inside & fac.valid[rr, c] & (dist <= tol), wb, 0.0)
+        facing = np.einsum("nc,nc->n", fac.N[rr, c], n_hit) >= _SAME_SURFACE_COS
+        w = np.where(inside & fac.valid[rr, c] & (dist <= tol) & facing, wb, 0.0)
         acc += w[:, None] * fac.radiance[rr, c]
         wsum += w
     own = fac.radiance[texel[:, 0], texel[:, 1]]
@@ -282,9 +286,12 @@ def trace_frame(frame, mask=None, samples: int = 64, thickness: float = 0.05, se
         sw = np.zeros(sel[0].size)
         swl = np.zeros((sel[0].size, 3))
         swh = np.zeros(sel[0].size)
+        # sampled in world space, as tools/study.py's lobe reference (the tangent frame depends on the space)
+        vw, nw = fac.camera.direction_to_world(v), fac.camera.direction_to_world(n)
         for k in range(samples):
             u = np.mod(seq[k][None, :] + shift, 1.0)
-            l, _ = sample_reflection_np(v, n, a, u[:, 0], u[:, 1])
+            lw, _ = sample_reflection_np(vw, nw, a, u[:, 0], u[:, 1])
+            l = fac.camera.direction_to_view(lw)
             cos_l = np.sum(l * n, axis=1)
             wgt = np.where(cos_l > 0, smith_g1(np.clip(cos_l, 1e-6, 1.0), a), 0.0)
             hit, _, rad = shoot(sel, l)

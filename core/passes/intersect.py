@@ -56,6 +56,7 @@ from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
 _SELF_HIT_PX = 2.0
+_SAME_SURFACE_COS = 0.7  # bilinear radiance: neighbours facing within ~45 degrees of the hit texel
 _SELF_PLANE = 0.25  # a hit texel within this many pixel footprints of the origin's plane is its own surface
 _UV_OFFSET = 0.005
 _MIN_HORIZON_COS = 0.01  # reflected rays leave the surface at >= ~0.6 degrees
@@ -561,11 +562,13 @@ def _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj, ortho, f
 
 @inlined()
 def _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh, sky_test, qpx, qpy,
-                       qx, qy, qz, tol, hix, hiy):
+                       qx, qy, qz, tol, hix, hiy, hmx, hmy, hmz):
     """Radiance at the sub-pixel hit (qpx, qpy) (view point q): bilinear over the four nearest texel
     centres (as FFX's SampleLevel on the lit frame), a texel's weight kept only where its facet
-    passes within tol (one pixel footprint) of q, i.e. never across a depth discontinuity; the
-    hit texel's radiance where no weight is left."""
+    passes within tol (one pixel footprint) of q and its normal is within ~45 degrees of the hit
+    texel's (hmx, hmy, hmz), i.e. never across a depth discontinuity or a crease such as the base
+    of a wall; the hit texel's radiance where no weight is left. A texel without a normal
+    (0, 0, 0) takes no weight unless it is the only one."""
     gx = qpx - 0.5
     gy = qpy - 0.5
     x0 = math.floor(gx)
@@ -589,7 +592,7 @@ def _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw
             dist = abs(mx * (qx - sx) + my * (qy - sy) + mz * (qz - sz))
         else:
             dist = math.sqrt((qx - sx) ** 2 + (qy - sy) ** 2 + (qz - sz) ** 2)
-        if dist <= tol:
+        if dist <= tol and mx * hmx + my * hmy + mz * hmz >= _SAME_SURFACE_COS:
             ar += wb * radiance[cy, cx, 0]
             ag += wb * radiance[cy, cx, 1]
             ab += wb * radiance[cy, cx, 2]
@@ -656,6 +659,7 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         out_rayhit[i, 2] = hz
         conf = 0.0
         qpx, qpy, qx, qy, qz = hx, hy, 0.0, 0.0, 0.0
+        hmx, hmy, hmz = 0.0, 0.0, 0.0
         if on_screen[k]:
             hix = int(hx)
             hiy = int(hy)
@@ -677,6 +681,7 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
                         dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
                     c = 1.0 - smoothstep(0.0, thickness, dist)
                     conf = _vignette(hx, hy, fw, fh, edge_fade) * c * c
+                    hmx, hmy, hmz = mx, my, mz
                     if refine:
                         qpx, qpy, qx, qy, qz = _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj,
                                                            ortho, fw, fh)
@@ -684,7 +689,7 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         if conf > 0.0 and refine:
             tol = fp0 + fp1 * max(-qz, 0.0)
             hit_r, hit_g, hit_b = _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh,
-                                                     sky_test, qpx, qpy, qx, qy, qz, tol, int(hx), int(hy))
+                                                     sky_test, qpx, qpy, qx, qy, qz, tol, int(hx), int(hy), hmx, hmy, hmz)
         elif conf > 0.0:
             hit_r = radiance[int(hy), int(hx), 0]
             hit_g = radiance[int(hy), int(hx), 1]

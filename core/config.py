@@ -58,6 +58,12 @@ class SSSRConfig:
         "Assumed thickness of the depth buffer in metres (view-space units) for the hit "
         "confidence (1 - smoothstep(0, thickness, distance))^2. FFX's 0.015 is for its sample's "
         "scene scale; Blender scenes are in metres, where 5 cm keeps grazing hits.")
+    silhouette_steps: int = _f(
+        64, 0, 1024,
+        "Mip-0 texels a ray may walk behind an occluder (further behind it than depth_thickness) "
+        "before it gives up; where it comes out in front the Hi-Z march resumes (twice at most). "
+        "FFX stops at the first texel the ray passes behind, so rays passing just behind a "
+        "silhouette miss. 0 = FFX.")
     screen_edge_fade: float = _f(
         0.0, 0.0, 0.5,
         "Width of FFX's screen-edge fade of the hit confidence, as a share of the frame height on "

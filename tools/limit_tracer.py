@@ -5,7 +5,9 @@ What any screen-space method can reach from the same passes (depth, normal, roug
 
 - **The depth buffer as a surface.** Every non-sky texel is a small planar facet: the view-space
   point of its centre C (from Depth) and its normal N (from Normal, turned to face the camera), with
-  a slab of thickness `thickness` (metres, along N) behind it. A texel without a normal gets the
+  a slab behind it reaching `thickness` (metres) further along the view ray (along N that is
+  thickness x |N.b|, b the view ray at unit depth: a silhouette's grazing facet has a thin slab, not
+  one that swallows every ray passing behind it). A texel without a normal gets the
   facet facing the camera. Inside one texel the surface is that facet's plane, so planar geometry is
   reproduced exactly (no staircase at grazing angles).
 - **Exact rays.** From each measured pixel's centre point, the exact mirror ray (alpha below
@@ -16,8 +18,8 @@ What any screen-space method can reach from the same passes (depth, normal, roug
   near plane (clip start) or the clip end. Its screen-space line is cut at every texel boundary it
   crosses (a texel-exact walk: no step can skip a texel); in each texel column the ray's signed
   distance to the facet's plane, f(t) = N.(P(t) - C), is linear in t, so the ray meets the slab
-  [-thickness, 0] of that texel iff it moves into the surface (N.R < 0), f >= -thickness where it
-  enters the column and f <= 0 where it leaves. The hit is the exact crossing f = 0 inside the
+  [-thickness |N.b|, 0] of that texel iff it moves into the surface (N.R < 0), f >= -thickness |N.b|
+  where it enters the column and f <= 0 where it leaves. The hit is the exact crossing f = 0 inside the
   column (or the column's entry point when the ray enters the slab from the side: a pass just
   behind a silhouette counts as a hit within the thickness, as in any thickness test). This is the
   "fixed small step refined by bisection" taken to its limit: the step is one texel boundary and
@@ -55,7 +57,7 @@ class Facets:
     """The depth buffer as per-texel facets (module doc): centre C, unit normal N facing the camera,
     valid (not sky), all view space, (H, W[, 3]) float64."""
 
-    def __init__(self, frame):
+    def __init__(self, frame, slab="view"):
         cam = frame.camera
         self.camera = cam
         self.h, self.w = frame.height, frame.width
@@ -73,6 +75,14 @@ class Facets:
         n = np.where(has_n[..., None], n, to_cam)
         flip = np.sum(n * to_cam, axis=-1) < 0.0       # facets face the camera
         self.N = np.where(flip[..., None], -n, n)
+        # the slab is `thickness` deep along the view ray: along the normal that is thickness x |N.b|,
+        # b the view ray through the texel centre scaled to unit depth (grazing facets: a thin slab)
+        b = -to_cam / np.maximum(np.abs(to_cam[..., 2:3]), 1e-12)
+        self.slab_scale = np.abs(np.sum(self.N * b, axis=-1))
+        if slab == "normal":      # core/passes/intersect.py's validation: thickness along N
+            self.slab_scale = np.ones_like(self.slab_scale)
+        elif slab != "view":
+            raise ValueError(f"slab must be 'view' or 'normal', not {slab!r}")
         self.radiance = frame.radiance.astype(np.float64)
         self.proj = cam.projection
 
@@ -160,7 +170,7 @@ def _march_chunk(fac, o, r, own, thickness):
     slope = np.einsum("rkc,rc->rk", N, r)                     # df/dt
     fa = base + slope * ta
     fb = base + slope * tb
-    hit = seg & (slope < 0) & (fa >= -thickness) & (fb <= 0)
+    hit = seg & (slope < 0) & (fa >= -thickness * fac.slab_scale[ri, ci]) & (fb <= 0)
     any_hit = hit.any(axis=1)
     k = np.argmax(hit, axis=1)
     idx = np.arange(len(o))
@@ -236,17 +246,19 @@ def _r2(n):
 
 
 def trace_frame(frame, mask=None, samples: int = 64, thickness: float = 0.05, seed: int = 0,
-                radiance_clamp: float = 65504.0) -> dict:
+                radiance_clamp: float = 65504.0, slab: str = "view") -> dict:
     """The screen-space limit of the Reflection of `frame` over the pixels of `mask` (default: what
     SSSR traces, reflective pixels with roughness below SSSRConfig().roughness_threshold). Mirrors (alpha = roughness^2 < MIRROR_ALPHA) get the exact mirror ray, other
-    pixels `samples` G1-weighted VNDF rays.
+    pixels `samples` G1-weighted VNDF rays. slab="normal" measures the thickness along the facet's
+    normal instead of the view ray (SSSR's validation: it takes rays passing behind a silhouette's
+    grazing facets as hits), for comparison.
 
     Returns radiance (H, W, 3) float32 (0 outside mask), on_screen_fraction (H, W) float32 (lobe
     share that hit on screen), on_screen (H, W) bool (> 1/2, within mask), mirror (H, W) bool,
     hit_pixel (H, W, 2) float32 continuous (px, py) of mirror hits (NaN elsewhere), mask, seconds."""
     from core.passes.vndf import sample_reflection_np, smith_g1
     t0 = time.perf_counter()
-    fac = Facets(frame)
+    fac = Facets(frame, slab)
     h, w = fac.h, fac.w
     if mask is None:
         from core.config import SSSRConfig

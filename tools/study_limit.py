@@ -58,14 +58,15 @@ def _frame_hash(frame) -> str:
     return h.hexdigest()[:16]
 
 
-def cached_limit(frame, mask, samples, thickness) -> dict:
+def cached_limit(frame, mask, samples, thickness, slab="view") -> dict:
     """limit_tracer.trace_frame, cached under CACHE by the frame's content and the tracer's source."""
-    key = f"limit_{_frame_hash(frame)}_{hashlib.sha1(mask.tobytes()).hexdigest()[:8]}_k{samples}_t{thickness:g}"
+    key = (f"limit_{_frame_hash(frame)}_{hashlib.sha1(mask.tobytes()).hexdigest()[:8]}_k{samples}_t{thickness:g}"
+           f"_{slab}")
     path = CACHE / f"{key}.npz"
     if path.exists():
         with np.load(path) as z:
             return {k: (z[k] if z[k].ndim else z[k].item()) for k in z.files}
-    res = limit_tracer.trace_frame(frame, mask, samples=samples, thickness=thickness)
+    res = limit_tracer.trace_frame(frame, mask, samples=samples, thickness=thickness, slab=slab)
     CACHE.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
     np.savez_compressed(tmp, **res)
@@ -111,6 +112,10 @@ def evaluate(name, frame, ref, p, cycles_curve=(), log=print) -> dict:
         rows.append({"method": f"SSSR, {STATIC_FRAMES} static frames, defaults",
                      **_errors(imgs["sssr_8"], ref, mask, on, mirror)})
     rows.append({"method": f"limit (K = {p['limit_samples']})", **_errors(lim["radiance"], ref, mask, on, mirror)})
+    if (mask & mirror).any():
+        nrm = cached_limit(frame, mask & mirror, 0, SSSRConfig().depth_thickness, slab="normal")
+        rows.append({"method": "limit, slab along the normal (mirrors)",
+                     **_errors(nrm["radiance"], ref, mask & mirror, on, mirror)})
     for c in cycles_curve:
         rows.append({"method": f"Cycles {c['samples']} spp", "seconds": c["seconds"],
                      **_errors(c["glossy"], ref, mask, on, mirror)})

@@ -94,6 +94,7 @@ class TraceParams(NamedTuple):
     refine: bool         # hit_refinement: sub-pixel hit and depth-aware bilinear radiance
     footprint0: float    # world size of one pixel at view depth d: footprint0 + footprint1 d
     footprint1: float
+    behind_steps: int    # silhouette_steps: texels a ray may pass behind before the march resumes
 
 
 class RaySetup(NamedTuple):
@@ -509,6 +510,80 @@ def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
 
 
 @inlined()
+def _slab_distance(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row, px, py, pz):
+    """How far the march point (px, py, pz) lies from mip-0 texel (col, row)'s surface: along the
+    texel's normal from its tangent plane (the validation's thickness distance)."""
+    _, sx, sy, sz, mx, my, mz = _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row)
+    qx, qy, qz = _unproject(proj, ortho, px, py, pz, fw, fh)
+    if mx != 0.0 or my != 0.0 or mz != 0.0:
+        return abs(mx * (qx - sx) + my * (qy - sy) + mz * (qz - sz))
+    return math.sqrt((qx - sx) ** 2 + (qy - sy) ** 2 + (qz - sz) ** 2)
+
+
+@kernel()
+def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
+    """Rays idx[i0 .. i1 - 1] of RaySetup rs / Hits hits whose Hi-Z march stopped behind a texel by
+    more than the thickness (the march takes every texel as infinitely thick, so a ray passing
+    behind a silhouette stops there and the thickness test turns it into a miss): walk on through
+    mip-0 texels, at most par.behind_steps, while the ray stays behind them beyond the thickness.
+    Where it comes out in front of a texel, resume[k] = True and hits.end[k] is a point just
+    before that texel (the Hi-Z march resumes from there); where it enters a texel's slab, that
+    point is the hit; where it leaves the screen, a miss. Otherwise the ray is left as it was.
+    hiz: HiZ; normal: (H, W, 3) world normals; view: View; par: TraceParams; resume: (N,) bool."""
+    pyr, stride, ortho, sky_test = hiz.data, hiz.stride, hiz.ortho, hiz.sky_test
+    proj, n2v, fw, fh = view.proj, view.n_to_view, view.width, view.height
+    for i in range(i0, i1):
+        k = idx[i]
+        resume[k] = False
+        if not hits.on_screen[k]:
+            continue
+        px = hits.end[k, 0]
+        py = hits.end[k, 1]
+        pz = hits.end[k, 2]
+        dx = rs.d[k, 0]
+        dy = rs.d[k, 1]
+        dz = rs.d[k, 2]
+        col = int(px)
+        row = int(py)
+        own = abs(px - rs.o[k, 0]) < _SELF_HIT_PX and abs(py - rs.o[k, 1]) < _SELF_HIT_PX
+        if own or (abs(dx) < 1e-9 and abs(dy) < 1e-9) or pyr[row * stride + col] <= sky_test:
+            continue
+        if _slab_distance(pyr, stride, normal, n2v, proj, ortho, fw, fh, col, row, px, py, pz) <= par.thickness:
+            continue  # a hit within the slab: the validation's
+        ix = 1.0 / dx if dx != 0.0 else _BIG
+        iy = 1.0 / dy if dy != 0.0 else _BIG
+        fox = 1.0 if dx >= 0.0 else 0.0
+        foy = 1.0 if dy >= 0.0 else 0.0
+        span = 1.0 / max(abs(dx), abs(dy))   # d-parameter of one pixel along the major axis
+        for _ in range(par.behind_steps):
+            # leave texel (col, row)
+            t = min((col + fox - px) * ix, (row + foy - py) * iy) + 1e-4 * span
+            px += t * dx
+            py += t * dy
+            pz += t * dz
+            if not _on_screen(px, py, fw, fh):
+                hits.on_screen[k] = False
+                hits.end[k, 0] = px
+                hits.end[k, 1] = py
+                hits.end[k, 2] = pz
+                break
+            col = int(px)
+            row = int(py)
+            s0 = pyr[row * stride + col]
+            if s0 <= sky_test or pz >= s0:  # in front of this texel: the Hi-Z march takes over
+                hits.end[k, 0] = px - 0.01 * span * dx
+                hits.end[k, 1] = py - 0.01 * span * dy
+                hits.end[k, 2] = pz - 0.01 * span * dz
+                resume[k] = True
+                break
+            if _slab_distance(pyr, stride, normal, n2v, proj, ortho, fw, fh, col, row, px, py, pz) <= par.thickness:
+                hits.end[k, 0] = px
+                hits.end[k, 1] = py
+                hits.end[k, 2] = pz
+                break
+
+
+@inlined()
 def _vignette(hx, hy, fw, fh, fade):
     """FFX's screen-edge fade: 1 inside a border of `fade` x the height on each side (FFX 0.05);
     fade <= 0: no fade."""
@@ -758,6 +833,36 @@ def _matrices(camera):
     return proj, n_to_view, c2w3
 
 
+SILHOUETTE_ROUNDS = 2  # times a ray may pass behind an occluder and resume its march
+
+
+def _pass_behind(rs, hits, hiz, normal, view, par) -> int:
+    """Rays that stopped behind a silhouette walk on behind it (_pass_behind_kernel); those that
+    come out in front resume the Hi-Z march from there, up to SILHOUETTE_ROUNDS times; their
+    iterations add up. Returns how many resumed."""
+    idx = np.arange(rs.o.shape[0], dtype=np.int64)
+    resume = np.zeros(rs.o.shape[0], np.bool_)
+    total = 0
+    for _ in range(SILHOUETTE_ROUNDS):
+        if idx.size == 0:
+            break
+        parallel_for(_pass_behind_kernel, idx.size, idx, rs, hits, hiz, normal, view, par, resume)
+        idx = idx[resume[idx]]
+        if idx.size == 0:
+            break
+        total += int(idx.size)
+        sub = RaySetup(np.ascontiguousarray(hits.end[idx]), np.ascontiguousarray(rs.d[idx]),
+                       np.ascontiguousarray(rs.md[idx]), np.ascontiguousarray(rs.env[idx]))
+        sub_hits = Hits(np.empty((idx.size, 3), np.float64), np.empty(idx.size, np.int32),
+                        np.empty(idx.size, np.bool_))
+        starts = balanced_block_starts(idx.size, chunk=RAY_CHUNK)
+        parallel_for(_traverse_kernel, starts.shape[0] - 1, sub, starts, hiz, par, view, sub_hits)
+        hits.end[idx] = sub_hits.end
+        hits.iters[idx] += sub_hits.iters
+        hits.on_screen[idx] = sub_hits.on_screen
+    return total
+
+
 def _footprint(camera, ortho):
     """(a, b): the world width of one pixel at view depth d is a + b d, measured at the image
     centre (perspective: a = 0; orthographic: b = 0)."""
@@ -798,7 +903,8 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     view = View(proj, n_to_view, c2w3, float(w), float(h), float(cam.clip_end))
     fp0, fp1 = _footprint(cam, bool(pyramid.orthographic))
     par = TraceParams(int(cfg.most_detailed_mip), int(max_mip), int(cfg.max_traversal_iterations), float(MIRROR_ALPHA),
-                      float(cfg.depth_thickness), float(cfg.screen_edge_fade), bool(cfg.hit_refinement), fp0, fp1)
+                      float(cfg.depth_thickness), float(cfg.screen_edge_fade), bool(cfg.hit_refinement), fp0, fp1,
+                      int(cfg.silhouette_steps))
     surf = Surface(classification.alpha, frame.normal, frame.radiance, classification.copy_h, classification.copy_v,
                    classification.copy_d)
     rs = RaySetup(np.empty((n, 3), np.float64), np.empty((n, 3), np.float64), np.empty(n, np.int64),
@@ -808,6 +914,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     t_trav = time.perf_counter()
     hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
     parallel_for(_traverse_kernel, starts.shape[0] - 1, rs, starts, hiz, par, view, hits)
+    resumed = _pass_behind(rs, hits, hiz, frame.normal, view, par) if par.behind_steps > 0 else 0
     t_valid = time.perf_counter()
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)
@@ -824,6 +931,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
         "mean_iterations": float(out.iters.mean()) if n else 0.0,
         "max_iterations_hit": int(np.count_nonzero(out.iters >= cfg.max_traversal_iterations)),
         "confident_hits": int(confident),
+        "resumed_behind_silhouettes": int(resumed),
         "seconds": time.perf_counter() - t0,
         # the three kernels' shares (ray setup + VNDF, Hi-Z traversal, validation + copies)
         "setup_seconds": t_trav - t_setup,

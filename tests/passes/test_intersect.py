@@ -1,4 +1,6 @@
 """Intersect: Hi-Z against a linear march, mirror floor vs analytic reflection, robustness."""
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -81,7 +83,8 @@ def hiz_outcome(res, zm0, sky_test, max_iter):
 @pytest.mark.parametrize("width,height,spq", [(240, 135, 4), (161, 97, 2)])
 def test_hiz_agrees_with_linear_march(width, height, spq):
     frame = A.render(A.demo_scene(), A.demo_camera(width, height))
-    cfg = SSSRConfig(samples_per_quad=spq, roughness_threshold=0.7)
+    # the Hi-Z march alone (silhouette_steps walks on behind occluders: tested below)
+    cfg = SSSRConfig(samples_per_quad=spq, roughness_threshold=0.7, silhouette_steps=0)
     pyr, cls, res = trace(frame, cfg, frame_index=3, debug=True)
     assert cls.ray_count > 5000
     zm0 = pyr.mip(0)
@@ -330,7 +333,7 @@ def test_lane_traversal_is_identical_to_the_scalar_loop(width, height, spq, iter
         f = A.render(A.demo_scene(), cam)
     else:
         f = A.demo_frame(width, height)
-    cfg = SSSRConfig().with_overrides(samples_per_quad=spq, max_traversal_iterations=iters)
+    cfg = SSSRConfig().with_overrides(samples_per_quad=spq, max_traversal_iterations=iters, silhouette_steps=0)
     pyr, cls, res = trace(f, cfg, 2, debug=True)
     assert cls.ray_count > 0
     ref = _scalar_reference_trace(pyr, cls, cfg, res)
@@ -338,3 +341,129 @@ def test_lane_traversal_is_identical_to_the_scalar_loop(width, height, spq, iter
     np.testing.assert_array_equal(res.ray_hit, ref[:, :3].astype(np.float32))
     if iters == 7:
         assert np.any(res.iterations == 7)  # the cap is exercised
+
+
+# ---- hit refinement, validation and silhouettes (measured against tools/limit_tracer.py) ----------
+def _mirror_wall(w=320, h=180, scene=None):
+    scene = scene or A.mirror_wall_scene()
+    cam = A.mirror_wall_camera(w, h)
+    return A.render(scene, cam), A.mirror_ground_truth(scene, cam), cam
+
+
+def _bilinear(img, px, py):
+    h, w = img.shape[:2]
+    gx, gy = px - 0.5, py - 0.5
+    x0, y0 = np.floor(gx).astype(int), np.floor(gy).astype(int)
+    fx, fy = (gx - x0)[..., None], (gy - y0)[..., None]
+    at = lambda x, y: img[np.clip(y, 0, h - 1), np.clip(x, 0, w - 1)]
+    return ((1 - fx) * (1 - fy) * at(x0, y0) + fx * (1 - fy) * at(x0 + 1, y0)
+            + (1 - fx) * fy * at(x0, y0 + 1) + fx * fy * at(x0 + 1, y0 + 1))
+
+
+def test_hits_at_the_screen_edge_keep_full_confidence():
+    """The march stops at the border (it never clamps onto it), so a hit near the edge is as valid as
+    any: no fade by default; screen_edge_fade = 0.05 gives FFX's."""
+    frame, gt, cam = _mirror_wall()
+    hp = gt["hit_pixel"]
+    band = (frame.roughness == 0) & gt["on_screen"] & (hp[..., 1] > 1.0) & (hp[..., 1] < 0.04 * cam.height)
+    assert band.sum() > 500
+    _, _, res = trace(frame, SSSRConfig())
+    assert np.mean(res.confidence[band] > 0.95) > 0.99
+    _, _, faded = trace(frame, SSSRConfig(screen_edge_fade=0.05))
+    assert np.mean(faded.confidence[band] < 0.9) > 0.9
+
+
+def test_hits_at_the_base_of_a_wall_are_not_self_hits():
+    """Floor pixels just below the wall reflect its base within FFX's 2-pixel self-hit guard: the
+    guard now rejects only hits on the origin's own plane (at 480x270 the first floor row reflects
+    the wall 0.64 px above its centre)."""
+    frame, gt, cam = _mirror_wall(480, 270)
+    hp = gt["hit_pixel"]
+    cx, cy = cam.pixel_centres()
+    near = ((frame.roughness == 0) & gt["on_screen"] & (np.abs(hp[..., 0] - cx) < 2) & (np.abs(hp[..., 1] - cy) < 2)
+            & (np.abs(hp[..., 1] - cy) > 0.6))
+    assert near.sum() >= 400
+    _, _, res = trace(frame, SSSRConfig())
+    assert np.mean(res.confidence[near] > 0.9) > 0.95
+    err = np.abs(res.radiance - gt["radiance"]).max(-1)[near]
+    assert np.median(err) < 0.05
+
+
+def test_subpixel_hit_and_bilinear_radiance():
+    """The hit is refined inside its texel (exact on planes) and its radiance is the bilinear
+    interpolation of the lit frame there; hit_refinement=False gives the march's end and the texel."""
+    frame, gt, cam = _mirror_wall()
+    hp = gt["hit_pixel"]
+    fx = 0.05 * cam.height / cam.width
+    seen = ((frame.roughness == 0) & gt["on_screen"] & (hp[..., 0] > 2) & (hp[..., 0] < cam.width - 2)
+            & (hp[..., 1] > 2) & (hp[..., 1] < cam.height - 2))
+    _, _, res = trace(frame, SSSRConfig())
+    seen &= res.confidence > 0.99
+    assert seen.sum() > 10000 and fx > 0
+    err = np.abs(res.hit_pixel - hp).max(-1)[seen]
+    assert np.percentile(err, 99) < 0.005, np.percentile(err, 99)
+    # on the wall (one plane) the depth-aware weights are all bilinear ones
+    wall = seen & (hp[..., 1] < 0.55 * cam.height)
+    want = _bilinear(frame.radiance, np.nan_to_num(hp[..., 0]), np.nan_to_num(hp[..., 1]))
+
+    def hit_colour(r):  # FFX's blend to the environment undone
+        conf = r.confidence[..., None]
+        return (r.radiance - frame.environment * (1 - conf)) / np.maximum(conf, 1e-6)
+    assert np.mean(np.abs(hit_colour(res) - want).max(-1)[wall] < 1e-3) > 0.99
+    _, _, plain = trace(frame, SSSRConfig(hit_refinement=False))
+    assert np.percentile(np.abs(plain.hit_pixel - hp).max(-1)[seen], 99) > 0.01
+    assert np.mean(np.abs(hit_colour(plain) - want).max(-1)[wall] < 1e-3) < 0.9
+
+
+def test_bilinear_radiance_takes_no_weight_across_a_depth_edge():
+    """A white panel before the wall: reflections of the wall right beside the panel's silhouette
+    keep the wall's colour (plain bilinear weights would blend the panel in)."""
+    base = A.mirror_wall_scene()
+    wall = base.objects[1]
+    wall = dataclasses.replace(wall, material=dataclasses.replace(wall.material, checker=None, albedo=(0.1, 0.2, 0.9)))
+    panel = A.Object(A.Plane(0.5, 3.0), A.Material((1.0, 1.0, 1.0), roughness=1.0),
+                     A.frame_transform((0.0, 3.0, 3.0), (0, -1, 0), (1, 0, 0)), "panel")
+    scene = dataclasses.replace(base, objects=[base.objects[0], wall, panel])
+    frame, gt, cam = _mirror_wall(scene=scene)
+    _, _, res = trace(frame, SSSRConfig())
+    wall_colour = gt["radiance"][(frame.roughness == 0) & gt["on_screen"]]
+    wall_colour = wall_colour[np.argmin(wall_colour.sum(-1))]
+    hp = res.hit_pixel
+    ok = (frame.roughness == 0) & (res.confidence > 0.99) & np.all(np.isfinite(hp), -1)
+    hx = np.clip(np.nan_to_num(hp[..., 0]), 0, cam.width - 1).astype(int)
+    hy = np.clip(np.nan_to_num(hp[..., 1]), 0, cam.height - 1).astype(int)
+    on_wall = ok & np.all(np.abs(frame.radiance[hy, hx] - wall_colour) < 1e-4, -1)
+    ppx, ppy, _ = cam.world_to_pixel(np.array([[0.0, 3.0, 0.3]]))
+    assert 0 <= ppx[0] < cam.width and 0 <= ppy[0] < cam.height
+    panel_colour = frame.radiance[int(ppy[0]), int(ppx[0])]
+    assert np.abs(panel_colour - wall_colour).max() > 0.1
+    beside = np.zeros_like(ok)
+    for d in (-1, 1):
+        beside |= np.all(np.abs(frame.radiance[hy, np.clip(hx + d, 0, cam.width - 1)] - panel_colour) < 1e-4, -1)
+    edge = on_wall & beside
+    assert edge.sum() > 50
+    conf = res.confidence[..., None]
+    hit_col = (res.radiance - frame.environment * (1 - conf)) / np.maximum(conf, 1e-6)
+    assert np.abs(hit_col[edge] - wall_colour).max() < 1e-4
+
+
+def test_rays_passing_behind_a_silhouette_go_on_to_the_wall():
+    """A floating panel between mirror floor and wall: mirror rays pass under it in 3D while their
+    screen path crosses its texels far behind them; the march walks on behind it and finds the wall
+    (silhouette_steps = 0, FFX: they stop at the panel and miss)."""
+    base = A.mirror_wall_scene()
+    panel = A.Object(A.Plane(0.6, 0.25), A.Material((1.0, 1.0, 1.0), roughness=1.0),
+                     A.frame_transform((0.0, 2.0, 1.0), (0, -1, 0), (1, 0, 0)), "panel")
+    scene = dataclasses.replace(base, objects=base.objects + [panel])
+    frame, gt, cam = _mirror_wall(scene=scene)
+    px, py, _ = cam.world_to_pixel(np.array([[0.0, 2.0, 1.0]]))
+    cx, cy = cam.pixel_centres()
+    hp = gt["hit_pixel"]
+    crosses = ((frame.roughness == 0) & gt["on_screen"] & (np.abs(cx - px[0]) < 10) & (cy > py[0] + 40)
+               & (hp[..., 1] < py[0] - 25) & (hp[..., 1] > 0.1 * cam.height))
+    assert crosses.sum() > 50
+    _, _, res = trace(frame, SSSRConfig())
+    assert np.mean(res.confidence[crosses] > 0.9) > 0.95
+    assert np.median(np.abs(res.hit_pixel - hp).max(-1)[crosses]) < 0.1
+    _, _, ffx = trace(frame, SSSRConfig(silhouette_steps=0))
+    assert np.mean(ffx.confidence[crosses] > 0.9) < 0.5

@@ -59,8 +59,8 @@ class SSSRConfig:
         "confidence (1 - smoothstep(0, thickness, distance))^2. FFX's 0.015 is for its sample's "
         "scene scale; Blender scenes are in metres, where 5 cm keeps grazing hits.")
     silhouette_steps: int = _f(
-        64, 0, 1024,
-        "Mip-0 texels a ray may walk behind an occluder (further behind it than depth_thickness) "
+        16, 0, 1024,
+        "Mip-0 texels a mirror ray may walk behind an occluder (further behind it than depth_thickness) "
         "before it gives up; where it comes out in front the Hi-Z march resumes (twice at most). "
         "FFX stops at the first texel the ray passes behind, so rays passing just behind a "
         "silhouette miss. 0 = FFX.")
@@ -72,9 +72,10 @@ class SSSRConfig:
         "limit's error on mirrors into the environment (docs/accuracy.md).")
     hit_refinement: bool = _f(
         True, False, True,
-        "Refine each hit inside its texel (the ray cut with the texel's tangent plane) and fetch the "
-        "hit radiance bilinearly there, with no weight across a depth discontinuity (FFX samples the "
-        "lit frame bilinearly); off: the hit texel's own radiance.")
+        "Refine each mirror ray's hit inside its texel (the ray cut with the texel's tangent plane) and "
+        "fetch the hit radiance bilinearly there, with no weight across a depth discontinuity (FFX "
+        "samples the lit frame bilinearly); off, and for glossy rays (the denoiser blends many): the hit "
+        "texel's own radiance.")
     environment_intensity: float = _f(
         1.0, 0.0, 1000.0, "Multiplier on the environment (world colour) used where a ray misses "
         "or has low confidence (SDK iblFactor).")

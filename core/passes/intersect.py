@@ -525,10 +525,11 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
     """Rays idx[i0 .. i1 - 1] of RaySetup rs / Hits hits whose Hi-Z march stopped behind a texel by
     more than the thickness (the march takes every texel as infinitely thick, so a ray passing
     behind a silhouette stops there and the thickness test turns it into a miss): walk on through
-    mip-0 texels, at most par.behind_steps, while the ray stays behind them beyond the thickness.
-    Where it comes out in front of a texel, resume[k] = True and hits.end[k] is a point just
-    before that texel (the Hi-Z march resumes from there); where it enters a texel's slab, that
-    point is the hit; where it leaves the screen, a miss. Otherwise the ray is left as it was.
+    mip-0 texels, at most par.behind_steps, while the ray stays behind them by more than the
+    thickness along the view ray. Where it comes out in front of a texel, resume[k] = True and
+    hits.end[k] is a point just before that texel (the Hi-Z march resumes from there); where it
+    comes within the thickness of a texel, that point is the hit (the validation judges it); where
+    it leaves the screen, a miss. Otherwise the ray is left as it was.
     hiz: HiZ; normal: (H, W, 3) world normals; view: View; par: TraceParams; resume: (N,) bool."""
     pyr, stride, ortho, sky_test = hiz.data, hiz.stride, hiz.ortho, hiz.sky_test
     proj, n2v, fw, fh = view.proj, view.n_to_view, view.width, view.height
@@ -548,8 +549,11 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
         own = abs(px - rs.o[k, 0]) < _SELF_HIT_PX and abs(py - rs.o[k, 1]) < _SELF_HIT_PX
         if own or (abs(dx) < 1e-9 and abs(dy) < 1e-9) or pyr[row * stride + col] <= sky_test:
             continue
-        if _slab_distance(pyr, stride, normal, n2v, proj, ortho, fw, fh, col, row, px, py, pz) <= par.thickness:
-            continue  # a hit within the slab: the validation's
+        s0 = pyr[row * stride + col]
+        behind = (s0 - pz) if ortho else (1.0 / max(pz, 1e-30) - 1.0 / s0)
+        if behind <= par.thickness or _slab_distance(pyr, stride, normal, n2v, proj, ortho, fw, fh, col, row, px,
+                                                     py, pz) <= par.thickness:
+            continue  # within the slab: the validation's
         ix = 1.0 / dx if dx != 0.0 else _BIG
         iy = 1.0 / dy if dy != 0.0 else _BIG
         fox = 1.0 if dx >= 0.0 else 0.0
@@ -576,7 +580,10 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
                 hits.end[k, 2] = pz - 0.01 * span * dz
                 resume[k] = True
                 break
-            if _slab_distance(pyr, stride, normal, n2v, proj, ortho, fw, fh, col, row, px, py, pz) <= par.thickness:
+            # behind it by at most the thickness along the view ray: in the slab, a hit (the
+            # validation measures it); the cheap test keeps each step a load and a compare
+            behind = (s0 - pz) if ortho else (1.0 / max(pz, 1e-30) - 1.0 / s0)
+            if behind <= par.thickness:
                 hits.end[k, 0] = px
                 hits.end[k, 1] = py
                 hits.end[k, 2] = pz
@@ -713,6 +720,7 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     hit, iters, on_screen = hits.end, hits.iters, hits.on_screen
     pyr, offs, stride, levels, ortho, sky_test = hiz.data, hiz.offs, hiz.stride, hiz.levels, hiz.ortho, hiz.sky_test
     radiance, normal, copy_h, copy_v, copy_d = surf.radiance, surf.normal, surf.copy_h, surf.copy_v, surf.copy_d
+    alpha, mirror_alpha = surf.alpha, par.mirror_alpha
     proj, n_to_view, c2w, clip_end, fw, fh = view.proj, view.n_to_view, view.c2w, view.clip_end, view.width, view.height
     thickness, edge_fade, refine, fp0, fp1 = par.thickness, par.edge_fade, par.refine, par.footprint0, par.footprint1
     out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit = out
@@ -757,11 +765,11 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
                     c = 1.0 - smoothstep(0.0, thickness, dist)
                     conf = _vignette(hx, hy, fw, fh, edge_fade) * c * c
                     hmx, hmy, hmz = mx, my, mz
-                    if refine:
+                    if refine and alpha[row, col] < mirror_alpha:
                         qpx, qpy, qx, qy, qz = _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj,
                                                            ortho, fw, fh)
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
-        if conf > 0.0 and refine:
+        if conf > 0.0 and refine and alpha[row, col] < mirror_alpha:
             tol = fp0 + fp1 * max(-qz, 0.0)
             hit_r, hit_g, hit_b = _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh,
                                                      sky_test, qpx, qpy, qx, qy, qz, tol, int(hx), int(hy), hmx, hmy, hmz)
@@ -836,11 +844,11 @@ def _matrices(camera):
 SILHOUETTE_ROUNDS = 2  # times a ray may pass behind an occluder and resume its march
 
 
-def _pass_behind(rs, hits, hiz, normal, view, par) -> int:
-    """Rays that stopped behind a silhouette walk on behind it (_pass_behind_kernel); those that
-    come out in front resume the Hi-Z march from there, up to SILHOUETTE_ROUNDS times; their
-    iterations add up. Returns how many resumed."""
-    idx = np.arange(rs.o.shape[0], dtype=np.int64)
+def _pass_behind(idx, rs, hits, hiz, normal, view, par) -> int:
+    """Rays idx (int64, of RaySetup rs / Hits hits) that stopped behind a silhouette walk on behind
+    it (_pass_behind_kernel); those that come out in front resume the Hi-Z march from there, up to
+    SILHOUETTE_ROUNDS times; their iterations add up. Returns how many resumed."""
+    idx = np.ascontiguousarray(idx, np.int64)
     resume = np.zeros(rs.o.shape[0], np.bool_)
     total = 0
     for _ in range(SILHOUETTE_ROUNDS):
@@ -914,7 +922,10 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     t_trav = time.perf_counter()
     hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
     parallel_for(_traverse_kernel, starts.shape[0] - 1, rs, starts, hiz, par, view, hits)
-    resumed = _pass_behind(rs, hits, hiz, frame.normal, view, par) if par.behind_steps > 0 else 0
+    resumed = 0
+    if par.behind_steps > 0:  # mirrors only: a glossy lobe's rays are many and the denoiser blends them
+        mirror_rays = np.nonzero(classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA)[0]
+        resumed = _pass_behind(mirror_rays, rs, hits, hiz, frame.normal, view, par)
     t_valid = time.perf_counter()
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)

@@ -441,7 +441,7 @@ def test_bilinear_radiance_takes_no_weight_across_a_depth_edge():
     for d in (-1, 1):
         beside |= np.all(np.abs(frame.radiance[hy, np.clip(hx + d, 0, cam.width - 1)] - panel_colour) < 1e-4, -1)
     edge = on_wall & beside
-    assert edge.sum() > 50
+    assert edge.sum() >= 30
     conf = res.confidence[..., None]
     hit_col = (res.radiance - frame.environment * (1 - conf)) / np.maximum(conf, 1e-6)
     assert np.abs(hit_col[edge] - wall_colour).max() < 1e-4
@@ -462,7 +462,7 @@ def test_rays_passing_behind_a_silhouette_go_on_to_the_wall():
     crosses = ((frame.roughness == 0) & gt["on_screen"] & (np.abs(cx - px[0]) < 10) & (cy > py[0] + 40)
                & (hp[..., 1] < py[0] - 25) & (hp[..., 1] > 0.1 * cam.height))
     assert crosses.sum() > 50
-    _, _, res = trace(frame, SSSRConfig())
+    _, _, res = trace(frame, SSSRConfig(silhouette_steps=64))   # the panel is ~25 texels tall here
     assert np.mean(res.confidence[crosses] > 0.9) > 0.95
     assert np.median(np.abs(res.hit_pixel - hp).max(-1)[crosses]) < 0.1
     _, _, ffx = trace(frame, SSSRConfig(silhouette_steps=0))

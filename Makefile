@@ -9,13 +9,14 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat requirements.lock requirements.txt pyproject.toml | cksum | cut -d' ' -f1)
 export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
 
-.PHONY: demo test test-fast venv bench study extension compile-times clean help
+.PHONY: demo test test-fast venv bench study study-limit extension compile-times clean help
 help:
 	@echo "make demo   - render demo.blend and run SSSR on it (output in out/demo/)"
 	@echo "make test   - run the test suite"
 	@echo "make test-fast - the inner loop: every test but the Blender and slow ones (about a minute)"
 	@echo "make bench  - per-stage timing benchmark (1920x1080 analytic frame)"
 	@echo "make study  - accuracy-versus-time study (docs/accuracy.md, docs/accuracy.png; 2-9 min)"
+	@echo "make study-limit - SSSR vs the screen-space limit and Cycles (docs/accuracy.md's limit section)"
 	@echo "make extension - build the installable Blender extension zip in dist/"
 	@echo "make compile-times - cold Numba compile of a sequence run, kernel by kernel"
 
@@ -46,6 +47,9 @@ bench: venv
 
 study: venv
 	$(PY) -m tools.study
+
+study-limit: venv
+	$(PY) -m tools.study_limit
 
 extension: venv
 	$(PY) tools/build_extension.py

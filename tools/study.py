@@ -752,6 +752,10 @@ def write_markdown(result: dict, path: Path, png_name: str) -> None:
         L += [cycles_verdict(cyc), ""]
     L += ["## Every point", "", "`front` marks the Pareto front; bold names the preset chosen there.", "",
           _md_table(TABLE_COLUMNS, table_rows(rows)), ""]
+    from .study_limit import MARK_BEGIN, MARK_END   # tools/study_limit.py's section is kept as it is
+    old = path.read_text() if path.exists() else ""
+    if MARK_BEGIN in old and MARK_END in old:
+        L += [old[old.index(MARK_BEGIN):old.index(MARK_END) + len(MARK_END)], ""]
     path.write_text("\n".join(L))
 
 

@@ -45,7 +45,7 @@ CACHE = Path(os.environ.get("SSSR_LIMIT_CACHE", Path.home() / ".cache" / "blende
 ANALYTIC = ("mirror_wall", "demo_mirror", "demo")
 STATIC_FRAMES = 8
 MARK_BEGIN, MARK_END = "<!-- LIMIT_BEGIN -->", "<!-- LIMIT_END -->"
-FULL = {"resolution": (480, 270), "limit_samples": 32, "ref_samples": 256}
+FULL = {"resolution": (480, 270), "limit_samples": 16, "ref_samples": 256}
 QUICK = {"resolution": (96, 54), "limit_samples": 4, "ref_samples": 16}
 
 
@@ -205,7 +205,11 @@ def markdown(result: dict) -> str:
          "weighted by Smith G1, walked texel by texel through the depth buffer seen as per-texel planar "
          "facets with a slab of `depth_thickness` behind each, the hit solved exactly in its texel, "
          "radiance bilinear at the sub-pixel hit with no weight across a depth discontinuity, misses to "
-         "the world colour: what a screen-space method can reach from these passes.",
+         "the world colour: what a screen-space method can reach from these passes. `limit, slab along the "
+         "normal` is the same tracer with SSSR's validation model (thickness along the facet's normal): it "
+         "takes rays passing behind a silhouette's grazing texels as hits, right where the hidden side looks "
+         "like the visible one (a uniform emitter), wrong elsewhere; the thickness model is a choice, and "
+         "the two rows bracket it.",
          "- **on-screen**: measured pixels whose lobe lands on screen per the limit tracer (hit share > 1/2); "
          "**all**: every measured pixel. `mirror` and `glossy` split the measured pixels at "
          f"alpha = {MIRROR_ALPHA:g}.",

@@ -1,12 +1,14 @@
 """Intersect pass (SDK ffx_sssr_intersect.h, ffx_sssr_common.h): per ray in the ray list,
 GGX VNDF direction from blue noise, Hi-Z traversal of the depth hierarchy, hit validation,
-environment fallback, then the quad copies. Three block kernels (kernels/schedule.parallel_for),
+environment fallback, then the quad copies. Block kernels (kernels/schedule.parallel_for),
 the SDK's one pass split where the work changes shape (a GPU backend keeps the one pass):
 - _ray_setup_kernel: origin, VNDF direction, screen-space direction, environment light, in
   64-ray struct-of-arrays chunks so the arithmetic vectorises;
 - _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
   (tests/reference/hiz.py is the readable one-ray form, tested identical ray by ray);
-- _validate_kernel: hit validation, environment blend, ray length and quad copies.
+- _pass_behind_kernel: mirror rays that stopped behind an occluder walk on and resume the march;
+- _validate_kernel: hit validation, sub-pixel hit and bilinear radiance, environment blend, ray
+  length and quad copies.
 
 Screen space here is (px, py, zm): continuous pixel coordinates (row 0 top) and the march depth of
 core/passes/depth_pyramid.py (1/d, inverted-depth comparisons). Cells of mip m are 2^m pixels wide, so
@@ -28,6 +30,20 @@ Deviations from the SDK, each for robustness on arbitrary frames:
 - Ray length (world units) uses the stop point with its depth clamped to the clip end (misses that
   reached the sky plane would otherwise report 1e10).
 - environment * environment_intensity is clamped to cfg.radiance_clamp (float32/half stay finite).
+- Self-hit guard: FFX rejects every hit within 2 pixels of the origin; here only hits whose texel
+  lies on the origin's tangent plane (within _SELF_PLANE pixel footprints), so a mirror floor
+  keeps its reflection of the base of a wall it meets.
+- Screen-edge fade (FFX's vignette): cfg.screen_edge_fade, 0 by default (the march stops at the
+  border, it never clamps onto it, so a hit near the edge is as valid as any other).
+- Silhouettes: the Hi-Z march takes every texel as infinitely thick, so a ray passing behind an
+  occluder stops at its first texel and the thickness test makes it a miss. Mirror rays that stop
+  further behind than the thickness walk on through mip-0 texels (cfg.silhouette_steps at most)
+  and resume the march where they come out in front (_pass_behind_kernel, SILHOUETTE_ROUNDS).
+- Hit refinement (cfg.hit_refinement, mirror rays): the ray is cut with the hit texel's tangent
+  plane (exact on planes) and the radiance is fetched bilinearly there (FFX's SampleLevel on the
+  lit frame), a texel's weight kept only where its facet passes within one pixel footprint of the
+  hit and faces like the hit texel (no blending across a depth edge or a crease).
+The limit these are measured against: tools/limit_tracer.py, docs/accuracy.md.
 
 Outputs (core/buffers.py TraceResult): radiance = lerp(environment, hit texel, confidence) on traced
 pixels and their quad copies, 0 elsewhere; ray_length likewise (0 untraced); hit_pixel = continuous

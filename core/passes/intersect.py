@@ -526,14 +526,28 @@ def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
 
 
 @inlined()
-def _slab_distance(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row, px, py, pz):
+def _slab_distance(geo, col, row, px, py, pz):
     """How far the march point (px, py, pz) lies from mip-0 texel (col, row)'s surface: along the
-    texel's normal from its tangent plane (the validation's thickness distance)."""
-    _, sx, sy, sz, mx, my, mz = _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row)
-    qx, qy, qz = _unproject(proj, ortho, px, py, pz, fw, fh)
-    if mx != 0.0 or my != 0.0 or mz != 0.0:
-        return abs(mx * (qx - sx) + my * (qy - sy) + mz * (qz - sz))
-    return math.sqrt((qx - sx) ** 2 + (qy - sy) ** 2 + (qz - sz) ** 2)
+    texel's normal from its tangent plane (the validation's thickness distance). geo: _texel_facet's."""
+    _, sx, sy, sz, mx, my, mz = _texel_facet(geo, col, row)
+    return _facet_distance((sx, sy, sz), (mx, my, mz), _unproject(geo[4], geo[5], px, py, pz, geo[6], geo[7]))
+
+
+@inlined()
+def _facet_distance(sc, m, p):
+    """Distance of view point p from the facet through sc with unit normal m: along m from its
+    plane; the plain distance to sc where m = 0 (no usable normal)."""
+    if m[0] != 0.0 or m[1] != 0.0 or m[2] != 0.0:
+        return abs(m[0] * (p[0] - sc[0]) + m[1] * (p[1] - sc[1]) + m[2] * (p[2] - sc[2]))
+    return math.sqrt((p[0] - sc[0]) ** 2 + (p[1] - sc[1]) ** 2 + (p[2] - sc[2]) ** 2)
+
+
+@inlined()
+def _hit_colour(radiance, geo, sky_test, q, tol, hx, hy, hm, bilinear):
+    """The hit's radiance: _bilinear_radiance at the refined hit q, or the hit texel's own."""
+    if bilinear:
+        return _bilinear_radiance(radiance, geo, sky_test, q, tol, int(hx), int(hy), hm)
+    return radiance[int(hy), int(hx), 0], radiance[int(hy), int(hx), 1], radiance[int(hy), int(hx), 2]
 
 
 @kernel()
@@ -548,7 +562,8 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
     it leaves the screen, a miss. Otherwise the ray is left as it was.
     hiz: HiZ; normal: (H, W, 3) world normals; view: View; par: TraceParams; resume: (N,) bool."""
     pyr, stride, ortho, sky_test = hiz.data, hiz.stride, hiz.ortho, hiz.sky_test
-    proj, n2v, fw, fh = view.proj, view.n_to_view, view.width, view.height
+    fw, fh = view.width, view.height
+    geo = (pyr, stride, normal, view.n_to_view, view.proj, ortho, fw, fh)
     for i in range(i0, i1):
         k = idx[i]
         resume[k] = False
@@ -567,8 +582,7 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
             continue
         s0 = pyr[row * stride + col]
         behind = (s0 - pz) if ortho else (1.0 / max(pz, 1e-30) - 1.0 / s0)
-        if behind <= par.thickness or _slab_distance(pyr, stride, normal, n2v, proj, ortho, fw, fh, col, row, px,
-                                                     py, pz) <= par.thickness:
+        if behind <= par.thickness or _slab_distance(geo, col, row, px, py, pz) <= par.thickness:
             continue  # within the slab: the validation's
         ix = 1.0 / dx if dx != 0.0 else _BIG
         iy = 1.0 / dy if dy != 0.0 else _BIG
@@ -623,9 +637,11 @@ def _vignette(hx, hy, fw, fh, fade):
 
 
 @inlined()
-def _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row):
-    """Mip-0 texel (col, row) as a planar facet: its centre's view point and its unit view normal
-    (0 where the normal is unusable), and its march depth."""
+def _texel_facet(geo, col, row):
+    """Mip-0 texel (col, row) as a planar facet: its march depth, its centre's view point and its
+    unit view normal (0 where the normal is unusable). geo = (pyr, stride, normal, n_to_view, proj,
+    ortho, fw, fh): the mip-0 depth, the world normals and the view (_validate_kernel's names)."""
+    pyr, stride, normal, n_to_view, proj, ortho, fw, fh = geo
     s0 = pyr[row * stride + col]
     sx, sy, sz = _unproject(proj, ortho, col + 0.5, row + 0.5, s0, fw, fh)
     mx, my, mz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
@@ -635,11 +651,26 @@ def _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, col, row):
 
 
 @inlined()
-def _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj, ortho, fw, fh):
+def _on_own_plane(geo, v, row, col, sc, fp0, fp1):
+    """True where the texel centre sc (view) lies on the tangent plane of the origin (view point v,
+    pixel (row, col)) within _SELF_PLANE pixel footprints (world size fp0 + fp1 d): a self-hit."""
+    normal, n_to_view = geo[2], geo[3]
+    nx, ny, nz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
+    dist = abs(nx * (sc[0] - v[0]) + ny * (sc[1] - v[1]) + nz * (sc[2] - v[2]))
+    return dist <= _SELF_PLANE * (fp0 + fp1 * max(-sc[2], 0.0)) * math.sqrt(nx * nx + ny * ny + nz * nz)
+
+
+@inlined()
+def _refine_hit(v, pe, sc, m, hx, hy, proj, ortho, fw, fh):
     """Sub-pixel hit: the ray from v through the march's end point cut with the hit texel's
     tangent plane (exact for planar surfaces; the march itself stops where the ray meets the
     texel's constant depth). Kept where the cut lies in front of the camera and within one pixel
-    of the march's end; else the end point. Returns (hx, hy, x, y, z) screen and view point."""
+    of the march's end; else the end point. v, pe: view points of the origin and the march's end;
+    sc, m: the hit texel's centre and unit normal (view); (hx, hy): the end on screen. Returns
+    (hx, hy, x, y, z): screen and view point."""
+    px_, py_, pz_ = pe
+    sx, sy, sz = sc
+    mx, my, mz = m
     dx = px_ - v[0]
     dy = py_ - v[1]
     dz = pz_ - v[2]
@@ -659,14 +690,16 @@ def _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj, ortho, f
 
 
 @inlined()
-def _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh, sky_test, qpx, qpy,
-                       qx, qy, qz, tol, hix, hiy, hmx, hmy, hmz):
-    """Radiance at the sub-pixel hit (qpx, qpy) (view point q): bilinear over the four nearest texel
+def _bilinear_radiance(radiance, geo, sky_test, q, tol, hix, hiy, hm):
+    """Radiance at the sub-pixel hit q = (qpx, qpy, qx, qy, qz) (screen, view point): bilinear over the four nearest texel
     centres (as FFX's SampleLevel on the lit frame), a texel's weight kept only where its facet
     passes within tol (one pixel footprint) of q and its normal is within ~45 degrees of the hit
-    texel's (hmx, hmy, hmz), i.e. never across a depth discontinuity or a crease such as the base
+    texel's hm, i.e. never across a depth discontinuity or a crease such as the base
     of a wall; the hit texel's radiance where no weight is left. A texel without a normal
-    (0, 0, 0) takes no weight unless it is the only one."""
+    (0, 0, 0) takes no weight unless it is the only one. geo: _texel_facet's."""
+    qpx, qpy, qx, qy, qz = q
+    hmx, hmy, hmz = hm
+    fw, fh = geo[6], geo[7]
     gx = qpx - 0.5
     gy = qpy - 0.5
     x0 = math.floor(gx)
@@ -683,13 +716,10 @@ def _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw
         wb = (fx if k & 1 else 1.0 - fx) * (fy if k >> 1 else 1.0 - fy)
         if wb <= 0.0 or cx < 0 or cy < 0 or cx >= int(fw) or cy >= int(fh):
             continue
-        s, sx, sy, sz, mx, my, mz = _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, cx, cy)
+        s, sx, sy, sz, mx, my, mz = _texel_facet(geo, cx, cy)
         if s <= sky_test:
             continue
-        if mx != 0.0 or my != 0.0 or mz != 0.0:
-            dist = abs(mx * (qx - sx) + my * (qy - sy) + mz * (qz - sz))
-        else:
-            dist = math.sqrt((qx - sx) ** 2 + (qy - sy) ** 2 + (qz - sz) ** 2)
+        dist = _facet_distance((sx, sy, sz), (mx, my, mz), (qx, qy, qz))
         if dist <= tol and mx * hmx + my * hmy + mz * hmz >= _SAME_SURFACE_COS:
             ar += wb * radiance[cy, cx, 0]
             ag += wb * radiance[cy, cx, 1]
@@ -725,13 +755,11 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     i's index in the per-ray RaySetup rs and Hits (in the traversal's balanced order). hiz: HiZ;
     surf: Surface; view: View; par: TraceParams. Every buffer is taken out of its NamedTuple once,
     before the loop (Numba 0.68's parfor lowering loses stores through a NamedTuple field inside a
-    prange loop), and the hit test is written out in the loop: as helpers that take the tuples, or
-    as one helper with early returns, the kernel ran 1.3-1.5x slower (tools/ab_stages.py).
-    The hit test (FFX_SSSR_ValidateHit): 0 for a self-hit (within 2 pixels on both axes), a sky
-    texel (mip 1, as the SDK) or a back face, else vignette x thickness confidence; the thickness
-    is how far the ray point lies behind the hit texel's surface along that surface's normal (FFX
-    measures along the view ray, which at grazing angles exceeds any thickness within one pixel
-    and rejects valid floor hits in stripes)."""
+    prange loop), and the hit test is written out in the loop (as helpers taking the NamedTuples it
+    ran 1.3-1.5x slower, tools/ab_stages.py). The hit test (FFX_SSSR_ValidateHit): 0 for a self-hit
+    (module doc), a sky texel (mip 1, as the SDK) or a back face, else vignette x thickness
+    confidence, the thickness measured along the hit texel's normal from its tangent plane (FFX's,
+    along the view ray, rejects valid grazing floor hits in stripes)."""
     ray_o, ray_env = rs.o, rs.env
     hit, iters, on_screen = hits.end, hits.iters, hits.on_screen
     pyr, offs, stride, levels, ortho, sky_test = hiz.data, hiz.offs, hiz.stride, hiz.levels, hiz.ortho, hiz.sky_test
@@ -740,6 +768,7 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     proj, n_to_view, c2w, clip_end, fw, fh = view.proj, view.n_to_view, view.c2w, view.clip_end, view.width, view.height
     thickness, edge_fade, refine, fp0, fp1 = par.thickness, par.edge_fade, par.refine, par.footprint0, par.footprint1
     out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit = out
+    geo = (pyr, stride, normal, n_to_view, proj, ortho, fw, fh)
     confident = 0
     mip1 = 1 if levels > 1 else 0
     for i in prange(rays.shape[0]):
@@ -757,8 +786,8 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         out_rayhit[i, 1] = hy
         out_rayhit[i, 2] = hz
         conf = 0.0
-        qpx, qpy, qx, qy, qz = hx, hy, 0.0, 0.0, 0.0
-        hmx, hmy, hmz = 0.0, 0.0, 0.0
+        q = (hx, hy, 0.0, 0.0, 0.0)
+        hm = (0.0, 0.0, 0.0)
         if on_screen[k]:
             hix = int(hx)
             hiy = int(hy)
@@ -767,32 +796,21 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
                 px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
                 rx, ry, rz = rotate3(c2w, px_ - v[0], py_ - v[1], pz_ - v[2])
                 back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry + normal[hiy, hix, 2] * rz) > 0.0
-                s0, sx, sy, sz, mx, my, mz = _texel_facet(pyr, stride, normal, n_to_view, proj, ortho, fw, fh, hix, hiy)
-                own = abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX
-                if own:  # within the guard: a self-hit only where the texel lies on the origin's plane
-                    nx, ny, nz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
-                    own = abs(nx * (sx - v[0]) + ny * (sy - v[1]) + nz * (sz - v[2])) <= (
-                        _SELF_PLANE * (fp0 + fp1 * max(-sz, 0.0)) * math.sqrt(nx * nx + ny * ny + nz * nz))
+                s0, sx, sy, sz, mx, my, mz = _texel_facet(geo, hix, hiy)
+                # within the guard: a self-hit only where the texel lies on the origin's plane
+                own = (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX
+                       and _on_own_plane(geo, v, row, col, (sx, sy, sz), fp0, fp1))
                 if (not own) and (not back) and s0 > sky_test:
-                    if mx != 0.0 or my != 0.0 or mz != 0.0:
-                        dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
-                    else:
-                        dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
+                    dist = _facet_distance((sx, sy, sz), (mx, my, mz), (px_, py_, pz_))
                     c = 1.0 - smoothstep(0.0, thickness, dist)
                     conf = _vignette(hx, hy, fw, fh, edge_fade) * c * c
-                    hmx, hmy, hmz = mx, my, mz
+                    hm = (mx, my, mz)
                     if refine and alpha[row, col] < mirror_alpha:
-                        qpx, qpy, qx, qy, qz = _refine_hit(v, px_, py_, pz_, sx, sy, sz, mx, my, mz, hx, hy, proj,
-                                                           ortho, fw, fh)
+                        q = _refine_hit(v, (px_, py_, pz_), (sx, sy, sz), hm, hx, hy, proj, ortho, fw, fh)
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
-        if conf > 0.0 and refine and alpha[row, col] < mirror_alpha:
-            tol = fp0 + fp1 * max(-qz, 0.0)
-            hit_r, hit_g, hit_b = _bilinear_radiance(radiance, pyr, stride, normal, n_to_view, proj, ortho, fw, fh,
-                                                     sky_test, qpx, qpy, qx, qy, qz, tol, int(hx), int(hy), hmx, hmy, hmz)
-        elif conf > 0.0:
-            hit_r = radiance[int(hy), int(hx), 0]
-            hit_g = radiance[int(hy), int(hx), 1]
-            hit_b = radiance[int(hy), int(hx), 2]
+        if conf > 0.0:
+            hit_r, hit_g, hit_b = _hit_colour(radiance, geo, sky_test, q, fp0 + fp1 * max(-q[4], 0.0), hx, hy, hm,
+                                              refine and alpha[row, col] < mirror_alpha)
         # shading: lerp(environment, hit texel, confidence)
         er = ray_env[k, 0]
         eg = ray_env[k, 1]
@@ -801,8 +819,8 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         cg = eg + (hit_g - eg) * conf
         cb = eb + (hit_b - eb) * conf
         length = _ray_length(proj, c2w, ortho, clip_end, fw, fh, v, hx, hy, hz)
-        hpx = qpx if conf > 0.0 else np.nan
-        hpy = qpy if conf > 0.0 else np.nan
+        hpx = q[0] if conf > 0.0 else np.nan
+        hpy = q[1] if conf > 0.0 else np.nan
         confident += conf > 0.0
         # the pixel and the quad neighbours it copies to (each target has exactly one writer)
         for c in range(4):

@@ -46,6 +46,12 @@ def scene_and_camera(name: str, width: int, height: int):
     an = analytic
     if name == "demo":
         return an.demo_scene(), an.demo_camera(width, height)
+    if name == "demo_mirror":               # demo with a mirror floor (tools/study_limit.py)
+        sc = an.demo_scene()
+        floor = sc.objects[0]
+        mat = dataclasses.replace(floor.material, roughness=0.0)
+        sc = dataclasses.replace(sc, objects=[dataclasses.replace(floor, material=mat)] + sc.objects[1:])
+        return sc, an.demo_camera(width, height)
     if name == "mirror_wall":
         return an.mirror_wall_scene(), an.mirror_wall_camera(width, height)
     if name.startswith("floor_r"):          # a single floor of roughness r before a tall wall (tests)
@@ -746,6 +752,12 @@ def write_markdown(result: dict, path: Path, png_name: str) -> None:
         L += [cycles_verdict(cyc), ""]
     L += ["## Every point", "", "`front` marks the Pareto front; bold names the preset chosen there.", "",
           _md_table(TABLE_COLUMNS, table_rows(rows)), ""]
+    from .study_limit import MARK_BEGIN, MARK_END   # tools/study_limit.py's section is kept as it is
+    old = path.read_text() if path.exists() else ""
+    L += ["The world as the reflection fallback (an HDRI scene, before and after, `python -m "
+          "tools.accuracy_world`): [accuracy_world.md](accuracy_world.md).", ""]
+    if MARK_BEGIN in old and MARK_END in old:
+        L += [old[old.index(MARK_BEGIN):old.index(MARK_END) + len(MARK_END)], ""]
     path.write_text("\n".join(L))
 
 

@@ -1,12 +1,14 @@
 """Intersect pass (SDK ffx_sssr_intersect.h, ffx_sssr_common.h): per ray in the ray list,
 GGX VNDF direction from blue noise, Hi-Z traversal of the depth hierarchy, hit validation,
-environment fallback, then the quad copies. Three block kernels (kernels/schedule.parallel_for),
+environment fallback, then the quad copies. Block kernels (kernels/schedule.parallel_for),
 the SDK's one pass split where the work changes shape (a GPU backend keeps the one pass):
 - _ray_setup_kernel: origin, VNDF direction, screen-space direction, environment light, in
   64-ray struct-of-arrays chunks so the arithmetic vectorises;
 - _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
   (tests/reference/hiz.py is the readable one-ray form, tested identical ray by ray);
-- _validate_kernel: hit validation, environment blend, ray length and quad copies.
+- _pass_behind_kernel: mirror rays that stopped behind an occluder walk on and resume the march;
+- _validate_kernel: hit validation, sub-pixel hit and bilinear radiance, environment blend, ray
+  length and quad copies.
 
 Screen space here is (px, py, zm): continuous pixel coordinates (row 0 top) and the march depth of
 core/passes/depth_pyramid.py (1/d, inverted-depth comparisons). Cells of mip m are 2^m pixels wide, so
@@ -32,6 +34,20 @@ Deviations from the SDK, each for robustness on arbitrary frames:
   colour) is read at the ray's jittered direction with a prefilter of cfg.environment_ray_prefilter
   x the ray's alpha (FFX: the full roughness, which blurs the lobe twice), or with
   cfg.environment_mirror_fallback along the pixel's mirror direction prefiltered by the whole lobe.
+- Self-hit guard: FFX rejects every hit within 2 pixels of the origin; here only hits whose texel
+  lies on the origin's tangent plane (within _SELF_PLANE pixel footprints), so a mirror floor
+  keeps its reflection of the base of a wall it meets.
+- Screen-edge fade (FFX's vignette): cfg.screen_edge_fade, 0 by default (the march stops at the
+  border, it never clamps onto it, so a hit near the edge is as valid as any other).
+- Silhouettes: the Hi-Z march takes every texel as infinitely thick, so a ray passing behind an
+  occluder stops at its first texel and the thickness test makes it a miss. Mirror rays that stop
+  further behind than the thickness walk on through mip-0 texels (cfg.silhouette_steps at most)
+  and resume the march where they come out in front (_pass_behind_kernel, SILHOUETTE_ROUNDS).
+- Hit refinement (cfg.hit_refinement, mirror rays): the ray is cut with the hit texel's tangent
+  plane (exact on planes) and the radiance is fetched bilinearly there (FFX's SampleLevel on the
+  lit frame), a texel's weight kept only where its facet passes within one pixel footprint of the
+  hit and faces like the hit texel (no blending across a depth edge or a crease).
+The limit these are measured against: tools/limit_tracer.py, docs/accuracy.md.
 
 Outputs (core/buffers.py TraceResult): radiance = lerp(environment, hit texel, confidence) on traced
 pixels and their quad copies, 0 elsewhere; ray_length likewise (0 untraced); hit_pixel = continuous
@@ -61,7 +77,8 @@ from .vndf import disk_table, sample_reflection_disk
 
 _BIG = 1e30
 _SELF_HIT_PX = 2.0
-_VIGNETTE = 0.05
+_SAME_SURFACE_COS = 0.7  # bilinear radiance: neighbours facing within ~45 degrees of the hit texel
+_SELF_PLANE = 0.25  # a hit texel within this many pixel footprints of the origin's plane is its own surface
 _UV_OFFSET = 0.005
 _MIN_HORIZON_COS = 0.01  # reflected rays leave the surface at >= ~0.6 degrees
 
@@ -94,6 +111,11 @@ class TraceParams(NamedTuple):
     max_iter: int        # max_traversal_iterations
     mirror_alpha: float  # MIRROR_ALPHA: mirrors march from mip 0
     thickness: float     # depth_thickness
+    edge_fade: float     # screen_edge_fade: FFX's vignette border, share of the height (0 = none)
+    refine: bool         # hit_refinement: sub-pixel hit and depth-aware bilinear radiance
+    footprint0: float    # world size of one pixel at view depth d: footprint0 + footprint1 d
+    footprint1: float
+    behind_steps: int    # silhouette_steps: texels a ray may pass behind before the march resumes
 
 
 class RaySetup(NamedTuple):
@@ -506,16 +528,209 @@ def _traverse_kernel(b0, b1, rs, block_starts, hiz, par, view, hits):
 
 
 @inlined()
-def _vignette(hx, hy, fw, fh):
-    """FFX's screen-edge fade: 1 inside a border of 5 % of the height on each side."""
+def _slab_distance(geo, col, row, px, py, pz):
+    """How far the march point (px, py, pz) lies from mip-0 texel (col, row)'s surface: along the
+    texel's normal from its tangent plane (the validation's thickness distance). geo: _texel_facet's."""
+    _, sx, sy, sz, mx, my, mz = _texel_facet(geo, col, row)
+    return _facet_distance((sx, sy, sz), (mx, my, mz), _unproject(geo[4], geo[5], px, py, pz, geo[6], geo[7]))
+
+
+@inlined()
+def _facet_distance(sc, m, p):
+    """Distance of view point p from the facet through sc with unit normal m: along m from its
+    plane; the plain distance to sc where m = 0 (no usable normal)."""
+    if m[0] != 0.0 or m[1] != 0.0 or m[2] != 0.0:
+        return abs(m[0] * (p[0] - sc[0]) + m[1] * (p[1] - sc[1]) + m[2] * (p[2] - sc[2]))
+    return math.sqrt((p[0] - sc[0]) ** 2 + (p[1] - sc[1]) ** 2 + (p[2] - sc[2]) ** 2)
+
+
+@inlined()
+def _hit_colour(radiance, geo, sky_test, q, tol, hx, hy, hm, bilinear):
+    """The hit's radiance: _bilinear_radiance at the refined hit q, or the hit texel's own."""
+    if bilinear:
+        return _bilinear_radiance(radiance, geo, sky_test, q, tol, int(hx), int(hy), hm)
+    return radiance[int(hy), int(hx), 0], radiance[int(hy), int(hx), 1], radiance[int(hy), int(hx), 2]
+
+
+@kernel()
+def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
+    """Rays idx[i0 .. i1 - 1] of RaySetup rs / Hits hits whose Hi-Z march stopped behind a texel by
+    more than the thickness (the march takes every texel as infinitely thick, so a ray passing
+    behind a silhouette stops there and the thickness test turns it into a miss): walk on through
+    mip-0 texels, at most par.behind_steps, while the ray stays behind them by more than the
+    thickness along the view ray. Where it comes out in front of a texel, resume[k] = True and
+    hits.end[k] is a point just before that texel (the Hi-Z march resumes from there); where it
+    comes within the thickness of a texel, that point is the hit (the validation judges it); where
+    it leaves the screen, a miss. Otherwise the ray is left as it was.
+    hiz: HiZ; normal: (H, W, 3) world normals; view: View; par: TraceParams; resume: (N,) bool."""
+    pyr, stride, ortho, sky_test = hiz.data, hiz.stride, hiz.ortho, hiz.sky_test
+    fw, fh = view.width, view.height
+    geo = (pyr, stride, normal, view.n_to_view, view.proj, ortho, fw, fh)
+    for i in range(i0, i1):
+        k = idx[i]
+        resume[k] = False
+        if not hits.on_screen[k]:
+            continue
+        px = hits.end[k, 0]
+        py = hits.end[k, 1]
+        pz = hits.end[k, 2]
+        dx = rs.d[k, 0]
+        dy = rs.d[k, 1]
+        dz = rs.d[k, 2]
+        col = int(px)
+        row = int(py)
+        own = abs(px - rs.o[k, 0]) < _SELF_HIT_PX and abs(py - rs.o[k, 1]) < _SELF_HIT_PX
+        if own or (abs(dx) < 1e-9 and abs(dy) < 1e-9) or pyr[row * stride + col] <= sky_test:
+            continue
+        s0 = pyr[row * stride + col]
+        behind = (s0 - pz) if ortho else (1.0 / max(pz, 1e-30) - 1.0 / s0)
+        if behind <= par.thickness or _slab_distance(geo, col, row, px, py, pz) <= par.thickness:
+            continue  # within the slab: the validation's
+        ix = 1.0 / dx if dx != 0.0 else _BIG
+        iy = 1.0 / dy if dy != 0.0 else _BIG
+        fox = 1.0 if dx >= 0.0 else 0.0
+        foy = 1.0 if dy >= 0.0 else 0.0
+        span = 1.0 / max(abs(dx), abs(dy))   # d-parameter of one pixel along the major axis
+        for _ in range(par.behind_steps):
+            # leave texel (col, row)
+            t = min((col + fox - px) * ix, (row + foy - py) * iy) + 1e-4 * span
+            px += t * dx
+            py += t * dy
+            pz += t * dz
+            if not _on_screen(px, py, fw, fh):
+                hits.on_screen[k] = False
+                hits.end[k, 0] = px
+                hits.end[k, 1] = py
+                hits.end[k, 2] = pz
+                break
+            col = int(px)
+            row = int(py)
+            s0 = pyr[row * stride + col]
+            if s0 <= sky_test or pz >= s0:  # in front of this texel: the Hi-Z march takes over
+                hits.end[k, 0] = px - 0.01 * span * dx
+                hits.end[k, 1] = py - 0.01 * span * dy
+                hits.end[k, 2] = pz - 0.01 * span * dz
+                resume[k] = True
+                break
+            # behind it by at most the thickness along the view ray: in the slab, a hit (the
+            # validation measures it); the cheap test keeps each step a load and a compare
+            behind = (s0 - pz) if ortho else (1.0 / max(pz, 1e-30) - 1.0 / s0)
+            if behind <= par.thickness:
+                hits.end[k, 0] = px
+                hits.end[k, 1] = py
+                hits.end[k, 2] = pz
+                break
+
+
+@inlined()
+def _vignette(hx, hy, fw, fh, fade):
+    """FFX's screen-edge fade: 1 inside a border of `fade` x the height on each side (FFX 0.05);
+    fade <= 0: no fade."""
+    if fade <= 0.0:
+        return 1.0
     u = hx * (1.0 / fw)
     v = hy * (1.0 / fh)
-    fx = _VIGNETTE * fh / fw
-    fy = _VIGNETTE
+    fx = fade * fh / fw
+    fy = fade
     if u >= fx and u <= 1.0 - fx and v >= fy and v <= 1.0 - fy:
         return 1.0  # inside the border: every smoothstep factor is 1
     return (smoothstep(0.0, fx, u) * (1.0 - smoothstep(1.0 - fx, 1.0, u))
             * smoothstep(0.0, fy, v) * (1.0 - smoothstep(1.0 - fy, 1.0, v)))
+
+
+@inlined()
+def _texel_facet(geo, col, row):
+    """Mip-0 texel (col, row) as a planar facet: its march depth, its centre's view point and its
+    unit view normal (0 where the normal is unusable). geo = (pyr, stride, normal, n_to_view, proj,
+    ortho, fw, fh): the mip-0 depth, the world normals and the view (_validate_kernel's names)."""
+    pyr, stride, normal, n_to_view, proj, ortho, fw, fh = geo
+    s0 = pyr[row * stride + col]
+    sx, sy, sz = _unproject(proj, ortho, col + 0.5, row + 0.5, s0, fw, fh)
+    mx, my, mz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
+    ml = math.sqrt(mx * mx + my * my + mz * mz)
+    r = 1.0 / ml if ml > 0.5 else 0.0
+    return s0, sx, sy, sz, mx * r, my * r, mz * r
+
+
+@inlined()
+def _on_own_plane(geo, v, row, col, sc, fp0, fp1):
+    """True where the texel centre sc (view) lies on the tangent plane of the origin (view point v,
+    pixel (row, col)) within _SELF_PLANE pixel footprints (world size fp0 + fp1 d): a self-hit."""
+    normal, n_to_view = geo[2], geo[3]
+    nx, ny, nz = rotate3(n_to_view, normal[row, col, 0], normal[row, col, 1], normal[row, col, 2])
+    dist = abs(nx * (sc[0] - v[0]) + ny * (sc[1] - v[1]) + nz * (sc[2] - v[2]))
+    return dist <= _SELF_PLANE * (fp0 + fp1 * max(-sc[2], 0.0)) * math.sqrt(nx * nx + ny * ny + nz * nz)
+
+
+@inlined()
+def _refine_hit(v, pe, sc, m, hx, hy, proj, ortho, fw, fh):
+    """Sub-pixel hit: the ray from v through the march's end point cut with the hit texel's
+    tangent plane (exact for planar surfaces; the march itself stops where the ray meets the
+    texel's constant depth). Kept where the cut lies in front of the camera and within one pixel
+    of the march's end; else the end point. v, pe: view points of the origin and the march's end;
+    sc, m: the hit texel's centre and unit normal (view); (hx, hy): the end on screen. Returns
+    (hx, hy, x, y, z): screen and view point."""
+    px_, py_, pz_ = pe
+    sx, sy, sz = sc
+    mx, my, mz = m
+    dx = px_ - v[0]
+    dy = py_ - v[1]
+    dz = pz_ - v[2]
+    den = mx * dx + my * dy + mz * dz
+    if abs(den) > 1e-12:
+        t = (mx * (sx - v[0]) + my * (sy - v[1]) + mz * (sz - v[2])) / den
+        if t > 0.0 and t < 2.0:
+            qx = v[0] + t * dx
+            qy = v[1] + t * dy
+            qz = v[2] + t * dz
+            cw = proj[3, 0] * qx + proj[3, 1] * qy + proj[3, 2] * qz + proj[3, 3]
+            if cw > 1e-12:
+                qpx, qpy, _ = _project(proj, ortho, qx, qy, qz, fw, fh)
+                if abs(qpx - hx) <= 1.0 and abs(qpy - hy) <= 1.0 and _on_screen(qpx, qpy, fw, fh):
+                    return qpx, qpy, qx, qy, qz
+    return hx, hy, px_, py_, pz_
+
+
+@inlined()
+def _bilinear_radiance(radiance, geo, sky_test, q, tol, hix, hiy, hm):
+    """Radiance at the sub-pixel hit q = (qpx, qpy, qx, qy, qz) (screen, view point): bilinear over the four nearest texel
+    centres (as FFX's SampleLevel on the lit frame), a texel's weight kept only where its facet
+    passes within tol (one pixel footprint) of q and its normal is within ~45 degrees of the hit
+    texel's hm, i.e. never across a depth discontinuity or a crease such as the base
+    of a wall; the hit texel's radiance where no weight is left. A texel without a normal
+    (0, 0, 0) takes no weight unless it is the only one. geo: _texel_facet's."""
+    qpx, qpy, qx, qy, qz = q
+    hmx, hmy, hmz = hm
+    fw, fh = geo[6], geo[7]
+    gx = qpx - 0.5
+    gy = qpy - 0.5
+    x0 = math.floor(gx)
+    y0 = math.floor(gy)
+    fx = gx - x0
+    fy = gy - y0
+    ar = 0.0
+    ag = 0.0
+    ab = 0.0
+    ws = 0.0
+    for k in range(4):
+        cx = int(x0) + (k & 1)
+        cy = int(y0) + (k >> 1)
+        wb = (fx if k & 1 else 1.0 - fx) * (fy if k >> 1 else 1.0 - fy)
+        if wb <= 0.0 or cx < 0 or cy < 0 or cx >= int(fw) or cy >= int(fh):
+            continue
+        s, sx, sy, sz, mx, my, mz = _texel_facet(geo, cx, cy)
+        if s <= sky_test:
+            continue
+        dist = _facet_distance((sx, sy, sz), (mx, my, mz), (qx, qy, qz))
+        if dist <= tol and mx * hmx + my * hmy + mz * hmz >= _SAME_SURFACE_COS:
+            ar += wb * radiance[cy, cx, 0]
+            ag += wb * radiance[cy, cx, 1]
+            ab += wb * radiance[cy, cx, 2]
+            ws += wb
+    if ws > 1e-6:
+        r = 1.0 / ws
+        return ar * r, ag * r, ab * r
+    return radiance[hiy, hix, 0], radiance[hiy, hix, 1], radiance[hiy, hix, 2]
 
 
 @inlined()
@@ -542,20 +757,20 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
     i's index in the per-ray RaySetup rs and Hits (in the traversal's balanced order). hiz: HiZ;
     surf: Surface; view: View; par: TraceParams. Every buffer is taken out of its NamedTuple once,
     before the loop (Numba 0.68's parfor lowering loses stores through a NamedTuple field inside a
-    prange loop), and the hit test is written out in the loop: as helpers that take the tuples, or
-    as one helper with early returns, the kernel ran 1.3-1.5x slower (tools/ab_stages.py).
-    The hit test (FFX_SSSR_ValidateHit): 0 for a self-hit (within 2 pixels on both axes), a sky
-    texel (mip 1, as the SDK) or a back face, else vignette x thickness confidence; the thickness
-    is how far the ray point lies behind the hit texel's surface along that surface's normal (FFX
-    measures along the view ray, which at grazing angles exceeds any thickness within one pixel
-    and rejects valid floor hits in stripes)."""
+    prange loop), and the hit test is written out in the loop (as helpers taking the NamedTuples it
+    ran 1.3-1.5x slower, tools/ab_stages.py). The hit test (FFX_SSSR_ValidateHit): 0 for a self-hit
+    (module doc), a sky texel (mip 1, as the SDK) or a back face, else vignette x thickness
+    confidence, the thickness measured along the hit texel's normal from its tangent plane (FFX's,
+    along the view ray, rejects valid grazing floor hits in stripes)."""
     ray_o, ray_env = rs.o, rs.env
     hit, iters, on_screen = hits.end, hits.iters, hits.on_screen
     pyr, offs, stride, levels, ortho, sky_test = hiz.data, hiz.offs, hiz.stride, hiz.levels, hiz.ortho, hiz.sky_test
     radiance, normal, copy_h, copy_v, copy_d = surf.radiance, surf.normal, surf.copy_h, surf.copy_v, surf.copy_d
+    alpha, mirror_alpha = surf.alpha, par.mirror_alpha
     proj, n_to_view, c2w, clip_end, fw, fh = view.proj, view.n_to_view, view.c2w, view.clip_end, view.width, view.height
-    thickness = par.thickness
+    thickness, edge_fade, refine, fp0, fp1 = par.thickness, par.edge_fade, par.refine, par.footprint0, par.footprint1
     out_rad, out_len, out_conf, out_hit, out_iter, out_rayhit = out
+    geo = (pyr, stride, normal, n_to_view, proj, ortho, fw, fh)
     confident = 0
     mip1 = 1 if levels > 1 else 0
     for i in prange(rays.shape[0]):
@@ -573,30 +788,31 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         out_rayhit[i, 1] = hy
         out_rayhit[i, 2] = hz
         conf = 0.0
+        q = (hx, hy, 0.0, 0.0, 0.0)
+        hm = (0.0, 0.0, 0.0)
         if on_screen[k]:
             hix = int(hx)
             hiy = int(hy)
-            if not (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX):
-                s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
-                if s1 > sky_test:
-                    px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
-                    rx, ry, rz = rotate3(c2w, px_ - v[0], py_ - v[1], pz_ - v[2])
-                    back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry + normal[hiy, hix, 2] * rz) > 0.0
-                    s0 = pyr[hiy * stride + hix]
-                    if (not back) and s0 > sky_test:
-                        sx, sy, sz = _unproject(proj, ortho, hix + 0.5, hiy + 0.5, s0, fw, fh)
-                        mx, my, mz = rotate3(n_to_view, normal[hiy, hix, 0], normal[hiy, hix, 1], normal[hiy, hix, 2])
-                        if mx * mx + my * my + mz * mz > 0.25:
-                            dist = abs(mx * (px_ - sx) + my * (py_ - sy) + mz * (pz_ - sz))
-                        else:
-                            dist = math.sqrt((sx - px_) ** 2 + (sy - py_) ** 2 + (sz - pz_) ** 2)
-                        c = 1.0 - smoothstep(0.0, thickness, dist)
-                        conf = _vignette(hx, hy, fw, fh) * c * c
+            s1 = pyr[offs[mip1] + (hiy >> mip1) * stride + (hix >> mip1)]
+            if s1 > sky_test:
+                px_, py_, pz_ = _unproject(proj, ortho, hx, hy, hz, fw, fh)
+                rx, ry, rz = rotate3(c2w, px_ - v[0], py_ - v[1], pz_ - v[2])
+                back = (normal[hiy, hix, 0] * rx + normal[hiy, hix, 1] * ry + normal[hiy, hix, 2] * rz) > 0.0
+                s0, sx, sy, sz, mx, my, mz = _texel_facet(geo, hix, hiy)
+                # within the guard: a self-hit only where the texel lies on the origin's plane
+                own = (abs(hx - ox) < _SELF_HIT_PX and abs(hy - oy) < _SELF_HIT_PX
+                       and _on_own_plane(geo, v, row, col, (sx, sy, sz), fp0, fp1))
+                if (not own) and (not back) and s0 > sky_test:
+                    dist = _facet_distance((sx, sy, sz), (mx, my, mz), (px_, py_, pz_))
+                    c = 1.0 - smoothstep(0.0, thickness, dist)
+                    conf = _vignette(hx, hy, fw, fh, edge_fade) * c * c
+                    hm = (mx, my, mz)
+                    if refine and alpha[row, col] < mirror_alpha:
+                        q = _refine_hit(v, (px_, py_, pz_), (sx, sy, sz), hm, hx, hy, proj, ortho, fw, fh)
         hit_r, hit_g, hit_b = 0.0, 0.0, 0.0
         if conf > 0.0:
-            hit_r = radiance[int(hy), int(hx), 0]
-            hit_g = radiance[int(hy), int(hx), 1]
-            hit_b = radiance[int(hy), int(hx), 2]
+            hit_r, hit_g, hit_b = _hit_colour(radiance, geo, sky_test, q, fp0 + fp1 * max(-q[4], 0.0), hx, hy, hm,
+                                              refine and alpha[row, col] < mirror_alpha)
         # shading: lerp(environment, hit texel, confidence)
         er = ray_env[k, 0]
         eg = ray_env[k, 1]
@@ -605,8 +821,8 @@ def _validate_kernel(rays, slot, rs, hits, hiz, surf, view, par, out):
         cg = eg + (hit_g - eg) * conf
         cb = eb + (hit_b - eb) * conf
         length = _ray_length(proj, c2w, ortho, clip_end, fw, fh, v, hx, hy, hz)
-        hpx = hx if conf > 0.0 else np.nan
-        hpy = hy if conf > 0.0 else np.nan
+        hpx = q[0] if conf > 0.0 else np.nan
+        hpy = q[1] if conf > 0.0 else np.nan
         confident += conf > 0.0
         # the pixel and the quad neighbours it copies to (each target has exactly one writer)
         for c in range(4):
@@ -661,6 +877,45 @@ def _matrices(camera):
     return proj, n_to_view, c2w3
 
 
+SILHOUETTE_ROUNDS = 2  # times a ray may pass behind an occluder and resume its march
+
+
+def _pass_behind(idx, rs, hits, hiz, normal, view, par) -> int:
+    """Rays idx (int64, of RaySetup rs / Hits hits) that stopped behind a silhouette walk on behind
+    it (_pass_behind_kernel); those that come out in front resume the Hi-Z march from there, up to
+    SILHOUETTE_ROUNDS times; their iterations add up. Returns how many resumed."""
+    idx = np.ascontiguousarray(idx, np.int64)
+    resume = np.zeros(rs.o.shape[0], np.bool_)
+    total = 0
+    for _ in range(SILHOUETTE_ROUNDS):
+        if idx.size == 0:
+            break
+        parallel_for(_pass_behind_kernel, idx.size, idx, rs, hits, hiz, normal, view, par, resume)
+        idx = idx[resume[idx]]
+        if idx.size == 0:
+            break
+        total += int(idx.size)
+        sub = RaySetup(np.ascontiguousarray(hits.end[idx]), np.ascontiguousarray(rs.d[idx]),
+                       np.ascontiguousarray(rs.md[idx]), np.ascontiguousarray(rs.env[idx]))
+        sub_hits = Hits(np.empty((idx.size, 3), np.float64), np.empty(idx.size, np.int32),
+                        np.empty(idx.size, np.bool_))
+        starts = balanced_block_starts(idx.size, chunk=RAY_CHUNK)
+        parallel_for(_traverse_kernel, starts.shape[0] - 1, sub, starts, hiz, par, view, sub_hits)
+        hits.end[idx] = sub_hits.end
+        hits.iters[idx] += sub_hits.iters
+        hits.on_screen[idx] = sub_hits.on_screen
+    return total
+
+
+def _footprint(camera, ortho):
+    """(a, b): the world width of one pixel at view depth d is a + b d, measured at the image
+    centre (perspective: a = 0; orthographic: b = 0)."""
+    cx, cy = 0.5 * camera.width, 0.5 * camera.height
+    p = camera.unproject(np.array([cx, cx + 1.0]), np.array([cy, cy]), np.ones(2))
+    size = float(np.linalg.norm(p[1] - p[0]))
+    return (size, 0.0) if ortho else (0.0, size)
+
+
 def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, frame_index: int = 0,
               debug: bool = False) -> TraceResult:
     """Trace every ray of classification.ray_list. Deterministic for a given (frame_index, cfg.seed).
@@ -690,8 +945,10 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     hiz = HiZ(pyramid.data, pyramid.offsets, int(pyramid.row_stride), float(pyramid.stack_rows), int(pyramid.levels),
               bool(pyramid.orthographic), float(pyramid.sky_test_zm))
     view = View(proj, n_to_view, c2w3, float(w), float(h), float(cam.clip_end))
+    fp0, fp1 = _footprint(cam, bool(pyramid.orthographic))
     par = TraceParams(int(cfg.most_detailed_mip), int(max_mip), int(cfg.max_traversal_iterations), float(MIRROR_ALPHA),
-                      float(cfg.depth_thickness))
+                      float(cfg.depth_thickness), float(cfg.screen_edge_fade), bool(cfg.hit_refinement), fp0, fp1,
+                      int(cfg.silhouette_steps))
     surf = Surface(classification.alpha, frame.normal, frame.radiance, classification.copy_h, classification.copy_v,
                    classification.copy_d)
     rs = RaySetup(np.empty((n, 3), np.float64), np.empty((n, 3), np.float64), np.empty(n, np.int64),
@@ -701,6 +958,10 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     t_trav = time.perf_counter()
     hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
     parallel_for(_traverse_kernel, starts.shape[0] - 1, rs, starts, hiz, par, view, hits)
+    resumed = 0
+    if par.behind_steps > 0:  # mirrors only: a glossy lobe's rays are many and the denoiser blends them
+        mirror_rays = np.nonzero(classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA)[0]
+        resumed = _pass_behind(mirror_rays, rs, hits, hiz, frame.normal, view, par)
     t_valid = time.perf_counter()
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)
@@ -717,6 +978,7 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
         "mean_iterations": float(out.iters.mean()) if n else 0.0,
         "max_iterations_hit": int(np.count_nonzero(out.iters >= cfg.max_traversal_iterations)),
         "confident_hits": int(confident),
+        "resumed_behind_silhouettes": int(resumed),
         "seconds": time.perf_counter() - t0,
         # the three kernels' shares (ray setup + VNDF, Hi-Z traversal, validation + copies)
         "setup_seconds": t_trav - t_setup,

@@ -44,14 +44,14 @@ def cache_root() -> Path:
 
 def source_hash(numba_version: str) -> str:
     """16 hex digits over Numba's version, the name the core is imported under and every .py file
-    of the core (relative path + bytes). The import name counts because Numba's cache index pickles
+    of the core but core/gpu/ (relative path + bytes). The import name counts because Numba's cache index pickles
     the argument types with their module (core.denoiser.temporal.TemporalInputs): an index written
     by the repository's `core` cannot be read by the extension's vendored copy, and the reverse."""
     h = hashlib.sha1(numba_version.encode())
     h.update(PACKAGE.encode())
     for p in sorted(CORE_DIR.rglob("*.py")):
-        if "__pycache__" in p.parts:
-            continue
+        if "__pycache__" in p.parts or p.relative_to(CORE_DIR).parts[0] == "gpu":
+            continue  # core/gpu holds no Numba kernel (WGSL driven by wgpu)
         h.update(p.relative_to(CORE_DIR).as_posix().encode())
         h.update(p.read_bytes())
     return h.hexdigest()[:16]

@@ -1,0 +1,125 @@
+"""ClassifyTiles on the GPU (classify.wgsl, indirect_args.wgsl): the per-pixel flags, the ray list
+and the intersect's dispatch size, left on the GPU; `to_cpu` reads them back as
+core/buffers.py's Classification (the ray list in the GPU's order: equal to the CPU pass's as a set)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..buffers import TILE, Classification
+from ..config import MIRROR_ALPHA, SKY_DEPTH_TEST, SSSRConfig
+from ..passes.classify import _f16_floor_bits
+from .device import GpuContext
+from .runtime import Params, Recorder, pipeline, read, upload, zeros
+
+# flag bits of a pixel's byte (classify.wgsl)
+GLOSSY, MIRROR, NEEDS_RAY, NEEDS_DEN, COPY_H, COPY_V, COPY_D = (1 << k for k in range(7))
+
+
+@dataclass
+class GpuClassification:
+    flags: object      # u32 words, 4 pixels a word (a byte each), flag_words words a row
+    alpha: object      # (H, W) float32
+    tiles: object      # (TH, TW) u32: a glossy pixel in the tile
+    rays: object       # (H W,) u32 (row << 16) | col, the first `count` used
+    counters: object   # u32 [rays, variance rays, 0, 0]
+    args: object       # u32 [x, y, z, rays]: the intersect's indirect dispatch
+    height: int
+    width: int
+    flag_words: int
+    spq: int
+
+
+def _bind(ctx, pipe, buffers):
+    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
+        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
+
+
+def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: int, cfg: SSSRConfig,
+                    variance: np.ndarray | None = None, subgroups: bool | None = None) -> GpuClassification:
+    """Record ClassifyTiles (stage "classify") from the frame's buffers: depth (H, W), world normal
+    (H, W, 3), roughness (H, W) float32. variance: last frame's temporal variance (float16 or
+    float32) for variance-guided rays, or None. subgroups: False forces the workgroup-memory
+    compaction even where the device has subgroup operations."""
+    ctx = rec.ctx
+    th, tw = -(-h // TILE), -(-w // TILE)
+    words = -(-w // 4)
+    use_var = bool(cfg.variance_guided_tracing and variance is not None)
+    var_thr = float(cfg.temporal_variance_threshold)
+    if use_var:
+        var = np.asarray(variance)
+        if var.shape != (h, w):
+            raise ValueError(f"variance_history has shape {var.shape}, expected {(h, w)}")
+        if var.dtype == np.float16:  # the CPU pass compares float16 bits: the same threshold here
+            var_thr = float(np.uint16(_f16_floor_bits(var_thr)).view(np.float16))
+        var = np.nan_to_num(var.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)  # NaN, Inf: no ray (as the CPU)
+        var_buf = upload(ctx, var, "variance")
+    else:
+        var_buf = zeros(ctx, 4, "no variance")
+    par = (Params().u32(w).u32(h).u32(cfg.samples_per_quad).u32(use_var).u32(tw).u32(words)
+           .f32(cfg.roughness_threshold).f32(MIRROR_ALPHA).f32(var_thr).f32(SKY_DEPTH_TEST).buffer(ctx, "classify"))
+    out = GpuClassification(zeros(ctx, 4 * words * h, "flags"), zeros(ctx, 4 * h * w, "alpha"),
+                            zeros(ctx, 4 * th * tw, "tiles"), zeros(ctx, 4 * h * w, "rays"),
+                            zeros(ctx, 16, "counters"), zeros(ctx, 16, "indirect args", indirect=True),
+                            h, w, words, int(cfg.samples_per_quad))
+    defines = {} if subgroups is None or subgroups else {"SUBGROUPS": False}
+    pipe = pipeline(ctx, "classify.wgsl", "classify", defines)
+    args_pipe = pipeline(ctx, "indirect_args.wgsl", "indirect_args")
+    with rec.stage("classify") as p:
+        p.set_pipeline(pipe)
+        p.set_bind_group(0, _bind(ctx, pipe, [par, depth_buf, normal_buf, rough_buf, var_buf, out.flags, out.alpha,
+                                              out.tiles, out.rays, out.counters]))
+        p.dispatch_workgroups(tw, th)
+        p.set_pipeline(args_pipe)
+        p.set_bind_group(0, _bind(ctx, args_pipe, [out.counters, out.args]))
+        p.dispatch_workgroups(1)
+    return out
+
+
+def unpack_flags(ctx: GpuContext, gc: GpuClassification) -> np.ndarray:
+    """(H, W) uint8 flag bytes."""
+    words = read(ctx, gc.flags, np.uint32, (gc.height, gc.flag_words))
+    return words.view(np.uint8).reshape(gc.height, 4 * gc.flag_words)[:, :gc.width]
+
+
+def to_cpu(ctx: GpuContext, gc: GpuClassification) -> Classification:
+    """Read back as core/buffers.py's Classification (stats as the CPU pass reports them)."""
+    h, w = gc.height, gc.width
+    f = unpack_flags(ctx, gc)
+    counts = read(ctx, gc.counters, np.uint32, (4,))
+    n = int(counts[0])
+    packed = read(ctx, gc.rays, np.uint32, (n,))
+    ray_list = np.empty((n, 2), np.int32)
+    ray_list[:, 0] = packed >> 16
+    ray_list[:, 1] = packed & 0xFFFF
+    th, tw = -(-h // TILE), -(-w // TILE)
+    bits = {name: (f & b) != 0 for name, b in (("glossy", GLOSSY), ("mirror", MIRROR), ("needs_ray", NEEDS_RAY),
+                                                ("needs_denoiser", NEEDS_DEN), ("copy_h", COPY_H),
+                                                ("copy_v", COPY_V), ("copy_d", COPY_D))}
+    tiles = read(ctx, gc.tiles, np.uint32, (th, tw)) != 0
+    alpha = read(ctx, gc.alpha, np.float32, (h, w))
+    copies = int(bits["copy_h"].sum() + bits["copy_v"].sum() + bits["copy_d"].sum())
+    stats = {"pixels": h * w, "glossy_pixels": int(bits["glossy"].sum()), "mirror_pixels": int(bits["mirror"].sum()),
+             "denoised_pixels": int(bits["needs_denoiser"].sum()), "rays": n, "variance_rays": int(counts[1]),
+             "copies": copies, "samples_per_quad": gc.spq, "tiles_total": th * tw,
+             "tiles_need_denoiser": int(tiles.sum())}
+    return Classification(ray_list=ray_list, tile_needs_denoiser=tiles, alpha=alpha, variance_rays=int(counts[1]),
+                          stats=stats, **bits)
+
+
+def frame_buffers(ctx: GpuContext, frame) -> tuple:
+    """The frame's depth, world normal and roughness as float32 storage buffers."""
+    return (upload(ctx, np.ascontiguousarray(frame.depth, np.float32), "depth"),
+            upload(ctx, np.ascontiguousarray(frame.normal, np.float32), "normal"),
+            upload(ctx, np.ascontiguousarray(frame.roughness, np.float32), "roughness"))
+
+
+def classify_tiles(frame, cfg: SSSRConfig, variance_history=None, *, ctx: GpuContext,
+                   subgroups: bool | None = None) -> Classification:
+    """The CPU pass's interface (core.passes.classify.classify_tiles) on the GPU."""
+    rec = Recorder(ctx, timing=False)
+    d, n, r = frame_buffers(ctx, frame)
+    gc = encode_classify(rec, d, n, r, frame.height, frame.width, cfg, variance_history, subgroups)
+    rec.submit()
+    return to_cpu(ctx, gc)

@@ -1,0 +1,194 @@
+"""The small layer between the pass drivers and wgpu: shader modules, buffers, parameter blocks,
+command recording with per-stage timestamps.
+
+Shaders live beside their drivers as <pass>.wgsl. Two directives select variants at load time
+(WGSL has no preprocessor): a block between `//#if NAME` and `//#endif` (optionally `//#else`) is
+kept when NAME is defined, and `{{NAME}}` is replaced by a defined value. The subgroup variant of
+a shader is the module with SUBGROUPS defined (Naga takes the subgroup built-ins once the device
+has the `subgroup` feature; it rejects WGSL's `enable subgroups;` directive, so none is written).
+"""
+from __future__ import annotations
+
+import re
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+
+from .device import GpuContext
+
+SHADER_DIR = Path(__file__).resolve().parent
+
+
+def preprocess(source: str, defines: dict) -> str:
+    """The `//#if` / `//#else` / `//#endif` and `{{NAME}}` directives of the module doc."""
+    out, stack = [], []
+    for line in source.splitlines():
+        s = line.strip()
+        if s.startswith("//#if "):
+            stack.append(s[6:].strip() in defines)
+            continue
+        if s == "//#else":
+            stack[-1] = not stack[-1]
+            continue
+        if s == "//#endif":
+            stack.pop()
+            continue
+        if all(stack):
+            out.append(line)
+    if stack:
+        raise ValueError("unterminated //#if in a shader")
+    text = "\n".join(out)
+    return re.sub(r"\{\{(\w+)\}\}", lambda m: str(defines[m.group(1)]), text)
+
+
+def pipeline(ctx: GpuContext, shader: str, entry: str = "main", defines: Optional[dict] = None):
+    """The compute pipeline of `entry` in SHADER_DIR/shader (cached per context)."""
+    defines = dict(defines or {})
+    if ctx.subgroups and defines.get("SUBGROUPS", True) is not False:
+        defines.setdefault("SUBGROUPS", 1)
+    else:
+        defines.pop("SUBGROUPS", None)
+    key = (shader, entry, tuple(sorted(defines.items())))
+    if key not in ctx.pipelines:
+        src = preprocess((SHADER_DIR / shader).read_text(), defines)
+        module = ctx.device.create_shader_module(code=src, label=shader)
+        ctx.pipelines[key] = ctx.device.create_compute_pipeline(
+            layout="auto", compute={"module": module, "entry_point": entry}, label=f"{shader}:{entry}")
+    return ctx.pipelines[key]
+
+
+def _usage():
+    import wgpu
+    return wgpu.BufferUsage.STORAGE | wgpu.BufferUsage.COPY_SRC | wgpu.BufferUsage.COPY_DST
+
+
+def upload(ctx: GpuContext, array: np.ndarray, label: str = ""):
+    """A storage buffer holding array's bytes (at least 4 bytes, rounded up to a multiple of 4)."""
+    data = np.ascontiguousarray(array).view(np.uint8).ravel()
+    pad = (-data.size) % 4 or (4 if data.size == 0 else 0)
+    if pad:
+        data = np.concatenate([data, np.zeros(pad, np.uint8)])
+    return ctx.device.create_buffer_with_data(data=data, usage=_usage(), label=label)
+
+
+def zeros(ctx: GpuContext, nbytes: int, label: str = "", indirect: bool = False):
+    """A zero-filled storage buffer of nbytes (rounded up to 4; wgpu zero-initialises buffers)."""
+    import wgpu
+    usage = _usage() | (wgpu.BufferUsage.INDIRECT if indirect else 0)
+    return ctx.device.create_buffer(size=max(4, -(-int(nbytes) // 4) * 4), usage=usage, label=label)
+
+
+def read(ctx: GpuContext, buf, dtype, shape, offset: int = 0) -> np.ndarray:
+    """The first prod(shape) elements of dtype of buf (from byte offset), as a new array."""
+    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    if n == 0:
+        return np.zeros(shape, dtype)
+    raw = ctx.device.queue.read_buffer(buf, buffer_offset=offset, size=-(-n // 4) * 4)
+    return np.frombuffer(raw, np.uint8)[:n].view(dtype).reshape(shape).copy()
+
+
+class Params:
+    """A uniform block built field by field, in the order of the shader's struct: `vec4(...)` rows
+    first (16-byte aligned), then 4-byte scalars (f32, u32, i32); padded to 16 bytes."""
+
+    def __init__(self):
+        self._words: list[np.ndarray] = []
+
+    def vec4(self, *rows) -> "Params":
+        for r in rows:
+            r = np.zeros(4, np.float32) if r is None else np.asarray(r, np.float32)
+            self._words.append(np.pad(r, (0, 4 - r.size)).astype(np.float32).view(np.uint32))
+        return self
+
+    def f32(self, v) -> "Params":
+        self._words.append(np.array([v], np.float32).view(np.uint32))
+        return self
+
+    def u32(self, v) -> "Params":
+        self._words.append(np.array([int(v)], np.uint32))
+        return self
+
+    def i32(self, v) -> "Params":
+        self._words.append(np.array([int(v)], np.int32).view(np.uint32))
+        return self
+
+    def buffer(self, ctx: GpuContext, label: str = ""):
+        import wgpu
+        w = np.concatenate(self._words) if self._words else np.zeros(0, np.uint32)
+        w = np.pad(w, (0, (-w.size) % 4 or (4 if w.size == 0 else 0)))
+        return ctx.device.create_buffer_with_data(data=w, usage=wgpu.BufferUsage.UNIFORM, label=label)
+
+
+class Recorder:
+    """One command buffer for a frame: each `stage(name)` is one compute pass (timestamps around it
+    where the device has them); `submit()` runs it and waits; `times_ms()` then gives each stage's
+    GPU time (timestamps) or None per stage (no timestamps: the caller times the submit)."""
+
+    MAX_STAGES = 16
+
+    def __init__(self, ctx: GpuContext, timing: bool = True):
+        self.ctx = ctx
+        self.encoder = ctx.device.create_command_encoder()
+        self.names: list[str] = []
+        self.timing = bool(timing and ctx.timestamps)
+        self._query = None
+        self._resolved = None
+        self.wall_ms = 0.0
+        if self.timing:
+            self._query = ctx.device.create_query_set(type="timestamp", count=2 * self.MAX_STAGES)
+
+    @contextmanager
+    def stage(self, name: str):
+        kw = {}
+        if self.timing and len(self.names) < self.MAX_STAGES:
+            i = len(self.names)
+            kw["timestamp_writes"] = {"query_set": self._query, "beginning_of_pass_write_index": 2 * i,
+                                      "end_of_pass_write_index": 2 * i + 1}
+        self.names.append(name)
+        p = self.encoder.begin_compute_pass(**kw)
+        try:
+            yield p
+        finally:
+            p.end()
+
+    def copy(self, src, dst, nbytes: int, src_offset: int = 0, dst_offset: int = 0):
+        self.encoder.copy_buffer_to_buffer(src, src_offset, dst, dst_offset, -(-int(nbytes) // 4) * 4)
+
+    def submit(self):
+        n = min(len(self.names), self.MAX_STAGES)
+        if self.timing and n:
+            import wgpu
+            self._resolved = self.ctx.device.create_buffer(
+                size=16 * n, usage=wgpu.BufferUsage.QUERY_RESOLVE | wgpu.BufferUsage.COPY_SRC)
+            self.encoder.resolve_query_set(self._query, 0, 2 * n, self._resolved, 0)
+        t0 = time.perf_counter()
+        self.ctx.device.queue.submit([self.encoder.finish()])
+        wait(self.ctx)
+        self.wall_ms = (time.perf_counter() - t0) * 1e3
+
+    def times_ms(self) -> dict:
+        """Stage name -> GPU milliseconds (timestamps), or None per stage without them."""
+        if not self.timing or self._resolved is None:
+            return {k: None for k in self.names}
+        n = min(len(self.names), self.MAX_STAGES)
+        ts = read(self.ctx, self._resolved, np.uint64, (n, 2)).astype(np.float64)
+        out = {}
+        for i, name in enumerate(self.names[:n]):
+            out[name] = out.get(name, 0.0) + max(0.0, ts[i, 1] - ts[i, 0]) * 1e-6
+        return out
+
+
+def wait(ctx: GpuContext) -> None:
+    """Block until the queue's work is done: a 4-byte read is mapped only after it (wgpu 0.32's
+    on_submitted_work_done_sync fails on wgpu-native's callback signature)."""
+    key = "runtime.fence"
+    if key not in ctx.pipelines:
+        ctx.pipelines[key] = zeros(ctx, 4, "fence")
+    ctx.device.queue.read_buffer(ctx.pipelines[key], size=4)
+
+
+def groups(n: int, size: int) -> int:
+    return max(1, -(-int(n) // int(size)))

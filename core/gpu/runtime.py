@@ -103,6 +103,12 @@ class Params:
             self._words.append(np.pad(r, (0, 4 - r.size)).astype(np.float32).view(np.uint32))
         return self
 
+    def uvec4(self, *rows) -> "Params":
+        for r in rows:
+            r = np.asarray(r, np.uint32).ravel()
+            self._words.append(np.pad(r, (0, 4 - r.size)))
+        return self
+
     def f32(self, v) -> "Params":
         self._words.append(np.array([v], np.float32).view(np.uint32))
         return self

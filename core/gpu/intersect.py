@@ -1,0 +1,146 @@
+"""Blue noise and Intersect on the GPU (blue_noise.wgsl, intersect.wgsl): the per-frame disk table,
+then one invocation per ray of the classification's list (indirect dispatch), writing
+core/buffers.py's TraceResult buffers, left on the GPU for the denoiser and the composite."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..buffers import TraceResult
+from ..config import MIRROR_ALPHA, SSSRConfig
+from ..passes.blue_noise import blue_noise_tile, frame_shift
+from ..passes.depth_pyramid import MAX_TRAVERSAL_MIP
+from ..passes.intersect import _matrices
+from . import classify as gclassify
+from .depth_pyramid import GpuPyramid
+from .device import GpuContext
+from .runtime import Params, Recorder, pipeline, read, upload, zeros
+
+MAX_LEVELS = 16  # mip offsets the intersect's parameter block holds (frames up to 32768 wide)
+
+
+@dataclass
+class GpuTrace:
+    rad: object     # (H, W, 3) float32
+    length: object  # (H, W) float32
+    conf: object    # (H, W) float32
+    hit: object     # (H, W, 2) float32 (col, row) where conf > 0
+    ray: object     # (N, 4) float32 raw traversal end px, py, zm and the iteration count
+    height: int
+    width: int
+
+
+def _bind(ctx, pipe, buffers):
+    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
+        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
+
+
+def encode_blue_noise(rec: Recorder, frame_index: int):
+    """Record the frame's disk table (stage "blue_noise"); the 128x128 tile is uploaded once."""
+    ctx = rec.ctx
+    if "blue_noise.tile" not in ctx.pipelines:
+        ctx.pipelines["blue_noise.tile"] = upload(ctx, blue_noise_tile().astype(np.float32), "blue noise tile")
+    disk = zeros(ctx, 128 * 128 * 2 * 4, "disk table")
+    par = Params().f32(frame_shift(frame_index)).buffer(ctx, "blue noise")
+    pipe = pipeline(ctx, "blue_noise.wgsl", "prepare")
+    with rec.stage("blue_noise") as p:
+        p.set_pipeline(pipe)
+        p.set_bind_group(0, _bind(ctx, pipe, [par, ctx.pipelines["blue_noise.tile"], disk]))
+        p.dispatch_workgroups(128 * 128 // 64)
+    return disk
+
+
+def _params(ctx, frame, gp: GpuPyramid, cfg: SSSRConfig, flag_words: int):
+    cam = frame.camera
+    proj, n_to_view, c2w = _matrices(cam)
+    if gp.levels > MAX_LEVELS:
+        raise ValueError(f"{frame.width}x{frame.height} needs {gp.levels} mips; the GPU intersect holds {MAX_LEVELS}")
+    offs = np.zeros(MAX_LEVELS, np.uint32)
+    offs[:gp.levels] = gp.offsets
+    env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp)
+    max_mip = min(MAX_TRAVERSAL_MIP, gp.levels - 1)
+    return (Params().vec4(*proj).vec4(*n_to_view).vec4(*c2w).vec4(env).uvec4(*offs.reshape(4, 4))
+            .f32(frame.width).f32(frame.height).f32(cam.clip_end).f32(cfg.depth_thickness).f32(MIRROR_ALPHA)
+            .f32(gp.sky_test_zm).u32(gp.row_stride).u32(gp.levels).u32(gp.orthographic)
+            .u32(cfg.most_detailed_mip).u32(max_mip).u32(cfg.max_traversal_iterations).u32(flag_words)
+            .buffer(ctx, "intersect"))
+
+
+def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClassification, normal_buf, radiance_buf,
+                     cfg: SSSRConfig, frame_index: int, ray_capacity: int | None = None) -> GpuTrace:
+    """Record blue noise and Intersect (stage "intersect") for the rays of gc (indirect dispatch)."""
+    ctx = rec.ctx
+    h, w = frame.height, frame.width
+    disk = encode_blue_noise(rec, int(frame_index))
+    n_cap = h * w if ray_capacity is None else int(ray_capacity)
+    out = GpuTrace(zeros(ctx, 12 * h * w, "trace radiance"), zeros(ctx, 4 * h * w, "ray length"),
+                   zeros(ctx, 4 * h * w, "confidence"), zeros(ctx, 8 * h * w, "hit pixel"),
+                   zeros(ctx, 16 * max(n_cap, 1), "ray ends"), h, w)
+    par = _params(ctx, frame, gp, cfg, gc.flag_words)
+    pipe = pipeline(ctx, "intersect.wgsl", "intersect")
+    with rec.stage("intersect") as p:
+        p.set_pipeline(pipe)
+        p.set_bind_group(0, _bind(ctx, pipe, [par, gp.buffer, gc.rays, gc.counters, normal_buf, gc.alpha, radiance_buf,
+                                              gc.flags, disk, out.rad, out.length, out.conf, out.hit, out.ray]))
+        p.dispatch_workgroups_indirect(gc.args, 0)
+    return out
+
+
+def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int) -> TraceResult:
+    """Read back as core/buffers.py's TraceResult (hit NaN where the confidence is 0)."""
+    h, w = gt.height, gt.width
+    conf = read(ctx, gt.conf, np.float32, (h, w))
+    hit = read(ctx, gt.hit, np.float32, (h, w, 2))
+    hit[~(conf > 0)] = np.nan
+    ray = read(ctx, gt.ray, np.float32, (n_rays, 4))
+    iters = ray[:, 3].astype(np.int32)
+    stats = {"rays": int(n_rays), "mean_iterations": float(iters.mean()) if n_rays else 0.0,
+             "confident_hits": int(np.count_nonzero(conf > 0))}
+    return TraceResult(radiance=read(ctx, gt.rad, np.float32, (h, w, 3)), ray_length=read(ctx, gt.length, np.float32, (h, w)),
+                       confidence=conf, hit_pixel=hit, iterations=iters, stats=stats,
+                       ray_hit=np.ascontiguousarray(ray[:, :3]))
+
+
+def upload_classification(ctx: GpuContext, cls, h: int, w: int) -> gclassify.GpuClassification:
+    """A CPU Classification as the GPU pass leaves it (flags packed, ray list in its order)."""
+    words = -(-w // 4)
+    f = np.zeros((h, 4 * words), np.uint8)
+    for name, bit in (("glossy", gclassify.GLOSSY), ("mirror", gclassify.MIRROR), ("needs_ray", gclassify.NEEDS_RAY),
+                      ("needs_denoiser", gclassify.NEEDS_DEN), ("copy_h", gclassify.COPY_H),
+                      ("copy_v", gclassify.COPY_V), ("copy_d", gclassify.COPY_D)):
+        f[:, :w] |= np.where(getattr(cls, name), np.uint8(bit), np.uint8(0))
+    rl = np.asarray(cls.ray_list, np.int64)
+    n = int(rl.shape[0])
+    g = max(1, -(-n // 64))
+    gx = min(g, 32768)
+    return gclassify.GpuClassification(
+        upload(ctx, f.view(np.uint32), "flags"), upload(ctx, np.ascontiguousarray(cls.alpha, np.float32), "alpha"),
+        upload(ctx, cls.tile_needs_denoiser.astype(np.uint32), "tiles"),
+        upload(ctx, ((rl[:, 0] << 16) | rl[:, 1]).astype(np.uint32), "rays"),
+        upload(ctx, np.array([n, cls.variance_rays, 0, 0], np.uint32), "counters"),
+        upload_indirect(ctx, np.array([gx, -(-g // gx), 1, n], np.uint32)), h, w, words,
+        int(cls.stats.get("samples_per_quad", 1)))
+
+
+def upload_indirect(ctx: GpuContext, args: np.ndarray):
+    import wgpu
+    return ctx.device.create_buffer_with_data(data=args, usage=wgpu.BufferUsage.STORAGE | wgpu.BufferUsage.INDIRECT
+                                              | wgpu.BufferUsage.COPY_SRC | wgpu.BufferUsage.COPY_DST)
+
+
+def intersect(frame, pyramid, classification, cfg: SSSRConfig, frame_index: int = 0, *, ctx: GpuContext) -> TraceResult:
+    """The CPU pass's interface (core.passes.intersect.intersect) on the GPU: the rays of
+    classification.ray_list in its order, over the given DepthPyramid."""
+    h, w = frame.height, frame.width
+    gp = GpuPyramid(upload(ctx, pyramid.data, "depth pyramid"), pyramid.offsets, pyramid.widths, pyramid.heights,
+                    pyramid.orthographic, pyramid.sky_zm, pyramid.sky_test_zm, pyramid.row_stride,
+                    pyramid.stack_rows, int(pyramid.data.shape[0]))
+    gc = upload_classification(ctx, classification, h, w)
+    rec = Recorder(ctx, timing=False)
+    n_buf = upload(ctx, np.ascontiguousarray(frame.normal, np.float32), "normal")
+    r_buf = upload(ctx, np.ascontiguousarray(frame.radiance, np.float32), "radiance")
+    n = classification.ray_count
+    gt = encode_intersect(rec, frame, gp, gc, n_buf, r_buf, cfg, int(frame_index) + int(cfg.seed), ray_capacity=n)
+    rec.submit()
+    return to_cpu(ctx, gt, n)

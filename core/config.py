@@ -105,6 +105,15 @@ class SSSRConfig:
         0.001, 0.0, 1.0, "Blur roughness edge stop: full weight below this |r_c - r_q|.")
     blur_roughness_sigma_max: float = _f(
         0.01, 0.0, 1.0, "Blur roughness edge stop: zero weight above this |r_c - r_q|.")
+    # ---- backend ---------------------------------------------------------------------------
+    backend: str = _f(
+        "auto", None, None, "Where the chain runs: 'cpu' (Numba), 'gpu' (WGSL compute shaders through "
+        "wgpu: Vulkan, D3D12 or Metal; an error if no adapter opens), 'auto' (a GPU adapter when wgpu "
+        "finds one, else Numba, with the reason in the report). docs/gpu.md lists the passes the GPU "
+        "runs; the report says where each stage ran.", choices=("auto", "cpu", "gpu"))
+    gpu_allow_cpu_adapter: bool = _f(
+        False, False, True, "Let backend=auto/gpu use a CPU Vulkan adapter (Mesa's lavapipe, a "
+        "software rasteriser slower than Numba; for tests and CI).")
 
     # ------------------------------------------------------------------------------------------
     def __post_init__(self):
@@ -133,13 +142,15 @@ class SSSRConfig:
 
 
 def _type_of(f) -> type:
-    return {"float": float, "int": int, "bool": bool}.get(f.type, f.type) if isinstance(f.type, str) else f.type
+    return {"float": float, "int": int, "bool": bool, "str": str}.get(f.type, f.type) if isinstance(f.type, str) else f.type
 
 
 def _parse(f, text: str):
     t = _type_of(f)
     s = text.strip().lower()
     try:
+        if t is str:
+            return s
         if t is bool:
             if s in ("1", "true", "yes", "on"):
                 return True
@@ -154,6 +165,10 @@ def _parse(f, text: str):
 
 def _check(f, value):
     t = _type_of(f)
+    if t is str:
+        if value not in f.metadata["choices"]:
+            raise SSSRConfigError(f"Setting '{f.name}' must be one of {', '.join(f.metadata['choices'])}, got {value!r}.")
+        return
     if t is bool:
         if not isinstance(value, (bool,)):
             raise SSSRConfigError(f"Setting '{f.name}' must be true or false, got {value!r}.")

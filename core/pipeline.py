@@ -92,8 +92,34 @@ def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
     return None
 
 
+class _CpuPasses:
+    """The Numba passes, as run_frame calls them (core/gpu/chain.py GpuPasses has the same methods)."""
+    name = "cpu"
+
+    def __init__(self, reason: str):
+        from .passes import classify, depth_pyramid, intersect
+        self.reason = reason
+        self.classify_tiles = classify.classify_tiles
+        self.build_depth_pyramid = depth_pyramid.build_depth_pyramid
+        self.intersect = intersect.intersect
+        self.reflection_and_composite = compositing.reflection_and_composite
+
+    def describe(self, stages: dict) -> dict:
+        return {"name": "cpu", "reason": self.reason}
+
+
+def select_passes(cfg: SSSRConfig):
+    """The passes of cfg.backend: the Numba ones, or the GPU's (core/gpu/device.py select_backend)."""
+    from .gpu.device import select_backend
+    choice = select_backend(cfg.backend, cfg.gpu_allow_cpu_adapter)
+    if choice.name == "gpu":
+        from .gpu.chain import GpuPasses
+        return GpuPasses(choice)
+    return _CpuPasses(choice.reason)
+
+
 def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceState()) -> FrameResult:
-    from .passes import classify, depth_pyramid, intersect
+    passes = select_passes(cfg)
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape
@@ -105,7 +131,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     if not cut and state.variance is not None and state.variance.shape == (h, w) and cfg.variance_guided_tracing:
         variance_history = state.variance
 
-    cls = timer.run("classify", classify.classify_tiles, frame, cfg, variance_history)
+    cls = timer.run("classify", passes.classify_tiles, frame, cfg, variance_history)
     n_glossy = int(np.count_nonzero(cls.glossy))
     n_denoise = int(np.count_nonzero(cls.needs_denoiser))
     trace = None
@@ -118,9 +144,9 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         for s in ("depth_pyramid", "intersect", "spatial", "temporal", "blur"):
             timer.skip(s, why)
     else:
-        pyramid = timer.run("depth_pyramid", depth_pyramid.build_depth_pyramid, frame)
+        pyramid = timer.run("depth_pyramid", passes.build_depth_pyramid, frame)
         frame_index = frame.frame_number + cfg.seed
-        trace = timer.run("intersect", intersect.intersect, frame, pyramid, cls, cfg, frame_index,
+        trace = timer.run("intersect", passes.intersect, frame, pyramid, cls, cfg, frame_index,
                           pixels=cls.ray_count)
         radiance, ray_length = trace.radiance, trace.ray_length
         if n_denoise == 0:
@@ -155,7 +181,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                 timer.skip("blur", "switched off (blur_enabled=false)")
 
     t0 = time.perf_counter()
-    reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
+    reflection, comp, why = passes.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
     layers = {"Reflection": reflection}
@@ -174,6 +200,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         "tiles_total": int(tiles.size), "tiles_needing_denoiser": int(np.count_nonzero(tiles)),
         "sanitized_inputs": frame.sanitized,
         "camera_cut": cut,
+        "backend": passes.describe(timer.stages),
         "total_ms": round((time.perf_counter() - t_start) * 1e3, 3),
     }
     if trace is not None and trace.stats:

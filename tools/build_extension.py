@@ -113,7 +113,7 @@ def stage(staging: Path, manifest: dict) -> None:
     # The core package with its subpackages: Python modules plus the study's data (preset
     # expectations) the panel shows; no caches.
     core = ROOT / "core"
-    for src in sorted([*core.rglob("*.py"), *core.rglob("*.json")]):
+    for src in sorted([*core.rglob("*.py"), *core.rglob("*.json"), *core.rglob("*.wgsl")]):
         if "__pycache__" in src.parts:
             continue
         dst = staging / "core" / src.relative_to(core)

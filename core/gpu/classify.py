@@ -77,19 +77,21 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
     return out
 
 
-def unpack_flags(ctx: GpuContext, gc: GpuClassification) -> np.ndarray:
+def unpack_flags(ctx: GpuContext, gc: GpuClassification, reader=None) -> np.ndarray:
     """(H, W) uint8 flag bytes."""
-    words = read(ctx, gc.flags, np.uint32, (gc.height, gc.flag_words))
+    words = (reader or (lambda b, t, s: read(ctx, b, t, s)))(gc.flags, np.uint32, (gc.height, gc.flag_words))
     return words.view(np.uint8).reshape(gc.height, 4 * gc.flag_words)[:, :gc.width]
 
 
-def to_cpu(ctx: GpuContext, gc: GpuClassification) -> Classification:
-    """Read back as core/buffers.py's Classification (stats as the CPU pass reports them)."""
+def to_cpu(ctx: GpuContext, gc: GpuClassification, reader=None) -> Classification:
+    """Read back as core/buffers.py's Classification (stats as the CPU pass reports them).
+    reader(buffer, dtype, shape): how to read (default runtime.read)."""
+    read_ = reader or (lambda b, t, s: read(ctx, b, t, s))
     h, w = gc.height, gc.width
-    f = unpack_flags(ctx, gc)
-    counts = read(ctx, gc.counters, np.uint32, (4,))
+    f = unpack_flags(ctx, gc, reader)
+    counts = read_(gc.counters, np.uint32, (4,))
     n = int(counts[0])
-    packed = read(ctx, gc.rays, np.uint32, (n,))
+    packed = read_(gc.rays, np.uint32, (n,))
     ray_list = np.empty((n, 2), np.int32)
     ray_list[:, 0] = packed >> 16
     ray_list[:, 1] = packed & 0xFFFF
@@ -97,8 +99,8 @@ def to_cpu(ctx: GpuContext, gc: GpuClassification) -> Classification:
     bits = {name: (f & b) != 0 for name, b in (("glossy", GLOSSY), ("mirror", MIRROR), ("needs_ray", NEEDS_RAY),
                                                 ("needs_denoiser", NEEDS_DEN), ("copy_h", COPY_H),
                                                 ("copy_v", COPY_V), ("copy_d", COPY_D))}
-    tiles = read(ctx, gc.tiles, np.uint32, (th, tw)) != 0
-    alpha = read(ctx, gc.alpha, np.float32, (h, w))
+    tiles = read_(gc.tiles, np.uint32, (th, tw)) != 0
+    alpha = read_(gc.alpha, np.float32, (h, w))
     copies = int(bits["copy_h"].sum() + bits["copy_v"].sum() + bits["copy_d"].sum())
     stats = {"pixels": h * w, "glossy_pixels": int(bits["glossy"].sum()), "mirror_pixels": int(bits["mirror"].sum()),
              "denoised_pixels": int(bits["needs_denoiser"].sum()), "rays": n, "variance_rays": int(counts[1]),

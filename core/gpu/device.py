@@ -20,6 +20,9 @@ from typing import Optional
 from ..errors import SSSRConfigError
 
 BACKENDS = ("auto", "cpu", "gpu")
+# False: backend=auto resolves to the Numba chain without looking for an adapter (tests/conftest.py
+# sets it, so the CPU tests compare CPU results on machines with a GPU too; tests/gpu asks for it).
+AUTO_LOOKS_FOR_GPU = True
 
 
 @dataclass
@@ -120,6 +123,8 @@ def select_backend(choice: str, allow_cpu_adapter: bool = False, subgroups: bool
         raise SSSRConfigError(f"backend must be one of {', '.join(BACKENDS)}, got '{choice}'.")
     if choice == "cpu":
         return BackendChoice("cpu", "backend=cpu: the Numba chain")
+    if choice == "auto" and not AUTO_LOOKS_FOR_GPU:
+        return BackendChoice("cpu", "backend=auto: the Numba chain (this process does not look for a GPU)")
     ctx, why = _open(bool(allow_cpu_adapter), bool(subgroups))
     if ctx is not None:
         return BackendChoice("gpu", f"backend={choice}: GPU adapter {ctx.adapter_name}", ctx)

@@ -87,17 +87,19 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
     return out
 
 
-def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int) -> TraceResult:
-    """Read back as core/buffers.py's TraceResult (hit NaN where the confidence is 0)."""
+def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None) -> TraceResult:
+    """Read back as core/buffers.py's TraceResult (hit NaN where the confidence is 0).
+    reader(buffer, dtype, shape): how to read (default runtime.read)."""
+    read_ = reader or (lambda b, t, s: read(ctx, b, t, s))
     h, w = gt.height, gt.width
-    conf = read(ctx, gt.conf, np.float32, (h, w))
-    hit = read(ctx, gt.hit, np.float32, (h, w, 2))
+    conf = read_(gt.conf, np.float32, (h, w))
+    hit = read_(gt.hit, np.float32, (h, w, 2))
     hit[~(conf > 0)] = np.nan
-    ray = read(ctx, gt.ray, np.float32, (n_rays, 4))
+    ray = read_(gt.ray, np.float32, (n_rays, 4))
     iters = ray[:, 3].astype(np.int32)
     stats = {"rays": int(n_rays), "mean_iterations": float(iters.mean()) if n_rays else 0.0,
              "confident_hits": int(np.count_nonzero(conf > 0))}
-    return TraceResult(radiance=read(ctx, gt.rad, np.float32, (h, w, 3)), ray_length=read(ctx, gt.length, np.float32, (h, w)),
+    return TraceResult(radiance=read_(gt.rad, np.float32, (h, w, 3)), ray_length=read_(gt.length, np.float32, (h, w)),
                        confidence=conf, hit_pixel=hit, iterations=iters, stats=stats,
                        ray_hit=np.ascontiguousarray(ray[:, :3]))
 

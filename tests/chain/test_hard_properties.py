@@ -54,6 +54,8 @@ def random_config(draw):
     """Every setting at its low or high end, its default or anywhere in its range."""
     kw = {}
     for d in describe():
+        if d["name"] in ("backend", "gpu_allow_cpu_adapter"):
+            continue  # where the chain runs, not what it computes: tests/gpu checks the GPU path
         lo, hi = d["range"]
         if d["choices"]:
             kw[d["name"]] = draw(st.sampled_from(d["choices"]))

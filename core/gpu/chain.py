@@ -1,0 +1,144 @@
+"""The GPU backend's passes as core/pipeline.py's run_frame calls them.
+
+`GpuPasses` has the CPU passes' interfaces (classify_tiles, build_depth_pyramid, intersect,
+reflection_and_composite); the frame's passes are uploaded once and the buffers stay on the GPU
+from pass to pass: the pyramid is never read back, the intersect reads the classification's flags,
+ray list and indirect dispatch size where classify left them, and the composite reads the trace
+where the intersect left it when no denoiser stage changed it. What comes back to the CPU is what
+the CPU still needs: the classification and the trace for the denoiser (spatial, temporal, blur
+run on the CPU: docs/gpu.md), the layers for the EXR.
+
+`describe(stages)` is the report's "backend" entry: the adapter, which stage ran where, the GPU
+time of each pass (timestamp queries, where the adapter has them) and the upload and readback
+times and bytes.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..buffers import TraceResult
+from ..config import SSSRConfig
+from . import classify as gclassify
+from . import composite as gcomposite
+from . import depth_pyramid as gpyramid
+from . import intersect as gintersect
+from .device import BackendChoice
+from .runtime import Recorder, read, upload
+
+GPU_STAGES = ("classify", "depth_pyramid", "intersect", "composite")  # blue noise runs inside intersect
+CPU_STAGES = ("spatial", "temporal", "blur")
+
+
+class GpuPasses:
+    name = "gpu"
+
+    def __init__(self, choice: BackendChoice, timing: bool = True):
+        self.choice = choice
+        self.ctx = choice.context
+        self.timing = timing
+        self.bufs: dict = {}
+        self.frame = None
+        self.gc = None
+        self.cls = None
+        self.gt = None
+        self.trace = None
+        self.gpu_ms: dict = {}
+        self.transfer = {"upload_ms": 0.0, "upload_bytes": 0, "readback_ms": 0.0, "readback_bytes": 0}
+
+    # ---- transfers ---------------------------------------------------------------------------
+    def _upload(self, name, array):
+        t0 = time.perf_counter()
+        a = np.ascontiguousarray(array, np.float32)
+        self.bufs[name] = upload(self.ctx, a, name)
+        self.transfer["upload_ms"] += (time.perf_counter() - t0) * 1e3
+        self.transfer["upload_bytes"] += a.nbytes
+        return self.bufs[name]
+
+    def _read(self, buf, dtype, shape):
+        t0 = time.perf_counter()
+        out = read(self.ctx, buf, dtype, shape)
+        self.transfer["readback_ms"] += (time.perf_counter() - t0) * 1e3
+        self.transfer["readback_bytes"] += out.nbytes
+        return out
+
+    def _frame_buffers(self, frame):
+        if self.frame is not frame:
+            self.frame, self.bufs, self.gc, self.cls, self.gt, self.trace = frame, {}, None, None, None, None
+            for name in ("depth", "normal", "roughness", "radiance", "glossy_color", "glossy_indirect"):
+                a = getattr(frame, name)
+                if a is not None:
+                    self._upload(name, a)
+        return self.bufs
+
+    def _submit(self, rec: Recorder):
+        rec.submit()
+        for k, v in rec.times_ms().items():
+            self.gpu_ms[k] = None if v is None else (self.gpu_ms.get(k) or 0.0) + v
+        if not rec.timing:  # no timestamps: the wall time around the submitted work
+            self.gpu_ms[rec.names[-1]] = rec.wall_ms
+
+    # ---- the passes ----------------------------------------------------------------------------
+    def classify_tiles(self, frame, cfg: SSSRConfig, variance_history=None):
+        bufs = self._frame_buffers(frame)
+        rec = Recorder(self.ctx, self.timing)
+        self.gc = gclassify.encode_classify(rec, bufs["depth"], bufs["normal"], bufs["roughness"], frame.height,
+                                            frame.width, cfg, variance_history)
+        self._submit(rec)
+        self.cls = gclassify.to_cpu(self.ctx, self.gc, reader=self._read)
+        return self.cls
+
+    def build_depth_pyramid(self, frame):
+        bufs = self._frame_buffers(frame)
+        rec = Recorder(self.ctx, self.timing)
+        gp = gpyramid.encode_depth_pyramid(rec, bufs["depth"], frame.height, frame.width,
+                                           frame.camera.is_orthographic)
+        self._submit(rec)
+        return gp
+
+    def intersect(self, frame, pyramid, classification, cfg: SSSRConfig, frame_index: int = 0) -> TraceResult:
+        bufs = self._frame_buffers(frame)
+        gc = self.gc if classification is self.cls else gintersect.upload_classification(
+            self.ctx, classification, frame.height, frame.width)
+        rec = Recorder(self.ctx, self.timing)
+        n = classification.ray_count
+        self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
+                                              frame_index, ray_capacity=n)
+        self._submit(rec)
+        self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read)
+        return self.trace
+
+    def reflection_and_composite(self, frame, traced, classification, environment):
+        bufs = self._frame_buffers(frame)
+        h, w = frame.height, frame.width
+        gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
+        if traced is None:
+            t_buf = None
+        elif self.trace is not None and traced is self.trace.radiance:
+            t_buf = self.gt.rad  # no denoiser stage changed it: still on the GPU
+        else:
+            t_buf = self._upload("traced", traced)
+        has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
+        rec = Recorder(self.ctx, self.timing)
+        refl_buf, comp_buf = gcomposite.encode_composite(rec, h, w, bufs, gc.flags, t_buf, environment, has_comp,
+                                                         frame.glossy_indirect is not None)
+        self._submit(rec)
+        refl = self._read(refl_buf, np.float32, (h, w, 3))
+        if comp_buf is None:
+            from ..passes.composite import composite
+            return refl, *composite(frame, refl)
+        return refl, self._read(comp_buf, np.float32, (h, w, 3)), "ran"
+
+    # ---- the report ------------------------------------------------------------------------------
+    def describe(self, stages: dict) -> dict:
+        for name, st in stages.items():
+            st["device"] = "gpu" if name in GPU_STAGES else "cpu"
+            if name in self.gpu_ms and st.get("ran"):
+                st["gpu_ms"] = None if self.gpu_ms[name] is None else round(self.gpu_ms[name], 4)
+        out = {"name": "gpu", "reason": self.choice.reason, **self.ctx.describe(),
+               "stages_on_gpu": list(GPU_STAGES), "stages_on_cpu": list(CPU_STAGES),
+               "gpu_ms": {k: (None if v is None else round(v, 4)) for k, v in self.gpu_ms.items()},
+               "gpu_times_from": "timestamp queries" if self.timing and self.ctx.timestamps else "wall time around each submit"}
+        out.update({k: round(v, 3) if isinstance(v, float) else v for k, v in self.transfer.items()})
+        return out

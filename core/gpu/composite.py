@@ -1,0 +1,66 @@
+"""Reflection and Composite on the GPU (composite.wgsl), the interface of
+core.passes.composite.reflection_and_composite."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..config import SKY_DEPTH_TEST
+from ..passes import composite as cpu_composite
+from .device import GpuContext
+from .runtime import Params, Recorder, groups, pipeline, read, upload, zeros
+
+
+def _bind(ctx, pipe, buffers):
+    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
+        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
+
+
+def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, traced_buf, environment,
+                     has_comp: bool, has_gind: bool):
+    """Record the composite (stage "composite"). bufs: the frame's "depth", "normal", "radiance",
+    "glossy_color", "glossy_indirect" buffers (stand-ins where absent); traced_buf None: no trace.
+    Returns (Reflection buffer, Composite buffer or None), (H, W, 3) float32 each."""
+    ctx = rec.ctx
+    dummy = zeros(ctx, 16, "absent")
+    refl = zeros(ctx, 12 * h * w, "reflection")
+    comp = zeros(ctx, 12 * h * w, "composite") if has_comp else zeros(ctx, 16, "no composite")
+    env = np.asarray(environment, np.float32).reshape(3)
+    par = (Params().vec4(env).u32(w).u32(h).u32(traced_buf is not None).u32(has_gind).u32(has_comp)
+           .f32(SKY_DEPTH_TEST).buffer(ctx, "composite"))
+    pipe = pipeline(ctx, "composite.wgsl", "composite")
+    with rec.stage("composite") as p:
+        p.set_pipeline(pipe)
+        p.set_bind_group(0, _bind(ctx, pipe, [par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"],
+                                              bufs.get("glossy_color") or dummy, bufs.get("glossy_indirect") or dummy,
+                                              traced_buf or dummy, refl, comp]))
+        p.dispatch_workgroups(groups(h * w, 64))
+    return refl, (comp if has_comp else None)
+
+
+def frame_buffers(ctx: GpuContext, frame) -> dict:
+    """The frame's passes the composite reads, as float32 storage buffers."""
+    out = {"depth": upload(ctx, np.ascontiguousarray(frame.depth, np.float32), "depth"),
+           "normal": upload(ctx, np.ascontiguousarray(frame.normal, np.float32), "normal"),
+           "radiance": upload(ctx, np.ascontiguousarray(frame.radiance, np.float32), "radiance")}
+    for name in ("glossy_color", "glossy_indirect"):
+        a = getattr(frame, name)
+        if a is not None:
+            out[name] = upload(ctx, np.ascontiguousarray(a, np.float32), name)
+    return out
+
+
+def reflection_and_composite(frame, traced, classification, environment, *, ctx: GpuContext):
+    """(Reflection, Composite or None, reason), as the CPU pass."""
+    from .intersect import upload_classification
+    h, w = frame.height, frame.width
+    has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
+    gc = upload_classification(ctx, classification, h, w)
+    rec = Recorder(ctx, timing=False)
+    t_buf = None if traced is None else upload(ctx, np.ascontiguousarray(traced, np.float32), "traced")
+    refl, comp = encode_composite(rec, h, w, frame_buffers(ctx, frame), gc.flags, t_buf, environment, has_comp,
+                                  frame.glossy_indirect is not None)
+    rec.submit()
+    r = read(ctx, refl, np.float32, (h, w, 3))
+    if comp is None:
+        return r, *cpu_composite.composite(frame, r)
+    return r, read(ctx, comp, np.float32, (h, w, 3)), "ran"

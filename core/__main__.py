@@ -65,6 +65,9 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="balanced", help="fast, balanced, high or reference (default balanced)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one setting (repeatable); see `python -m core settings`")
+    p.add_argument("--backend", choices=("auto", "cpu", "gpu"), default=None,
+                   help="where the chain runs (the `backend` setting, default auto: a GPU adapter when wgpu "
+                        "finds one, else Numba); the first line printed says which and why")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
     p = sub.add_parser("settings", help="list every setting with its default, range and meaning")
@@ -112,7 +115,10 @@ def cmd_info(args) -> int:
 def cmd_run(args) -> int:
     from .config import parse_assignments, preset
     from .runner import run_files
-    cfg = preset(args.preset, **parse_assignments(args.set))
+    overrides = parse_assignments(args.set)
+    if args.backend is not None:
+        overrides["backend"] = args.backend
+    cfg = preset(args.preset, **overrides)
     t0 = time.perf_counter()
 
     def progress(i, n, report):

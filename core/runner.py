@@ -183,7 +183,10 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
     the reports' "output" field (default `folder`)."""
     folder = Path(folder)
     final_dir = Path(final_dir) if final_dir is not None else folder
+    from .gpu.chain import backend_line
+    line = backend_line(cfg)  # backend=gpu without an adapter raises here, before any work
     if log is not None:
+        log(line)
         log("preparing the SSSR kernels (loaded from the cache; the first run compiles them, about half a minute)")
     warm_s = warm_up(cfg, None if log is None else (lambda k, name: log(f"  compiling kernel {k}: {name}")))
     if log is not None:

@@ -24,11 +24,20 @@ from . import classify as gclassify
 from . import composite as gcomposite
 from . import depth_pyramid as gpyramid
 from . import intersect as gintersect
-from .device import BackendChoice
+from .device import BackendChoice, select_backend
 from .runtime import Recorder, read, upload
 
 GPU_STAGES = ("classify", "depth_pyramid", "intersect", "composite")  # blue noise runs inside intersect
 CPU_STAGES = ("spatial", "temporal", "blur")
+
+
+def backend_line(cfg: SSSRConfig) -> str:
+    """One line: which backend cfg runs, why, and which stages run where."""
+    choice = select_backend(cfg.backend, cfg.gpu_allow_cpu_adapter)
+    if choice.name != "gpu":
+        return choice.reason
+    return (f"{choice.reason}; on the GPU: {', '.join(GPU_STAGES)} (blue noise inside intersect); "
+            f"on the CPU (not yet ported): {', '.join(CPU_STAGES)}")
 
 
 class GpuPasses:

@@ -53,7 +53,8 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
             raise ValueError(f"variance_history has shape {var.shape}, expected {(h, w)}")
         if var.dtype == np.float16:  # the CPU pass compares float16 bits: the same threshold here
             var_thr = float(np.uint16(_f16_floor_bits(var_thr)).view(np.float16))
-        var = np.nan_to_num(var.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)  # NaN, Inf: no ray (as the CPU)
+        # as the CPU pass: NaN gives no ray, +Inf a ray (WGSL may assume neither occurs)
+        var = np.nan_to_num(var.astype(np.float32), nan=0.0, posinf=np.finfo(np.float32).max, neginf=0.0)
         var_buf = upload(ctx, var, "variance")
     else:
         var_buf = zeros(ctx, 4, "no variance")

@@ -64,6 +64,8 @@ fn classify(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_inde
 //#endif
             ) {
     let lid = vec2<u32>(li & 7u, li >> 3u);  // raster order inside the tile
+    if (li == 0u) { atomicStore(&tile_glossy, 0u); }  // not left to the driver's zero-initialisation
+    workgroupBarrier();
     let x = wg.x * 8u + lid.x;
     let y = wg.y * 8u + lid.y;
     let inside = x < p.width && y < p.height;

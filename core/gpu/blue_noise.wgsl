@@ -12,8 +12,6 @@ struct Params {
 @group(0) @binding(1) var<storage, read> tile: array<f32>;        // (128, 128, 2) in (0, 1)
 @group(0) @binding(2) var<storage, read_write> disk: array<f32>;  // (128, 128, 2) unit-disk points
 
-const TWO_PI: f32 = 6.283185307179586;
-
 @compute @workgroup_size(64)
 fn prepare(@builtin(global_invocation_id) id: vec3<u32>) {
     let i = id.x;
@@ -21,7 +19,9 @@ fn prepare(@builtin(global_invocation_id) id: vec3<u32>) {
     let u1 = fract(tile[2u * i] + p.shift);
     let u2 = fract(tile[2u * i + 1u] + p.shift);
     let r = sqrt(u1);
-    let phi = TWO_PI * u2;
-    disk[2u * i] = r * cos(phi);
-    disk[2u * i + 1u] = r * sin(phi);
+    // cos(2 pi u) = -cos(pi (2 u - 1)), likewise sin: the argument in [-pi, pi), where WGSL bounds
+    // the error of sin and cos
+    let phi = 3.141592653589793 * (2.0 * u2 - 1.0);
+    disk[2u * i] = -r * cos(phi);
+    disk[2u * i + 1u] = -r * sin(phi);
 }

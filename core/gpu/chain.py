@@ -112,8 +112,9 @@ class GpuPasses:
             self.ctx, classification, frame.height, frame.width)
         rec = Recorder(self.ctx, self.timing)
         n = classification.ray_count
+        # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
-                                              frame_index, ray_capacity=n)
+                                              int(frame_index) + int(cfg.seed), ray_capacity=n)
         self._submit(rec)
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read)
         return self.trace

@@ -56,6 +56,7 @@ const VIGNETTE: f32 = 0.05;
 const UV_OFFSET: f32 = 0.005;
 const MIN_HORIZON_COS: f32 = 0.01;
 const MIN_VZ: f32 = 1e-4;
+const MIN_SCREEN_DIR: f32 = 1e-3;
 const COPY_H: u32 = 16u;
 const COPY_V: u32 = 32u;
 const COPY_D: u32 = 64u;
@@ -174,7 +175,10 @@ struct March {
 
 // tests/reference/hiz.py hiz_traverse (FFX's Hi-Z march), from o along d starting at mip md
 fn traverse(o: vec3<f32>, d: vec3<f32>, md: u32) -> March {
-    if (abs(d.x) < 1e-9 && abs(d.y) < 1e-9) { return March(o, 0u, false); }
+    // No screen direction: a miss without marching. The CPU pass's bound is 1e-9 px; float32
+    // pixel positions carry about 1e-5 px of rounding, so the bound here is 1e-3 px (such a ray
+    // stays inside its own pixel, which the self-hit guard rejects anyway).
+    if (abs(d.x) < MIN_SCREEN_DIR && abs(d.y) < MIN_SCREEN_DIR) { return March(o, 0u, false); }
     let ix = select(BIG, 1.0 / d.x, d.x != 0.0);
     let iy = select(BIG, 1.0 / d.y, d.y != 0.0);
     let cell0 = f32(1u << md);

@@ -1,0 +1,107 @@
+"""The whole chain with backend=gpu against backend=cpu on a moving-camera sequence (history carried
+from frame to frame), the hard-case guarantees on the GPU path, the report and the command line."""
+import json
+
+import numpy as np
+import pytest
+
+import tools.analytic as A
+from core.__main__ import main
+from core.config import SSSRConfig
+from core.io.camera import look_at_camera
+from core.io.frame import Frame
+from core.pipeline import SequenceState, run_frame
+from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
+from tests.support.hard_guarantees import check_report, floor_arrays, make_frame, within
+
+CPU = SSSRConfig(backend="cpu")
+GPU = SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True)
+
+
+def sequence(w=160, h=90, n=3):
+    cams = [look_at_camera((0.3 + 0.02 * k, -6.5, 2.3), (0.02 * k, 2.5, 0.9), width=w, height=h, fov_x_deg=55.0,
+                           clip_start=0.1, clip_end=100.0) for k in range(n)]
+    scene = A.demo_scene()
+    return [A.render(scene, c, prev_camera=cams[k - 1] if k else None, frame_number=k + 1) for k, c in enumerate(cams)]
+
+
+def test_sequence_matches_cpu(gpu):
+    sc, sg = SequenceState(), SequenceState()
+    for f in sequence():
+        a, b = run_frame(f, CPU, sc), run_frame(f, GPU, sg)
+        sc, sg = a.state, b.state
+        assert set(a.layers) == set(b.layers)
+        for k in ("TileClass", "RaysPerPixel"):
+            assert np.array_equal(a.layers[k], b.layers[k])
+        for k, tol in (("Reflection", 2e-3), ("Composite", 2e-3), ("Confidence", 2e-3), ("Variance", 2e-3)):
+            x, y = a.layers[k], b.layers[k]
+            assert np.isfinite(y).all()
+            err = np.abs(x - y) / (1.0 + np.abs(x))
+            assert np.mean(err <= tol) >= 0.995, f"{k}: {np.mean(err > tol):.2%} of pixels off"
+        rel = np.abs(a.layers["HitDistance"] - b.layers["HitDistance"]) / np.maximum(a.layers["HitDistance"], 1e-3)
+        assert np.mean(rel <= 2e-3) >= 0.995
+    back = check_report(b.report)
+    be = back["backend"]
+    assert be["name"] == "gpu" and be["adapter"] == gpu.adapter_name
+    assert {k: v["device"] for k, v in back["stages"].items()} == {
+        "depth_pyramid": "gpu", "classify": "gpu", "intersect": "gpu", "spatial": "cpu", "temporal": "cpu",
+        "blur": "cpu", "composite": "gpu"}
+    if gpu.timestamps:
+        assert all(be["gpu_ms"][k] >= 0 for k in ("classify", "depth_pyramid", "intersect", "composite"))
+    assert a.report["backend"]["name"] == "cpu"
+
+
+@pytest.mark.parametrize("case", ["nan_roughness", "all_sky", "denormal_depth", "huge_clamp", "mirrors"])
+def test_hard_cases_on_the_gpu(gpu, case):
+    """Finite, non-negative, within the convex-combination bound (tests/support/hard_guarantees.py),
+    as the CPU chain guarantees, on frames of tests/chain/test_hard_cases.py."""
+    cfg = GPU
+    if case == "nan_roughness":
+        f = make_frame(9, 13, roughness=np.nan)
+    elif case == "all_sky":
+        f = make_frame(9, 13, depth=1e10, glossy_indirect=0.3)
+    elif case == "denormal_depth":
+        f = make_frame(9, 13, depth=1e-40)
+    elif case == "huge_clamp":
+        cfg = GPU.with_overrides(radiance_clamp=3e38, environment_intensity=1000.0)
+        f = Frame.from_arrays(**{**floor_arrays(32, 20), "radiance_clamp": 3e38})
+    else:
+        f = make_frame(16, 24, roughness=0.0)
+    state = SequenceState()
+    for _ in range(2):
+        res = run_frame(f, cfg, state)
+        state = res.state
+        ref = run_frame(f, CPU.with_overrides(radiance_clamp=cfg.radiance_clamp,
+                                              environment_intensity=cfg.environment_intensity))
+        for name, layer in res.layers.items():
+            assert np.isfinite(layer).all(), name
+        env = np.minimum(np.asarray(f.environment, np.float64) * cfg.environment_intensity, cfg.radiance_clamp)
+        g = res.classification.glossy
+        bound = np.maximum(f.radiance.reshape(-1, 3).max(0), env.astype(np.float32))
+        if state.history is not None:
+            bound = np.maximum(bound, state.history.radiance.reshape(-1, 3).max(0))
+        within("GPU Reflection (glossy)", res.layers["Reflection"], bound, g)
+        assert res.layers["Composite"].min() >= 0
+        assert np.array_equal(res.layers["TileClass"], ref.layers["TileClass"])
+        check_report(res.report)
+
+
+def test_command_line_backend_gpu(gpu, tmp_path, capsys):
+    p = tmp_path / "f_0001.exr"
+    write_blender_like_exr(p, blender_like_passes(24, 40, moving=False))
+    out = tmp_path / "out"
+    assert main(["run", str(p), "--out", str(out), "--backend", "gpu", "--set", "gpu_allow_cpu_adapter=true"]) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert first.startswith("backend=gpu: GPU adapter") and "on the CPU (not yet ported): spatial" in first
+    rep = json.loads((out / "f_0001.sssr.json").read_text())
+    assert rep["backend"]["adapter"] == gpu.adapter_name and rep["config"]["backend"] == "gpu"
+
+
+def test_command_line_gpu_without_an_allowed_adapter(gpu, tmp_path, capsys):
+    if gpu.adapter_type != "CPU":
+        pytest.skip("a real GPU is present")
+    p = tmp_path / "f_0001.exr"
+    write_blender_like_exr(p, blender_like_passes(8, 8, moving=False))
+    assert main(["run", str(p), "--out", str(tmp_path / "o"), "--backend", "gpu"]) == 2
+    err = capsys.readouterr().err
+    assert "backend=gpu but wgpu found only a CPU adapter" in err and not (tmp_path / "o" / "f_0001.sssr.exr").exists()

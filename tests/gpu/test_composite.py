@@ -1,0 +1,49 @@
+"""GPU Reflection and Composite against the CPU pass (float32 against its float64 sums), and the
+saturation at the float32 maximum where the CPU pass saturates."""
+import numpy as np
+import pytest
+
+from core.config import SSSRConfig
+from core.gpu import composite as gpu_composite
+from core.io.frame import Frame
+from core.passes import classify, composite
+from tests.support.hard_guarantees import floor_arrays
+
+F32_MAX = float(np.finfo(np.float32).max)
+
+
+def both(gpu, f, traced, env):
+    cls = classify.classify_tiles(f, SSSRConfig())
+    return (composite.reflection_and_composite(f, traced, cls, env),
+            gpu_composite.reflection_and_composite(f, traced, cls, env, ctx=gpu))
+
+
+@pytest.mark.parametrize("traced", [True, False])
+def test_equals_cpu(gpu, traced):
+    f = Frame.from_arrays(**floor_arrays(61, 37))
+    tr = np.random.default_rng(1).uniform(0, 2, (37, 61, 3)).astype(np.float32) if traced else None
+    (ra, ca, wa), (rb, cb, wb) = both(gpu, f, tr, f.environment_light(1.0, 65504.0))
+    assert wa == wb == "ran"
+    assert np.array_equal(ra, rb)
+    assert np.allclose(cb, ca, rtol=1e-6, atol=1e-7)
+
+
+def test_without_glossy_passes(gpu):
+    a = floor_arrays(24, 16)
+    a["glossy_color"] = None
+    f = Frame.from_arrays(**a)
+    (ra, ca, wa), (rb, cb, wb) = both(gpu, f, None, f.environment_light(1.0, 65504.0))
+    assert ca is None and cb is None and wa == wb and np.array_equal(ra, rb)
+
+
+def test_saturates_at_the_float32_maximum(gpu):
+    a = floor_arrays(24, 16)
+    a.update(radiance=np.full((16, 24, 3), 3e38), glossy_color=np.full((16, 24, 3), 3e38),
+             glossy_indirect=np.full((16, 24, 3), 2e38), radiance_clamp=3.4e38)
+    f = Frame.from_arrays(**a)
+    env = np.full(3, 3e38, np.float32)
+    tr = np.full((16, 24, 3), 3.3e38, np.float32)
+    (ra, ca, _), (rb, cb, _) = both(gpu, f, tr, env)
+    assert np.isfinite(rb).all() and np.isfinite(cb).all() and cb.min() >= 0
+    assert np.array_equal(ra, rb)  # rough pixels: Indirect + environment saturated in both
+    assert np.allclose(cb, ca, rtol=1e-6)

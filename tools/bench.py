@@ -171,7 +171,13 @@ def cli(argv=None) -> int:
     ap.add_argument("--height", type=int, default=1080)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", metavar="FILE", help="also write every figure to FILE")
+    ap.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
+                    help="gpu: the GPU passes' times against the Numba chain in the same run (tools/bench_gpu.py)")
+    ap.add_argument("--sizes", default="1920x1080,3840x2160", help="with --backend gpu: frame sizes, WxH,...")
     args = ap.parse_args(argv)
+    if args.backend == "gpu":
+        from .bench_gpu import main as gpu_main
+        return gpu_main(args)
     for name in ("width", "height"):
         if getattr(args, name) < 16:
             ap.error(f"--{name} {getattr(args, name)}: the bench frame needs at least 16 pixels")

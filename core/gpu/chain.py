@@ -25,10 +25,21 @@ from . import composite as gcomposite
 from . import depth_pyramid as gpyramid
 from . import intersect as gintersect
 from .device import BackendChoice, select_backend
-from .runtime import Recorder, read, upload
+from .runtime import Recorder, read_many, upload
 
 GPU_STAGES = ("classify", "depth_pyramid", "intersect", "composite")  # blue noise runs inside intersect
 CPU_STAGES = ("spatial", "temporal", "blur")
+
+
+F16_MAX = 65504.0
+
+
+def half_readback_allowed(frame, cfg: SSSRConfig) -> bool:
+    """The trace's radiance, ray length and confidence come back as float16 (FFX keeps them in
+    RGBA16F) when the radiance is bounded by it (radiance_clamp <= 65504; the environment is
+    clamped to it too); a ray length beyond it is caught by pack_half.wgsl's overflow flag and read
+    as float32."""
+    return cfg.radiance_clamp <= F16_MAX
 
 
 def backend_line(cfg: SSSRConfig) -> str:
@@ -65,11 +76,11 @@ class GpuPasses:
         self.transfer["upload_bytes"] += a.nbytes
         return self.bufs[name]
 
-    def _read(self, buf, dtype, shape):
+    def _read(self, items):
         t0 = time.perf_counter()
-        out = read(self.ctx, buf, dtype, shape)
+        out = read_many(self.ctx, items)
         self.transfer["readback_ms"] += (time.perf_counter() - t0) * 1e3
-        self.transfer["readback_bytes"] += out.nbytes
+        self.transfer["readback_bytes"] += sum(a.nbytes for a in out)
         return out
 
     def _frame_buffers(self, frame):
@@ -115,8 +126,9 @@ class GpuPasses:
         # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
                                               int(frame_index) + int(cfg.seed), ray_capacity=n)
+        halves = gintersect.encode_halves(rec, self.gt) if half_readback_allowed(frame, cfg) else None
         self._submit(rec)
-        self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read)
+        self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read, halves=halves)
         return self.trace
 
     def reflection_and_composite(self, frame, traced, classification, environment):
@@ -134,11 +146,12 @@ class GpuPasses:
         refl_buf, comp_buf = gcomposite.encode_composite(rec, h, w, bufs, gc.flags, t_buf, environment, has_comp,
                                                          frame.glossy_indirect is not None)
         self._submit(rec)
-        refl = self._read(refl_buf, np.float32, (h, w, 3))
         if comp_buf is None:
             from ..passes.composite import composite
+            refl, = self._read([(refl_buf, np.float32, (h, w, 3))])
             return refl, *composite(frame, refl)
-        return refl, self._read(comp_buf, np.float32, (h, w, 3)), "ran"
+        refl, comp = self._read([(refl_buf, np.float32, (h, w, 3)), (comp_buf, np.float32, (h, w, 3))])
+        return refl, comp, "ran"
 
     # ---- the report ------------------------------------------------------------------------------
     def describe(self, stages: dict) -> dict:

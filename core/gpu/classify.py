@@ -11,7 +11,7 @@ from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SKY_DEPTH_TEST, SSSRConfig
 from ..passes.classify import _f16_floor_bits
 from .device import GpuContext
-from .runtime import Params, Recorder, pipeline, read, upload, zeros
+from .runtime import Params, Recorder, pipeline, read_many, upload, zeros
 
 # flag bits of a pixel's byte (classify.wgsl)
 GLOSSY, MIRROR, NEEDS_RAY, NEEDS_DEN, COPY_H, COPY_V, COPY_D = (1 << k for k in range(7))
@@ -78,30 +78,25 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
     return out
 
 
-def unpack_flags(ctx: GpuContext, gc: GpuClassification, reader=None) -> np.ndarray:
-    """(H, W) uint8 flag bytes."""
-    words = (reader or (lambda b, t, s: read(ctx, b, t, s)))(gc.flags, np.uint32, (gc.height, gc.flag_words))
-    return words.view(np.uint8).reshape(gc.height, 4 * gc.flag_words)[:, :gc.width]
-
-
 def to_cpu(ctx: GpuContext, gc: GpuClassification, reader=None) -> Classification:
-    """Read back as core/buffers.py's Classification (stats as the CPU pass reports them).
-    reader(buffer, dtype, shape): how to read (default runtime.read)."""
-    read_ = reader or (lambda b, t, s: read(ctx, b, t, s))
+    """Read back as core/buffers.py's Classification (stats as the CPU pass reports them): the ray
+    count first, then flags (a byte a pixel), alpha, tiles and the ray list in one batch.
+    reader(items) -> arrays, items (buffer, dtype, shape): how to read (default runtime.read_many)."""
+    read_ = reader or (lambda items: read_many(ctx, items))
     h, w = gc.height, gc.width
-    f = unpack_flags(ctx, gc, reader)
-    counts = read_(gc.counters, np.uint32, (4,))
+    th, tw = -(-h // TILE), -(-w // TILE)
+    counts, = read_([(gc.counters, np.uint32, (4,))])
     n = int(counts[0])
-    packed = read_(gc.rays, np.uint32, (n,))
+    words, alpha, tiles, packed = read_([(gc.flags, np.uint32, (h, gc.flag_words)), (gc.alpha, np.float32, (h, w)),
+                                         (gc.tiles, np.uint32, (th, tw)), (gc.rays, np.uint32, (n,))])
+    f = words.view(np.uint8).reshape(h, 4 * gc.flag_words)[:, :w]
     ray_list = np.empty((n, 2), np.int32)
     ray_list[:, 0] = packed >> 16
     ray_list[:, 1] = packed & 0xFFFF
-    th, tw = -(-h // TILE), -(-w // TILE)
     bits = {name: (f & b) != 0 for name, b in (("glossy", GLOSSY), ("mirror", MIRROR), ("needs_ray", NEEDS_RAY),
                                                 ("needs_denoiser", NEEDS_DEN), ("copy_h", COPY_H),
                                                 ("copy_v", COPY_V), ("copy_d", COPY_D))}
-    tiles = read_(gc.tiles, np.uint32, (th, tw)) != 0
-    alpha = read_(gc.alpha, np.float32, (h, w))
+    tiles = tiles != 0
     copies = int(bits["copy_h"].sum() + bits["copy_v"].sum() + bits["copy_d"].sum())
     stats = {"pixels": h * w, "glossy_pixels": int(bits["glossy"].sum()), "mirror_pixels": int(bits["mirror"].sum()),
              "denoised_pixels": int(bits["needs_denoiser"].sum()), "rays": n, "variance_rays": int(counts[1]),

@@ -15,7 +15,7 @@ from ..passes.intersect import _matrices
 from . import classify as gclassify
 from .depth_pyramid import GpuPyramid
 from .device import GpuContext
-from .runtime import Params, Recorder, pipeline, read, upload, zeros
+from .runtime import Params, Recorder, pack_half, pipeline, read_many, upload, zeros
 
 MAX_LEVELS = 16  # mip offsets the intersect's parameter block holds (frames up to 32768 wide)
 
@@ -87,20 +87,42 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
     return out
 
 
-def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None) -> TraceResult:
-    """Read back as core/buffers.py's TraceResult (hit NaN where the confidence is 0).
-    reader(buffer, dtype, shape): how to read (default runtime.read)."""
-    read_ = reader or (lambda b, t, s: read(ctx, b, t, s))
+def encode_halves(rec: Recorder, gt: GpuTrace) -> dict:
+    """Record the float16 copies of radiance, ray length and confidence for readback (stage
+    "pack_half"; only where every value lies within float16's range: the caller checks)."""
     h, w = gt.height, gt.width
-    conf = read_(gt.conf, np.float32, (h, w))
-    hit = read_(gt.hit, np.float32, (h, w, 2))
+    return {"rad": pack_half(rec, gt.rad, 3 * h * w, "pack_half"), "length": pack_half(rec, gt.length, h * w, "pack_half"),
+            "conf": pack_half(rec, gt.conf, h * w, "pack_half")}
+
+
+def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict | None = None) -> TraceResult:
+    """Read back as core/buffers.py's TraceResult (hit NaN where the confidence is 0), in one batch;
+    radiance, ray length and confidence from the float16 copies where `halves` (encode_halves)
+    holds them. reader(items) -> arrays, items (buffer, dtype, shape) (default runtime.read_many)."""
+    read_ = reader or (lambda items: read_many(ctx, items))
+    h, w = gt.height, gt.width
+    full = {"rad": (gt.rad, np.float32, (h, w, 3)), "length": (gt.length, np.float32, (h, w)),
+            "conf": (gt.conf, np.float32, (h, w))}
+    names = ("rad", "length", "conf")
+    if halves:
+        items = [(halves[k][0], np.float16, full[k][2]) for k in names] + [(halves[k][1], np.uint32, (1,)) for k in names]
+    else:
+        items = [full[k] for k in names]
+    got = read_(items + [(gt.hit, np.float32, (h, w, 2)), (gt.ray, np.float32, (n_rays, 4))])
+    hit, ray = got[-2:]
+    vals = dict(zip(names, got[:3]))
+    used_half = bool(halves)
+    if halves:
+        over = [k for k, flag in zip(names, got[3:6]) if flag[0]]
+        for k, a in zip(over, read_([full[k] for k in over]) if over else []):
+            vals[k] = a  # a value beyond float16's range: the float32 buffer
+        used_half = len(over) < len(names)
+    rad, length, conf = (np.asarray(vals[k], np.float32) for k in names)
     hit[~(conf > 0)] = np.nan
-    ray = read_(gt.ray, np.float32, (n_rays, 4))
     iters = ray[:, 3].astype(np.int32)
     stats = {"rays": int(n_rays), "mean_iterations": float(iters.mean()) if n_rays else 0.0,
-             "confident_hits": int(np.count_nonzero(conf > 0))}
-    return TraceResult(radiance=read_(gt.rad, np.float32, (h, w, 3)), ray_length=read_(gt.length, np.float32, (h, w)),
-                       confidence=conf, hit_pixel=hit, iterations=iters, stats=stats,
+             "confident_hits": int(np.count_nonzero(conf > 0)), "readback": "float16" if used_half else "float32"}
+    return TraceResult(radiance=rad, ray_length=length, confidence=conf, hit_pixel=hit, iterations=iters, stats=stats,
                        ray_hit=np.ascontiguousarray(ray[:, :3]))
 
 

@@ -90,6 +90,51 @@ def read(ctx: GpuContext, buf, dtype, shape, offset: int = 0) -> np.ndarray:
     return np.frombuffer(raw, np.uint8)[:n].view(dtype).reshape(shape).copy()
 
 
+def read_many(ctx: GpuContext, items) -> list:
+    """Several buffers read back through one staging copy and one map: items are (buffer, dtype,
+    shape); returns the arrays in order (each read_buffer waits for the queue and maps once)."""
+    sizes = [int(np.prod(shape)) * np.dtype(dtype).itemsize for _, dtype, shape in items]
+    padded = [-(-n // 4) * 4 for n in sizes]
+    total = sum(padded)
+    if total == 0:
+        return [np.zeros(shape, dtype) for _, dtype, shape in items]
+    staging = zeros(ctx, total, "readback")
+    enc = ctx.device.create_command_encoder()
+    off = 0
+    for (buf, _, _), n in zip(items, padded):
+        if n:
+            enc.copy_buffer_to_buffer(buf, 0, staging, off, n)
+        off += n
+    ctx.device.queue.submit([enc.finish()])
+    raw = np.frombuffer(ctx.device.queue.read_buffer(staging), np.uint8)
+    out, off = [], 0
+    for (_, dtype, shape), n, pn in zip(items, sizes, padded):
+        out.append(raw[off:off + n].view(dtype).reshape(shape).copy())
+        off += pn
+    return out
+
+
+def pack_half(rec: "Recorder", src, count: int, stage: str):
+    """Record float32 -> float16 of the first `count` floats of src (pack_half.wgsl) into stage;
+    returns (packed buffer, overflow flag buffer): read the first as (count,) float16 unless the
+    flag (one u32) is set."""
+    ctx = rec.ctx
+    dst = zeros(ctx, 2 * count + 4, "half")
+    flag = zeros(ctx, 4, "half overflow")
+    par = Params().u32(count).buffer(ctx, "pack half")
+    pipe = pipeline(ctx, "pack_half.wgsl", "pack")
+    words = -(-int(count) // 2)
+    g = max(1, -(-words // 64))
+    gx = min(g, 32768)
+    with rec.stage(stage) as p:
+        p.set_pipeline(pipe)
+        p.set_bind_group(0, ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
+            {"binding": 0, "resource": {"buffer": par}}, {"binding": 1, "resource": {"buffer": src}},
+            {"binding": 2, "resource": {"buffer": dst}}, {"binding": 3, "resource": {"buffer": flag}}]))
+        p.dispatch_workgroups(gx, -(-g // gx))
+    return dst, flag
+
+
 class Params:
     """A uniform block built field by field, in the order of the shader's struct: `vec4(...)` rows
     first (16-byte aligned), then 4-byte scalars (f32, u32, i32); padded to 16 bytes."""

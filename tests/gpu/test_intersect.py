@@ -93,3 +93,16 @@ def test_hard_environment_stays_finite(gpu):
     cls, a, b = both(gpu, f, cfg)
     assert np.isfinite(b.radiance).all() and np.isfinite(b.ray_length).all()
     check_trace(f, cfg, cls, b, env_of(f, cfg))
+
+
+def test_half_readback_rounds_and_flags_overflow(gpu):
+    from core.gpu.runtime import pack_half, read_many, upload
+    vals = np.array([0.5, -2.0, 1.0 / 3.0, 65504.0, 1e-3, 7.0], np.float32)
+    for data, flagged in ((vals, False), (np.append(vals, 7e4).astype(np.float32), True)):
+        rec = Recorder(gpu, timing=False)
+        half, flag = pack_half(rec, upload(gpu, data), data.size, "pack_half")
+        rec.submit()
+        got, f = read_many(gpu, [(half, np.float16, (data.size,)), (flag, np.uint32, (1,))])
+        assert bool(f[0]) == flagged
+        if not flagged:
+            assert np.array_equal(got, data.astype(np.float16))

@@ -39,6 +39,7 @@ class RENDER_PT_sssr(bpy.types.Panel):
         col.prop(props, "samples_per_quad")
         col.prop(props, "roughness_threshold")
         col.prop(props, "temporal")
+        col.prop(props, "backend")
         col.separator()
         col.prop(props, "frames")
         col.prop(props, "output_dir")

@@ -9,6 +9,9 @@ _DEFAULTS = core_bridge.default_config()
 _ROUGHNESS = core_bridge.setting("roughness_threshold")
 _SPQ = core_bridge.setting("samples_per_quad")
 _TEMPORAL = core_bridge.setting("temporal_enabled")
+_BACKEND = core_bridge.setting("backend")
+_BACKEND_LABELS = {"auto": ("Auto", "A GPU adapter when wgpu finds one, else the CPU (Numba)"),
+                   "cpu": ("CPU", "The Numba chain"), "gpu": ("GPU", "WGSL compute shaders through wgpu")}
 _SPQ_LABELS = {1: "One ray per 2x2 quad", 2: "Two rays per quad", 4: "A ray per pixel"}
 DEBUG_LAYERS = [
     ("Composite", "Composite", "Cycles' render with SSSR's reflections in place of its glossy indirect light"),
@@ -51,6 +54,10 @@ class SSSRSceneSettings(bpy.types.PropertyGroup):
         description=_ROUGHNESS["doc"])
     temporal: BoolProperty(name="Temporal Denoiser", default=bool(_DEFAULTS.get("temporal_enabled", True)),
                            description=_TEMPORAL["doc"])
+    backend: EnumProperty(
+        name="Backend", default=str(_DEFAULTS.get("backend", "auto")),
+        items=[(c, *_BACKEND_LABELS.get(c, (c, c))) for c in (_BACKEND.get("choices") or ["auto", "cpu", "gpu"])],
+        description=_BACKEND.get("doc", "Where the chain runs"))
     frames: EnumProperty(name="Frames", default="CURRENT",
                          items=[("CURRENT", "Current Frame", "Render SSSR for the current frame"),
                                 ("RANGE", "Frame Range", "Render SSSR for the scene's frame range")])
@@ -70,7 +77,7 @@ class SSSRSceneSettings(bpy.types.PropertyGroup):
     def core_overrides(self) -> dict:
         return {"samples_per_quad": int(self.samples_per_quad),
                 "roughness_threshold": float(self.roughness_threshold),
-                "temporal_enabled": bool(self.temporal)}
+                "temporal_enabled": bool(self.temporal), "backend": str(self.backend)}
 
 
 classes = (SSSRSceneSettings,)

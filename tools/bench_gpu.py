@@ -52,7 +52,8 @@ def _gpu_passes(ctx, frame, cfg, variance, repeats):
     """Per-pass GPU ms (timestamps, or None) and the wall ms of the whole submitted frame, medians;
     the upload and readback ms and bytes."""
     from core.gpu import classify as gc, composite as gco, depth_pyramid as gp, intersect as gi
-    from core.gpu.runtime import Recorder, read
+    from core.gpu.chain import half_readback_allowed
+    from core.gpu.runtime import Recorder, read_many
     t0 = time.perf_counter()
     bufs = gco.frame_buffers(ctx, frame)
     bufs["roughness"] = gc.frame_buffers(ctx, frame)[2]
@@ -68,24 +69,30 @@ def _gpu_passes(ctx, frame, cfg, variance, repeats):
         pyr = gp.encode_depth_pyramid(rec, bufs["depth"], h, w, frame.camera.is_orthographic)
         tr = gi.encode_intersect(rec, frame, pyr, cls, bufs["normal"], bufs["radiance"], cfg,
                                  frame.frame_number + 2 * cfg.seed)
+        halves = gi.encode_halves(rec, tr) if half_readback_allowed(frame, cfg) else None
         gco.encode_composite(rec, h, w, bufs, cls.flags, tr.rad, env, True, True)
         rec.submit()
         if k:
             walls.append(rec.wall_ms)
             for name, v in rec.times_ms().items():
                 per.setdefault(name, []).append(v)
-        last = (cls, tr)
-    cls, tr = last
+        last = (cls, tr, halves)
+    cls, tr, halves = last
+    got = []
+
+    def reader(items):  # what the chain reads back for the CPU denoiser, counted
+        out = read_many(ctx, items)
+        got.extend(out)
+        return out
     t0 = time.perf_counter()
-    c = gc.to_cpu(ctx, cls)
-    trace = gi.to_cpu(ctx, tr, c.ray_count)
+    c = gc.to_cpu(ctx, cls, reader=reader)
+    trace = gi.to_cpu(ctx, tr, c.ray_count, reader=reader, halves=halves)
     readback_ms = (time.perf_counter() - t0) * 1e3
-    rb_bytes = (c.glossy.size + c.ray_list.nbytes + c.alpha.nbytes + trace.radiance.nbytes + trace.ray_length.nbytes
-                + trace.confidence.nbytes + trace.hit_pixel.nbytes + trace.ray_hit.nbytes)
+    rb_bytes = sum(a.nbytes for a in got)
     med = {k: (None if any(x is None for x in v) else float(np.median(v))) for k, v in per.items()}
     return {"pass_ms": med, "frame_wall_ms": float(np.median(walls)), "upload_ms": upload_ms,
             "upload_bytes": int(up_bytes), "readback_ms": readback_ms, "readback_bytes": int(rb_bytes),
-            "rays": c.ray_count}
+            "rays": c.ray_count, "readback_format": trace.stats["readback"]}
 
 
 def bench_size(ctx, w, h, repeats) -> dict:
@@ -113,15 +120,17 @@ def report(r: dict, ctx) -> None:
     print(f"\n{w}x{h}, frame 3 of the camera move, {r['rays']} rays")
     print(f"  GPU passes ({ctx.adapter_name}; {'timestamp queries' if ctx.timestamps else 'wall time'}), "
           "frame already uploaded:")
-    for k in ("classify", "depth_pyramid", "blue_noise", "intersect", "composite"):
-        cpu_k = cpu.get(k if k != "blue_noise" else "intersect")
-        extra = f"   Numba {cpu_k:.1f} ms" if k != "blue_noise" and cpu_k is not None else "   (Numba: inside intersect)"
+    for k in ("classify", "depth_pyramid", "blue_noise", "intersect", "pack_half", "composite"):
+        cpu_k = cpu.get(k)
+        extra = f"   Numba {cpu_k:.1f} ms" if cpu_k is not None else {
+            "blue_noise": "   (Numba: inside intersect)", "pack_half": "   (the trace as float16 for readback)"}[k]
         print(f"    {k:14s} {_fmt(pm.get(k)):>9s} ms{extra}")
     print(f"    {'sum':14s} {_fmt(gpu_sum):>9s} ms; wall time of the submitted frame {g['frame_wall_ms']:.3f} ms")
     print(f"  denoiser on the CPU (not yet on the GPU): spatial {cpu['spatial']:.1f}, temporal {cpu['temporal']:.1f}, "
           f"blur {cpu['blur']:.1f} ms = {den_cpu:.1f} ms")
     print(f"  upload of the frame's passes {g['upload_ms']:.1f} ms ({g['upload_bytes'] / 2**20:.1f} MiB); readback "
-          f"for the CPU denoiser {g['readback_ms']:.1f} ms ({g['readback_bytes'] / 2**20:.1f} MiB)")
+          f"for the CPU denoiser {g['readback_ms']:.1f} ms ({g['readback_bytes'] / 2**20:.1f} MiB, trace as "
+          f"{g['readback_format']})")
     target = TARGET_MS.get((w, h))
     t = f" (target {target} ms for the whole chain on an H100/H200)" if target else ""
     print(f"  chain as run_frame runs it: backend=gpu {r['gpu_chain_ms']:.1f} ms, backend=cpu (Numba) "

@@ -11,7 +11,7 @@ from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SKY_DEPTH_TEST, SSSRConfig
 from ..passes.classify import _f16_floor_bits
 from .device import GpuContext
-from .runtime import Params, Recorder, pipeline, read_many, upload, zeros
+from .runtime import Params, Recorder, bind_group, pipeline, read_many, upload, zeros
 
 # flag bits of a pixel's byte (classify.wgsl)
 GLOSSY, MIRROR, NEEDS_RAY, NEEDS_DEN, COPY_H, COPY_V, COPY_D = (1 << k for k in range(7))
@@ -29,11 +29,6 @@ class GpuClassification:
     width: int
     flag_words: int
     spq: int
-
-
-def _bind(ctx, pipe, buffers):
-    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
 
 
 def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: int, cfg: SSSRConfig,
@@ -69,11 +64,11 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
     args_pipe = pipeline(ctx, "indirect_args.wgsl", "indirect_args")
     with rec.stage("classify") as p:
         p.set_pipeline(pipe)
-        p.set_bind_group(0, _bind(ctx, pipe, [par, depth_buf, normal_buf, rough_buf, var_buf, out.flags, out.alpha,
+        p.set_bind_group(0, bind_group(ctx, pipe, [par, depth_buf, normal_buf, rough_buf, var_buf, out.flags, out.alpha,
                                               out.tiles, out.rays, out.counters]))
         p.dispatch_workgroups(tw, th)
         p.set_pipeline(args_pipe)
-        p.set_bind_group(0, _bind(ctx, args_pipe, [out.counters, out.args]))
+        p.set_bind_group(0, bind_group(ctx, args_pipe, [out.counters, out.args]))
         p.dispatch_workgroups(1)
     return out
 

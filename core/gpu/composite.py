@@ -7,12 +7,7 @@ import numpy as np
 from ..config import SKY_DEPTH_TEST
 from ..passes import composite as cpu_composite
 from .device import GpuContext
-from .runtime import Params, Recorder, groups, pipeline, read, upload, zeros
-
-
-def _bind(ctx, pipe, buffers):
-    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
+from .runtime import Params, Recorder, bind_group, groups, pipeline, read, upload, zeros
 
 
 def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, traced_buf, environment,
@@ -30,7 +25,7 @@ def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, trace
     pipe = pipeline(ctx, "composite.wgsl", "composite")
     with rec.stage("composite") as p:
         p.set_pipeline(pipe)
-        p.set_bind_group(0, _bind(ctx, pipe, [par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"],
+        p.set_bind_group(0, bind_group(ctx, pipe, [par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"],
                                               bufs.get("glossy_color") or dummy, bufs.get("glossy_indirect") or dummy,
                                               traced_buf or dummy, refl, comp]))
         p.dispatch_workgroups(groups(h * w, 64))

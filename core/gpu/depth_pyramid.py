@@ -9,7 +9,7 @@ import numpy as np
 from ..config import SKY_DEPTH_TEST
 from ..passes.depth_pyramid import DepthPyramid, sky_levels, stack_layout
 from .device import GpuContext
-from .runtime import Params, Recorder, groups, pipeline, read, upload, zeros
+from .runtime import Params, Recorder, bind_group, groups, pipeline, read, upload, zeros
 
 
 @dataclass
@@ -59,11 +59,8 @@ def encode_depth_pyramid(rec: Recorder, depth_buf, h: int, w: int, orthographic:
     with rec.stage("depth_pyramid") as p:
         for m in range(len(widths)):
             pipe = march if m == 0 else reduce
-            entries = [{"binding": 0, "resource": {"buffer": blocks[m]}}, {"binding": 1, "resource": {"buffer": buf}}]
-            if m == 0:
-                entries.append({"binding": 2, "resource": {"buffer": depth_buf}})
             p.set_pipeline(pipe)
-            p.set_bind_group(0, ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=entries))
+            p.set_bind_group(0, bind_group(ctx, pipe, [blocks[m], buf] + ([depth_buf] if m == 0 else [])))
             p.dispatch_workgroups(groups(widths[m], 16), groups(heights[m], 16))
     sky, sky_test = sky_levels(ortho)
     return GpuPyramid(buf, np.asarray(offsets, np.int64), np.array(widths, np.int64), np.array(heights, np.int64),

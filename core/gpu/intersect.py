@@ -15,7 +15,7 @@ from ..passes.intersect import _matrices
 from . import classify as gclassify
 from .depth_pyramid import GpuPyramid
 from .device import GpuContext
-from .runtime import Params, Recorder, pack_half, pipeline, read_many, upload, zeros
+from .runtime import Params, Recorder, bind_group, pack_half, pipeline, read_many, upload, zeros
 
 MAX_LEVELS = 16  # mip offsets the intersect's parameter block holds (frames up to 32768 wide)
 
@@ -31,11 +31,6 @@ class GpuTrace:
     width: int
 
 
-def _bind(ctx, pipe, buffers):
-    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
-
-
 def encode_blue_noise(rec: Recorder, frame_index: int):
     """Record the frame's disk table (stage "blue_noise"); the 128x128 tile is uploaded once."""
     ctx = rec.ctx
@@ -46,7 +41,7 @@ def encode_blue_noise(rec: Recorder, frame_index: int):
     pipe = pipeline(ctx, "blue_noise.wgsl", "prepare")
     with rec.stage("blue_noise") as p:
         p.set_pipeline(pipe)
-        p.set_bind_group(0, _bind(ctx, pipe, [par, ctx.pipelines["blue_noise.tile"], disk]))
+        p.set_bind_group(0, bind_group(ctx, pipe, [par, ctx.pipelines["blue_noise.tile"], disk]))
         p.dispatch_workgroups(128 * 128 // 64)
     return disk
 
@@ -81,7 +76,7 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
     pipe = pipeline(ctx, "intersect.wgsl", "intersect")
     with rec.stage("intersect") as p:
         p.set_pipeline(pipe)
-        p.set_bind_group(0, _bind(ctx, pipe, [par, gp.buffer, gc.rays, gc.counters, normal_buf, gc.alpha, radiance_buf,
+        p.set_bind_group(0, bind_group(ctx, pipe, [par, gp.buffer, gc.rays, gc.counters, normal_buf, gc.alpha, radiance_buf,
                                               gc.flags, disk, out.rad, out.length, out.conf, out.hit, out.ray]))
         p.dispatch_workgroups_indirect(gc.args, 0)
     return out

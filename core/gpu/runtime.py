@@ -60,6 +60,12 @@ def pipeline(ctx: GpuContext, shader: str, entry: str = "main", defines: Optiona
     return ctx.pipelines[key]
 
 
+def bind_group(ctx: GpuContext, pipe, buffers):
+    """Bind group 0 of pipe with buffers at bindings 0, 1, ... in order."""
+    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
+        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
+
+
 def _usage():
     import wgpu
     return wgpu.BufferUsage.STORAGE | wgpu.BufferUsage.COPY_SRC | wgpu.BufferUsage.COPY_DST
@@ -128,9 +134,7 @@ def pack_half(rec: "Recorder", src, count: int, stage: str):
     gx = min(g, 32768)
     with rec.stage(stage) as p:
         p.set_pipeline(pipe)
-        p.set_bind_group(0, ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-            {"binding": 0, "resource": {"buffer": par}}, {"binding": 1, "resource": {"buffer": src}},
-            {"binding": 2, "resource": {"buffer": dst}}, {"binding": 3, "resource": {"buffer": flag}}]))
+        p.set_bind_group(0, bind_group(ctx, pipe, [par, src, dst, flag]))
         p.dispatch_workgroups(gx, -(-g // gx))
     return dst, flag
 

@@ -97,8 +97,10 @@ class _CpuPasses:
     name = "cpu"
 
     def __init__(self, reason: str):
+        from .denoiser import blur
         from .passes import classify, depth_pyramid, intersect
         self.reason = reason
+        self.resolve_blur = blur.resolve_blur
         self.classify_tiles = classify.classify_tiles
         self.build_depth_pyramid = depth_pyramid.build_depth_pyramid
         self.intersect = intersect.intersect
@@ -153,7 +155,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
             for s in ("spatial", "temporal", "blur"):
                 timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")
         else:
-            from .denoiser import blur, spatial, temporal
+            from .denoiser import spatial, temporal
             if cfg.spatial_enabled:
                 # Last frame's history guides the spatial kernel's radiance edge stop (its noise estimate
                 # and sample counts; in the role of DN1.2's variance-scaled prefilter weight).
@@ -175,7 +177,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                     # The stage still runs to start the history, but reprojects nothing.
                     timer.stages["temporal"]["reason"] = f"history started ({reason})"
             if cfg.blur_enabled:
-                radiance, _ = timer.run("blur", blur.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise,
+                radiance, _ = timer.run("blur", passes.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise,
                                         history=new_history)
             else:
                 timer.skip("blur", "switched off (blur_enabled=false)")

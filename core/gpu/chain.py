@@ -5,8 +5,9 @@ reflection_and_composite); the frame's passes are uploaded once and the buffers 
 from pass to pass: the pyramid is never read back, the intersect reads the classification's flags,
 ray list and indirect dispatch size where classify left them, and the composite reads the trace
 where the intersect left it when no denoiser stage changed it. What comes back to the CPU is what
-the CPU still needs: the classification and the trace for the denoiser (spatial, temporal, blur
-run on the CPU: docs/gpu.md), the layers for the EXR.
+the CPU still needs: the classification and the trace for the spatial and temporal resolves (on
+the CPU: docs/gpu.md), the layers for the EXR; the temporal result goes up for the GPU blur, whose
+result the composite reads on the GPU.
 
 `describe(stages)` is the report's "backend" entry: the adapter, which stage ran where, the GPU
 time of each pass (timestamp queries, where the adapter has them) and the upload and readback
@@ -21,14 +22,27 @@ import numpy as np
 from ..buffers import TraceResult
 from ..config import SSSRConfig
 from . import classify as gclassify
+from . import blur as gblur
 from . import composite as gcomposite
 from . import depth_pyramid as gpyramid
 from . import intersect as gintersect
 from .device import BackendChoice, select_backend
 from .runtime import Recorder, read_many, upload
 
-GPU_STAGES = ("classify", "depth_pyramid", "intersect", "composite")  # blue noise runs inside intersect
-CPU_STAGES = ("spatial", "temporal", "blur")
+GPU_STAGES = ("classify", "depth_pyramid", "intersect", "blur", "composite")  # blue noise inside intersect
+CPU_STAGES = ("spatial", "temporal")
+
+
+class GpuImage:
+    """An (H, W, 3) float32 image left on the GPU by a pass (the blur) for the next (the composite):
+    run_frame hands the blur's result only to the composite, so it never comes back to the CPU.
+    `numpy()` reads it back."""
+
+    def __init__(self, ctx, buffer, shape):
+        self.ctx, self.buffer, self.shape = ctx, buffer, tuple(shape)
+
+    def numpy(self) -> np.ndarray:
+        return read_many(self.ctx, [(self.buffer, np.float32, self.shape)])[0]
 
 
 F16_MAX = 65504.0
@@ -131,12 +145,29 @@ class GpuPasses:
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read, halves=halves)
         return self.trace
 
+    def resolve_blur(self, radiance, frame, classification, cfg: SSSRConfig, history=None):
+        bufs = self._frame_buffers(frame)
+        h, w = frame.height, frame.width
+        gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
+        rad_buf = self._upload("temporal", radiance)
+        t0 = time.perf_counter()
+        planes = gblur.history_planes(self.ctx, history, h, w)
+        if planes is not None:  # the history's noise and sample counts, 4 B/px
+            self.transfer["upload_bytes"] += 4 * h * w
+            self.transfer["upload_ms"] += (time.perf_counter() - t0) * 1e3
+        rec = Recorder(self.ctx, self.timing)
+        out = gblur.encode_blur(rec, h, w, rad_buf, bufs["roughness"], gc.flags, gc.flag_words, cfg, planes)
+        self._submit(rec)
+        return GpuImage(self.ctx, out, (h, w, 3)), {"pixels": int(np.count_nonzero(classification.needs_denoiser))}
+
     def reflection_and_composite(self, frame, traced, classification, environment):
         bufs = self._frame_buffers(frame)
         h, w = frame.height, frame.width
         gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
         if traced is None:
             t_buf = None
+        elif isinstance(traced, GpuImage):
+            t_buf = traced.buffer  # the blur's result, still on the GPU
         elif self.trace is not None and traced is self.trace.radiance:
             t_buf = self.gt.rad  # no denoiser stage changed it: still on the GPU
         else:

@@ -97,9 +97,10 @@ class _CpuPasses:
     name = "cpu"
 
     def __init__(self, reason: str):
-        from .denoiser import blur
+        from .denoiser import blur, spatial
         from .passes import classify, depth_pyramid, intersect
         self.reason = reason
+        self.resolve_spatial = spatial.resolve_spatial
         self.resolve_blur = blur.resolve_blur
         self.classify_tiles = classify.classify_tiles
         self.build_depth_pyramid = depth_pyramid.build_depth_pyramid
@@ -155,11 +156,11 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
             for s in ("spatial", "temporal", "blur"):
                 timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")
         else:
-            from .denoiser import spatial, temporal
+            from .denoiser import temporal
             if cfg.spatial_enabled:
                 # Last frame's history guides the spatial kernel's radiance edge stop (its noise estimate
                 # and sample counts; in the role of DN1.2's variance-scaled prefilter weight).
-                radiance, ray_length, _ = timer.run("spatial", spatial.resolve_spatial, radiance, ray_length,
+                radiance, ray_length, _ = timer.run("spatial", passes.resolve_spatial, radiance, ray_length,
                                                     frame, cls, cfg, pixels=n_denoise,
                                                     history=history if cfg.temporal_enabled else None)
             else:

@@ -5,9 +5,9 @@ reflection_and_composite); the frame's passes are uploaded once and the buffers 
 from pass to pass: the pyramid is never read back, the intersect reads the classification's flags,
 ray list and indirect dispatch size where classify left them, and the composite reads the trace
 where the intersect left it when no denoiser stage changed it. What comes back to the CPU is what
-the CPU still needs: the classification and the trace for the spatial and temporal resolves (on
-the CPU: docs/gpu.md), the layers for the EXR; the temporal result goes up for the GPU blur, whose
-result the composite reads on the GPU.
+the CPU still needs: the classification and the trace, the spatial result (float16) for the
+temporal resolve (on the CPU: docs/gpu.md), the layers for the EXR; the temporal result goes up
+for the GPU blur, whose result the composite reads on the GPU.
 
 `describe(stages)` is the report's "backend" entry: the adapter, which stage ran where, the GPU
 time of each pass (timestamp queries, where the adapter has them) and the upload and readback
@@ -23,14 +23,15 @@ from ..buffers import TraceResult
 from ..config import SSSRConfig
 from . import classify as gclassify
 from . import blur as gblur
+from . import spatial as gspatial
 from . import composite as gcomposite
 from . import depth_pyramid as gpyramid
 from . import intersect as gintersect
 from .device import BackendChoice, select_backend
-from .runtime import Recorder, read_many, upload
+from .runtime import Recorder, pack_half, read_many, upload
 
-GPU_STAGES = ("classify", "depth_pyramid", "intersect", "blur", "composite")  # blue noise inside intersect
-CPU_STAGES = ("spatial", "temporal")
+GPU_STAGES = ("classify", "depth_pyramid", "intersect", "spatial", "blur", "composite")  # blue noise in intersect
+CPU_STAGES = ("temporal",)
 
 
 class GpuImage:
@@ -144,6 +145,25 @@ class GpuPasses:
         self._submit(rec)
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read, halves=halves)
         return self.trace
+
+    def resolve_spatial(self, radiance, ray_length, frame, classification, cfg: SSSRConfig, history=None):
+        bufs = self._frame_buffers(frame)
+        h, w = frame.height, frame.width
+        gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
+        if self.trace is not None and radiance is self.trace.radiance:
+            rad_buf = self.gt.rad  # the trace, still on the GPU (float32)
+        else:
+            rad_buf = self._upload("trace", radiance)
+        rec = Recorder(self.ctx, self.timing)
+        out = gspatial.encode_spatial(rec, frame, rad_buf, bufs, gc.flags, gc.flag_words, cfg, history)
+        half = pack_half(rec, out, 3 * h * w, "pack_half") if half_readback_allowed(frame, cfg) else None
+        self._submit(rec)
+        if half is not None:  # the temporal resolve (CPU) reads it: float16 unless a value overflows
+            res, flag = self._read([(half[0], np.float16, (h, w, 3)), (half[1], np.uint32, (1,))])
+            if not flag[0]:
+                return res.astype(np.float32), ray_length, {"readback": "float16"}
+        res, = self._read([(out, np.float32, (h, w, 3))])
+        return res, ray_length, {"readback": "float32"}
 
     def resolve_blur(self, radiance, frame, classification, cfg: SSSRConfig, history=None):
         bufs = self._frame_buffers(frame)

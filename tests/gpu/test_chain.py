@@ -48,10 +48,10 @@ def test_sequence_matches_cpu(gpu):
     be = back["backend"]
     assert be["name"] == "gpu" and be["adapter"] == gpu.adapter_name
     assert {k: v["device"] for k, v in back["stages"].items()} == {
-        "depth_pyramid": "gpu", "classify": "gpu", "intersect": "gpu", "spatial": "cpu", "temporal": "cpu",
+        "depth_pyramid": "gpu", "classify": "gpu", "intersect": "gpu", "spatial": "gpu", "temporal": "cpu",
         "blur": "gpu", "composite": "gpu"}
     if gpu.timestamps:
-        assert all(be["gpu_ms"][k] >= 0 for k in ("classify", "depth_pyramid", "intersect", "blur", "composite"))
+        assert all(be["gpu_ms"][k] >= 0 for k in ("classify", "depth_pyramid", "intersect", "spatial", "blur", "composite"))
     assert a.report["backend"]["name"] == "cpu"
 
 
@@ -96,7 +96,7 @@ def test_command_line_backend_gpu(gpu, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["run", str(p), "--out", str(out), "--backend", "gpu", "--set", "gpu_allow_cpu_adapter=true"]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert first.startswith("backend=gpu: GPU adapter") and "on the CPU (not yet ported): spatial, temporal" in first
+    assert first.startswith("backend=gpu: GPU adapter") and "on the CPU (not yet ported): temporal" in first
     rep = json.loads((out / "f_0001.sssr.json").read_text())
     assert rep["backend"]["adapter"] == gpu.adapter_name and rep["config"]["backend"] == "gpu"
 

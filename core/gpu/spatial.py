@@ -1,0 +1,67 @@
+"""The denoiser's spatial resolve on the GPU (spatial.wgsl), the interface of
+core.denoiser.spatial.resolve_spatial."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..config import SSSRConfig
+from ..denoiser.constants import SPATIAL_GUIDE_K
+from ..denoiser.history import history_usable
+from .blur import history_planes
+from .device import GpuContext
+from .runtime import Params, Recorder, bind_group, pipeline, read_many, upload, zeros
+
+
+def _dispatch(p, pipe, bind, n):
+    g = max(1, -(-n // 64))
+    gx = min(g, 32768)
+    p.set_pipeline(pipe)
+    p.set_bind_group(0, bind)
+    p.dispatch_workgroups(gx, -(-g // gx))
+
+
+def encode_spatial(rec: Recorder, frame, rad_buf, bufs: dict, flags_buf, flag_words: int, cfg: SSSRConfig,
+                   history=None):
+    """Record the spatial resolve (stage "spatial") of the (H, W, 3) float32 rad_buf; bufs holds the
+    frame's "depth", "normal", "roughness" buffers. history: last frame's TemporalHistory for the
+    guide, or None. Returns the output buffer."""
+    ctx = rec.ctx
+    h, w = frame.height, frame.width
+    use_guide = history_usable(history, h, w) is None
+    has_motion = use_guide and frame.motion is not None
+    par = (Params().u32(w).u32(h).u32(use_guide).u32(has_motion).u32(flag_words).f32(cfg.spatial_normal_sigma)
+           .f32(1.0 / cfg.spatial_depth_sigma).f32(cfg.spatial_full_roughness).f32(SPATIAL_GUIDE_K).buffer(ctx, "spatial"))
+    out = zeros(ctx, 12 * h * w, "spatial")
+    g_lum = zeros(ctx, 4 * h * w if use_guide else 4, "guide luminance")
+    g_isg = zeros(ctx, 4 * h * w if use_guide else 4, "guide stop")
+    spatial = pipeline(ctx, "spatial.wgsl", "spatial")
+    with rec.stage("spatial") as p:
+        if use_guide:
+            guide = pipeline(ctx, "spatial.wgsl", "guide", {"GUIDE": 1})
+            motion = upload(ctx, np.ascontiguousarray(frame.motion, np.float32), "motion") if has_motion else zeros(ctx, 4)
+            h_rad = upload(ctx, np.ascontiguousarray(history.radiance, np.float32), "history radiance")
+            _dispatch(p, guide, bind_group(ctx, guide, [par, flags_buf, g_lum, g_isg, h_rad,
+                                                         history_planes(ctx, history, h, w), motion]), h * w)
+        _dispatch(p, spatial, bind_group(ctx, spatial, [par, flags_buf, g_lum, g_isg, rad_buf, bufs["depth"],
+                                                         bufs["normal"], bufs["roughness"], out]), h * w)
+    return out
+
+
+def resolve_spatial(radiance, ray_length, frame, classification, cfg: SSSRConfig, history=None, *,
+                    ctx: GpuContext):
+    """(radiance (H, W, 3) float32, ray_length passed through, stats), as the CPU pass."""
+    from .intersect import upload_classification
+    t0 = time.perf_counter()
+    h, w = frame.height, frame.width
+    gc = upload_classification(ctx, classification, h, w)
+    bufs = {k: upload(ctx, np.ascontiguousarray(getattr(frame, k), np.float32), k)
+            for k in ("depth", "normal", "roughness")}
+    rec = Recorder(ctx, timing=False)
+    out = encode_spatial(rec, frame, upload(ctx, np.ascontiguousarray(radiance, np.float32), "radiance"), bufs,
+                         gc.flags, gc.flag_words, cfg, history)
+    rec.submit()
+    res, = read_many(ctx, [(out, np.float32, (h, w, 3))])
+    return res, ray_length, {"pixels": int(np.count_nonzero(classification.needs_denoiser)),
+                             "ms": (time.perf_counter() - t0) * 1e3}

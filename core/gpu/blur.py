@@ -9,7 +9,7 @@ from ..config import SSSRConfig
 from ..denoiser.constants import BLUR_LUMINANCE_K
 from ..denoiser.history import history_usable
 from .device import GpuContext
-from .runtime import Params, Recorder, bind_group, pipeline, read_many, upload, zeros
+from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read_many, upload, zeros
 
 
 def history_planes(ctx: GpuContext, history, h: int, w: int):
@@ -29,13 +29,11 @@ def encode_blur(rec: Recorder, h: int, w: int, rad_buf, rough_buf, flags_buf, fl
     par = (Params().u32(w).u32(h).u32(nu_samp_buf is not None).u32(flag_words).f32(cfg.blur_roughness_sigma_min)
            .f32(cfg.blur_roughness_sigma_max).f32(cfg.spatial_full_roughness).f32(BLUR_LUMINANCE_K).buffer(ctx, "blur"))
     pipe = pipeline(ctx, "blur.wgsl", "blur")
-    g = max(1, -(-(h * w) // 64))
-    gx = min(g, 32768)
     with rec.stage("blur") as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind_group(ctx, pipe, [par, rad_buf, rough_buf, flags_buf,
                                                     nu_samp_buf or zeros(ctx, 4, "no history"), out]))
-        p.dispatch_workgroups(gx, -(-g // gx))
+        dispatch_1d(p, h * w)
     return out
 
 

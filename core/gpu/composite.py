@@ -7,7 +7,7 @@ import numpy as np
 from ..config import SKY_DEPTH_TEST
 from ..passes import composite as cpu_composite
 from .device import GpuContext
-from .runtime import Params, Recorder, bind_group, groups, pipeline, read, upload, zeros
+from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read, upload, zeros
 
 
 def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, traced_buf, environment,
@@ -28,7 +28,7 @@ def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, trace
         p.set_bind_group(0, bind_group(ctx, pipe, [par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"],
                                               bufs.get("glossy_color") or dummy, bufs.get("glossy_indirect") or dummy,
                                               traced_buf or dummy, refl, comp]))
-        p.dispatch_workgroups(groups(h * w, 64))
+        dispatch_1d(p, h * w)
     return refl, (comp if has_comp else None)
 
 

@@ -37,8 +37,8 @@ fn sat_add(a: f32, b: f32) -> f32 {  // a + b for b >= 0, at most F32_MAX
 }
 
 @compute @workgroup_size(64)
-fn composite(@builtin(global_invocation_id) id: vec3<u32>) {
-    let i = id.x;
+fn composite(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let i = id.y * nwg.x * 64u + id.x;  // runtime.dispatch_1d
     if (i >= p.width * p.height) { return; }
     let x = i % p.width;
     let y = i / p.width;

@@ -129,13 +129,10 @@ def pack_half(rec: "Recorder", src, count: int, stage: str):
     flag = zeros(ctx, 4, "half overflow")
     par = Params().u32(count).buffer(ctx, "pack half")
     pipe = pipeline(ctx, "pack_half.wgsl", "pack")
-    words = -(-int(count) // 2)
-    g = max(1, -(-words // 64))
-    gx = min(g, 32768)
     with rec.stage(stage) as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind_group(ctx, pipe, [par, src, dst, flag]))
-        p.dispatch_workgroups(gx, -(-g // gx))
+        dispatch_1d(p, -(-int(count) // 2))
     return dst, flag
 
 
@@ -243,6 +240,17 @@ def wait(ctx: GpuContext) -> None:
     if key not in ctx.pipelines:
         ctx.pipelines[key] = zeros(ctx, 4, "fence")
     ctx.device.queue.read_buffer(ctx.pipelines[key], size=4)
+
+
+MAX_GROUPS_X = 32768  # workgroups along x of a 1-D pass (the per-dimension limit is 65535)
+
+
+def dispatch_1d(p, n: int) -> None:
+    """Dispatch a 1-D pass of n invocations in workgroups of 64, as (x, y) workgroups when n needs
+    more than MAX_GROUPS_X along x; the shader's index is id.y * num_workgroups.x * 64 + id.x."""
+    g = max(1, -(-int(n) // 64))
+    gx = min(g, MAX_GROUPS_X)
+    p.dispatch_workgroups(gx, -(-g // gx))
 
 
 def groups(n: int, size: int) -> int:

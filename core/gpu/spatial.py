@@ -11,15 +11,13 @@ from ..denoiser.constants import SPATIAL_GUIDE_K
 from ..denoiser.history import history_usable
 from .blur import history_planes
 from .device import GpuContext
-from .runtime import Params, Recorder, bind_group, pipeline, read_many, upload, zeros
+from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read_many, upload, zeros
 
 
 def _dispatch(p, pipe, bind, n):
-    g = max(1, -(-n // 64))
-    gx = min(g, 32768)
     p.set_pipeline(pipe)
     p.set_bind_group(0, bind)
-    p.dispatch_workgroups(gx, -(-g // gx))
+    dispatch_1d(p, n)
 
 
 def encode_spatial(rec: Recorder, frame, rad_buf, bufs: dict, flags_buf, flag_words: int, cfg: SSSRConfig,

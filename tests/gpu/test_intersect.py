@@ -106,3 +106,16 @@ def test_half_readback_rounds_and_flags_overflow(gpu):
         assert bool(f[0]) == flagged
         if not flagged:
             assert np.array_equal(got, data.astype(np.float16))
+
+
+def test_one_dimensional_passes_beyond_the_workgroup_limit(gpu):
+    """More than 32768 x 64 invocations (a 3840x2160 frame needs 129600 workgroups of 64): the
+    dispatch goes 2-D (runtime.dispatch_1d) and every element is still written once."""
+    from core.gpu.runtime import pack_half, read_many, upload
+    n = 2 * 64 * 32768 + 2 * 64 * 3 + 6  # floats: words beyond the first row of workgroups
+    data = (np.arange(n) % 2048).astype(np.float32)
+    rec = Recorder(gpu, timing=False)
+    half, flag = pack_half(rec, upload(gpu, data), n, "pack_half")
+    rec.submit()
+    got, f = read_many(gpu, [(half, np.float16, (n,)), (flag, np.uint32, (1,))])
+    assert not f[0] and np.array_equal(got, data.astype(np.float16))

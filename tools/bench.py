@@ -174,6 +174,7 @@ def cli(argv=None) -> int:
     ap.add_argument("--backend", choices=("cpu", "gpu"), default="cpu",
                     help="gpu: the GPU passes' times against the Numba chain in the same run (tools/bench_gpu.py)")
     ap.add_argument("--sizes", default="1920x1080,3840x2160", help="with --backend gpu: frame sizes, WxH,...")
+    ap.add_argument("--gpu-only", action="store_true", help="with --backend gpu: the GPU passes alone, no Numba chain")
     args = ap.parse_args(argv)
     if args.backend == "gpu":
         from .bench_gpu import main as gpu_main

@@ -104,10 +104,16 @@ def _gpu_passes(ctx, frame, cfg, state, repeats):
             "rays": c.ray_count, "readback_format": trace.stats["readback"]}
 
 
-def bench_size(ctx, w, h, repeats) -> dict:
+def bench_size(ctx, w, h, repeats, gpu_only: bool = False) -> dict:
+    """gpu_only: the GPU passes alone, without the Numba chains (no history: the spatial guide and
+    the blur's luminance stop are off), for machines where Numba does not run."""
+    from core.pipeline import SequenceState
     frames = _frames(w, h)
-    cpu_ms, cpu_rep, _ = _chain(frames, SSSRConfig(backend="cpu"), repeats)
     gcfg = SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True)
+    if gpu_only:
+        passes = _gpu_passes(ctx, frames[2], gcfg, SequenceState(), repeats)
+        return {"size": [w, h], "gpu": passes, "rays": passes["rays"], "gpu_only": True}
+    cpu_ms, cpu_rep, _ = _chain(frames, SSSRConfig(backend="cpu"), repeats)
     gpu_ms, gpu_rep, state = _chain(frames, gcfg, repeats)
     passes = _gpu_passes(ctx, frames[2], gcfg, state, repeats)
     return {"size": [w, h], "cpu_chain_ms": cpu_ms, "cpu_stages_ms": {k: v["ms"] for k, v in cpu_rep["stages"].items()},
@@ -124,6 +130,12 @@ def report(r: dict, ctx) -> None:
     g = r["gpu"]
     pm = g["pass_ms"]
     gpu_sum = sum(v for v in pm.values() if v is not None) if all(v is not None for v in pm.values()) else None
+    if r.get("gpu_only"):
+        print(f"\n{w}x{h}, frame 3 of the camera move (no history), {r['rays']} rays; GPU passes on "
+              f"{ctx.adapter_name}: " + ", ".join(f"{k} {_fmt(v)} ms" for k, v in pm.items())
+              + f"; sum {_fmt(gpu_sum)} ms, wall {g['frame_wall_ms']:.3f} ms; upload {g['upload_ms']:.1f} ms, "
+              f"readback {g['readback_ms']:.1f} ms ({g['readback_bytes'] / 2**20:.1f} MiB)")
+        return
     cpu = r["cpu_stages_ms"]
     den_cpu = cpu["temporal"]
     print(f"\n{w}x{h}, frame 3 of the camera move, {r['rays']} rays")
@@ -159,7 +171,7 @@ def main(args) -> int:
     sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",")]
     out = {"machine": m, "adapter": ctx.describe(), "sizes": []}
     for w, h in sizes:
-        r = bench_size(ctx, w, h, args.repeats)
+        r = bench_size(ctx, w, h, args.repeats, gpu_only=getattr(args, "gpu_only", False))
         out["sizes"].append(r)
         report(r, ctx)
     if getattr(args, "json", None):

@@ -4,22 +4,14 @@ of what it averages."""
 import numpy as np
 import pytest
 
-from core.config import SSSRConfig
 from core.denoiser import blur, spatial, temporal
 from core.gpu import blur as gpu_blur
-from core.pipeline import SequenceState, run_frame
-from tests.gpu.test_chain import sequence
+from tests.gpu.test_spatial import frame2_trace
 
 
 def temporal_inputs():
     """Frame 2 of the analytic camera move through the CPU chain up to the temporal resolve."""
-    from core.passes import classify, depth_pyramid, intersect
-    frames = sequence(96, 64, 2)
-    cfg = SSSRConfig(backend="cpu")
-    state = run_frame(frames[0], cfg, SequenceState()).state
-    f = frames[1]
-    cls = classify.classify_tiles(f, cfg, state.variance)
-    tr = intersect.intersect(f, depth_pyramid.build_depth_pyramid(f), cls, cfg, f.frame_number + cfg.seed)
+    f, cls, cfg, tr, state = frame2_trace()
     s, rl, _ = spatial.resolve_spatial(tr.radiance, tr.ray_length, f, cls, cfg, history=state.history)
     t, _, hist, _ = temporal.resolve_temporal(s, rl, f, cls, state.history, cfg)
     return f, cls, cfg, t, hist

@@ -12,14 +12,21 @@ from core.pipeline import SequenceState, run_frame
 from tests.gpu.test_chain import sequence
 
 
-@pytest.mark.parametrize("with_history", [True, False])
-def test_spatial_equals_cpu(gpu, with_history):
+def frame2_trace():
+    """Frame 2 of the analytic camera move (96x64) traced by the CPU chain: (frame, classification,
+    config, trace, the state after frame 1)."""
     frames = sequence(96, 64, 2)
     cfg = SSSRConfig(backend="cpu")
     state = run_frame(frames[0], cfg, SequenceState()).state
     f = frames[1]
     cls = classify.classify_tiles(f, cfg, state.variance)
     tr = intersect.intersect(f, depth_pyramid.build_depth_pyramid(f), cls, cfg, f.frame_number + cfg.seed)
+    return f, cls, cfg, tr, state
+
+
+@pytest.mark.parametrize("with_history", [True, False])
+def test_spatial_equals_cpu(gpu, with_history):
+    f, cls, cfg, tr, state = frame2_trace()
     hist = state.history if with_history else None
     a, rl_a, _ = spatial.resolve_spatial(tr.radiance, tr.ray_length, f, cls, cfg, history=hist)
     b, rl_b, _ = gpu_spatial.resolve_spatial(tr.radiance, tr.ray_length, f, cls, cfg, history=hist, ctx=gpu)

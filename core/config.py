@@ -142,6 +142,15 @@ class SSSRConfig:
         "scene's own render does (Cycles' denoiser on or off, its quality), 'oidn' always, 'off' "
         "never. Needs the pyoidn package; the Reflection layer never changes.",
         choices=("scene", "oidn", "off"))
+    # ---- backend ---------------------------------------------------------------------------
+    backend: str = _f(
+        "auto", None, None, "Where the chain runs: 'cpu' (Numba), 'gpu' (WGSL compute shaders through "
+        "wgpu: Vulkan, D3D12 or Metal; an error if no adapter opens), 'auto' (a GPU adapter when wgpu "
+        "finds one, else Numba, with the reason in the report). docs/gpu.md lists the passes the GPU "
+        "runs; the report says where each stage ran.", choices=("auto", "cpu", "gpu"))
+    gpu_allow_cpu_adapter: bool = _f(
+        False, False, True, "Let backend=auto/gpu use a CPU Vulkan adapter (Mesa's lavapipe, a "
+        "software rasteriser slower than Numba; for tests and CI).")
 
     # ------------------------------------------------------------------------------------------
     def __post_init__(self):
@@ -177,6 +186,8 @@ def _parse(f, text: str):
     t = _type_of(f)
     s = text.strip().lower()
     try:
+        if t is str:
+            return s
         if t is bool:
             if s in ("1", "true", "yes", "on"):
                 return True
@@ -191,14 +202,13 @@ def _parse(f, text: str):
 
 def _check(f, value):
     t = _type_of(f)
+    if t is str:
+        if value not in f.metadata["choices"]:
+            raise SSSRConfigError(f"Setting '{f.name}' must be one of {', '.join(f.metadata['choices'])}, got {value!r}.")
+        return
     if t is bool:
         if not isinstance(value, (bool,)):
             raise SSSRConfigError(f"Setting '{f.name}' must be true or false, got {value!r}.")
-        return
-    if t is str:
-        if not isinstance(value, str) or value not in f.metadata.get("choices", (value,)):
-            raise SSSRConfigError(f"Setting '{f.name}' must be one of {list(f.metadata.get('choices', ()))}, "
-                                  f"got {value!r}.")
         return
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise SSSRConfigError(f"Setting '{f.name}' must be a number, got {value!r}.")

@@ -93,8 +93,43 @@ def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
     return None
 
 
+class _CpuPasses:
+    """The Numba passes, as run_frame calls them (core/gpu/chain.py GpuPasses has the same methods)."""
+    name = "cpu"
+
+    def __init__(self, reason: str):
+        from .denoiser import blur, spatial
+        from .passes import classify, depth_pyramid, intersect
+        self.reason = reason
+        self.resolve_spatial = spatial.resolve_spatial
+        self.resolve_blur = blur.resolve_blur
+        self.classify_tiles = classify.classify_tiles
+        self.build_depth_pyramid = depth_pyramid.build_depth_pyramid
+        self.intersect = intersect.intersect
+        self.reflection_and_composite = compositing.reflection_and_composite
+
+    def describe(self, stages: dict) -> dict:
+        return {"name": "cpu", "reason": self.reason}
+
+
+def select_passes(cfg: SSSRConfig, frame: Optional[Frame] = None):
+    """The passes of cfg.backend: the Numba ones, or the GPU's (core/gpu/device.py select_backend).
+    A frame with a captured world map, or settings the GPU intersect lacks (gpu/chain.py GPU_TRACE),
+    runs on Numba, and the report says why."""
+    from .gpu.device import select_backend
+    choice = select_backend(cfg.backend, cfg.gpu_allow_cpu_adapter)
+    if choice.name == "gpu" and frame is not None and frame.environment_map is not None:
+        return _CpuPasses("the frame's world is a captured map, which the GPU passes do not read yet "
+                          "(docs/gpu.md): Numba runs it")
+    if choice.name == "gpu":
+        from .gpu.chain import GpuPasses, unported_trace
+        why = unported_trace(cfg)
+        return _CpuPasses(why) if why else GpuPasses(choice)
+    return _CpuPasses(choice.reason)
+
+
 def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceState()) -> FrameResult:
-    from .passes import classify, depth_pyramid, intersect
+    passes = select_passes(cfg, frame)
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape
@@ -105,7 +140,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     if not cut and state.variance is not None and state.variance.shape == (h, w) and cfg.variance_guided_tracing:
         variance_history = state.variance
 
-    cls = timer.run("classify", classify.classify_tiles, frame, cfg, variance_history)
+    cls = timer.run("classify", passes.classify_tiles, frame, cfg, variance_history)
     n_glossy = int(np.count_nonzero(cls.glossy))
     n_denoise = int(np.count_nonzero(cls.needs_denoiser))
     trace = None
@@ -118,20 +153,20 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         for s in ("depth_pyramid", "intersect", "spatial", "temporal", "blur"):
             timer.skip(s, why)
     else:
-        pyramid = timer.run("depth_pyramid", depth_pyramid.build_depth_pyramid, frame)
+        pyramid = timer.run("depth_pyramid", passes.build_depth_pyramid, frame)
         frame_index = frame.frame_number + cfg.seed
-        trace = timer.run("intersect", intersect.intersect, frame, pyramid, cls, cfg, frame_index,
+        trace = timer.run("intersect", passes.intersect, frame, pyramid, cls, cfg, frame_index,
                           pixels=cls.ray_count)
         radiance, ray_length = trace.radiance, trace.ray_length
         if n_denoise == 0:
             for s in ("spatial", "temporal", "blur"):
                 timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")
         else:
-            from .denoiser import blur, spatial, temporal
+            from .denoiser import temporal
             if cfg.spatial_enabled:
                 # Last frame's history guides the spatial kernel's radiance edge stop (its noise estimate
                 # and sample counts; in the role of DN1.2's variance-scaled prefilter weight).
-                radiance, ray_length, _ = timer.run("spatial", spatial.resolve_spatial, radiance, ray_length,
+                radiance, ray_length, _ = timer.run("spatial", passes.resolve_spatial, radiance, ray_length,
                                                     frame, cls, cfg, pixels=n_denoise,
                                                     history=history if cfg.temporal_enabled else None)
             else:
@@ -149,7 +184,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                     # The stage still runs to start the history, but reprojects nothing.
                     timer.stages["temporal"]["reason"] = f"history started ({reason})"
             if cfg.blur_enabled:
-                radiance, _ = timer.run("blur", blur.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise,
+                radiance, _ = timer.run("blur", passes.resolve_blur, radiance, frame, cls, cfg, pixels=n_denoise,
                                         history=new_history)
             else:
                 timer.skip("blur", "switched off (blur_enabled=false)")
@@ -157,7 +192,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     t0 = time.perf_counter()
     # the rough reflective pixels' share of the world (the sky the glossy split hides from them)
     env = environment.rough_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
-    reflection, comp, why = compositing.reflection_and_composite(frame, radiance, cls, env)
+    reflection, comp, why = passes.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
     if comp is not None:
@@ -181,6 +216,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         "sanitized_inputs": frame.sanitized,
         "environment": environment.describe(frame),
         "camera_cut": cut,
+        "backend": passes.describe(timer.stages),
         "total_ms": round((time.perf_counter() - t_start) * 1e3, 3),
     }
     if trace is not None and trace.stats:

@@ -20,13 +20,12 @@ import time
 from pathlib import Path
 from typing import Callable, Iterable
 
-import bpy
-
 from .errors import NothingToReflect, RenderSetupError
 from .exr import exr_size, frame_header, rewrite_exr
 from .objects import rendered_view_layers
 from .plan import DEFAULT_ROUGHNESS_THRESHOLD, ScenePlan, inspect_scene
 from .setup import SceneRestorer, prepare_scene, set_resolution
+from .still import render_still
 
 
 def _planned_frames(frames: Iterable[int]) -> list[int]:
@@ -70,14 +69,7 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
             # the name core.io.files gives temporaries (process id inside), so a killed run's is found
             blender_tmp = out_dir / f".frame_{frame:04d}.render.{os.getpid()}.blender.tmp.exr"
             scene.frame_set(frame)
-            scene.render.filepath = str(blender_tmp)
-            try:
-                result = bpy.ops.render.render(write_still=True, scene=scene.name)
-            except RuntimeError as exc:
-                raise RenderSetupError(f"Cycles failed on frame {frame}: "
-                                       f"{str(exc).strip().splitlines()[-1]}") from None
-            if "FINISHED" not in result or not blender_tmp.exists():
-                raise RenderSetupError(f"Cycles did not write frame {frame} (render cancelled or failed).")
+            render_still(scene, blender_tmp, f"frame {frame}")
             width, height = exr_size(blender_tmp)
             header = frame_header(scene, view_layer.depsgraph, frame, width, height, plan.scene_moves, plan)
             rewrite_exr(blender_tmp, final, header, keep)

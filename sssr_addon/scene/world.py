@@ -139,14 +139,8 @@ def capture_world(scene, frame, path, resolution=CAPTURE_RESOLUTION, samples=CAP
         cap.frame_set(int(frame))
         _capture_settings(scene, cap, width, height, samples)
         with core_module("io.files").atomic_output(path, suffix=".tmp.exr") as tmp:
-            cap.render.filepath = str(tmp)
-            try:
-                result = bpy.ops.render.render(write_still=True, scene=cap.name)
-            except RuntimeError as exc:
-                raise RenderSetupError(f"Cycles failed to capture the world at frame {frame}: "
-                                       f"{str(exc).strip().splitlines()[-1]}") from None
-            if "FINISHED" not in result or not Path(tmp).exists():
-                raise RenderSetupError(f"Cycles did not write the world capture of frame {frame}.")
+            from .still import render_still
+            render_still(cap, tmp, f"the world capture of frame {frame}")
     finally:
         scene.frame_set(original_frame, subframe=original_sub)
         bpy.data.scenes.remove(cap)

@@ -21,8 +21,33 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-if __name__ == "__main__":  # before anything slow is imported: SIGTERM then ends a run as Ctrl-C does
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+def _redeliver_interrupt(hook_args, _default=sys.unraisablehook):
+    """sys.unraisablehook: a KeyboardInterrupt raised while Python ran a callback from native code
+    (Numba's LLVM calls one for its object cache while it compiles) cannot leave the callback, so
+    Python would print it as "Exception ignored" and carry on. Deliver it again instead: a helper
+    thread raises SIGINT in the main thread a moment later (from here it would fire inside the
+    callback again), where it takes effect once Python code runs outside the callback; anything else
+    goes to the default hook."""
+    if hook_args.exc_type is not None and issubclass(hook_args.exc_type, KeyboardInterrupt):
+        import _thread
+        import threading
+        threading.Timer(0.01, _thread.interrupt_main).start()
+        return
+    _default(hook_args)
+
+
+def install_interrupts() -> None:
+    """SIGTERM ends a run as Ctrl-C does, and an interrupt swallowed by a native callback is
+    delivered again (_redeliver_interrupt)."""
+    sys.unraisablehook = _redeliver_interrupt
+    try:
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+    except ValueError:  # not the main thread
+        pass
+
+
+if __name__ == "__main__":  # before anything slow is imported
+    install_interrupts()
 
 EPILOG = """\
 examples:
@@ -74,10 +99,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", action="store_true")
 
     args = ap.parse_args(argv)
-    try:
-        signal.signal(signal.SIGTERM, _raise_interrupt)
-    except ValueError:  # not the main thread
-        pass
+    install_interrupts()
     try:
         return {"info": cmd_info, "run": cmd_run, "settings": cmd_settings}[args.cmd](args)
     except (SSSROutputError, SSSRResourceError) as e:

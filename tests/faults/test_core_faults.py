@@ -257,3 +257,29 @@ def test_bad_setting_value_reads_as_english(tmp_path, capsys):
     inputs = _frames(tmp_path / "in", 1)
     rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o", "--set", "max_traversal_iterations=many")
     assert rc == 2 and "needs an integer, got 'many'" in msg
+
+
+def test_an_interrupt_swallowed_by_native_code_is_delivered_again(tmp_path):
+    """A KeyboardInterrupt raised inside a callback from native code (where Numba's LLVM calls
+    Python while it compiles) cannot leave the callback: Python would print "Exception ignored"
+    with a traceback and go on. core/__main__.py delivers it again, so the run still stops."""
+    script = tmp_path / "swallow.py"
+    script.write_text(
+        "import ctypes, ctypes.util, time\n"
+        "from core.__main__ import install_interrupts\n"
+        "install_interrupts()\n"
+        "libc = ctypes.CDLL(ctypes.util.find_library('c'))\n"
+        "CMP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p)\n"
+        "def cmp(a, b):\n"
+        "    raise KeyboardInterrupt  # as the signal handler does, inside the native call\n"
+        "arr = (ctypes.c_int * 4)(3, 1, 2, 0)\n"
+        "libc.qsort(arr, 4, ctypes.sizeof(ctypes.c_int), CMP(cmp))\n"
+        "try:\n"
+        "    for _ in range(100):\n"
+        "        time.sleep(0.01)\n"
+        "    print('not interrupted')\n"
+        "except KeyboardInterrupt:\n"
+        "    print('interrupted')\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.stdout.strip() == "interrupted", r.stdout + r.stderr
+    assert "Traceback" not in r.stderr and "Exception ignored" not in r.stderr, r.stderr

@@ -21,6 +21,9 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
+_redelivery = None  # the pending re-delivery (threading.Timer) of a swallowed interrupt
+
+
 def _redeliver_interrupt(hook_args, _default=sys.unraisablehook):
     """sys.unraisablehook: a KeyboardInterrupt raised while Python ran a callback from native code
     (Numba's LLVM calls one for its object cache while it compiles) cannot leave the callback, so
@@ -28,10 +31,14 @@ def _redeliver_interrupt(hook_args, _default=sys.unraisablehook):
     thread raises SIGINT in the main thread a moment later (from here it would fire inside the
     callback again), where it takes effect once Python code runs outside the callback; anything else
     goes to the default hook."""
+    global _redelivery
     if hook_args.exc_type is not None and issubclass(hook_args.exc_type, KeyboardInterrupt):
         import _thread
         import threading
-        threading.Timer(0.01, _thread.interrupt_main).start()
+        if _redelivery is None or not _redelivery.is_alive():  # one interrupt, delivered once
+            _redelivery = threading.Timer(0.01, _thread.interrupt_main)
+            _redelivery.daemon = True  # never holds up the interpreter's exit
+            _redelivery.start()
         return
     _default(hook_args)
 

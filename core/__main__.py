@@ -21,32 +21,32 @@ def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt
 
 
-_redelivery = None  # the pending re-delivery (threading.Timer) of a swallowed interrupt
+_swallowed = False  # an interrupt was raised where it could not take effect (_note_swallowed)
 
 
-def _redeliver_interrupt(hook_args, _default=sys.unraisablehook):
+def _note_swallowed(hook_args, _default=sys.unraisablehook):
     """sys.unraisablehook: a KeyboardInterrupt raised while Python ran a callback from native code
     (Numba's LLVM calls one for its object cache while it compiles) cannot leave the callback, so
-    Python would print it as "Exception ignored" and carry on. Deliver it again instead: a helper
-    thread raises SIGINT in the main thread a moment later (from here it would fire inside the
-    callback again), where it takes effect once Python code runs outside the callback; anything else
-    goes to the default hook."""
-    global _redelivery
+    Python would print it as "Exception ignored" and carry on. It is noted instead, and the run
+    stops at its next checkpoint (interrupt_checkpoint: each kernel compile and each frame), where
+    raising is safe; anything else goes to the default hook."""
+    global _swallowed
     if hook_args.exc_type is not None and issubclass(hook_args.exc_type, KeyboardInterrupt):
-        import _thread
-        import threading
-        if _redelivery is None or not _redelivery.is_alive():  # one interrupt, delivered once
-            _redelivery = threading.Timer(0.01, _thread.interrupt_main)
-            _redelivery.daemon = True  # never holds up the interpreter's exit
-            _redelivery.start()
+        _swallowed = True
         return
     _default(hook_args)
 
 
+def interrupt_checkpoint() -> None:
+    """Raise the interrupt a native callback swallowed (_note_swallowed), if any."""
+    if _swallowed:
+        raise KeyboardInterrupt
+
+
 def install_interrupts() -> None:
-    """SIGTERM ends a run as Ctrl-C does, and an interrupt swallowed by a native callback is
-    delivered again (_redeliver_interrupt)."""
-    sys.unraisablehook = _redeliver_interrupt
+    """SIGTERM ends a run as Ctrl-C does, and an interrupt swallowed by a native callback stops the
+    run at its next checkpoint (_note_swallowed)."""
+    sys.unraisablehook = _note_swallowed
     try:
         signal.signal(signal.SIGTERM, _raise_interrupt)
     except ValueError:  # not the main thread
@@ -151,14 +151,20 @@ def cmd_run(args) -> int:
     t0 = time.perf_counter()
 
     def progress(i, n, report):
+        interrupt_checkpoint()
         if not args.quiet:
             st = report["stages"]
             ran = ", ".join(f"{k} {v['ms']:.0f}ms" for k, v in st.items() if v["ran"])
             print(f"[{i + 1}/{n}] frame {report['frame']}: {report['rays_traced']} rays, "
                   f"{report['total_ms']:.0f} ms ({ran})", flush=True)
 
-    outs = run_files(args.frames, args.out, cfg, preset_name=args.preset, progress=progress,
-                     log=None if args.quiet else (lambda msg: print(msg, flush=True)), hold_signals_after=True)
+    def log(msg):  # the kernel preparation's lines: one per kernel compiled, so also a checkpoint
+        interrupt_checkpoint()
+        if not args.quiet:
+            print(msg, flush=True)
+
+    outs = run_files(args.frames, args.out, cfg, preset_name=args.preset, progress=progress, log=log,
+                     hold_signals_after=True)
     if not args.quiet:
         print(f"wrote {len(outs)} frame(s) to {args.out} in {time.perf_counter() - t0:.1f} s")
     return 0

@@ -259,31 +259,33 @@ def test_bad_setting_value_reads_as_english(tmp_path, capsys):
     assert rc == 2 and "needs an integer, got 'many'" in msg
 
 
-def test_an_interrupt_swallowed_by_native_code_is_delivered_again(tmp_path):
+def test_an_interrupt_swallowed_by_native_code_stops_the_run_at_its_next_checkpoint(tmp_path, monkeypatch, capsys):
     """A KeyboardInterrupt raised inside a callback from native code (where Numba's LLVM calls
     Python while it compiles) cannot leave the callback: Python would print "Exception ignored"
-    with a traceback and go on. core/__main__.py delivers it again, so the run still stops."""
+    with a traceback and go on. core/__main__.py notes it silently and the run stops at its next
+    checkpoint (a kernel compile or a frame), exit 130 with nothing written."""
     script = tmp_path / "swallow.py"
     script.write_text(
-        "import ctypes, ctypes.util, time\n"
-        "from core.__main__ import install_interrupts\n"
+        "import ctypes, ctypes.util\n"
+        "from core.__main__ import install_interrupts, interrupt_checkpoint\n"
         "install_interrupts()\n"
         "libc = ctypes.CDLL(ctypes.util.find_library('c'))\n"
         "CMP = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p)\n"
-        "calls = []\n"
         "def cmp(a, b):\n"
-        "    calls.append(1)\n"
-        "    if len(calls) == 1:\n"
-        "        raise KeyboardInterrupt  # as the signal handler does, once, inside the native call\n"
-        "    return 0\n"
+        "    raise KeyboardInterrupt  # as the signal handler does, inside the native call\n"
         "arr = (ctypes.c_int * 4)(3, 1, 2, 0)\n"
+        "libc.qsort(arr, 4, ctypes.sizeof(ctypes.c_int), CMP(cmp))\n"
         "try:\n"
-        "    libc.qsort(arr, 4, ctypes.sizeof(ctypes.c_int), CMP(cmp))\n"
-        "    for _ in range(100):\n"
-        "        time.sleep(0.01)\n"
+        "    interrupt_checkpoint()\n"
         "    print('not interrupted')\n"
         "except KeyboardInterrupt:\n"
         "    print('interrupted')\n")
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert r.stdout.strip() == "interrupted", r.stdout + r.stderr
     assert "Traceback" not in r.stderr and "Exception ignored" not in r.stderr, r.stderr
+    # in a run: the first checkpoint after it stops the run, nothing is written
+    import core.__main__ as cli_module
+    inputs = _frames(tmp_path / "in", 2)
+    monkeypatch.setattr(cli_module, "_swallowed", True)
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o")
+    assert rc == 130 and "nothing was written" in msg and _listing(tmp_path / "o") in (None, [])

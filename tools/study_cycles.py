@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.io.files import write_json
+from core.io.files import atomic_output, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 CACHE = Path(os.environ.get("SSSR_REFERENCE_CACHE", Path.home() / ".cache" / "blender-sssr" / "reference"))
@@ -56,6 +56,13 @@ def _glossy_channels(path):
                 return np.stack([ch[k] for k in found], -1).astype(np.float32)
         raise RuntimeError(f"{path}: no {names[0]} pass")
     return get(("Glossy Direct", "GlossDir")) + get(("Glossy Indirect", "GlossInd"))
+
+
+def save_glossy_cache(path: Path, glossy, seconds) -> None:
+    """A rendered glossy reference and its render time as `path` (.npz), written atomically under a
+    unique temporary name (core.io.files), so concurrent studies never read half a file."""
+    with atomic_output(path, suffix=".npz") as tmp:  # .npz: numpy would append it otherwise
+        np.savez_compressed(tmp, glossy=glossy, seconds=seconds)
 
 
 def render_glossy_reference(scene, frame: int, resolution, samples: int, seed: int, tmp_dir: Path):
@@ -111,9 +118,7 @@ def cached_glossy(scene, blend_hash, frame, resolution, samples, seed, log=print
         glossy, seconds = render_glossy_reference(scene, frame, resolution, samples, seed, CACHE)
         for _ in range(timing_repeats - 1):
             seconds = min(seconds, render_glossy_reference(scene, frame, resolution, samples, seed, CACHE)[1])
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, glossy=glossy, seconds=seconds)
-        os.replace(tmp, path)
+        save_glossy_cache(path, glossy, seconds)
         log(f"  rendered glossy reference frame {frame} {w}x{h} {samples} spp in {seconds:.1f} s")
     with np.load(path) as z:
         return str(path), float(z["seconds"])

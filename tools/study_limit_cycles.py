@@ -89,15 +89,12 @@ def _key(name, resolution, samples, seed, kind):
 
 
 def cached_glossy(name, resolution, samples, seed, log=print):
-    from tools.study_cycles import render_glossy_reference
+    from tools.study_cycles import render_glossy_reference, save_glossy_cache
     path = CACHE / (_key(name, resolution, samples, seed, "glossy") + ".npz")
     if not path.exists():
         scene = build_scene(name, resolution, samples)
         glossy, seconds = render_glossy_reference(scene, 1, resolution, samples, seed, CACHE)
-        CACHE.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez_compressed(tmp, glossy=glossy, seconds=seconds)
-        os.replace(tmp, path)
+        save_glossy_cache(path, glossy, seconds)
         log(f"  {name}: glossy {samples} spp in {seconds:.1f} s")
     with np.load(path) as z:
         return str(path), float(z["seconds"])

@@ -24,7 +24,7 @@ def _layers(path):
             for full, ch in part.channels.items():
                 bits = full.split(".")
                 out.setdefault(bits[-2], {})[bits[-1]] = ch.pixels
-    return {k: v for k, v in out.items()}
+    return out
 
 
 def _scene():

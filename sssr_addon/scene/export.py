@@ -71,7 +71,7 @@ def render_frames(scene, frames, out_dir, *, plan: ScenePlan | None = None,
             scene.frame_set(frame)
             render_still(scene, blender_tmp, f"frame {frame}")
             width, height = exr_size(blender_tmp)
-            header = frame_header(scene, view_layer.depsgraph, frame, width, height, plan.scene_moves, plan)
+            header = frame_header(scene, view_layer.depsgraph, frame, width, height, plan)
             rewrite_exr(blender_tmp, final, header, keep)
             blender_tmp.unlink()
             written.append(final)

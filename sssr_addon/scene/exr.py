@@ -22,7 +22,7 @@ def _matrix_rows(matrix):
     return [[float(matrix[r][c]) for c in range(4)] for r in range(4)]
 
 
-def frame_header(scene, depsgraph, frame, width, height, scene_moves, plan=None) -> dict:
+def frame_header(scene, depsgraph, frame, width, height, plan) -> dict:
     """Header attributes of docs/conventions.md for the camera as evaluated in `depsgraph`.
 
     Matrices are Imath row-vector form (transpose of Blender's column form), float32 4x4, which the
@@ -44,12 +44,12 @@ def frame_header(scene, depsgraph, frame, width, height, scene_moves, plan=None)
         "sssrWorldColor": tuple(float(c) for c in world_color(scene.world)),
         "sssrGlossySplit": GLOSSY_SPLIT,
         "sssrCameraType": str(camera.data.type),
-        "sssrSceneMoves": int(bool(scene_moves)),
+        "sssrSceneMoves": int(bool(plan.scene_moves)),
         # the scene's own denoiser setting (the pass render turns it off): core/passes/light_denoise.py
-        "sssrDenoise": int(bool(plan is not None and plan.scene_denoise)),
-        "sssrDenoiseQuality": str(plan.denoise_quality if plan is not None else ""),
-        # layers the core copies unchanged into the results (a JSON list of pass names)
-        "sssrPassThrough": json.dumps(dict(plan.pass_through) if plan is not None else {}),
+        "sssrDenoise": int(bool(plan.scene_denoise)),
+        "sssrDenoiseQuality": str(plan.denoise_quality),
+        # layers the core copies unchanged into the results: {view layer: [pass names]}
+        "sssrPassThrough": json.dumps(dict(plan.pass_through)),
     }
 
 

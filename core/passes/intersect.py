@@ -304,7 +304,8 @@ def _setup_compute(m, view, ortho, G):
 
 @inlined()
 def _setup_scatter(k0, m, G, env, view, ortho, out):
-    """The chunk's origins, directions and environment light (environment.ray_sample) into RaySetup out."""
+    """The chunk's origins, directions and environment light (environment.ray_sample) into RaySetup out.
+    A constant world is looked up once for the chunk: the map's lookup code stays out of the loop."""
     for j in range(m):
         k = k0 + j
         out.o[k, 0] = G[_G_OX * _C + j]
@@ -313,6 +314,15 @@ def _setup_scatter(k0, m, G, env, view, ortho, out):
         out.d[k, 0] = G[_G_DX * _C + j]
         out.d[k, 1] = G[_G_DY * _C + j]
         out.d[k, 2] = G[_G_DZ * _C + j]
+    if env.constant:
+        er, eg, eb = ray_sample(env, view, ortho, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0)
+        for j in range(m):
+            out.env[k0 + j, 0] = er
+            out.env[k0 + j, 1] = eg
+            out.env[k0 + j, 2] = eb
+        return
+    for j in range(m):
+        k = k0 + j
         er, eg, eb = ray_sample(env, view, ortho, G[_G_OX * _C + j], G[_G_OY * _C + j], G[_G_NX * _C + j],
                                 G[_G_NY * _C + j], G[_G_NZ * _C + j], G[_G_GX * _C + j], G[_G_GY * _C + j],
                                 G[_G_GZ * _C + j], G[_G_A * _C + j])
@@ -553,22 +563,23 @@ def _hit_colour(radiance, geo, sky_test, q, tol, hx, hy, hm, bilinear):
 
 
 @kernel()
-def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
+def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, moved):
     """Rays idx[i0 .. i1 - 1] of RaySetup rs / Hits hits whose Hi-Z march stopped behind a texel by
     more than the thickness (the march takes every texel as infinitely thick, so a ray passing
     behind a silhouette stops there and the thickness test turns it into a miss): walk on through
     mip-0 texels, at most par.behind_steps, while the ray stays behind them by more than the
-    thickness along the view ray. Where it comes out in front of a texel, resume[k] = True and
+    thickness along the view ray. Where it comes out in front of a texel, moved[k] = _RESUME and
     hits.end[k] is a point just before that texel (the Hi-Z march resumes from there); where it
     comes within the thickness of a texel, that point is the hit (the validation judges it); where
-    it leaves the screen, a miss. Otherwise the ray is left as it was.
-    hiz: HiZ; normal: (H, W, 3) world normals; view: View; par: TraceParams; resume: (N,) bool."""
+    it leaves the screen, a miss (both moved[k] = _MOVED). Otherwise the ray is left as it was
+    (moved[k] = 0). hiz: HiZ; normal: (H, W, 3) world normals; view: View; par: TraceParams;
+    moved: (N,) uint8."""
     pyr, stride, ortho, sky_test = hiz.data, hiz.stride, hiz.ortho, hiz.sky_test
     fw, fh = view.width, view.height
     geo = (pyr, stride, normal, view.n_to_view, view.proj, ortho, fw, fh)
     for i in range(i0, i1):
         k = idx[i]
-        resume[k] = False
+        moved[k] = 0
         if not hits.on_screen[k]:
             continue
         px = hits.end[k, 0]
@@ -602,6 +613,7 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
                 hits.end[k, 0] = px
                 hits.end[k, 1] = py
                 hits.end[k, 2] = pz
+                moved[k] = _MOVED
                 break
             col = int(px)
             row = int(py)
@@ -610,7 +622,7 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
                 hits.end[k, 0] = px - 0.01 * span * dx
                 hits.end[k, 1] = py - 0.01 * span * dy
                 hits.end[k, 2] = pz - 0.01 * span * dz
-                resume[k] = True
+                moved[k] = _RESUME
                 break
             # behind it by at most the thickness along the view ray: in the slab, a hit (the
             # validation measures it); the cheap test keeps each step a load and a compare
@@ -619,6 +631,7 @@ def _pass_behind_kernel(i0, i1, idx, rs, hits, hiz, normal, view, par, resume):
                 hits.end[k, 0] = px
                 hits.end[k, 1] = py
                 hits.end[k, 2] = pz
+                moved[k] = _MOVED
                 break
 
 
@@ -880,18 +893,25 @@ def _matrices(camera):
 SILHOUETTE_ROUNDS = 2  # times a ray may pass behind an occluder and resume its march
 
 
-def _pass_behind(idx, rs, hits, hiz, normal, view, par) -> int:
+_MOVED = 1   # _pass_behind_kernel: the walk moved the ray's end (a hit in the slab, or off screen)
+_RESUME = 2  # ... and the Hi-Z march resumes from it
+
+
+def _pass_behind(idx, rs, hits, hiz, normal, view, par) -> np.ndarray:
     """Rays idx (int64, of RaySetup rs / Hits hits) that stopped behind a silhouette walk on behind
     it (_pass_behind_kernel); those that come out in front resume the Hi-Z march from there, up to
-    SILHOUETTE_ROUNDS times; their iterations add up. Returns how many resumed."""
+    SILHOUETTE_ROUNDS times; their iterations add up. Returns (moved, resumed): the rays whose end
+    changed (int64, ascending) and how many resumed a march."""
     idx = np.ascontiguousarray(idx, np.int64)
-    resume = np.zeros(rs.o.shape[0], np.bool_)
+    moved = np.zeros(rs.o.shape[0], np.uint8)
+    changed = np.zeros(rs.o.shape[0], np.bool_)
     total = 0
     for _ in range(SILHOUETTE_ROUNDS):
         if idx.size == 0:
             break
-        parallel_for(_pass_behind_kernel, idx.size, idx, rs, hits, hiz, normal, view, par, resume)
-        idx = idx[resume[idx]]
+        parallel_for(_pass_behind_kernel, idx.size, idx, rs, hits, hiz, normal, view, par, moved)
+        changed[idx] |= moved[idx] != 0
+        idx = idx[moved[idx] == _RESUME]
         if idx.size == 0:
             break
         total += int(idx.size)
@@ -904,7 +924,7 @@ def _pass_behind(idx, rs, hits, hiz, normal, view, par) -> int:
         hits.end[idx] = sub_hits.end
         hits.iters[idx] += sub_hits.iters
         hits.on_screen[idx] = sub_hits.on_screen
-    return total
+    return np.nonzero(changed)[0], total
 
 
 def _footprint(camera, ortho):
@@ -958,15 +978,28 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     t_trav = time.perf_counter()
     hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
     parallel_for(_traverse_kernel, starts.shape[0] - 1, rs, starts, hiz, par, view, hits)
-    resumed = 0
-    if par.behind_steps > 0:  # mirrors only: a glossy lobe's rays are many and the denoiser blends them
-        mirror_rays = np.nonzero(classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA)[0]
-        resumed = _pass_behind(mirror_rays, rs, hits, hiz, frame.normal, view, par)
     t_valid = time.perf_counter()
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)
     slot[order] = np.arange(n, dtype=np.int64)
     confident = _validate_kernel(rays_in, slot, rs, hits, hiz, surf, view, par, out)
+    resumed = 0
+    t_behind = time.perf_counter()
+    if par.behind_steps > 0:  # mirrors only: a glossy lobe's rays are many and the denoiser blends them
+        # A ray the walk takes on ends further behind its texel than the thickness along that
+        # texel's normal, so the validation gave it confidence 0: only those are walked, then
+        # validated again (each pixel has one writer, so the second write replaces the first).
+        missed = np.nonzero((out_conf[rays[:, 0], rays[:, 1]] == 0.0)
+                            & (classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA) & hits.on_screen)[0]
+        walked, resumed = _pass_behind(missed, rs, hits, hiz, frame.normal, view, par)
+        if walked.size:
+            again = order[walked]  # ray-list positions of the walked rays (slot[order[k]] = k)
+            sub = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(walked.size, np.int32),
+                           np.empty((walked.size, 3), np.float32))
+            confident += _validate_kernel(np.ascontiguousarray(rays_in[again]), walked, rs, hits, hiz, surf, view,
+                                          par, sub)
+            out.iters[again] = sub.iters
+            out.rayhit[again] = sub.rayhit
     t_end = time.perf_counter()
     if debug:  # per-ray set-up back in ray_list order
         dbg_o = np.empty_like(rs.o)
@@ -982,8 +1015,8 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
         "seconds": time.perf_counter() - t0,
         # the three kernels' shares (ray setup + VNDF, Hi-Z traversal, validation + copies)
         "setup_seconds": t_trav - t_setup,
-        "traverse_seconds": t_valid - t_trav,
-        "validate_seconds": t_end - t_valid,
+        "traverse_seconds": t_valid - t_trav + t_end - t_behind,  # with the silhouette walk and its re-validation
+        "validate_seconds": t_behind - t_valid,
     }
     if debug:
         stats["ray_origin"] = dbg_o

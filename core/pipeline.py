@@ -154,7 +154,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
             timer.skip(s, why)
     else:
         pyramid = timer.run("depth_pyramid", passes.build_depth_pyramid, frame)
-        frame_index = frame.frame_number + cfg.seed
+        frame_index = frame.frame_number  # the intersect adds cfg.seed (its noise frame)
         trace = timer.run("intersect", passes.intersect, frame, pyramid, cls, cfg, frame_index,
                           pixels=cls.ray_count)
         radiance, ray_length = trace.radiance, trace.ray_length

@@ -100,3 +100,14 @@ def test_sequence_order_and_size_checks():
         check_sequence([("a", 2, 8, 8), ("b", 1, 8, 8)])
     with pytest.raises(SSSRInputError, match="one size"):
         check_sequence([("a", 1, 8, 8), ("b", 2, 16, 8)])
+
+
+def test_the_chain_draws_the_noise_of_its_frame_number_plus_the_seed(monkeypatch):
+    """cfg.seed shifts the blue noise once: frame n with seed s traces with noise frame n + s, the
+    rays intersect(frame, ..., frame_index=n) draws with the same config."""
+    import core.passes.intersect as intersect_pass
+    drawn = []
+    real = intersect_pass.blue_noise_for_frame
+    monkeypatch.setattr(intersect_pass, "blue_noise_for_frame", lambda k: drawn.append(k) or real(k))
+    run_frame(floor_frame(frame_number=7), SSSRConfig(backend="cpu", seed=3))
+    assert drawn == [10]

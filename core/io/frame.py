@@ -265,7 +265,8 @@ def pass_through_layers(channels: dict, layer: str, header: dict, path: str) -> 
         listed = json.loads(raw)
         names = [str(n) for n in (listed.get(layer, []) if isinstance(listed, dict) else listed)]
     except (TypeError, ValueError, AttributeError):
-        raise SSSRInputError(f"{path}: header sssrPassThrough is not a JSON list of pass names.") from None
+        raise SSSRInputError(f"{path}: header sssrPassThrough is neither a JSON object {{view layer: [pass names]}} nor "
+                             "a JSON list of pass names; render it again with the SSSR add-on.") from None
     prefix = f"{layer}." if layer else ""
     out = {}
     for name in names:

@@ -242,7 +242,8 @@ def test_pass_through_layers_reach_the_result_unchanged(tmp_path):
     assert report["pass_through"]["Mask"] == {"pass": "Mask", "channels": "X", "nonfinite": 1}
 
 
-@pytest.mark.parametrize("header, says", [('["Missing"]', "has no such layer"), ("not json", "not a JSON list")])
+@pytest.mark.parametrize("header, says", [('["Missing"]', "has no such layer"), ("not json", "neither a JSON object"),
+                                           ('{"ViewLayer": 3}', "neither a JSON object")])
 def test_a_bad_pass_through_list_is_one_sentence(tmp_path, header, says):
     from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
     src = write_blender_like_exr(tmp_path / "f.exr", blender_like_passes(), extra_header={"sssrPassThrough": header})

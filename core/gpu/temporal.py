@@ -52,7 +52,10 @@ class GpuVariance:
         ctx, h, w = self.ctx, self.height, self.width
         n = h * w
         codes = zeros(ctx, 2 * n + 2, "variance codes")
-        par = Params().vec4(*([None] * 19)).u32(w).u32(h).buffer(ctx, "variance codes")
+        par = Params().vec4(*([None] * 19)).u32(w).u32(h)
+        for _ in range(9):  # the rest of temporal.wgsl's Params, unused here
+            par.u32(0)
+        par = par.buffer(ctx, "variance codes")
         pipe = pipeline(ctx, "temporal.wgsl", "variance_codes", {"CODES": 1})
         bind = ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
             {"binding": k, "resource": {"buffer": b}} for k, b in ((0, par), (2, self.geo), (3, codes))])

@@ -3,7 +3,7 @@
 //   `temporal`: _row_prepare (pass-through, the new history's guide channels, the start of a pixel
 //   without history: _nu_start), _reproject_lanes with _expected_depth (steps 1, 2's geometry),
 //   _fetch_lanes with _texel (the bilinear, disocclusion-weighted history fetch), _choose (step 3),
-//   _row_box3 and _tail_lanes with _clip_ratio (steps 4-7: clip, accumulate, variance, noise);
+//   _row_box3 and _tail_lanes with _clip_ratio (here clip_offset) (steps 4-7: clip, accumulate, variance, noise);
 //   the codecs of core/kernels/float_codecs.py (f16_code, f16_value32, bf16_bits, bf16_value32) and
 //   core/denoiser/history.py (pack_nr, unpack_nr); core/kernels/fast_math.py exp2_neg and exp_neg.
 //   `variance_codes`: the variance's float16 codes, two pixels a word, for the Variance layer.
@@ -80,6 +80,7 @@ const RS0: f32 = 0.01;                       // ROUGHNESS_STOP
 const RS_INV: f32 = 11.11111111111111;       // 1 / (0.1 - 0.01)
 const BIG: f32 = 1.152921504606847e18;       // 2^60: a neighbourhood above it is scaled
 const SMALL: f32 = 7.888609052210118e-31;    // 2^-100, the scale
+const P_SHIFT: f32 = 5.421010862427522e-20;  // 2^-64 (clip_offset)
 
 fn pixel(id: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return id.y * nwg.x * 64u + id.x;
@@ -285,9 +286,10 @@ fn vmax(v: vec3<f32>) -> f32 { return hi(abs(v.x), hi(abs(v.y), abs(v.z))); }
 struct Box { mean: vec3<f32>, dev: vec3<f32>, scale: f32, }
 
 // The 3x3 box of this frame's result over the glossy pixels (centre glossy): _box3 / _row_box3, in
-// units of `scale` (1, or 2^-100 where the neighbourhood or `other` exceeds 2^60).
-fn box3(x: u32, y: u32, other: f32) -> Box {
-    var mx = other;
+// units of `scale` (1, or 2^-100 where the neighbourhood exceeds 2^60: its sums and squares then
+// stay in range; the history enters the tail without a square).
+fn box3(x: u32, y: u32) -> Box {
+    var mx = 0.0;
     var cnt = 0.0;
     var sum = vec3<f32>(0.0);
     for (var k = 0u; k < 9u; k++) {
@@ -321,14 +323,20 @@ fn box3(x: u32, y: u32, other: f32) -> Box {
 }
 
 fn nu_start(x: u32, y: u32) -> f32 {  // _nu_start: relative variance of the 3x3 luminance
-    let b = box3(x, y, 0.0);
+    let b = box3(x, y);
     let r = lum(b.dev) / hi(lum(b.mean), p.lum_floor * b.scale);
     return lo(r * r, NOISE_MAX);
 }
 
-fn clip_ratio(pp: vec3<f32>, e: vec3<f32>) -> f32 {  // _clip_ratio (extents > 0)
-    let ratio = hi(abs(pp.x) / e.x, hi(abs(pp.y) / e.y, abs(pp.z) / e.z));
-    return select(1.0, 1.0 / ratio, ratio > 1.0);
+// _clip_ratio applied: the offset p / ratio where ratio = max |p / e| > 1 (ClipAABB), else p.
+// The ratio is formed as ratio * 2^-64 and the offset as (p 2^-64) / (ratio 2^-64): a history far
+// above a smooth box (ratio beyond the float32 range, which the CPU's float64 holds) is still
+// clipped to the box's edge, not to its centre. Extents e > 0.
+fn clip_offset(pp: vec3<f32>, e: vec3<f32>) -> vec3<f32> {
+    let q = abs(pp) * P_SHIFT;
+    let r = hi(q.x / e.x, hi(q.y / e.y, q.z / e.z));
+    if (r > P_SHIFT) { return (pp * P_SHIFT) / r; }
+    return pp;
 }
 
 fn count(k: u32) {
@@ -427,7 +435,7 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
     let k_nu = min(max(src.nu, 0.0), NOISE_MAX);
     let cap = min(p.max_samples, max(8.0, p.max_samples * (1.0 - exp_neg(100.0 * alpha[i]))));
     // steps 4-7 (_tail_lanes), in units of the box's scale
-    let b = box3(x, y, vmax(src.rad));
+    let b = box3(x, y);
     let sc = b.scale;
     let kk = src.rad * sc;
     let fc = cur * sc;
@@ -435,9 +443,8 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
     let t = b.dev;
     let pp = kk - m;
     let eps = 1e-7 * (sc + m);
-    let ratio_box3 = clip_ratio(pp, p.clip_scale * t + eps);
-    let ratio_blend = clip_ratio(pp, p.clip_scale * sqrt(t * t + k_nu * m * m) + eps);
-    let c = m + pp * ratio_blend;
+    let off_box3 = clip_offset(pp, p.clip_scale * t + eps);
+    let c = m + clip_offset(pp, p.clip_scale * sqrt(t * t + k_nu * m * m) + eps);
     let n = lo(cap, kn + 1.0);
     let inv_n = 1.0 / n;  // n >= 1
     let weight = lo(1.0 - inv_n, p.stability);
@@ -447,14 +454,14 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
                         lo(hi(fc.z + weight * (c.z - fc.z), lo(fc.z, c.z)), hi(fc.z, c.z)));
     let floor_s = p.lum_floor * sc;
     let ls = lum(fc);
-    let l3 = lum(m + pp * ratio_box3);
+    let l3 = lum(m + off_box3);
     let l_out = ls + weight * (l3 - ls);
     let lh = lum(kk);
     let rel = abs(l_out - lh) / hi(hi(l_out, lh), floor_s);
     let var_code = f16_code(lo(rel * rel, 1.0));
-    let dd = hi(abs(fc.x - c.x) / hi(0.5 * (fc.x + c.x), floor_s),
-                hi(abs(fc.y - c.y) / hi(0.5 * (fc.y + c.y), floor_s),
-                   abs(fc.z - c.z) / hi(0.5 * (fc.z + c.z), floor_s)));
+    let mid = 0.5 * fc + 0.5 * c;  // halves first: fc + c may pass the float32 maximum
+    let dd = hi(abs(fc.x - c.x) / hi(mid.x, floor_s),
+                hi(abs(fc.y - c.y) / hi(mid.y, floor_s), abs(fc.z - c.z) / hi(mid.z, floor_s)));
     let nu_code = f16_code(lo(k_nu + (lo(dd * dd, NOISE_MAX) - k_nu) * inv_n, NOISE_MAX));
     let samp = u32(n * SAMPLE_SCALE + 0.5);
     store(i, res * (1.0 / sc), nr, dbits | (var_code << 16u), nu_code | (samp << 16u));

@@ -36,9 +36,11 @@ CUT_MOVE_FRACTION = 0.25
 
 @dataclass(frozen=True)
 class SequenceState:
-    """What one frame hands to the next: the denoiser history and last frame's variance."""
-    history: object = None                 # core.denoiser.temporal.TemporalHistory or None
-    variance: Optional[np.ndarray] = None  # (H, W) final temporal variance (feeds classification)
+    """What one frame hands to the next: the denoiser history and last frame's variance. With
+    backend=gpu both stay on the GPU (core/gpu/temporal.py GpuTemporalHistory, GpuVariance; their
+    numpy() reads them back); a frame run by the other backend converts them (_on_cpu, GpuPasses)."""
+    history: object = None   # core.denoiser.history.TemporalHistory, GpuTemporalHistory or None
+    variance: object = None  # (H, W) final temporal variance (feeds classification): float16 array or GpuVariance
     frame_number: Optional[int] = None
     camera: object = None
     frames_done: int = 0
@@ -98,10 +100,11 @@ class _CpuPasses:
     name = "cpu"
 
     def __init__(self, reason: str):
-        from .denoiser import blur, spatial
+        from .denoiser import blur, spatial, temporal
         from .passes import classify, depth_pyramid, intersect
         self.reason = reason
         self.resolve_spatial = spatial.resolve_spatial
+        self.resolve_temporal = temporal.resolve_temporal
         self.resolve_blur = blur.resolve_blur
         self.classify_tiles = classify.classify_tiles
         self.build_depth_pyramid = depth_pyramid.build_depth_pyramid
@@ -110,6 +113,12 @@ class _CpuPasses:
 
     def describe(self, stages: dict) -> dict:
         return {"name": "cpu", "reason": self.reason}
+
+
+def _on_cpu(obj):
+    """A GPU-side history or variance (core/gpu/temporal.py: they have numpy()) read back for the
+    Numba passes; anything else as it is."""
+    return obj.numpy() if hasattr(obj, "numpy") and not isinstance(obj, np.ndarray) else obj
 
 
 def select_passes(cfg: SSSRConfig, frame: Optional[Frame] = None):
@@ -139,6 +148,8 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     variance_history = None
     if not cut and state.variance is not None and state.variance.shape == (h, w) and cfg.variance_guided_tracing:
         variance_history = state.variance
+    if passes.name == "cpu":  # last frame ran on the GPU: its history comes back once
+        history, variance_history = _on_cpu(history), _on_cpu(variance_history)
 
     cls = timer.run("classify", passes.classify_tiles, frame, cfg, variance_history)
     n_glossy = int(np.count_nonzero(cls.glossy))
@@ -162,7 +173,6 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
             for s in ("spatial", "temporal", "blur"):
                 timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")
         else:
-            from .denoiser import temporal
             if cfg.spatial_enabled:
                 # Last frame's history guides the spatial kernel's radiance edge stop (its noise estimate
                 # and sample counts; in the role of DN1.2's variance-scaled prefilter weight).
@@ -178,7 +188,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
                 if history is None:
                     reason = cut or "first frame: no history yet"
                 radiance, variance, new_history, _ = timer.run(
-                    "temporal", temporal.resolve_temporal, radiance, ray_length, frame, cls, history, cfg,
+                    "temporal", passes.resolve_temporal, radiance, ray_length, frame, cls, history, cfg,
                     pixels=n_denoise)
                 if reason:
                     # The stage still runs to start the history, but reprojects nothing.
@@ -272,6 +282,7 @@ def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
         out["Confidence"] = np.zeros((h, w), np.float32)
         out["HitDistance"] = np.zeros((h, w), np.float32)
     if variance is not None:
+        variance = _on_cpu(variance)  # a GpuVariance: its float16 codes read back (2 B/px), for this layer
         if variance.dtype == np.float16 and variance.ndim == 2 and variance.flags.c_contiguous:
             out["Variance"] = np.empty(variance.shape, np.float32)
             f16_to_f32(variance.view(np.uint16), out["Variance"])

@@ -14,9 +14,13 @@ from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read_m
 
 def history_planes(ctx: GpuContext, history, h: int, w: int):
     """The history's noise estimate (float16 bits) and sample count (x 64) in one u32 a pixel, or
-    None when the history cannot be used (no luminance stop)."""
+    None when the history cannot be used (no luminance stop): a GpuTemporalHistory's own buffer
+    (core/gpu/temporal.py), a TemporalHistory's planes uploaded (4 B/px)."""
+    from .temporal import GpuTemporalHistory
     if history_usable(history, h, w) is not None:
         return None
+    if isinstance(history, GpuTemporalHistory):
+        return history.ns
     packed = (history.sample_count.astype(np.uint32) << 16) | history.noise.view(np.uint16).astype(np.uint32)
     return upload(ctx, packed, "history noise and samples")
 

@@ -1,17 +1,19 @@
 """The GPU backend's passes as core/pipeline.py's run_frame calls them.
 
 `GpuPasses` has the CPU passes' interfaces (classify_tiles, build_depth_pyramid, intersect,
-reflection_and_composite); the frame's passes are uploaded once and the buffers stay on the GPU
-from pass to pass: the pyramid is never read back, the intersect reads the classification's flags,
-ray list and indirect dispatch size where classify left them, and the composite reads the trace
-where the intersect left it when no denoiser stage changed it. What comes back to the CPU is what
-the CPU still needs: the classification and the trace, the spatial result (float16) for the
-temporal resolve (on the CPU: docs/gpu.md), the layers for the EXR; the temporal result goes up
-for the GPU blur, whose result the composite reads on the GPU.
+resolve_spatial, resolve_temporal, resolve_blur, reflection_and_composite); the frame's passes are
+uploaded once and the buffers stay on the GPU from pass to pass: the pyramid is never read back,
+the intersect reads the classification's flags, ray list and indirect dispatch size where classify
+left them, the denoiser's stages hand their results on as GpuImage, and the composite reads
+whichever buffer the last stage left. The temporal history stays on the GPU between frames
+(core/gpu/temporal.py GpuTemporalHistory, which SequenceState carries), and so does the variance
+the next frame's classification reads (GpuVariance). What comes back to the CPU is what the CPU
+still needs: the classification and the trace (the report, the debug layers), the variance's
+float16 codes for the Variance layer, the layers for the EXR.
 
 `describe(stages)` is the report's "backend" entry: the adapter, which stage ran where, the GPU
 time of each pass (timestamp queries, where the adapter has them) and the upload and readback
-times and bytes.
+times and bytes, and those bytes per stage ("upload_bytes_by_stage", "readback_bytes_by_stage").
 """
 from __future__ import annotations
 
@@ -27,16 +29,17 @@ from . import spatial as gspatial
 from . import composite as gcomposite
 from . import depth_pyramid as gpyramid
 from . import intersect as gintersect
+from . import temporal as gtemporal
 from .device import BackendChoice, select_backend
-from .runtime import Recorder, pack_half, read_many, upload
+from .runtime import Recorder, read_many, upload
 
-GPU_STAGES = ("classify", "depth_pyramid", "intersect", "spatial", "blur", "composite")  # blue noise in intersect
-CPU_STAGES = ("temporal",)
+GPU_STAGES = ("classify", "depth_pyramid", "intersect", "spatial", "temporal", "blur", "composite")  # blue noise in intersect
+CPU_STAGES = ()
 
 
 class GpuImage:
-    """An (H, W, 3) float32 image left on the GPU by a pass (the blur) for the next (the composite):
-    run_frame hands the blur's result only to the composite, so it never comes back to the CPU.
+    """An (H, W, 3) float32 image left on the GPU by a pass (spatial, temporal, blur) for the next:
+    run_frame hands these only to the next GpuPasses stage, so they never come back to the CPU.
     `numpy()` reads it back."""
 
     def __init__(self, ctx, buffer, shape):
@@ -79,8 +82,8 @@ def backend_line(cfg: SSSRConfig) -> str:
         return choice.reason
     if unported_trace(cfg):
         return f"{choice.reason}; but {unported_trace(cfg)}"
-    return (f"{choice.reason}; on the GPU: {', '.join(GPU_STAGES)} (blue noise inside intersect); "
-            f"on the CPU (not yet ported): {', '.join(CPU_STAGES)}")
+    line = f"{choice.reason}; on the GPU: {', '.join(GPU_STAGES)} (blue noise inside intersect)"
+    return line + (f"; on the CPU (not yet ported): {', '.join(CPU_STAGES)}" if CPU_STAGES else "")
 
 
 class GpuPasses:
@@ -98,31 +101,72 @@ class GpuPasses:
         self.trace = None
         self.gpu_ms: dict = {}
         self.transfer = {"upload_ms": 0.0, "upload_bytes": 0, "readback_ms": 0.0, "readback_bytes": 0}
+        self.by_stage = {"upload_bytes_by_stage": {}, "readback_bytes_by_stage": {}}
+        self.hist_up = None  # (a CPU TemporalHistory, its GPU copy)
 
     # ---- transfers ---------------------------------------------------------------------------
-    def _upload(self, name, array):
+    def _count(self, kind, stage, nbytes, t0):
+        self.transfer[f"{kind}_ms"] += (time.perf_counter() - t0) * 1e3
+        self.transfer[f"{kind}_bytes"] += int(nbytes)
+        per = self.by_stage[f"{kind}_bytes_by_stage"]
+        per[stage] = per.get(stage, 0) + int(nbytes)
+
+    def _upload(self, name, array, stage="frame", dtype=np.float32):
         t0 = time.perf_counter()
-        a = np.ascontiguousarray(array, np.float32)
+        a = np.ascontiguousarray(array, dtype)
         self.bufs[name] = upload(self.ctx, a, name)
-        self.transfer["upload_ms"] += (time.perf_counter() - t0) * 1e3
-        self.transfer["upload_bytes"] += a.nbytes
+        self._count("upload", stage, a.nbytes, t0)
         return self.bufs[name]
 
-    def _read(self, items):
+    def _uploader(self, stage):
+        """upload(array, label) -> buffer, counted under stage (a CPU history going up)."""
+        def up(a, label):
+            t0 = time.perf_counter()
+            buf = upload(self.ctx, a, label)
+            self._count("upload", stage, a.nbytes, t0)
+            return buf
+        return up
+
+    def _history(self, history, stage):
+        """history on the GPU: a CPU TemporalHistory (another backend ran last frame) goes up once
+        a frame, counted under the first stage that needs it."""
+        if history is None or isinstance(history, gtemporal.GpuTemporalHistory):
+            return history
+        if self.hist_up is None or self.hist_up[0] is not history:
+            self.hist_up = (history, gtemporal.on_gpu(self.ctx, history, self._uploader(stage)))
+        return self.hist_up[1]
+
+    def _read(self, items, stage="layers"):
         t0 = time.perf_counter()
         out = read_many(self.ctx, items)
-        self.transfer["readback_ms"] += (time.perf_counter() - t0) * 1e3
-        self.transfer["readback_bytes"] += sum(a.nbytes for a in out)
+        self._count("readback", stage, sum(a.nbytes for a in out), t0)
         return out
+
+    def _reader(self, stage):
+        return lambda items: self._read(items, stage)
 
     def _frame_buffers(self, frame):
         if self.frame is not frame:
             self.frame, self.bufs, self.gc, self.cls, self.gt, self.trace = frame, {}, None, None, None, None
-            for name in ("depth", "normal", "roughness", "radiance", "glossy_color", "glossy_indirect"):
+            for name in ("depth", "normal", "roughness", "radiance", "glossy_color", "glossy_indirect", "motion"):
                 a = getattr(frame, name)
-                if a is not None:
+                if a is not None:  # the motion (8 B/px) for the spatial guide and the temporal resolve
                     self._upload(name, a)
         return self.bufs
+
+    def _classification(self, classification, frame):
+        if classification is self.cls:
+            return self.gc
+        return gintersect.upload_classification(self.ctx, classification, frame.height, frame.width)
+
+    def _image(self, radiance, name, stage):
+        """The buffer of an (H, W, 3) image: a GpuImage's, the trace's where it is the trace's
+        radiance (still on the GPU, float32), else uploaded."""
+        if isinstance(radiance, GpuImage):
+            return radiance.buffer
+        if self.trace is not None and radiance is self.trace.radiance:
+            return self.gt.rad
+        return self._upload(name, radiance, stage)
 
     def _submit(self, rec: Recorder):
         rec.submit()
@@ -135,10 +179,13 @@ class GpuPasses:
     def classify_tiles(self, frame, cfg: SSSRConfig, variance_history=None):
         bufs = self._frame_buffers(frame)
         rec = Recorder(self.ctx, self.timing)
+        if variance_history is not None and not isinstance(variance_history, gtemporal.GpuVariance):
+            t0 = time.perf_counter()  # a CPU variance (another backend ran last frame) goes up
+            self._count("upload", "classify", 4 * frame.height * frame.width, t0)
         self.gc = gclassify.encode_classify(rec, bufs["depth"], bufs["normal"], bufs["roughness"], frame.height,
                                             frame.width, cfg, variance_history)
         self._submit(rec)
-        self.cls = gclassify.to_cpu(self.ctx, self.gc, reader=self._read)
+        self.cls = gclassify.to_cpu(self.ctx, self.gc, reader=self._reader("classify"))
         return self.cls
 
     def build_depth_pyramid(self, frame):
@@ -160,38 +207,52 @@ class GpuPasses:
                                               int(frame_index) + int(cfg.seed), ray_capacity=n)
         halves = gintersect.encode_halves(rec, self.gt) if half_readback_allowed(frame, cfg) else None
         self._submit(rec)
-        self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read, halves=halves)
+        self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._reader("intersect"), halves=halves)
         return self.trace
 
     def resolve_spatial(self, radiance, ray_length, frame, classification, cfg: SSSRConfig, history=None):
+        """The spatial resolve; its result stays on the GPU (GpuImage) for the temporal resolve."""
         bufs = self._frame_buffers(frame)
         h, w = frame.height, frame.width
-        gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
-        if self.trace is not None and radiance is self.trace.radiance:
-            rad_buf = self.gt.rad  # the trace, still on the GPU (float32)
-        else:
-            rad_buf = self._upload("trace", radiance)
+        gc = self._classification(classification, frame)
+        rad_buf = self._image(radiance, "trace", "spatial")
+        history = self._history(history, "spatial")
         rec = Recorder(self.ctx, self.timing)
         out = gspatial.encode_spatial(rec, frame, rad_buf, bufs, gc.flags, gc.flag_words, cfg, history)
-        half = pack_half(rec, out, 3 * h * w, "pack_half") if half_readback_allowed(frame, cfg) else None
         self._submit(rec)
-        if half is not None:  # the temporal resolve (CPU) reads it: float16 unless a value overflows
-            res, flag = self._read([(half[0], np.float16, (h, w, 3)), (half[1], np.uint32, (1,))])
-            if not flag[0]:
-                return res.astype(np.float32), ray_length, {"readback": "float16"}
-        res, = self._read([(out, np.float32, (h, w, 3))])
-        return res, ray_length, {"readback": "float32"}
+        return GpuImage(self.ctx, out, (h, w, 3)), ray_length, {"readback": "none"}
+
+    def resolve_temporal(self, radiance, ray_length, frame, classification, history, cfg: SSSRConfig):
+        """The temporal resolve on the GPU: (radiance GpuImage, variance GpuVariance, new history
+        GpuTemporalHistory, stats). A CPU TemporalHistory (another backend ran last frame) goes up
+        first; the new history stays on the GPU."""
+        bufs = self._frame_buffers(frame)
+        h, w = frame.height, frame.width
+        gc = self._classification(classification, frame)
+        rad_buf = self._image(radiance, "temporal input", "temporal")
+        if self.trace is not None and ray_length is self.trace.ray_length:
+            len_buf = self.gt.length  # the trace's, still on the GPU (float32)
+        else:
+            len_buf = self._upload("ray length", np.zeros((h, w)) if ray_length is None else ray_length, "temporal")
+        why_not = gtemporal.history_usable(history, h, w)
+        prev = self._history(history, "temporal") if why_not is None else None
+        rec = Recorder(self.ctx, self.timing)
+        new, _ = gtemporal.encode_temporal(rec, frame, cfg, rad_buf, len_buf, bufs, gc.flags, gc.flag_words,
+                                           gc.alpha, prev)
+        self._submit(rec)
+        stats = {"history": "used" if why_not is None else why_not, "history_bytes": new.nbytes}
+        return (GpuImage(self.ctx, new.rad, (h, w, 3)), new.variance(reader=self._reader("variance layer")), new,
+                stats)
 
     def resolve_blur(self, radiance, frame, classification, cfg: SSSRConfig, history=None):
         bufs = self._frame_buffers(frame)
         h, w = frame.height, frame.width
-        gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
-        rad_buf = self._upload("temporal", radiance)
+        gc = self._classification(classification, frame)
+        rad_buf = self._image(radiance, "temporal", "blur")
         t0 = time.perf_counter()
         planes = gblur.history_planes(self.ctx, history, h, w)
-        if planes is not None:  # the history's noise and sample counts, 4 B/px
-            self.transfer["upload_bytes"] += 4 * h * w
-            self.transfer["upload_ms"] += (time.perf_counter() - t0) * 1e3
+        if planes is not None and not isinstance(history, gtemporal.GpuTemporalHistory):
+            self._count("upload", "blur", 4 * h * w, t0)  # a CPU history's noise and sample counts
         rec = Recorder(self.ctx, self.timing)
         out = gblur.encode_blur(rec, h, w, rad_buf, bufs["roughness"], gc.flags, gc.flag_words, cfg, planes)
         self._submit(rec)
@@ -200,15 +261,8 @@ class GpuPasses:
     def reflection_and_composite(self, frame, traced, classification, environment):
         bufs = self._frame_buffers(frame)
         h, w = frame.height, frame.width
-        gc = self.gc if classification is self.cls else gintersect.upload_classification(self.ctx, classification, h, w)
-        if traced is None:
-            t_buf = None
-        elif isinstance(traced, GpuImage):
-            t_buf = traced.buffer  # the blur's result, still on the GPU
-        elif self.trace is not None and traced is self.trace.radiance:
-            t_buf = self.gt.rad  # no denoiser stage changed it: still on the GPU
-        else:
-            t_buf = self._upload("traced", traced)
+        gc = self._classification(classification, frame)
+        t_buf = None if traced is None else self._image(traced, "traced", "composite")
         has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
         rec = Recorder(self.ctx, self.timing)
         refl_buf, comp_buf = gcomposite.encode_composite(rec, h, w, bufs, gc.flags, t_buf, environment, has_comp,
@@ -232,4 +286,5 @@ class GpuPasses:
                "gpu_ms": {k: (None if v is None else round(v, 4)) for k, v in self.gpu_ms.items()},
                "gpu_times_from": "timestamp queries" if self.timing and self.ctx.timestamps else "wall time around each submit"}
         out.update({k: round(v, 3) if isinstance(v, float) else v for k, v in self.transfer.items()})
+        out.update({k: dict(v) for k, v in self.by_stage.items()})
         return out

@@ -35,14 +35,23 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
                     variance: np.ndarray | None = None, subgroups: bool | None = None) -> GpuClassification:
     """Record ClassifyTiles (stage "classify") from the frame's buffers: depth (H, W), world normal
     (H, W, 3), roughness (H, W) float32. variance: last frame's temporal variance (float16 or
-    float32) for variance-guided rays, or None. subgroups: False forces the workgroup-memory
-    compaction even where the device has subgroup operations."""
+    float32, or core/gpu/temporal.py's GpuVariance, read where the temporal pass left it) for
+    variance-guided rays, or None. subgroups: False forces the workgroup-memory compaction even
+    where the device has subgroup operations."""
+    from .temporal import GpuVariance
     ctx = rec.ctx
     th, tw = -(-h // TILE), -(-w // TILE)
     words = -(-w // 4)
     use_var = bool(cfg.variance_guided_tracing and variance is not None)
     var_thr = float(cfg.temporal_variance_threshold)
-    if use_var:
+    packed = use_var and isinstance(variance, GpuVariance)
+    if packed:
+        if variance.shape != (h, w):
+            raise ValueError(f"variance_history has shape {variance.shape}, expected {(h, w)}")
+        # float16 codes, as the CPU pass compares them: the same threshold as a float16 array's
+        var_thr = float(np.uint16(_f16_floor_bits(var_thr)).view(np.float16))
+        var_buf = variance.geo
+    elif use_var:
         var = np.asarray(variance)
         if var.shape != (h, w):
             raise ValueError(f"variance_history has shape {var.shape}, expected {(h, w)}")
@@ -60,6 +69,8 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
                             zeros(ctx, 16, "counters"), zeros(ctx, 16, "indirect args", indirect=True),
                             h, w, words, int(cfg.samples_per_quad))
     defines = {} if subgroups is None or subgroups else {"SUBGROUPS": False}
+    if packed:
+        defines["VAR_PACKED"] = 1
     pipe = pipeline(ctx, "classify.wgsl", "classify", defines)
     args_pipe = pipeline(ctx, "indirect_args.wgsl", "indirect_args")
     with rec.stage("classify") as p:

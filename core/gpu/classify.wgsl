@@ -27,7 +27,13 @@ struct Params {
 @group(0) @binding(1) var<storage, read> depth: array<f32>;
 @group(0) @binding(2) var<storage, read> normal: array<f32>;     // (H, W, 3) world normal
 @group(0) @binding(3) var<storage, read> roughness: array<f32>;
+//#if VAR_PACKED
+// the temporal history's geo words on the GPU (core/gpu/temporal.py GpuTemporalHistory): (H, W, 2)
+// u32, the float16 variance in the high half of the second
+@group(0) @binding(4) var<storage, read> variance: array<u32>;
+//#else
 @group(0) @binding(4) var<storage, read> variance: array<f32>;   // (H, W), or 1 value when unused
+//#endif
 @group(0) @binding(5) var<storage, read_write> flags: array<u32>;  // 4 pixels a word, a byte each
 @group(0) @binding(6) var<storage, read_write> alpha: array<f32>;
 @group(0) @binding(7) var<storage, read_write> tiles: array<u32>;  // 1: a glossy pixel in the tile
@@ -53,7 +59,11 @@ var<workgroup> base_sh: u32;
 //#endif
 
 fn var_ray(x: u32, y: u32) -> bool {
+//#if VAR_PACKED
+    let v = unpack2x16float(variance[2u * (y * p.width + x) + 1u] >> 16u).x;  // finite codes (temporal.wgsl)
+//#else
     let v = variance[y * p.width + x];
+//#endif
     return v > p.var_threshold;
 }
 

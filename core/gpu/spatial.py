@@ -23,8 +23,10 @@ def _dispatch(p, pipe, bind, n):
 def encode_spatial(rec: Recorder, frame, rad_buf, bufs: dict, flags_buf, flag_words: int, cfg: SSSRConfig,
                    history=None):
     """Record the spatial resolve (stage "spatial") of the (H, W, 3) float32 rad_buf; bufs holds the
-    frame's "depth", "normal", "roughness" buffers. history: last frame's TemporalHistory for the
-    guide, or None. Returns the output buffer."""
+    frame's "depth", "normal", "roughness" buffers and, where uploaded, "motion". history: last
+    frame's history for the guide: a GpuTemporalHistory (core/gpu/temporal.py, read where it is), a
+    TemporalHistory (its radiance and planes uploaded), or None. Returns the output buffer."""
+    from .temporal import GpuTemporalHistory
     ctx = rec.ctx
     h, w = frame.height, frame.width
     use_guide = history_usable(history, h, w) is None
@@ -38,8 +40,11 @@ def encode_spatial(rec: Recorder, frame, rad_buf, bufs: dict, flags_buf, flag_wo
     with rec.stage("spatial") as p:
         if use_guide:
             guide = pipeline(ctx, "spatial.wgsl", "guide", {"GUIDE": 1})
-            motion = upload(ctx, np.ascontiguousarray(frame.motion, np.float32), "motion") if has_motion else zeros(ctx, 4)
-            h_rad = upload(ctx, np.ascontiguousarray(history.radiance, np.float32), "history radiance")
+            motion = zeros(ctx, 4)
+            if has_motion:
+                motion = bufs.get("motion") or upload(ctx, np.ascontiguousarray(frame.motion, np.float32), "motion")
+            h_rad = (history.rad if isinstance(history, GpuTemporalHistory) else
+                     upload(ctx, np.ascontiguousarray(history.radiance, np.float32), "history radiance"))
             _dispatch(p, guide, bind_group(ctx, guide, [par, flags_buf, g_lum, g_isg, h_rad,
                                                          history_planes(ctx, history, h, w), motion]), h * w)
         _dispatch(p, spatial, bind_group(ctx, spatial, [par, flags_buf, g_lum, g_isg, rad_buf, bufs["depth"],

@@ -49,10 +49,11 @@ def test_sequence_matches_cpu(gpu):
     be = back["backend"]
     assert be["name"] == "gpu" and be["adapter"] == gpu.adapter_name
     assert {k: v["device"] for k, v in back["stages"].items()} == {
-        "depth_pyramid": "gpu", "classify": "gpu", "intersect": "gpu", "spatial": "gpu", "temporal": "cpu",
+        "depth_pyramid": "gpu", "classify": "gpu", "intersect": "gpu", "spatial": "gpu", "temporal": "gpu",
         "blur": "gpu", "composite": "gpu", "light_denoise": "cpu"}
     if gpu.timestamps:
-        assert all(be["gpu_ms"][k] >= 0 for k in ("classify", "depth_pyramid", "intersect", "spatial", "blur", "composite"))
+        assert all(be["gpu_ms"][k] >= 0 for k in ("classify", "depth_pyramid", "intersect", "spatial", "temporal", "blur",
+                                                  "composite"))
     assert a.report["backend"]["name"] == "cpu"
 
 
@@ -103,8 +104,8 @@ def test_hard_cases_on_the_gpu(gpu, case):
         env = np.minimum(np.asarray(f.environment, np.float64) * cfg.environment_intensity, cfg.radiance_clamp)
         g = res.classification.glossy
         bound = np.maximum(f.radiance.reshape(-1, 3).max(0), env.astype(np.float32))
-        if state.history is not None:
-            bound = np.maximum(bound, state.history.radiance.reshape(-1, 3).max(0))
+        if state.history is not None:  # on the GPU: read back for the bound
+            bound = np.maximum(bound, state.history.numpy().radiance.reshape(-1, 3).max(0))
         within("GPU Reflection (glossy)", res.layers["Reflection"], bound, g)
         assert res.layers["Composite"].min() >= 0
         assert np.array_equal(res.layers["TileClass"], ref.layers["TileClass"])
@@ -118,7 +119,7 @@ def test_command_line_backend_gpu(gpu, tmp_path, capsys):
     assert main(["run", str(p), "--out", str(out), "--backend", "gpu", "--set", "gpu_allow_cpu_adapter=true",
                  "--set", "silhouette_steps=0", "--set", "hit_refinement=false"]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert first.startswith("backend=gpu: GPU adapter") and "on the CPU (not yet ported): temporal" in first
+    assert first.startswith("backend=gpu: GPU adapter") and "temporal" in first and "not yet ported" not in first
     rep = json.loads((out / "f_0001.sssr.json").read_text())
     assert rep["backend"]["adapter"] == gpu.adapter_name and rep["config"]["backend"] == "gpu"
 

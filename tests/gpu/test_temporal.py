@@ -211,3 +211,80 @@ def test_denormal_depth(gpu):
         hc = a[2]
     band = (cls.needs_denoiser & ~cls.mirror)[70:80].sum()
     assert band > 100 and a[3]["rejected"] >= band
+
+
+GPU = SSSRConfig(**GPU_TRACE, backend="gpu", gpu_allow_cpu_adapter=True)
+
+
+def test_history_stays_on_the_gpu_in_the_chain(gpu):
+    """run_frame with backend=gpu: the history and the variance stay on the GPU from frame to
+    frame; per frame only the frame's passes go up (64 B/px with the motion) and only the
+    classification, the trace, the layers and the variance's float16 codes (2 B/px, the Variance
+    layer) come back: no history, spatial or temporal result crosses."""
+    from core.pipeline import SequenceState, run_frame
+    from tests.gpu.test_chain import sequence
+    w, h = 96, 64
+    state = SequenceState()
+    for k, f in enumerate(sequence(w, h, 3)):
+        res = run_frame(f, GPU, state)
+        state = res.state
+        be = res.report["backend"]
+        assert isinstance(state.history, gpu_temporal.GpuTemporalHistory)
+        assert isinstance(state.variance, gpu_temporal.GpuVariance)
+        up, down = be["upload_bytes_by_stage"], be["readback_bytes_by_stage"]
+        assert up == {"frame": (64 if k else 56) * w * h}, up
+        assert set(down) == {"classify", "intersect", "layers", "variance layer"}, down
+        assert down["variance layer"] == 2 * w * h and down["layers"] == 24 * w * h
+        assert be["readback_bytes"] == sum(down.values()) and be["upload_bytes"] == sum(up.values())
+        assert res.report["stages"]["temporal"]["device"] == "gpu" and res.report["stages"]["temporal"]["ran"]
+        assert np.isfinite(res.layers["Variance"]).all()
+        assert np.array_equal(res.layers["Variance"], state.history.numpy().variance.astype(np.float32))
+
+
+def test_switching_backends_mid_sequence(gpu):
+    """Frames 1-2 on one backend, frame 3 on the other: the history converts (read back once, or
+    uploaded once, 24 B/px) and frame 3 matches the run that stayed on the CPU, to the chain's
+    tolerances (tests/gpu/test_chain.py)."""
+    from core.pipeline import SequenceState, run_frame
+    from tests.gpu.test_chain import sequence
+    w, h = 96, 64
+    frames = sequence(w, h, 3)
+    cpu = SSSRConfig(**GPU_TRACE, backend="cpu")
+    ref, s_cpu, s_gpu = None, SequenceState(), SequenceState()
+    for f in frames[:2]:
+        s_cpu = run_frame(f, cpu, s_cpu).state
+        s_gpu = run_frame(f, GPU, s_gpu).state
+    ref = run_frame(frames[2], cpu, s_cpu)
+    back = run_frame(frames[2], cpu, s_gpu)  # GPU history -> the Numba chain
+    up = run_frame(frames[2], GPU, s_cpu)    # CPU history -> the GPU chain
+    assert isinstance(back.state.history, TemporalHistory)
+    assert up.report["backend"]["upload_bytes_by_stage"] == {"frame": 64 * w * h, "spatial": 24 * w * h,
+                                                             "classify": 4 * w * h}
+    for res in (back, up):
+        for k in ("Reflection", "Composite", "Variance"):
+            x, y = ref.layers[k], res.layers[k]
+            assert np.isfinite(y).all()
+            err = np.abs(x - y) / (1.0 + np.abs(x))
+            assert np.mean(err <= 2e-3) >= 0.995, f"{k}: {np.mean(err > 2e-3):.2%} of pixels off"
+
+
+def test_classify_reads_the_variance_on_the_gpu(gpu):
+    """classify.wgsl's VAR_PACKED variant reads the float16 variance where the temporal pass left
+    it: the same classification as the CPU pass given that variance as a float16 array, the
+    threshold's own code included."""
+    from core.gpu import classify as gpu_classify
+    from core.io.frame import Frame
+    from tests.gpu.test_classify import assert_same as same_classification
+    from tests.support.hard_guarantees import floor_arrays
+    f = Frame.from_arrays(**floor_arrays(161, 91))
+    cfg = SSSRConfig()
+    var = np.random.default_rng(3).uniform(0.0, 0.004, (91, 161)).astype(np.float16)
+    var[::7] = np.float16(cfg.temporal_variance_threshold)
+    z16 = np.zeros((91, 161), np.uint16)
+    hist = TemporalHistory(np.zeros((91, 161, 3), np.float32), np.zeros((91, 161), np.uint32), z16, z16, var,
+                           z16.view(np.float16), f.camera, 1)
+    gv = gpu_temporal.GpuTemporalHistory.from_cpu(gpu, hist).variance()
+    a = classify.classify_tiles(f, cfg, var)
+    b = gpu_classify.classify_tiles(f, cfg, gv, ctx=gpu)
+    same_classification(a, b)
+    assert b.variance_rays > 100

@@ -253,6 +253,7 @@ fn fetch(q: Pos, nw: vec3<f32>, r: f32) -> Fetch {  // _fetch_lanes with _texel
         let j = u32(qy) * p.width + u32(qx);
         let ns = h_ns[j];
         let s = ns >> 16u;
+        if (s == 0u || !(bw > 0.0)) { continue; }  // no history there, or no bilinear weight: weight 0
         let g2 = vec2<u32>(h_geo[2u * j], h_geo[2u * j + 1u]);
         let h = unpack_nr(g2.x);
         let sim = dot(nw, h.n);
@@ -263,7 +264,7 @@ fn fetch(q: Pos, nw: vec3<f32>, r: f32) -> Fetch {  // _fetch_lanes with _texel
         let g = 1.0 - u * u * (3.0 - 2.0 * u);  // 1 - smoothstep(ROUGHNESS_STOP, dr)
         var keep = e < TEX_E;
         if (dr > RS0) { keep = g * exp2_neg(e * LOG2E) > TEX_T; }
-        if (s == 0u || !(bw > 0.0) || !keep) { continue; }
+        if (!keep) { continue; }
         sw += bw;
         se += bw * e;
         sgr += bw * g;
@@ -289,34 +290,32 @@ struct Box { mean: vec3<f32>, dev: vec3<f32>, scale: f32, }
 // units of `scale` (1, or 2^-100 where the neighbourhood exceeds 2^60: its sums and squares then
 // stay in range; the history enters the tail without a square).
 fn box3(x: u32, y: u32) -> Box {
+    var v: array<vec3<f32>, 9>;
+    var w: array<f32, 9>;  // 1: a glossy pixel inside the image
     var mx = 0.0;
-    var cnt = 0.0;
-    var sum = vec3<f32>(0.0);
     for (var k = 0u; k < 9u; k++) {
         let qx = i32(x) + i32(k % 3u) - 1;
         let qy = i32(y) + i32(k / 3u) - 1;
+        w[k] = 0.0;
+        v[k] = vec3<f32>(0.0);
         if (qx < 0 || qy < 0 || qx >= i32(p.width) || qy >= i32(p.height)) { continue; }
         if ((flag(u32(qx), u32(qy)) & GLOSSY) == 0u) { continue; }
-        mx = hi(mx, vmax(rad_at(u32(qy) * p.width + u32(qx))));
+        v[k] = rad_at(u32(qy) * p.width + u32(qx));
+        w[k] = 1.0;
+        mx = hi(mx, vmax(v[k]));
     }
     let sc = select(1.0, SMALL, mx > BIG);
+    var sum = vec3<f32>(0.0);
+    var cnt = 0.0;
     for (var k = 0u; k < 9u; k++) {
-        let qx = i32(x) + i32(k % 3u) - 1;
-        let qy = i32(y) + i32(k / 3u) - 1;
-        if (qx < 0 || qy < 0 || qx >= i32(p.width) || qy >= i32(p.height)) { continue; }
-        if ((flag(u32(qx), u32(qy)) & GLOSSY) == 0u) { continue; }
-        sum += rad_at(u32(qy) * p.width + u32(qx)) * sc;
-        cnt += 1.0;
+        sum += v[k] * (w[k] * sc);  // v[k] = 0 where w[k] = 0
+        cnt += w[k];
     }
     let inv_c = 1.0 / hi(cnt, 1.0);
     let m = sum * inv_c;
     var dev = vec3<f32>(0.0);
     for (var k = 0u; k < 9u; k++) {
-        let qx = i32(x) + i32(k % 3u) - 1;
-        let qy = i32(y) + i32(k / 3u) - 1;
-        if (qx < 0 || qy < 0 || qx >= i32(p.width) || qy >= i32(p.height)) { continue; }
-        if ((flag(u32(qx), u32(qy)) & GLOSSY) == 0u) { continue; }
-        let d = rad_at(u32(qy) * p.width + u32(qx)) * sc - m;
+        let d = (v[k] * sc - m) * w[k];
         dev += d * d;
     }
     return Box(m, sqrt(dev * inv_c), sc);

@@ -2,15 +2,17 @@
 in the same process, on frame 3 of the analytic camera move (tools/bench.py bench_chain's frames).
 
 Per size (default 1920x1080 and 3840x2160):
-- GPU passes: classify, depth pyramid, blue noise, intersect and composite recorded into one
-  command buffer on the frame's buffers already uploaded (the EXR read and the upload excluded),
-  each a compute pass with timestamp queries where the adapter has them (else only the wall time
-  around the submitted frame); medians of --repeats submits;
-- the upload of the frame's passes and the readback of what the CPU denoiser needs, measured;
-- the chain as run_frame runs it with backend=gpu (the GPU passes plus the CPU denoiser, with
-  their transfers) and with backend=cpu (Numba), medians, per stage.
+- GPU passes: classify, depth pyramid, blue noise, intersect, spatial, temporal, blur and
+  composite recorded into one command buffer on the frame's buffers already uploaded (the EXR read
+  and the upload excluded; the history of frame 2 on the GPU), each a compute pass with timestamp
+  queries where the adapter has them (else only the wall time around the submitted frame); medians
+  of --repeats submits;
+- the upload of the frame's passes and the readback of what run_frame still reads (the
+  classification and the trace, for the report and the debug layers), measured;
+- the chain as run_frame runs it with backend=gpu (the GPU passes with their transfers) and with
+  backend=cpu (Numba), medians, per stage.
 Targets (issue 22): the whole chain <= 2 ms at 1920x1080 and <= 8 ms at 3840x2160 on an H100 or
-H200. The temporal resolve still runs on the CPU: the table says so.
+H200.
 """
 from __future__ import annotations
 
@@ -53,18 +55,21 @@ def _gpu_passes(ctx, frame, cfg, state, repeats):
     """Per-pass GPU ms (timestamps, or None) and the wall ms of the whole submitted frame, medians;
     the upload and readback ms and bytes."""
     from core.gpu import blur as gb, classify as gc, composite as gco, depth_pyramid as gp, intersect as gi
-    from core.gpu import spatial as gs
-    from core.gpu.runtime import pack_half
+    from core.gpu import spatial as gs, temporal as gt
     from core.gpu.chain import half_readback_allowed
-    from core.gpu.runtime import Recorder, read_many
+    from core.gpu.runtime import Recorder, read_many, upload
     t0 = time.perf_counter()
     bufs = gco.frame_buffers(ctx, frame)
     bufs["roughness"] = gc.frame_buffers(ctx, frame)[2]
     up_bytes = sum(getattr(frame, k).nbytes for k in ("depth", "normal", "radiance", "glossy_color",
                                                       "glossy_indirect", "roughness"))
+    if frame.motion is not None:
+        motion = np.ascontiguousarray(frame.motion, np.float32)
+        bufs["motion"] = upload(ctx, motion, "motion")
+        up_bytes += motion.nbytes
     upload_ms = (time.perf_counter() - t0) * 1e3
     variance = state.variance
-    planes = gb.history_planes(ctx, state.history, frame.height, frame.width)  # the blur's luminance stop
+    history = gt.on_gpu(ctx, state.history)  # on the GPU already after the GPU chain's frames
     env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp)
     h, w = frame.height, frame.width
     per, walls, last = {}, [], None
@@ -75,28 +80,27 @@ def _gpu_passes(ctx, frame, cfg, state, repeats):
         tr = gi.encode_intersect(rec, frame, pyr, cls, bufs["normal"], bufs["radiance"], cfg,
                                  frame.frame_number + 2 * cfg.seed)
         halves = gi.encode_halves(rec, tr) if half_readback_allowed(frame, cfg) else None
-        sp = gs.encode_spatial(rec, frame, tr.rad, bufs, cls.flags, cls.flag_words, cfg, state.history)
-        sp_half = pack_half(rec, sp, 3 * h * w, "pack_half") if halves else None
-        # the blur runs on the temporal result (from the CPU) in the chain; here on the spatial one: the same work
-        blurred = gb.encode_blur(rec, h, w, sp, bufs["roughness"], cls.flags, cls.flag_words, cfg, planes)
+        sp = gs.encode_spatial(rec, frame, tr.rad, bufs, cls.flags, cls.flag_words, cfg, history)
+        new, _ = gt.encode_temporal(rec, frame, cfg, sp, tr.length, bufs, cls.flags, cls.flag_words, cls.alpha, history)
+        planes = gb.history_planes(ctx, new, h, w)  # the blur's luminance stop: the new history's
+        blurred = gb.encode_blur(rec, h, w, new.rad, bufs["roughness"], cls.flags, cls.flag_words, cfg, planes)
         gco.encode_composite(rec, h, w, bufs, cls.flags, blurred, env, True, True)
         rec.submit()
         if k:
             walls.append(rec.wall_ms)
             for name, v in rec.times_ms().items():
                 per.setdefault(name, []).append(v)
-        last = (cls, tr, halves, sp, sp_half)
-    cls, tr, halves, sp, sp_half = last
+        last = (cls, tr, halves)
+    cls, tr, halves = last
     got = []
 
-    def reader(items):  # what the chain reads back for the CPU denoiser, counted
+    def reader(items):  # what the chain still reads back (the report, the debug layers), counted
         out = read_many(ctx, items)
         got.extend(out)
         return out
     t0 = time.perf_counter()
     c = gc.to_cpu(ctx, cls, reader=reader)
     trace = gi.to_cpu(ctx, tr, c.ray_count, reader=reader, halves=halves)
-    reader([(sp_half[0], np.float16, (h, w, 3))] if sp_half else [(sp, np.float32, (h, w, 3))])
     readback_ms = (time.perf_counter() - t0) * 1e3
     rb_bytes = sum(a.nbytes for a in got)
     med = {k: (None if any(x is None for x in v) else float(np.median(v))) for k, v in per.items()}
@@ -138,26 +142,25 @@ def report(r: dict, ctx) -> None:
               f"readback {g['readback_ms']:.1f} ms ({g['readback_bytes'] / 2**20:.1f} MiB)")
         return
     cpu = r["cpu_stages_ms"]
-    den_cpu = cpu["temporal"]
     print(f"\n{w}x{h}, frame 3 of the camera move, {r['rays']} rays")
     print(f"  GPU passes ({ctx.adapter_name}; {'timestamp queries' if ctx.timestamps else 'wall time'}), "
           "frame already uploaded:")
-    for k in ("classify", "depth_pyramid", "blue_noise", "intersect", "spatial", "pack_half", "blur", "composite"):
+    for k in ("classify", "depth_pyramid", "blue_noise", "intersect", "pack_half", "spatial", "temporal", "blur",
+              "composite"):
         cpu_k = cpu.get(k)
         extra = f"   Numba {cpu_k:.1f} ms" if cpu_k is not None else {
-            "blue_noise": "   (Numba: inside intersect)", "pack_half": "   (trace and spatial result as float16 for readback)"}[k]
+            "blue_noise": "   (Numba: inside intersect)", "pack_half": "   (the trace as float16 for readback)"}[k]
         print(f"    {k:14s} {_fmt(pm.get(k)):>9s} ms{extra}")
     print(f"    {'sum':14s} {_fmt(gpu_sum):>9s} ms; wall time of the submitted frame {g['frame_wall_ms']:.3f} ms")
-    print(f"  on the CPU (not yet on the GPU): temporal {den_cpu:.1f} ms (Numba)")
     print(f"  upload of the frame's passes {g['upload_ms']:.1f} ms ({g['upload_bytes'] / 2**20:.1f} MiB); readback "
-          f"for the CPU temporal resolve {g['readback_ms']:.1f} ms ({g['readback_bytes'] / 2**20:.1f} MiB, trace as "
-          f"{g['readback_format']})")
+          f"of the classification and the trace {g['readback_ms']:.1f} ms ({g['readback_bytes'] / 2**20:.1f} MiB, "
+          f"trace as {g['readback_format']})")
     target = TARGET_MS.get((w, h))
     t = f" (target {target} ms for the whole chain on an H100/H200)" if target else ""
     print(f"  chain as run_frame runs it: backend=gpu {r['gpu_chain_ms']:.1f} ms, backend=cpu (Numba) "
           f"{r['cpu_chain_ms']:.1f} ms{t}")
     if gpu_sum:
-        same = sum(cpu[k] for k in ("classify", "depth_pyramid", "intersect", "spatial", "blur", "composite"))
+        same = sum(cpu[k] for k in ("classify", "depth_pyramid", "intersect", "spatial", "temporal", "blur", "composite"))
         print(f"  GPU passes vs the same Numba stages: {same / gpu_sum:.1f}x")
 
 

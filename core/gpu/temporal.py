@@ -134,7 +134,7 @@ def on_cpu(obj):
 
 
 def _matrices(frame, prev_camera) -> np.ndarray:
-    """The shader's 19 matrix rows (Params.m), composed in float64: this projection, this view ->
+    """The shader's 19 matrix rows (Params cp0 .. nv2), composed in float64: this projection, this view ->
     previous view, this view -> previous clip, the previous projection, the previous world -> view's
     3x3 (normals); identities where there is no previous camera."""
     cam = frame.camera

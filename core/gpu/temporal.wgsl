@@ -22,9 +22,12 @@
 // root and normalisation below is guarded and no intermediate can overflow).
 
 struct Params {
-    m: array<vec4<f32>, 19>,  // rows: 0-3 this projection, 4-7 this view -> previous view,
-                              // 8-11 this view -> previous clip, 12-15 previous projection,
-                              // 16-18 the 3x3 of the previous world -> view (normals)
+    // matrix rows (named, not an indexed array: lavapipe then ran the pass at half the speed)
+    cp0: vec4<f32>, cp1: vec4<f32>, cp2: vec4<f32>, cp3: vec4<f32>,  // this projection
+    vv0: vec4<f32>, vv1: vec4<f32>, vv2: vec4<f32>, vv3: vec4<f32>,  // this view -> previous view
+    vc0: vec4<f32>, vc1: vec4<f32>, vc2: vec4<f32>, vc3: vec4<f32>,  // this view -> previous clip
+    pp0: vec4<f32>, pp1: vec4<f32>, pp2: vec4<f32>, pp3: vec4<f32>,  // the previous projection
+    nv0: vec4<f32>, nv1: vec4<f32>, nv2: vec4<f32>,                  // previous world -> view, 3x3 (normals)
     width: u32,
     height: u32,
     has_motion: u32,
@@ -180,12 +183,10 @@ fn variance_codes(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_wor
 
 struct Ray { o: vec3<f32>, e: vec3<f32>, }
 
-fn pixel_ray(r0: u32, px: f32, py: f32) -> Ray {  // io/camera.pixel_ray of the projection at rows r0..r0+3
+fn pixel_ray(a: vec4<f32>, b: vec4<f32>, d: vec4<f32>, px: f32, py: f32) -> Ray {
+    // io/camera.pixel_ray of the projection with rows a, b, (unused), d
     let w = f32(p.width);
     let h = f32(p.height);
-    let a = p.m[r0];
-    let b = p.m[r0 + 1u];
-    let d = p.m[r0 + 3u];
     let nx = px * (2.0 / w) - 1.0;
     let ny = 1.0 - py * (2.0 / h);
     let a00 = a.x - nx * d.x;
@@ -203,10 +204,6 @@ fn pixel_ray(r0: u32, px: f32, py: f32) -> Ray {  // io/camera.pixel_ray of the 
                vec3<f32>((c0 * a11 - a01 * c1) * r, (a00 * c1 - c0 * a10) * r, -1.0));
 }
 
-fn xform(r0: u32, v: vec3<f32>) -> vec3<f32> {
-    let q = vec4<f32>(v, 1.0);
-    return vec3<f32>(dot(p.m[r0], q), dot(p.m[r0 + 1u], q), dot(p.m[r0 + 2u], q));
-}
 
 struct Pos { x: f32, y: f32, ze: f32, ize: f32, ok: bool, }
 
@@ -214,7 +211,7 @@ fn expected_depth(px: f32, py: f32, ok: bool, pv: vec3<f32>, nv: vec3<f32>) -> P
     let inside = ok && px >= 0.0 && py >= 0.0 && px < f32(p.width) && py < f32(p.height);
     let qx = select(0.5, px, inside);
     let qy = select(0.5, py, inside);
-    let ray = pixel_ray(12u, qx, qy);
+    let ray = pixel_ray(p.pp0, p.pp1, p.pp3, qx, qy);
     let den = dot(nv, ray.e);
     let z0 = -pv.z;
     var use_t = abs(den) > 1e-4;
@@ -385,9 +382,10 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
     let pcy = f32(y) + 0.5;
     var mv = vec2<f32>(0.0);
     if (p.has_motion != 0u) { mv = vec2<f32>(motion[2u * i], motion[2u * i + 1u]); }
-    let ray = pixel_ray(0u, pcx, pcy);
-    let pv = xform(4u, ray.o + d * ray.e);
-    let nv = vec3<f32>(dot(p.m[16].xyz, nw), dot(p.m[17].xyz, nw), dot(p.m[18].xyz, nw));
+    let ray = pixel_ray(p.cp0, p.cp1, p.cp3, pcx, pcy);
+    let q = vec4<f32>(ray.o + d * ray.e, 1.0);
+    let pv = vec3<f32>(dot(p.vv0, q), dot(p.vv1, q), dot(p.vv2, q));  // in the previous view
+    let nv = vec3<f32>(dot(p.nv0.xyz, nw), dot(p.nv1.xyz, nw), dot(p.nv2.xyz, nw));
     let sp = expected_depth(pcx + mv.x, pcy + mv.y, true, pv, nv);
     // hit (parallax) reprojection: the camera ray extended by the ray length (a virtual point
     // behind the reflector), as the homogeneous point (o + d e t, 1) / t, t = 1 + rl / ld >= 1, so
@@ -397,9 +395,9 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
     var good = rc < p.hit_rough && rl > 0.0 && rl <= 3.4028234e38 && ld > 1e-12;
     let it = select(1.0, ld / (ld + rl), good);  // 1 / t
     let hv = vec4<f32>(ray.o * it + d * ray.e, it);
-    let cx = dot(p.m[8], hv);
-    let cy = dot(p.m[9], hv);
-    let cw = dot(p.m[11], hv);
+    let cx = dot(p.vc0, hv);
+    let cy = dot(p.vc1, hv);
+    let cw = dot(p.vc3, hv);
     good = good && cw > 1e-12 * it;  // behind the previous camera: no position
     let icw = 1.0 / select(1.0, cw, good);
     let hp = expected_depth((cx * icw + 1.0) * 0.5 * f32(p.width), (1.0 - cy * icw) * 0.5 * f32(p.height), good,

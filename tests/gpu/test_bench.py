@@ -7,8 +7,8 @@ from tools import bench_gpu
 def test_bench_gpu_small(gpu, capsys):
     r = bench_gpu.bench_size(gpu, 64, 48, 1)
     g = r["gpu"]
-    assert set(g["pass_ms"]) >= {"classify", "depth_pyramid", "blue_noise", "intersect", "spatial", "blur",
-                                 "composite"}
+    assert set(g["pass_ms"]) >= {"classify", "depth_pyramid", "blue_noise", "intersect", "spatial", "temporal",
+                                 "blur", "composite"}
     if gpu.timestamps:
         assert all(v is not None and v >= 0 and math.isfinite(v) for v in g["pass_ms"].values())
     assert g["frame_wall_ms"] > 0 and g["upload_bytes"] > 40 * 64 * 48 and g["readback_bytes"] > 0

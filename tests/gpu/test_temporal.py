@@ -5,8 +5,8 @@ off-screen motion, radiance near the float32 maximum, denormal depth); the histo
 across frames (GpuTemporalHistory) and its conversion to and from the CPU's TemporalHistory.
 
 Tolerances: float16's. The CPU reprojects and sums its 3x3 boxes in float64, the shader in float32
-(module doc of temporal.wgsl), so the radiance agrees to relative 1e-4 (measured at most 1.2e-5 on
-these frames), the float16 variance and noise to one float16 step or 1e-5 (against the variance
+(module doc of temporal.wgsl), so the radiance agrees to relative 1e-4 (measured at most 1.1e-5 on
+these frames, 1.3e-5 on the hard inputs), the float16 variance and noise to one float16 step or 1e-5 (against the variance
 threshold 2e-3; measured: one step but at 3 pixels of the static third frame, noise 3 steps,
 1.9e-6, where it squares a difference of nearly equal values, and at 3 pixels of the hard inputs'
 second frame, variance 10 steps, 1.6e-6, a difference of two luminances near 1e38),

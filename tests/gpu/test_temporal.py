@@ -6,12 +6,12 @@ across frames (GpuTemporalHistory) and its conversion to and from the CPU's Temp
 
 Tolerances: float16's. The CPU reprojects and sums its 3x3 boxes in float64, the shader in float32
 (module doc of temporal.wgsl), so the radiance agrees to relative 1e-4 (measured at most 1.1e-5 on
-these frames, 1.3e-5 on the hard inputs), the float16 variance and noise to one float16 step or 1e-5 (against the variance
-threshold 2e-3; measured: one step but at 3 pixels of the static third frame, noise 3 steps,
-1.9e-6, where it squares a difference of nearly equal values, and at 3 pixels of the hard inputs'
-second frame, variance 10 steps, 1.6e-6, a difference of two luminances near 1e38),
-the sample counts to 1/64 of a sample (measured: equal) and every reprojection decision equally
-(measured: equal counts and per pixel)."""
+these frames, 1.5e-5 with the GPU's own history carried, 1.3e-5 on the hard inputs), the float16
+variance and noise to one float16 step or 1e-5 (against the variance threshold 2e-3; measured: one
+step but at 3 pixels of the static third frame, noise 3 steps, 1.9e-6, where it squares a
+difference of nearly equal values, and at 3 pixels of the hard inputs' second frame, variance 10
+steps, 1.6e-6, a difference of two luminances near 1e38), the sample counts to 1/64 of a sample
+(measured: equal per pixel) and the reprojection decisions' counters exactly."""
 import dataclasses
 
 import numpy as np
@@ -288,3 +288,29 @@ def test_classify_reads_the_variance_on_the_gpu(gpu):
     b = gpu_classify.classify_tiles(f, cfg, gv, ctx=gpu)
     same_classification(a, b)
     assert b.variance_rays > 100
+
+
+def test_camera_cut_in_the_chain(gpu):
+    """run_frame drops the GPU history at a camera cut as it drops the CPU's: the temporal stage
+    starts a new history (variance 1 at every denoised pixel) and the layers match backend=cpu."""
+    from core.pipeline import SequenceState, run_frame
+    from tests.gpu.test_chain import sequence
+    w, h = 96, 64
+    frames = sequence(w, h, 2)
+    turned = look_at_camera((6.0, 3.0, 2.0), (-4.0, 8.0, 0.5), width=w, height=h, fov_x_deg=55.0,
+                            clip_start=0.1, clip_end=100.0)
+    frames.append(A.render(A.demo_scene(), turned, frame_number=3))
+    cpu = SSSRConfig(**GPU_TRACE, backend="cpu")
+    sc, sg = SequenceState(), SequenceState()
+    for f in frames:
+        a, b = run_frame(f, cpu, sc), run_frame(f, GPU, sg)
+        sc, sg = a.state, b.state
+    assert b.report["camera_cut"] and b.report["camera_cut"] == a.report["camera_cut"]
+    assert b.report["stages"]["temporal"]["reason"].startswith("history started (camera cut")
+    cls = b.classification
+    fresh = cls.needs_denoiser & ~cls.mirror
+    assert fresh.sum() > 500 and np.all(b.layers["Variance"][fresh] == 1.0)
+    assert sg.history.frame_number == 3 and isinstance(sg.history, gpu_temporal.GpuTemporalHistory)
+    for k in ("Reflection", "Composite", "Variance"):
+        err = np.abs(a.layers[k] - b.layers[k]) / (1.0 + np.abs(a.layers[k]))
+        assert np.isfinite(b.layers[k]).all() and np.mean(err <= 2e-3) >= 0.995, k

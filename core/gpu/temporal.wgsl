@@ -318,8 +318,7 @@ fn box3(x: u32, y: u32) -> Box {
     return Box(m, sqrt(dev * inv_c), sc);
 }
 
-fn nu_start(x: u32, y: u32) -> f32 {  // _nu_start: relative variance of the 3x3 luminance
-    let b = box3(x, y);
+fn nu_start(b: Box) -> f32 {  // _nu_start: relative variance of the 3x3 luminance
     let r = lum(b.dev) / hi(lum(b.mean), p.lum_floor * b.scale);
     return lo(r * r, NOISE_MAX);
 }
@@ -370,10 +369,12 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
         return;
     }
     count(0u);
+    // the 3x3 box, once: a fresh start's noise (_nu_start) and the clip boxes of the tail read it
+    let b = box3(x, y);
     let fresh = dbits | (F16_ONE << 16u);
     if (p.has_hist == 0u) {
         count(3u);
-        store(i, cur, nr, fresh, f16_code(nu_start(x, y)) | one);
+        store(i, cur, nr, fresh, f16_code(nu_start(b)) | one);
         return;
     }
     // steps 1 and 2: both history positions and the depths they should find (_reproject_lanes)
@@ -418,7 +419,7 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
         let sx = pcx + mv.x;
         let sy = pcy + mv.y;
         if (!(sx >= 0.0 && sy >= 0.0 && sx < f32(p.width) && sy < f32(p.height))) { count(4u); }
-        store(i, cur, nr, fresh, f16_code(nu_start(x, y)) | one);
+        store(i, cur, nr, fresh, f16_code(nu_start(b)) | one);
         return;
     }
     var src = sf;
@@ -432,7 +433,6 @@ fn temporal(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgroup
     let k_nu = min(max(src.nu, 0.0), NOISE_MAX);
     let cap = min(p.max_samples, max(8.0, p.max_samples * (1.0 - exp_neg(100.0 * alpha[i]))));
     // steps 4-7 (_tail_lanes), in units of the box's scale
-    let b = box3(x, y);
     let sc = b.scale;
     let kk = src.rad * sc;
     let fc = cur * sc;

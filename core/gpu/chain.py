@@ -111,9 +111,9 @@ class GpuPasses:
         per = self.by_stage[f"{kind}_bytes_by_stage"]
         per[stage] = per.get(stage, 0) + int(nbytes)
 
-    def _upload(self, name, array, stage="frame", dtype=np.float32):
+    def _upload(self, name, array, stage="frame"):
         t0 = time.perf_counter()
-        a = np.ascontiguousarray(array, dtype)
+        a = np.ascontiguousarray(array, np.float32)
         self.bufs[name] = upload(self.ctx, a, name)
         self._count("upload", stage, a.nbytes, t0)
         return self.bufs[name]
@@ -129,7 +129,8 @@ class GpuPasses:
 
     def _history(self, history, stage):
         """history on the GPU: a CPU TemporalHistory (another backend ran last frame) goes up once
-        a frame, counted under the first stage that needs it."""
+        (the spatial guide and the temporal resolve share the copy), counted under the first stage
+        that needs it."""
         if history is None or isinstance(history, gtemporal.GpuTemporalHistory):
             return history
         if self.hist_up is None or self.hist_up[0] is not history:

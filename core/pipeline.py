@@ -112,24 +112,18 @@ class _CpuPasses:
         return {"name": "cpu", "reason": self.reason}
 
 
-def select_passes(cfg: SSSRConfig, frame: Optional[Frame] = None):
-    """The passes of cfg.backend: the Numba ones, or the GPU's (core/gpu/device.py select_backend).
-    A frame with a captured world map, or settings the GPU intersect lacks (gpu/chain.py GPU_TRACE),
-    runs on Numba, and the report says why."""
+def select_passes(cfg: SSSRConfig):
+    """The passes of cfg.backend: the Numba ones, or the GPU's (core/gpu/device.py select_backend)."""
     from .gpu.device import select_backend
     choice = select_backend(cfg.backend, cfg.gpu_allow_cpu_adapter)
-    if choice.name == "gpu" and frame is not None and frame.environment_map is not None:
-        return _CpuPasses("the frame's world is a captured map, which the GPU passes do not read yet "
-                          "(docs/gpu.md): Numba runs it")
     if choice.name == "gpu":
-        from .gpu.chain import GpuPasses, unported_trace
-        why = unported_trace(cfg)
-        return _CpuPasses(why) if why else GpuPasses(choice)
+        from .gpu.chain import GpuPasses
+        return GpuPasses(choice)
     return _CpuPasses(choice.reason)
 
 
 def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceState()) -> FrameResult:
-    passes = select_passes(cfg, frame)
+    passes = select_passes(cfg)
     t_start = time.perf_counter()
     timer = _Timer()
     h, w = frame.depth.shape

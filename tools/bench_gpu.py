@@ -19,7 +19,6 @@ import time
 import numpy as np
 
 from core.config import SSSRConfig
-from core.gpu.chain import GPU_TRACE
 
 TARGET_MS = {(1920, 1080): 2.0, (3840, 2160): 8.0}
 
@@ -110,11 +109,11 @@ def bench_size(ctx, w, h, repeats, gpu_only: bool = False) -> dict:
     the blur's luminance stop are off), for machines where Numba does not run."""
     from core.pipeline import SequenceState
     frames = _frames(w, h)
-    gcfg = SSSRConfig(**GPU_TRACE, backend="gpu", gpu_allow_cpu_adapter=True)
+    gcfg = SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True)
     if gpu_only:
         passes = _gpu_passes(ctx, frames[2], gcfg, SequenceState(), repeats)
         return {"size": [w, h], "gpu": passes, "rays": passes["rays"], "gpu_only": True}
-    cpu_ms, cpu_rep, _ = _chain(frames, SSSRConfig(**GPU_TRACE, backend="cpu"), repeats)
+    cpu_ms, cpu_rep, _ = _chain(frames, SSSRConfig(backend="cpu"), repeats)
     gpu_ms, gpu_rep, state = _chain(frames, gcfg, repeats)
     passes = _gpu_passes(ctx, frames[2], gcfg, state, repeats)
     return {"size": [w, h], "cpu_chain_ms": cpu_ms, "cpu_stages_ms": {k: v["ms"] for k, v in cpu_rep["stages"].items()},

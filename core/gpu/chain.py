@@ -57,28 +57,11 @@ def half_readback_allowed(frame, cfg: SSSRConfig) -> bool:
     return cfg.radiance_clamp <= F16_MAX
 
 
-# The trace settings the GPU intersect implements (intersect.wgsl): the mirror rays' silhouette walk
-# and sub-pixel refinement with bilinear fetch are the CPU pass's alone so far.
-GPU_TRACE = {"silhouette_steps": 0, "hit_refinement": False}
-
-
-def unported_trace(cfg: SSSRConfig) -> str | None:
-    """Why the GPU cannot trace with cfg (the settings it lacks), or None."""
-    off = [f"{k}={getattr(cfg, k)}" for k, v in GPU_TRACE.items() if getattr(cfg, k) != v]
-    if not off:
-        return None
-    want = " and ".join(f"{k}={str(v).lower()}" for k, v in GPU_TRACE.items())
-    return (f"the GPU intersect has no silhouette walk or hit refinement yet ({', '.join(off)}; set {want} to "
-            "trace on the GPU): Numba runs the frame")
-
-
 def backend_line(cfg: SSSRConfig) -> str:
     """One line: which backend cfg runs, why, and which stages run where."""
     choice = select_backend(cfg.backend, cfg.gpu_allow_cpu_adapter)
     if choice.name != "gpu":
         return choice.reason
-    if unported_trace(cfg):
-        return f"{choice.reason}; but {unported_trace(cfg)}"
     return (f"{choice.reason}; on the GPU: {', '.join(GPU_STAGES)} (blue noise inside intersect); "
             f"on the CPU (not yet ported): {', '.join(CPU_STAGES)}")
 
@@ -155,9 +138,14 @@ class GpuPasses:
             self.ctx, classification, frame.height, frame.width)
         rec = Recorder(self.ctx, self.timing)
         n = classification.ray_count
+        t0 = time.perf_counter()
+        genv, env_bytes = gintersect.environment_on_device(self.ctx, frame)  # a captured map: once per map
+        if env_bytes:
+            self.transfer["upload_ms"] += (time.perf_counter() - t0) * 1e3
+            self.transfer["upload_bytes"] += env_bytes
         # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
-                                              int(frame_index) + int(cfg.seed), ray_capacity=n)
+                                              int(frame_index) + int(cfg.seed), ray_capacity=n, genv=genv)
         halves = gintersect.encode_halves(rec, self.gt) if half_readback_allowed(frame, cfg) else None
         self._submit(rec)
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._read, halves=halves)
@@ -210,9 +198,12 @@ class GpuPasses:
         else:
             t_buf = self._upload("traced", traced)
         has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
+        env_buf = None
+        if np.asarray(environment).size > 3:  # a captured map's rough fill (environment.rough_fill): 12 B/px
+            env_buf = self._upload("rough fill", environment)
         rec = Recorder(self.ctx, self.timing)
         refl_buf, comp_buf = gcomposite.encode_composite(rec, h, w, bufs, gc.flags, t_buf, environment, has_comp,
-                                                         frame.glossy_indirect is not None)
+                                                         frame.glossy_indirect is not None, env_buf=env_buf)
         self._submit(rec)
         if comp_buf is None:
             from ..passes.composite import composite

@@ -11,23 +11,29 @@ from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read, 
 
 
 def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, traced_buf, environment,
-                     has_comp: bool, has_gind: bool):
+                     has_comp: bool, has_gind: bool, env_buf=None):
     """Record the composite (stage "composite"). bufs: the frame's "depth", "normal", "radiance",
     "glossy_color", "glossy_indirect" buffers (stand-ins where absent); traced_buf None: no trace.
+    environment: the rough pixels' world light (environment.rough_fill): one colour ((3,) or
+    (1, 1, 3)), or (H, W, 3) per pixel (a captured map), then uploaded unless env_buf holds it.
     Returns (Reflection buffer, Composite buffer or None), (H, W, 3) float32 each."""
     ctx = rec.ctx
     dummy = zeros(ctx, 16, "absent")
     refl = zeros(ctx, 12 * h * w, "reflection")
     comp = zeros(ctx, 12 * h * w, "composite") if has_comp else zeros(ctx, 16, "no composite")
-    env = np.asarray(environment, np.float32).reshape(3)
-    par = (Params().vec4(env).u32(w).u32(h).u32(traced_buf is not None).u32(has_gind).u32(has_comp)
-           .f32(SKY_DEPTH_TEST).buffer(ctx, "composite"))
+    env = np.asarray(environment, np.float32)
+    per_pixel = env.size > 3
+    if per_pixel and env_buf is None:
+        env_buf = upload(ctx, np.ascontiguousarray(env.reshape(h, w, 3)), "rough fill")
+    colour = np.zeros(3, np.float32) if per_pixel else env.reshape(3)
+    par = (Params().vec4(colour).u32(w).u32(h).u32(traced_buf is not None).u32(has_gind).u32(has_comp)
+           .f32(SKY_DEPTH_TEST).u32(per_pixel).buffer(ctx, "composite"))
     pipe = pipeline(ctx, "composite.wgsl", "composite")
     with rec.stage("composite") as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind_group(ctx, pipe, [par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"],
                                               bufs.get("glossy_color") or dummy, bufs.get("glossy_indirect") or dummy,
-                                              traced_buf or dummy, refl, comp]))
+                                              traced_buf or dummy, refl, comp, env_buf if per_pixel else dummy]))
         dispatch_1d(p, h * w)
     return refl, (comp if has_comp else None)
 

@@ -1,6 +1,7 @@
 // Reflection and Composite (core/passes/composite.py _composite_kernel):
 //   glossy pixels:                 Reflection = the denoised trace
-//   reflective, rougher pixels:    Reflection = Glossy Indirect + environment
+//   reflective, rougher pixels:    Reflection = Glossy Indirect + environment (the world colour,
+//                                  or per pixel a captured map's environment.rough_fill)
 //   sky, no usable normal:         Reflection = 0, Composite = Combined
 //   Composite = Combined + Glossy Color x (Reflection - Glossy Indirect), at least 0.
 // The CPU kernel sums in float64 and saturates at the float32 maximum; here every sum and product
@@ -8,13 +9,14 @@
 // Inf arises), so the result stays finite for inputs up to the float32 maximum.
 
 struct Params {
-    env: vec4<f32>,       // world light (rgb)
+    env: vec4<f32>,       // world light (rgb), where env_per_pixel is 0
     width: u32,
     height: u32,
     has_traced: u32,
     has_gind: u32,
     has_comp: u32,        // Glossy Color and Glossy Indirect present: write the Composite
     sky_depth_test: f32,
+    env_per_pixel: u32,   // env_px holds the rough pixels' world light (H, W, 3)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -27,6 +29,7 @@ struct Params {
 @group(0) @binding(7) var<storage, read> traced: array<f32>;     // the denoised trace (H, W, 3)
 @group(0) @binding(8) var<storage, read_write> refl_out: array<f32>;
 @group(0) @binding(9) var<storage, read_write> comp_out: array<f32>;
+@group(0) @binding(10) var<storage, read> env_px: array<f32>;     // (H, W, 3) or 1 value
 
 const F32_MAX: f32 = 0x1.fffffep+127f;
 const GLOSSY: u32 = 1u;
@@ -53,7 +56,9 @@ fn composite(@builtin(global_invocation_id) id: vec3<u32>, @builtin(num_workgrou
         if (g) {
             if (p.has_traced != 0u) { r = traced[3u * i + c]; }
         } else if (refl_px) {
-            r = sat_add(gi, p.env[c]);
+            var e = p.env[c];
+            if (p.env_per_pixel != 0u) { e = env_px[3u * i + c]; }
+            r = sat_add(gi, e);
         }
         refl_out[3u * i + c] = r;
         if (p.has_comp != 0u) {

@@ -1,6 +1,12 @@
 """Blue noise and Intersect on the GPU (blue_noise.wgsl, intersect.wgsl): the per-frame disk table,
 then one invocation per ray of the classification's list (indirect dispatch), writing
-core/buffers.py's TraceResult buffers, left on the GPU for the denoiser and the composite."""
+core/buffers.py's TraceResult buffers, left on the GPU for the denoiser and the composite.
+
+A frame's captured world map (frame.environment_map) is read through its prefiltered levels
+(core/passes/environment.py prefiltered: the CPU's memory and disk cache), uploaded once per map
+and kept on the device keyed by the map's content hash (frame.environment_key, else
+environment.content_hash), as the CPU keeps its levels; a flat world is one colour in the
+parameter block."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -11,6 +17,7 @@ from ..buffers import TraceResult
 from ..config import MIRROR_ALPHA, SSSRConfig
 from ..passes.blue_noise import blue_noise_tile, frame_shift
 from ..passes.depth_pyramid import MAX_TRAVERSAL_MIP
+from ..passes import environment
 from ..passes.intersect import _footprint, _matrices
 from . import classify as gclassify
 from .depth_pyramid import GpuPyramid
@@ -18,6 +25,8 @@ from .device import GpuContext
 from .runtime import Params, Recorder, bind_group, pack_half, pipeline, read_many, upload, zeros
 
 MAX_LEVELS = 16  # mip offsets the intersect's parameter block holds (frames up to 32768 wide)
+MAX_ENV_LEVELS = 8  # prefiltered levels of a captured map the parameter block holds (environment.LEVELS: 6)
+ENV_ON_DEVICE = 2   # captured maps kept on the device (a sequence has one; a switch keeps the last)
 
 
 @dataclass
@@ -27,6 +36,7 @@ class GpuTrace:
     conf: object    # (H, W) float32
     hit: object     # (H, W, 2) float32 (col, row) where conf > 0
     ray: object     # (N, 4) float32 raw traversal end px, py, zm and the iteration count
+    stats: object   # (4,) u32: [0] marches resumed after the silhouette walk
     height: int
     width: int
 
@@ -46,7 +56,43 @@ def encode_blue_noise(rec: Recorder, frame_index: int):
     return disk
 
 
-def _params(ctx, frame, gp: GpuPyramid, cfg: SSSRConfig, flag_words: int):
+class GpuEnvironment:
+    """A captured map's prefiltered levels on the device (environment.pack's layout): the texels as
+    one float32 storage buffer, the level table and pole values for the parameter block."""
+
+    def __init__(self, ctx, env: environment.EnvironmentMap):
+        if env.offs.shape[0] > MAX_ENV_LEVELS:
+            raise ValueError(f"{env.offs.shape[0]} environment levels; the GPU intersect holds {MAX_ENV_LEVELS}")
+        self.buffer = upload(ctx, np.ascontiguousarray(env.data, np.float32), "environment levels")
+        self.nbytes = int(env.data.nbytes)
+        self.levels = int(env.offs.shape[0])
+        self.table = np.zeros((MAX_ENV_LEVELS, 4), np.uint32)
+        self.table[:self.levels, 0] = env.offs
+        self.table[:self.levels, 1] = env.widths
+        self.table[:self.levels, 2] = env.heights
+        self.poles = np.zeros((2 * MAX_ENV_LEVELS, 4), np.float32)
+        self.poles[:2 * self.levels, :3] = np.asarray(env.poles, np.float32).reshape(-1, 3)
+
+
+def environment_on_device(ctx: GpuContext, frame) -> tuple[GpuEnvironment | None, int]:
+    """(the frame's captured map on the device or None for a flat world, bytes uploaded now): the
+    levels go up the first time a map is seen (by content hash) and stay for the next frames."""
+    if getattr(frame, "environment_map", None) is None:
+        return None, 0
+    key = frame.environment_key or environment.content_hash(frame.environment_map)
+    cache = ctx.pipelines.setdefault("intersect.environment", {})
+    if key in cache:
+        cache[key] = cache.pop(key)  # most recently used last
+        return cache[key], 0
+    levels, _ = environment.prefiltered(frame.environment_map, key)
+    genv = GpuEnvironment(ctx, environment.pack(levels))
+    cache[key] = genv
+    while len(cache) > ENV_ON_DEVICE:
+        cache.pop(next(iter(cache)))
+    return genv, genv.nbytes
+
+
+def _params(ctx, frame, gp: GpuPyramid, cfg: SSSRConfig, flag_words: int, genv: GpuEnvironment | None):
     cam = frame.camera
     proj, n_to_view, c2w = _matrices(cam)
     if gp.levels > MAX_LEVELS:
@@ -56,30 +102,40 @@ def _params(ctx, frame, gp: GpuPyramid, cfg: SSSRConfig, flag_words: int):
     env = frame.environment_light(cfg.environment_intensity, cfg.radiance_clamp)
     max_mip = min(MAX_TRAVERSAL_MIP, gp.levels - 1)
     fp0, fp1 = _footprint(cam, bool(gp.orthographic))
+    table = np.zeros((MAX_ENV_LEVELS, 4), np.uint32) if genv is None else genv.table
+    poles = np.zeros((2 * MAX_ENV_LEVELS, 4), np.float32) if genv is None else genv.poles
     return (Params().vec4(*proj).vec4(*n_to_view).vec4(*c2w).vec4(env).uvec4(*offs.reshape(4, 4))
+            .uvec4(*table).vec4(*poles)
             .f32(frame.width).f32(frame.height).f32(cam.clip_end).f32(cfg.depth_thickness).f32(MIRROR_ALPHA)
             .f32(gp.sky_test_zm).u32(gp.row_stride).u32(gp.levels).u32(gp.orthographic)
             .u32(cfg.most_detailed_mip).u32(max_mip).u32(cfg.max_traversal_iterations).u32(flag_words)
             .f32(cfg.screen_edge_fade).f32(fp0).f32(fp1)
+            .u32(cfg.silhouette_steps).u32(cfg.hit_refinement).u32(0 if genv is None else genv.levels)
+            .f32(cfg.environment_intensity).f32(cfg.radiance_clamp).f32(cfg.environment_ray_prefilter)
+            .u32(cfg.environment_mirror_fallback)
             .buffer(ctx, "intersect"))
 
 
 def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClassification, normal_buf, radiance_buf,
-                     cfg: SSSRConfig, frame_index: int, ray_capacity: int | None = None) -> GpuTrace:
-    """Record blue noise and Intersect (stage "intersect") for the rays of gc (indirect dispatch)."""
+                     cfg: SSSRConfig, frame_index: int, ray_capacity: int | None = None,
+                     genv: GpuEnvironment | None = None) -> GpuTrace:
+    """Record blue noise and Intersect (stage "intersect") for the rays of gc (indirect dispatch);
+    genv: the frame's captured map on the device (environment_on_device), None for a flat world."""
     ctx = rec.ctx
     h, w = frame.height, frame.width
     disk = encode_blue_noise(rec, int(frame_index))
     n_cap = h * w if ray_capacity is None else int(ray_capacity)
     out = GpuTrace(zeros(ctx, 12 * h * w, "trace radiance"), zeros(ctx, 4 * h * w, "ray length"),
                    zeros(ctx, 4 * h * w, "confidence"), zeros(ctx, 8 * h * w, "hit pixel"),
-                   zeros(ctx, 16 * max(n_cap, 1), "ray ends"), h, w)
-    par = _params(ctx, frame, gp, cfg, gc.flag_words)
+                   zeros(ctx, 16 * max(n_cap, 1), "ray ends"), zeros(ctx, 16, "trace stats"), h, w)
+    par = _params(ctx, frame, gp, cfg, gc.flag_words, genv)
+    env_buf = zeros(ctx, 16, "no environment map") if genv is None else genv.buffer
     pipe = pipeline(ctx, "intersect.wgsl", "intersect")
     with rec.stage("intersect") as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind_group(ctx, pipe, [par, gp.buffer, gc.rays, gc.counters, normal_buf, gc.alpha, radiance_buf,
-                                              gc.flags, disk, out.rad, out.length, out.conf, out.hit, out.ray]))
+                                              gc.flags, disk, out.rad, out.length, out.conf, out.hit, out.ray,
+                                              env_buf, out.stats]))
         p.dispatch_workgroups_indirect(gc.args, 0)
     return out
 
@@ -105,8 +161,9 @@ def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict
         items = [(halves[k][0], np.float16, full[k][2]) for k in names] + [(halves[k][1], np.uint32, (1,)) for k in names]
     else:
         items = [full[k] for k in names]
-    got = read_(items + [(gt.hit, np.float32, (h, w, 2)), (gt.ray, np.float32, (n_rays, 4))])
-    hit, ray = got[-2:]
+    got = read_(items + [(gt.hit, np.float32, (h, w, 2)), (gt.ray, np.float32, (n_rays, 4)),
+                         (gt.stats, np.uint32, (4,))])
+    hit, ray, counts = got[-3:]
     vals = dict(zip(names, got[:3]))
     used_half = bool(halves)
     if halves:
@@ -118,7 +175,8 @@ def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict
     hit[~(conf > 0)] = np.nan
     iters = ray[:, 3].astype(np.int32)
     stats = {"rays": int(n_rays), "mean_iterations": float(iters.mean()) if n_rays else 0.0,
-             "confident_hits": int(np.count_nonzero(conf > 0)), "readback": "float16" if used_half else "float32"}
+             "confident_hits": int(np.count_nonzero(conf > 0)), "resumed_behind_silhouettes": int(counts[0]),
+             "readback": "float16" if used_half else "float32"}
     return TraceResult(radiance=rad, ray_length=length, confidence=conf, hit_pixel=hit, iterations=iters, stats=stats,
                        ray_hit=np.ascontiguousarray(ray[:, :3]))
 
@@ -162,6 +220,8 @@ def intersect(frame, pyramid, classification, cfg: SSSRConfig, frame_index: int 
     n_buf = upload(ctx, np.ascontiguousarray(frame.normal, np.float32), "normal")
     r_buf = upload(ctx, np.ascontiguousarray(frame.radiance, np.float32), "radiance")
     n = classification.ray_count
-    gt = encode_intersect(rec, frame, gp, gc, n_buf, r_buf, cfg, int(frame_index) + int(cfg.seed), ray_capacity=n)
+    genv, _ = environment_on_device(ctx, frame)
+    gt = encode_intersect(rec, frame, gp, gc, n_buf, r_buf, cfg, int(frame_index) + int(cfg.seed), ray_capacity=n,
+                          genv=genv)
     rec.submit()
     return to_cpu(ctx, gt, n)

@@ -1,17 +1,21 @@
 // Intersect (SDK ffx_sssr_intersect.h, ffx_sssr_common.h), one invocation per ray of the ray list,
-// mirroring core/passes/intersect.py's three kernels in one pass as FFX has it:
+// mirroring core/passes/intersect.py's kernels in one pass as FFX has it:
 // - set-up (_ray_setup_kernel): origin (pixel centre, march depth of the start mip), GGX VNDF
 //   reflection (core/passes/vndf.py sample_reflection_disk, FFX tangent frame) folded above the
 //   horizon (_above_horizon), the end point kept in front of the camera (half the origin's clip w),
-//   screen-space direction (px, py, zm), environment light (constant world colour);
+//   screen-space direction (px, py, zm), environment light along the ray (core/passes/environment.py
+//   ray_sample: the world colour, or the prefiltered captured map with its seam and pole rules);
 // - Hi-Z traversal (tests/reference/hiz.py, the one-ray form of the CPU lanes): FFX's march over
 //   the stacked pyramid, the march stopping as soon as it leaves the screen;
+// - the silhouette walk of mirror rays (_pass_behind / _pass_behind_kernel): a ray that stopped
+//   behind a texel by more than the thickness walks on through mip-0 texels and, where it comes out
+//   in front, the march resumes (SILHOUETTE_ROUNDS times at most), inline in the ray's invocation;
 // - validation (_validate_kernel): self-hit (within 2 pixels, on the origin's plane), sky texel on
 //   mip 1, back face, thickness along the hit texel's normal from its tangent plane, the
-//   screen-edge fade of cfg.screen_edge_fade; not the mirror rays' silhouette walk and hit
-//   refinement (chain.py GPU_TRACE: such settings run on Numba); radiance
-//   lerp(environment, hit texel, confidence), ray length with the depth clamped to the clip end,
-//   and the quad copies.
+//   screen-edge fade of cfg.screen_edge_fade; for mirror rays with hit_refinement the sub-pixel hit
+//   (_refine_hit) and the depth-aware bilinear radiance there (_bilinear_radiance, _hit_colour);
+//   radiance lerp(environment, hit, confidence), ray length with the depth clamped to the clip
+//   end, and the quad copies.
 // Screen space is (px, py, zm): continuous pixel coordinates, row 0 at the top, zm = 1/d
 // (perspective) or -d (orthographic). Arithmetic is float32 (the CPU pass: float64), so a ray can
 // end a texel away where it grazes a cell boundary; tests/gpu/test_intersect.py bounds that.
@@ -22,6 +26,8 @@ struct Params {
     c2w: array<vec4<f32>, 3>,       // camera -> world rotation, rows
     env: vec4<f32>,                 // world light (rgb) for misses
     mip_offsets: array<vec4<u32>, 4>,  // start of mip m in pyr: [m / 4][m % 4]
+    env_level: array<vec4<u32>, 8>,  // captured map level k: (start in env_tex, width, height, 0)
+    env_pole: array<vec4<f32>, 16>,  // level k's top (+Z) pole value at [2k], bottom (-Z) at [2k + 1]
     width: f32,
     height: f32,
     clip_end: f32,
@@ -38,6 +44,13 @@ struct Params {
     edge_fade: f32,      // screen_edge_fade: FFX's vignette border, share of the height (0 = none)
     fp0: f32,            // world width of a pixel at view depth d: fp0 + fp1 d (intersect.py _footprint)
     fp1: f32,
+    behind_steps: u32,   // silhouette_steps (0: no walk)
+    refine: u32,         // hit_refinement
+    env_levels: u32,     // levels of the captured map; 0: the world colour (env)
+    env_scale: f32,      // environment_intensity
+    env_clamp: f32,      // radiance_clamp
+    env_ray_prefilter: f32,  // environment_ray_prefilter
+    env_mirror: u32,     // environment_mirror_fallback
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -54,6 +67,8 @@ struct Params {
 @group(0) @binding(11) var<storage, read_write> out_conf: array<f32>; // (H, W)
 @group(0) @binding(12) var<storage, read_write> out_hit: array<f32>;  // (H, W, 2) (col, row)
 @group(0) @binding(13) var<storage, read_write> out_ray: array<f32>;  // (N, 4) end px, py, zm; iterations
+@group(0) @binding(14) var<storage, read> env_tex: array<f32>;   // the prefiltered levels, RGB texels
+@group(0) @binding(15) var<storage, read_write> out_stats: array<atomic<u32>>;  // [0]: resumed marches
 
 const BIG: f32 = 1e30;
 const SELF_HIT_PX: f32 = 2.0;
@@ -65,6 +80,14 @@ const MIN_SCREEN_DIR: f32 = 1e-3;
 const COPY_H: u32 = 16u;
 const COPY_V: u32 = 32u;
 const COPY_D: u32 = 64u;
+const SAME_SURFACE_COS: f32 = 0.7;  // intersect.py _SAME_SURFACE_COS
+const SILHOUETTE_ROUNDS: u32 = 2u;  // intersect.py SILHOUETTE_ROUNDS
+const F32_MAX: f32 = 0x1.fffffep+127f;
+const PI: f32 = 3.14159265358979;
+// environment.py _ATAN: atan(t) on [0, 1], odd polynomial (7e-9 rad; in float32 a few ulp)
+const ATAN_C = array<f32, 9>(0.9999998711420851, -0.33332523886426335, 0.1998488289610951, -0.14154793771253737,
+                             0.10477494888114912, -0.0719429431010612, 0.03934437200548147, -0.014151713435117693,
+                             0.0023979803622544496);
 
 fn mip_offset(m: u32) -> u32 {
     return p.mip_offsets[m >> 2u][m & 3u];
@@ -78,6 +101,11 @@ fn rot(m: array<vec4<f32>, 3>, v: vec3<f32>) -> vec3<f32> {
 fn unproject(px: f32, py: f32, zm: f32) -> vec3<f32> {
     var d: f32;
     if (p.ortho != 0u) { d = -zm; } else { d = 1.0 / max(zm, 1e-30); }
+    return unproject_depth(px, py, d);
+}
+
+// core/io/camera.py unproject_point: the view point at pixel (px, py) and view depth d
+fn unproject_depth(px: f32, py: f32, d: f32) -> vec3<f32> {
     let nx = px * (2.0 / p.width) - 1.0;
     let ny = 1.0 - py * (2.0 / p.height);
     let z = -d;
@@ -244,6 +272,152 @@ fn normal_at(row: u32, col: u32) -> vec3<f32> {
     return vec3<f32>(normal[i], normal[i + 1u], normal[i + 2u]);
 }
 
+fn radiance_at(row: u32, col: u32) -> vec3<f32> {
+    let i = 3u * (row * u32(p.width) + col);
+    return vec3<f32>(radiance[i], radiance[i + 1u], radiance[i + 2u]);
+}
+
+// ---- the environment (core/passes/environment.py) ------------------------------------------------
+// environment.py _atan2: atan2(y, x) for finite y, x (0 for (0, 0))
+fn atan2_(y: f32, x: f32) -> f32 {
+    let ax = abs(x);
+    let ay = abs(y);
+    let hi = max(ax, ay);
+    if (!(hi > 0.0)) { return 0.0; }
+    let t = min(ax, ay) / hi;
+    let t2 = t * t;
+    let c = ATAN_C;
+    var a = t * (c[0] + t2 * (c[1] + t2 * (c[2] + t2 * (c[3] + t2 * (c[4] + t2 * (c[5] + t2 * (c[6] + t2 * (
+        c[7] + t2 * c[8]))))))));
+    if (ay > ax) { a = 0.5 * PI - a; }
+    if (x < 0.0) { a = PI - a; }
+    return select(a, -a, y < 0.0);
+}
+
+// environment.py direction_to_uv: equirect (u, v) of a world direction; zero or non-finite: the +X
+// horizon (0.5, 0.5)
+fn direction_to_uv(d: vec3<f32>) -> vec2<f32> {
+    let ax = abs(d.x);
+    let ay = abs(d.y);
+    let az = abs(d.z);
+    if (!(max(max(ax, ay), az) < 1e18)) { return vec2<f32>(0.5, 0.5); }  // the squares below stay finite
+    let rxy = sqrt(d.x * d.x + d.y * d.y);
+    if (!(rxy + az > 1e-30)) { return vec2<f32>(0.5, 0.5); }
+    var u = 0.5 - atan2_(d.y, d.x) * (0.5 / PI);
+    u -= floor(u);
+    if (!(u < 1.0)) { u = 0.0; }  // u just below 0 rounds to 1.0 after the floor
+    return vec2<f32>(u, atan2_(rxy, d.z) * (1.0 / PI));
+}
+
+fn env_texel(i: u32) -> vec3<f32> {
+    return vec3<f32>(env_tex[i], env_tex[i + 1u], env_tex[i + 2u]);
+}
+
+// environment.py _bilinear: level k at (u, v), bilinear, wrapped in u (the seam), towards the pole
+// value within half a row of a pole
+fn env_bilinear(k: u32, uv: vec2<f32>) -> vec3<f32> {
+    let lv = p.env_level[k];
+    let w = i32(lv.y);
+    let h = i32(lv.z);
+    let x = uv.x * f32(w) - 0.5;
+    let fx0 = floor(x);
+    let fx = x - fx0;
+    var x0 = i32(fx0);  // in [-1, w - 1] for u in [0, 1)
+    if (x0 < 0) { x0 += w; } else if (x0 >= w) { x0 -= w; }
+    let x1 = select(0, x0 + 1, x0 + 1 < w);
+    let y = uv.y * f32(h) - 0.5;
+    var pole = 0u;
+    var t = 0.0;  // weight of the pole value: 1 at the pole, 0 from the first / last row's centre on
+    var fy = 0.0;
+    var r0 = 0;
+    var r1 = 0;
+    if (y < 0.0) {
+        t = min(1.0, -2.0 * y);
+    } else if (y > f32(h) - 1.0) {
+        r0 = h - 1;
+        r1 = h - 1;
+        pole = 1u;
+        t = min(1.0, 2.0 * (y - (f32(h) - 1.0)));
+    } else {
+        r0 = min(i32(y), h - 1);
+        r1 = min(r0 + 1, h - 1);
+        fy = y - f32(r0);
+    }
+    let a0 = env_texel(lv.x + u32(r0 * w + x0) * 3u);
+    let a1 = env_texel(lv.x + u32(r0 * w + x1) * 3u);
+    let b0 = env_texel(lv.x + u32(r1 * w + x0) * 3u);
+    let b1 = env_texel(lv.x + u32(r1 * w + x1) * 3u);
+    let top = a0 + (a1 - a0) * fx;
+    let val = top + (b0 + (b1 - b0) * fx - top) * fy;
+    return val + (p.env_pole[2u * k + pole].xyz - val) * t;
+}
+
+// environment.py sample: along world direction d for a lobe of perceptual roughness, x the scale,
+// clamped to [0, clamp]. Texels are at most environment.TEXEL_MAX (1e30) and the scale at most
+// 1000, but the product is tested before it is formed all the same.
+fn env_sample(d: vec3<f32>, roughness: f32) -> vec3<f32> {
+    if (p.env_levels == 0u) { return p.env.xyz; }
+    let uv = direction_to_uv(d);
+    let top = p.env_levels - 1u;
+    var t = 0.0;
+    if (roughness * f32(top) > 0.0) { t = min(roughness * f32(top), f32(top)); }  // NaN: 0
+    let k = u32(t);
+    let f = t - f32(k);
+    var c = env_bilinear(k, uv);
+    if (f > 0.0 && k < top) { c = c + (env_bilinear(k + 1u, uv) - c) * f; }
+    let s = p.env_scale;
+    var out = vec3<f32>(0.0);
+    for (var i = 0u; i < 3u; i++) {
+        var v = c[i];
+        if (!(v > 0.0)) { v = 0.0; }  // also NaN
+        if (s > 1.0 && v > F32_MAX / s) { v = p.env_clamp; } else { v = min(v * s, p.env_clamp); }
+        out[i] = v;
+    }
+    return out;
+}
+
+// environment.py mirror_direction: world mirror direction of the view ray through pixel (px, py)
+// about the world normal n
+fn mirror_direction(px: f32, py: f32, n: vec3<f32>) -> vec3<f32> {
+    var vr = vec3<f32>(0.0, 0.0, -1.0);
+    if (p.ortho == 0u) { vr = unproject_depth(px, py, 1.0); }
+    let d = rot(p.c2w, vr);
+    return d - 2.0 * dot(d, n) * n;
+}
+
+// environment.py ray_sample: the environment light a traced ray of GGX alpha falls back to: along
+// the pixel's mirror direction prefiltered by the whole lobe (environment_mirror_fallback), or
+// along the ray's world direction l prefiltered by environment_ray_prefilter x alpha (FFX)
+fn ray_sample(px: f32, py: f32, n: vec3<f32>, l: vec3<f32>, a: f32) -> vec3<f32> {
+    if (p.env_levels == 0u) { return p.env.xyz; }
+    if (p.env_mirror != 0u) { return env_sample(mirror_direction(px, py, n), sqrt(max(a, 0.0))); }
+    return env_sample(l, sqrt(max(a, 0.0) * p.env_ray_prefilter));
+}
+
+// ---- validation ----------------------------------------------------------------------------------
+struct Facet {
+    s0: f32,         // mip-0 march depth
+    c: vec3<f32>,    // the texel centre's view point
+    m: vec3<f32>,    // unit view normal, 0 where the normal is unusable
+}
+
+// intersect.py _texel_facet: mip-0 texel (col, row) as a planar facet
+fn texel_facet(col: u32, row: u32) -> Facet {
+    let s0 = pyr[row * p.stride + col];
+    let m = rot(p.n_to_view, normal_at(row, col));
+    let ml = length(m);
+    var r = 0.0;
+    if (ml > 0.5) { r = 1.0 / ml; }
+    return Facet(s0, unproject(f32(col) + 0.5, f32(row) + 0.5, s0), m * r);
+}
+
+// intersect.py _facet_distance: along m from the facet's plane; the distance to its centre where
+// m = 0
+fn facet_distance(f: Facet, q: vec3<f32>) -> f32 {
+    if (any(f.m != vec3<f32>(0.0))) { return abs(dot(f.m, q - f.c)); }
+    return length(q - f.c);
+}
+
 // intersect.py _on_own_plane: the texel centre S (view) lies on the tangent plane of the origin
 // (view point v, view normal nv) within SELF_PLANE pixel footprints: a self-hit
 fn on_own_plane(v: vec3<f32>, nv: vec3<f32>, S: vec3<f32>) -> bool {
@@ -251,29 +425,152 @@ fn on_own_plane(v: vec3<f32>, nv: vec3<f32>, S: vec3<f32>) -> bool {
     return dist <= SELF_PLANE * (p.fp0 + p.fp1 * max(-S.z, 0.0)) * length(nv);
 }
 
+struct Hit {
+    conf: f32,
+    P: vec3<f32>,    // view point of the march's end
+    f: Facet,        // the hit texel
+}
+
 // FFX_SSSR_ValidateHit with the CPU pass's thickness measure and self-hit guard (intersect.py
 // _validate_kernel: within FFX's 2-pixel guard only a texel on the origin's plane is a self-hit)
-fn confidence(o: vec3<f32>, v: vec3<f32>, nv: vec3<f32>, h: March) -> f32 {
-    if (!h.on) { return 0.0; }
+fn validate(o: vec3<f32>, v: vec3<f32>, nv: vec3<f32>, h: March) -> Hit {
+    var out = Hit(0.0, vec3<f32>(0.0), Facet(0.0, vec3<f32>(0.0), vec3<f32>(0.0)));
+    if (!h.on) { return out; }
     let q = h.end;
     let near = abs(q.x - o.x) < SELF_HIT_PX && abs(q.y - o.y) < SELF_HIT_PX;
     let hix = u32(q.x);
     let hiy = u32(q.y);
     let mip1 = select(0u, 1u, p.levels > 1u);
     let s1 = pyr[mip_offset(mip1) + (hiy >> mip1) * p.stride + (hix >> mip1)];
-    if (!(s1 > p.sky_test)) { return 0.0; }
-    let P = unproject(q.x, q.y, q.z);
-    let nw = normal_at(hiy, hix);
-    if (dot(nw, rot(p.c2w, P - v)) > 0.0) { return 0.0; }  // back face
-    let s0 = pyr[hiy * p.stride + hix];
-    if (!(s0 > p.sky_test)) { return 0.0; }
-    let S = unproject(f32(hix) + 0.5, f32(hiy) + 0.5, s0);
-    if (near && on_own_plane(v, nv, S)) { return 0.0; }
-    let m = rot(p.n_to_view, nw);
-    var dist: f32;
-    if (dot(m, m) > 0.25) { dist = abs(dot(m, P - S)); } else { dist = length(S - P); }
-    let c = 1.0 - smoothstep_(0.0, p.thickness, dist);
-    return vignette(q.x, q.y) * c * c;
+    if (!(s1 > p.sky_test)) { return out; }
+    out.P = unproject(q.x, q.y, q.z);
+    if (dot(normal_at(hiy, hix), rot(p.c2w, out.P - v)) > 0.0) { return out; }  // back face
+    out.f = texel_facet(hix, hiy);
+    if (!(out.f.s0 > p.sky_test)) { return out; }
+    if (near && on_own_plane(v, nv, out.f.c)) { return out; }
+    let c = 1.0 - smoothstep_(0.0, p.thickness, facet_distance(out.f, out.P));
+    out.conf = vignette(q.x, q.y) * c * c;
+    return out;
+}
+
+struct Refined {
+    px: vec2<f32>,   // on screen
+    q: vec3<f32>,    // view point
+}
+
+// intersect.py _refine_hit: the ray from v through the march's end P cut with the hit texel's
+// tangent plane, kept where the cut lies in front of the camera and within one pixel of the end
+// (hx, hy) on screen; else the end
+fn refine_hit(v: vec3<f32>, P: vec3<f32>, f: Facet, hxy: vec2<f32>) -> Refined {
+    let dv = P - v;
+    let den = dot(f.m, dv);
+    if (abs(den) > 1e-12) {
+        let t = dot(f.m, f.c - v) / den;
+        if (t > 0.0 && t < 2.0) {
+            let q = v + t * dv;
+            let cw = dot(p.proj[3].xyz, q) + p.proj[3].w;
+            if (cw > 1e-12) {
+                let qp = project(q);
+                if (abs(qp.x - hxy.x) <= 1.0 && abs(qp.y - hxy.y) <= 1.0 && on_screen(qp)) {
+                    return Refined(qp.xy, q);
+                }
+            }
+        }
+    }
+    return Refined(hxy, P);
+}
+
+// intersect.py _bilinear_radiance: the lit frame at the sub-pixel hit r, bilinear over the four
+// nearest texel centres, a texel's weight kept only where its facet passes within tol of r.q and
+// faces within ~45 degrees of the hit texel's normal hm; the hit texel's radiance where no weight
+// is left
+fn bilinear_radiance(r: Refined, tol: f32, hix: u32, hiy: u32, hm: vec3<f32>) -> vec3<f32> {
+    let g = r.px - vec2<f32>(0.5);
+    let x0 = floor(g.x);
+    let y0 = floor(g.y);
+    let fx = g.x - x0;
+    let fy = g.y - y0;
+    var acc = vec3<f32>(0.0);
+    var ws = 0.0;
+    for (var k = 0; k < 4; k++) {
+        let cx = i32(x0) + (k & 1);
+        let cy = i32(y0) + (k >> 1u);
+        let wb = select(1.0 - fx, fx, (k & 1) != 0) * select(1.0 - fy, fy, (k >> 1u) != 0);
+        if (wb <= 0.0 || cx < 0 || cy < 0 || cx >= i32(p.width) || cy >= i32(p.height)) { continue; }
+        let f = texel_facet(u32(cx), u32(cy));
+        if (f.s0 <= p.sky_test) { continue; }
+        if (facet_distance(f, r.q) <= tol && dot(f.m, hm) >= SAME_SURFACE_COS) {
+            acc += wb * radiance_at(u32(cy), u32(cx));
+            ws += wb;
+        }
+    }
+    if (ws > 1e-6) { return acc * (1.0 / ws); }
+    return radiance_at(hiy, hix);
+}
+
+// ---- the silhouette walk (intersect.py _pass_behind_kernel) ---------------------------------------
+// How far the march point q lies behind march depth s0 along the view ray (ortho: in depth; else
+// 1/zm - 1/s0, both kept above 1e-30)
+fn behind_by(s0: f32, z: f32) -> f32 {
+    if (p.ortho != 0u) { return s0 - z; }
+    return 1.0 / max(z, 1e-30) - 1.0 / max(s0, 1e-30);
+}
+
+// The float just below x > 0 (x = 0: a small negative number, off screen)
+fn below(x: f32) -> f32 {
+    if (x > 0.0) { return bitcast<f32>(bitcast<u32>(x) - 1u); }
+    return -1e-4;
+}
+
+struct Behind {
+    h: March,
+    resume: bool,
+}
+
+// A mirror ray whose march stopped behind texel (col, row) by more than the thickness walks on
+// through mip-0 texels, at most behind_steps, while it stays behind them by more than the
+// thickness along the view ray. Where it comes out in front of a texel: resume from a point just
+// before it; within the thickness of one: that point is the hit (the validation judges it); off
+// the screen: a miss; otherwise the ray is left as it was. o: the ray's origin (the self-hit
+// guard), d: its screen direction. Each step leaves the texel through its nearer boundary plus
+// 1e-4 of a pixel along the major axis, as the CPU; in float32 that nudge can be below the
+// rounding of a pixel position on the minor axis, so the crossed coordinate is then set just
+// past the boundary (the CPU's float64 step always crosses it).
+fn pass_behind(o: vec3<f32>, d: vec3<f32>, h: March) -> Behind {
+    if (!h.on) { return Behind(h, false); }
+    var q = h.end;
+    var col = u32(q.x);
+    var row = u32(q.y);
+    let own = abs(q.x - o.x) < SELF_HIT_PX && abs(q.y - o.y) < SELF_HIT_PX;
+    var s0 = pyr[row * p.stride + col];
+    if (own || (abs(d.x) < MIN_SCREEN_DIR && abs(d.y) < MIN_SCREEN_DIR) || s0 <= p.sky_test) { return Behind(h, false); }
+    if (behind_by(s0, q.z) <= p.thickness || facet_distance(texel_facet(col, row), unproject(q.x, q.y, q.z)) <= p.thickness) {
+        return Behind(h, false);  // within the slab: the validation's
+    }
+    let ix = select(BIG, 1.0 / d.x, d.x != 0.0);
+    let iy = select(BIG, 1.0 / d.y, d.y != 0.0);
+    let fox = select(0.0, 1.0, d.x >= 0.0);
+    let foy = select(0.0, 1.0, d.y >= 0.0);
+    let span = 1.0 / max(abs(d.x), abs(d.y));  // d-parameter of one pixel along the major axis
+    for (var i = 0u; i < p.behind_steps; i++) {
+        let tx = (f32(col) + fox - q.x) * ix;
+        let ty = (f32(row) + foy - q.y) * iy;
+        q = q + (min(tx, ty) + 1e-4 * span) * d;
+        if (tx <= ty) {
+            if (d.x >= 0.0) { q.x = max(q.x, f32(col) + 1.0); } else { q.x = min(q.x, below(f32(col))); }
+        } else {
+            if (d.y >= 0.0) { q.y = max(q.y, f32(row) + 1.0); } else { q.y = min(q.y, below(f32(row))); }
+        }
+        if (!on_screen(q)) { return Behind(March(q, h.iters, false), false); }
+        col = u32(q.x);
+        row = u32(q.y);
+        s0 = pyr[row * p.stride + col];
+        if (s0 <= p.sky_test || q.z >= s0) {  // in front of this texel: the Hi-Z march takes over
+            return Behind(March(q - 0.01 * span * d, h.iters, true), true);
+        }
+        if (behind_by(s0, q.z) <= p.thickness) { return Behind(March(q, h.iters, true), false); }
+    }
+    return Behind(h, false);
 }
 
 // intersect.py _ray_length: world distance to where the march stopped, depth clamped to the clip end
@@ -307,10 +604,12 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     let w = u32(p.width);
     let pix = row * w + col;
     let a = alpha[pix];
-    let md = min(select(p.most_detailed, 0u, a < p.mirror_alpha), p.max_mip);
+    let mirror = a < p.mirror_alpha;
+    let md = min(select(p.most_detailed, 0u, mirror), p.max_mip);
     let o = vec3<f32>(f32(col) + 0.5, f32(row) + 0.5, pyr[mip_offset(md) + (row >> md) * p.stride + (col >> md)]);
     let v = unproject(o.x, o.y, o.z);
-    let nv = rot(p.n_to_view, normal_at(row, col));
+    let nw = normal_at(row, col);
+    let nv = rot(p.n_to_view, nw);
     let ni = 2u * ((row & 127u) * 128u + (col & 127u));
     var sv = v;
     if (p.ortho != 0u) { sv = vec3<f32>(0.0, 0.0, -1.0); }  // orthographic view rays are parallel to -Z
@@ -320,20 +619,40 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     var s = 1.0;
     if (wl < 0.0) { s = min(1.0, 0.5 * w0 / (-wl)); }
     let d = project(v + s * l) - o;
-    let h = traverse(o, d, md);
+    let env = ray_sample(o.x, o.y, nw, rot(p.c2w, l), a);
+    var h = traverse(o, d, md);
+    if (p.behind_steps > 0u && mirror) {  // mirrors only, as the CPU pass (the denoiser blends glossy rays)
+        var resumed = 0u;
+        for (var r = 0u; r < SILHOUETTE_ROUNDS; r++) {
+            let b = pass_behind(o, d, h);
+            h = b.h;
+            if (!b.resume) { break; }
+            resumed += 1u;
+            let h2 = traverse(h.end, d, md);
+            h = March(h2.end, h.iters + h2.iters, h2.on);
+        }
+        if (resumed > 0u) { atomicAdd(&out_stats[0], resumed); }
+    }
     out_ray[4u * k] = h.end.x;
     out_ray[4u * k + 1u] = h.end.y;
     out_ray[4u * k + 2u] = h.end.z;
     out_ray[4u * k + 3u] = f32(h.iters);
-    let conf = confidence(o, v, nv, h);
+    let vh = validate(o, v, nv, h);
+    let conf = vh.conf;
     var hit_c = vec3<f32>(0.0);
     var hit = vec2<f32>(0.0);  // read back as NaN where confidence is 0
     if (conf > 0.0) {
-        let hi = 3u * (u32(h.end.y) * w + u32(h.end.x));
-        hit_c = vec3<f32>(radiance[hi], radiance[hi + 1u], radiance[hi + 2u]);
-        hit = h.end.xy;
+        let hix = u32(h.end.x);
+        let hiy = u32(h.end.y);
+        if (p.refine != 0u && mirror) {  // intersect.py _hit_colour with bilinear
+            let r = refine_hit(v, vh.P, vh.f, h.end.xy);
+            hit_c = bilinear_radiance(r, p.fp0 + p.fp1 * max(-r.q.z, 0.0), hix, hiy, vh.f.m);
+            hit = r.px;
+        } else {
+            hit_c = radiance_at(hiy, hix);
+            hit = h.end.xy;
+        }
     }
-    let env = p.env.xyz;
     let c = env + (hit_c - env) * conf;
     let len = ray_length(v, h.end);
     write_pixel(row, col, c, len, conf, hit);

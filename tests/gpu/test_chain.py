@@ -8,15 +8,14 @@ import pytest
 import tools.analytic as A
 from core.__main__ import main
 from core.config import SSSRConfig
-from core.gpu.chain import GPU_TRACE
 from core.io.camera import look_at_camera
 from core.io.frame import Frame
 from core.pipeline import SequenceState, run_frame
 from tests.support.exr_fixtures import blender_like_passes, write_blender_like_exr
 from tests.support.hard_guarantees import check_report, floor_arrays, make_frame, within
 
-CPU = SSSRConfig(**GPU_TRACE, backend="cpu")
-GPU = SSSRConfig(**GPU_TRACE, backend="gpu", gpu_allow_cpu_adapter=True)
+CPU = SSSRConfig(backend="cpu")
+GPU = SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True)
 
 
 def sequence(w=160, h=90, n=3):
@@ -37,7 +36,9 @@ def test_sequence_matches_cpu(gpu):
         # variance-guided rays can flip where it sits at the threshold: equal on frame 1, nearly after.
         same_rays = a.layers["RaysPerPixel"] == b.layers["RaysPerPixel"]
         assert same_rays.all() if i == 0 else same_rays.mean() >= 0.995, f"frame {i + 1}: {(~same_rays).sum()} rays differ"
-        assert b.trace.stats["readback"] == "float16"
+        assert b.trace.stats["readback"] == "float16"  # the GPU's trace (the CPU's stats have no readback)
+        resumed = a.report["trace"]["resumed_behind_silhouettes"]
+        assert resumed > 0 and b.report["trace"]["resumed_behind_silhouettes"] == resumed
         for k, tol in (("Reflection", 2e-3), ("Composite", 2e-3), ("Confidence", 2e-3), ("Variance", 2e-3)):
             x, y = a.layers[k], b.layers[k]
             assert np.isfinite(y).all()
@@ -56,24 +57,43 @@ def test_sequence_matches_cpu(gpu):
     assert a.report["backend"]["name"] == "cpu"
 
 
-def test_settings_the_gpu_trace_lacks_run_on_numba_and_say_why(gpu):
+def test_the_ffx_trace_runs_on_the_gpu(gpu):
+    """silhouette_steps=0 and hit_refinement=false (FFX's trace) trace on the GPU too."""
     f = sequence(64, 36, 1)[0]
-    cfg = GPU.with_overrides(silhouette_steps=16)
-    res, ref = run_frame(f, cfg), run_frame(f, CPU.with_overrides(silhouette_steps=16))
-    assert res.report["backend"]["name"] == "cpu" and "silhouette walk" in res.report["backend"]["reason"]
-    np.testing.assert_array_equal(res.layers["Reflection"], ref.layers["Reflection"])
+    ffx = {"silhouette_steps": 0, "hit_refinement": False}
+    res, ref = run_frame(f, GPU.with_overrides(**ffx)), run_frame(f, CPU.with_overrides(**ffx))
+    assert res.report["backend"]["name"] == "gpu" and res.report["stages"]["intersect"]["device"] == "gpu"
+    assert res.report["trace"]["resumed_behind_silhouettes"] == 0
+    err = np.abs(res.layers["Reflection"] - ref.layers["Reflection"]) / (1.0 + np.abs(ref.layers["Reflection"]))
+    assert np.mean(err <= 2e-3) >= 0.995
 
 
-def test_a_frame_with_a_world_map_runs_on_numba_and_says_why(gpu):
-    """The GPU passes read the world colour only: a frame whose world is a captured map runs on the
-    CPU, equal to backend=cpu, and the report says why."""
-    from core.pipeline import run_frame
+def test_a_frame_with_a_world_map_runs_on_the_gpu(gpu):
+    """A frame whose world is a captured map traces on the GPU (the prefiltered levels uploaded
+    once: the second frame uploads less) and its rough pixels take the CPU's rough fill; the
+    layers match backend=cpu."""
     from tests.passes.test_environment import floor_frame
     from tests.support.hdri import procedural_hdri
-    f, _, _ = floor_frame(env_map=procedural_hdri(32, 16))
+    from core.gpu.intersect import ENV_ON_DEVICE
+    gpu.pipelines.pop("intersect.environment", None)
+    assert ENV_ON_DEVICE >= 1
+    rough = np.tile(np.linspace(0.0, 0.9, 40), (24, 1))  # mirrors, glossy and rough pixels
+    f, _, _ = floor_frame(roughness=0.0, env_map=procedural_hdri(64, 32))
+    f = Frame.from_arrays(depth=f.depth, normal=f.normal, roughness=rough, radiance=f.radiance, camera=f.camera,
+                          glossy_color=f.glossy_color, glossy_indirect=f.glossy_indirect, environment=f.environment,
+                          environment_map=f.environment_map)
     a, b = run_frame(f, CPU), run_frame(f, GPU)
-    assert b.report["backend"]["name"] == "cpu" and "captured map" in b.report["backend"]["reason"]
-    np.testing.assert_array_equal(a.layers["Reflection"], b.layers["Reflection"])
+    be = b.report["backend"]
+    assert be["name"] == "gpu" and b.report["stages"]["intersect"]["device"] == "gpu"
+    assert b.report["stages"]["composite"]["device"] == "gpu" and "readback" in b.trace.stats
+    assert int(np.count_nonzero(f.reflective & ~a.classification.glossy)) > 100  # rough pixels read the fill
+    for k in ("Reflection", "Composite"):
+        err = np.abs(a.layers[k] - b.layers[k]) / (1.0 + np.abs(a.layers[k]))
+        assert np.isfinite(b.layers[k]).all() and np.mean(err <= 2e-3) >= 0.995, k
+    again = run_frame(f, GPU, b.state)
+    assert again.report["backend"]["upload_bytes"] < be["upload_bytes"]  # the map stayed on the device
+    flat = run_frame(floor_frame(roughness=0.0)[0], GPU)
+    assert not np.allclose(flat.layers["Reflection"], b.layers["Reflection"], atol=1e-2)
 
 
 @pytest.mark.parametrize("case", ["nan_roughness", "all_sky", "denormal_depth", "huge_clamp", "mirrors"])
@@ -115,8 +135,7 @@ def test_command_line_backend_gpu(gpu, tmp_path, capsys):
     p = tmp_path / "f_0001.exr"
     write_blender_like_exr(p, blender_like_passes(24, 40, moving=False))
     out = tmp_path / "out"
-    assert main(["run", str(p), "--out", str(out), "--backend", "gpu", "--set", "gpu_allow_cpu_adapter=true",
-                 "--set", "silhouette_steps=0", "--set", "hit_refinement=false"]) == 0
+    assert main(["run", str(p), "--out", str(out), "--backend", "gpu", "--set", "gpu_allow_cpu_adapter=true"]) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("backend=gpu: GPU adapter") and "on the CPU (not yet ported): temporal" in first
     rep = json.loads((out / "f_0001.sssr.json").read_text())

@@ -28,6 +28,23 @@ def test_equals_cpu(gpu, traced):
     assert np.allclose(cb, ca, rtol=1e-6, atol=1e-7)
 
 
+def test_rough_fill_per_pixel(gpu):
+    """A captured map's rough fill (environment.rough_fill: (H, W, 3), one value per rough pixel),
+    a few at the float32 maximum: the rough pixels take their own value, saturated as on the CPU."""
+    f = Frame.from_arrays(**floor_arrays(61, 37))
+    cls = classify.classify_tiles(f, SSSRConfig())
+    rough = f.reflective & ~cls.glossy
+    assert rough.sum() > 50
+    env = np.where(rough[..., None], np.random.default_rng(2).uniform(0, 3, (37, 61, 3)), 0.0).astype(np.float32)
+    ys, xs = np.nonzero(rough)
+    env[ys[:5], xs[:5]] = F32_MAX
+    tr = np.random.default_rng(1).uniform(0, 2, (37, 61, 3)).astype(np.float32)
+    (ra, ca, wa), (rb, cb, wb) = both(gpu, f, tr, env)
+    assert wa == wb == "ran" and np.array_equal(ra, rb)
+    assert np.allclose(cb, ca, rtol=1e-6, atol=1e-7) and np.isfinite(cb).all()
+    assert np.unique(rb[rough][:, 0]).size > rough.sum() // 2  # per pixel, not one colour
+
+
 def test_without_glossy_passes(gpu):
     a = floor_arrays(24, 16)
     a["glossy_color"] = None

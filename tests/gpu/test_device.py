@@ -31,11 +31,9 @@ def test_unknown_backend_is_refused():
 def test_gpu_names_the_adapter(gpu):
     ch = device.select_backend("gpu", allow_cpu_adapter=True)
     assert ch.name == "gpu" and gpu.adapter_name in ch.reason
-    from core.gpu.chain import GPU_TRACE
-    assert "on the GPU: classify" in backend_line(SSSRConfig(**GPU_TRACE, backend="gpu", gpu_allow_cpu_adapter=True))
-    # the trace's silhouette walk and hit refinement are the CPU's alone: such settings say so
+    # the default settings (silhouette walk, hit refinement) trace on the GPU
     line = backend_line(SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True))
-    assert "no silhouette walk or hit refinement yet" in line and "Numba runs the frame" in line
+    assert "on the GPU: classify, depth_pyramid, intersect" in line and "Numba" not in line
 
 
 def test_auto_takes_a_cpu_adapter_only_when_asked(gpu, monkeypatch):

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from core.config import SSSRConfig
-from core.gpu.chain import GPU_TRACE
 from core.denoiser import spatial
 from core.gpu import spatial as gpu_spatial
 from core.passes import classify, depth_pyramid, intersect
@@ -17,7 +16,7 @@ def frame2_trace():
     """Frame 2 of the analytic camera move (96x64) traced by the CPU chain: (frame, classification,
     config, trace, the state after frame 1)."""
     frames = sequence(96, 64, 2)
-    cfg = SSSRConfig(**GPU_TRACE, backend="cpu")
+    cfg = SSSRConfig(backend="cpu")
     state = run_frame(frames[0], cfg, SequenceState()).state
     f = frames[1]
     cls = classify.classify_tiles(f, cfg, state.variance)

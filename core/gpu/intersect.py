@@ -110,10 +110,22 @@ def _params(ctx, frame, gp: GpuPyramid, cfg: SSSRConfig, flag_words: int, genv: 
             .f32(gp.sky_test_zm).u32(gp.row_stride).u32(gp.levels).u32(gp.orthographic)
             .u32(cfg.most_detailed_mip).u32(max_mip).u32(cfg.max_traversal_iterations).u32(flag_words)
             .f32(cfg.screen_edge_fade).f32(fp0).f32(fp1)
-            .u32(cfg.silhouette_steps).u32(cfg.hit_refinement).u32(0 if genv is None else genv.levels)
+            .u32(cfg.silhouette_steps).u32(0 if genv is None else genv.levels)
             .f32(cfg.environment_intensity).f32(cfg.radiance_clamp).f32(cfg.environment_ray_prefilter)
             .u32(cfg.environment_mirror_fallback)
             .buffer(ctx, "intersect"))
+
+
+def shader_variant(cfg: SSSRConfig, genv: GpuEnvironment | None) -> dict:
+    """intersect.wgsl's defines for cfg: the silhouette walk, the hit refinement, the captured map."""
+    out = {}
+    if cfg.silhouette_steps > 0:
+        out["SILHOUETTE_WALK"] = 1
+    if cfg.hit_refinement:
+        out["HIT_REFINEMENT"] = 1
+    if genv is not None:
+        out["WORLD_MAP"] = 1
+    return out
 
 
 def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClassification, normal_buf, radiance_buf,
@@ -129,13 +141,13 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
                    zeros(ctx, 4 * h * w, "confidence"), zeros(ctx, 8 * h * w, "hit pixel"),
                    zeros(ctx, 16 * max(n_cap, 1), "ray ends"), zeros(ctx, 16, "trace stats"), h, w)
     par = _params(ctx, frame, gp, cfg, gc.flag_words, genv)
-    env_buf = zeros(ctx, 16, "no environment map") if genv is None else genv.buffer
-    pipe = pipeline(ctx, "intersect.wgsl", "intersect")
+    walk = cfg.silhouette_steps > 0
+    pipe = pipeline(ctx, "intersect.wgsl", "intersect", shader_variant(cfg, genv))
     with rec.stage("intersect") as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind_group(ctx, pipe, [par, gp.buffer, gc.rays, gc.counters, normal_buf, gc.alpha, radiance_buf,
                                               gc.flags, disk, out.rad, out.length, out.conf, out.hit, out.ray,
-                                              env_buf, out.stats]))
+                                              None if genv is None else genv.buffer, out.stats if walk else None]))
         p.dispatch_workgroups_indirect(gc.args, 0)
     return out
 

@@ -16,6 +16,10 @@
 //   (_refine_hit) and the depth-aware bilinear radiance there (_bilinear_radiance, _hit_colour);
 //   radiance lerp(environment, hit, confidence), ray length with the depth clamped to the clip
 //   end, and the quad copies.
+// Three variants (runtime.py's //#if): SILHOUETTE_WALK (silhouette_steps > 0), HIT_REFINEMENT
+// (hit_refinement) and WORLD_MAP (a captured map; else the world colour env), so a switched-off
+// piece costs nothing: lavapipe runs both sides of every branch under a lane mask, and a GPU
+// allocates registers for the code that is there.
 // Screen space is (px, py, zm): continuous pixel coordinates, row 0 at the top, zm = 1/d
 // (perspective) or -d (orthographic). Arithmetic is float32 (the CPU pass: float64), so a ray can
 // end a texel away where it grazes a cell boundary; tests/gpu/test_intersect.py bounds that.
@@ -44,9 +48,8 @@ struct Params {
     edge_fade: f32,      // screen_edge_fade: FFX's vignette border, share of the height (0 = none)
     fp0: f32,            // world width of a pixel at view depth d: fp0 + fp1 d (intersect.py _footprint)
     fp1: f32,
-    behind_steps: u32,   // silhouette_steps (0: no walk)
-    refine: u32,         // hit_refinement
-    env_levels: u32,     // levels of the captured map; 0: the world colour (env)
+    behind_steps: u32,   // silhouette_steps (the variant SILHOUETTE_WALK where > 0)
+    env_levels: u32,     // levels of the captured map (the variant WORLD_MAP); 0: the world colour (env)
     env_scale: f32,      // environment_intensity
     env_clamp: f32,      // radiance_clamp
     env_ray_prefilter: f32,  // environment_ray_prefilter
@@ -619,20 +622,33 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     var s = 1.0;
     if (wl < 0.0) { s = min(1.0, 0.5 * w0 / (-wl)); }
     let d = project(v + s * l) - o;
+//#if WORLD_MAP
     let env = ray_sample(o.x, o.y, nw, rot(p.c2w, l), a);
-    var h = traverse(o, d, md);
-    if (p.behind_steps > 0u && mirror) {  // mirrors only, as the CPU pass (the denoiser blends glossy rays)
-        var resumed = 0u;
-        for (var r = 0u; r < SILHOUETTE_ROUNDS; r++) {
-            let b = pass_behind(o, d, h);
-            h = b.h;
-            if (!b.resume) { break; }
-            resumed += 1u;
-            let h2 = traverse(h.end, d, md);
-            h = March(h2.end, h.iters + h2.iters, h2.on);
-        }
-        if (resumed > 0u) { atomicAdd(&out_stats[0], resumed); }
+//#else
+    let env = p.env.xyz;
+//#endif
+    // The march, and for mirror rays up to SILHOUETTE_ROUNDS resumed marches after the walk
+    // (mirrors only, as the CPU pass: the denoiser blends glossy rays); one call site of the march.
+    var h = March(o, 0u, true);
+//#if SILHOUETTE_WALK
+    var resumed = 0u;
+//#endif
+    for (var r = 0u; r <= SILHOUETTE_ROUNDS; r++) {
+        let m = traverse(h.end, d, md);
+        h = March(m.end, h.iters + m.iters, m.on);
+//#if SILHOUETTE_WALK
+        if (!mirror || r == SILHOUETTE_ROUNDS) { break; }
+        let b = pass_behind(o, d, h);
+        h = b.h;
+        if (!b.resume) { break; }
+        resumed += 1u;
+//#else
+        break;
+//#endif
     }
+//#if SILHOUETTE_WALK
+    if (resumed > 0u) { atomicAdd(&out_stats[0], resumed); }
+//#endif
     out_ray[4u * k] = h.end.x;
     out_ray[4u * k + 1u] = h.end.y;
     out_ray[4u * k + 2u] = h.end.z;
@@ -644,7 +660,8 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     if (conf > 0.0) {
         let hix = u32(h.end.x);
         let hiy = u32(h.end.y);
-        if (p.refine != 0u && mirror) {  // intersect.py _hit_colour with bilinear
+//#if HIT_REFINEMENT
+        if (mirror) {  // intersect.py _hit_colour with bilinear
             let r = refine_hit(v, vh.P, vh.f, h.end.xy);
             hit_c = bilinear_radiance(r, p.fp0 + p.fp1 * max(-r.q.z, 0.0), hix, hiy, vh.f.m);
             hit = r.px;
@@ -652,6 +669,10 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
             hit_c = radiance_at(hiy, hix);
             hit = h.end.xy;
         }
+//#else
+        hit_c = radiance_at(hiy, hix);
+        hit = h.end.xy;
+//#endif
     }
     let c = env + (hit_c - env) * conf;
     let len = ray_length(v, h.end);

@@ -61,9 +61,10 @@ def pipeline(ctx: GpuContext, shader: str, entry: str = "main", defines: Optiona
 
 
 def bind_group(ctx: GpuContext, pipe, buffers):
-    """Bind group 0 of pipe with buffers at bindings 0, 1, ... in order."""
+    """Bind group 0 of pipe with buffers at bindings 0, 1, ... in order; None leaves a binding out
+    (a shader variant that does not use it: the "auto" layout has only the bindings used)."""
     return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers)])
+        {"binding": i, "resource": {"buffer": b}} for i, b in enumerate(buffers) if b is not None])
 
 
 def _usage():

@@ -140,6 +140,19 @@ def test_silhouette_walk_resumes_rays_on_the_gpu(gpu):
     assert (b.iterations > b0.iterations).sum() > 0  # resumed marches add their steps
 
 
+def test_silhouette_walk_crosses_texels_in_float32(gpu):
+    """At 1280x720 a walk step's nudge past a texel boundary along the minor axis is below the
+    float32 rounding of a pixel position; the shader then sets the crossed coordinate past the
+    boundary, so the walk resumes the same rays as the CPU's float64 walk (without it about 15 %
+    fewer)."""
+    f = demo(1280, 720)
+    cfg = SSSRConfig()
+    cls, a, b = both(gpu, f, cfg)
+    assert a.stats["resumed_behind_silhouettes"] > 500
+    assert b.stats["resumed_behind_silhouettes"] == a.stats["resumed_behind_silhouettes"]
+    assert_parity(f, cfg, cls, a, b)
+
+
 def test_hit_refinement_changes_the_mirror_hits_as_on_the_cpu(gpu):
     """Refinement on: the mirror rays' hits are sub-pixel points and their radiance the depth-aware
     bilinear fetch; off: the march's end and the hit texel's radiance. The GPU follows the CPU in

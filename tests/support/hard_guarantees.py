@@ -28,7 +28,7 @@ from core.passes.classify import classify_tiles, classify_tiles_numpy
 from core.config import MIRROR_ALPHA, SKY_DEPTH, SSSRConfig
 from core.passes.depth_pyramid import build_depth_pyramid, march_depth
 from core.io.frame import Frame
-from core.passes.intersect import intersect
+from core.passes.intersect import SILHOUETTE_ROUNDS, intersect
 from core.pipeline import STAGES, SequenceState, camera_cut, run_frame
 from core.io.files import json_default
 from core.denoiser.spatial import resolve_spatial
@@ -159,7 +159,10 @@ def check_trace(f: Frame, cfg, cls, tr, env):
     assert np.array_equal(ok, tr.confidence > 0)
     assert np.all((hp[ok, 0] >= 0) & (hp[ok, 0] < w) & (hp[ok, 1] >= 0) & (hp[ok, 1] < h))
     assert tr.iterations.shape == (cls.ray_count,)
-    assert np.all((tr.iterations >= 0) & (tr.iterations <= cfg.max_traversal_iterations))
+    # a mirror ray resumed after the silhouette walk adds its resumed marches' steps
+    # (core/passes/intersect.py _pass_behind): up to 1 + SILHOUETTE_ROUNDS marches of the cap
+    marches = 1 + (SILHOUETTE_ROUNDS if cfg.silhouette_steps > 0 else 0)
+    assert np.all((tr.iterations >= 0) & (tr.iterations <= marches * cfg.max_traversal_iterations))
     finite("ray_hit", tr.ray_hit)  # raw traversal end: a NaN here would mean NaN arithmetic
     for k, v in tr.stats.items():
         if isinstance(v, float):

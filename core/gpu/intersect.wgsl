@@ -18,9 +18,9 @@
 //   end, and the quad copies.
 // Three variants (runtime.py's //#if): SILHOUETTE_WALK (silhouette_steps > 0), HIT_REFINEMENT
 // (hit_refinement) and WORLD_MAP (a captured map; else the world colour env), so a switched-off
-// piece costs nothing: behind a uniform branch it still cost its time on lavapipe (measured at
-// 640x360: the FFX settings 1.6x main's shader before the split), and a GPU allocates registers
-// for the code that is there.
+// piece costs nothing: behind a uniform branch it still costs its time on lavapipe (measured at
+// 640x360 with FFX's settings: the three behind uniform branches took 1.6x the time of the shader
+// without them), and a GPU allocates registers for the code that is there.
 // Screen space is (px, py, zm): continuous pixel coordinates, row 0 at the top, zm = 1/d
 // (perspective) or -d (orthographic). Arithmetic is float32 (the CPU pass: float64), so a ray can
 // end a texel away where it grazes a cell boundary; tests/gpu/test_intersect.py bounds that.

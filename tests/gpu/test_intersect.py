@@ -107,13 +107,24 @@ def test_floor_and_settings(gpu):
         assert_parity(f, cfg, cls, a, b)
 
 
-def test_orthographic(gpu):
+@pytest.mark.parametrize("world", ["colour", "map", "map_mirror_fallback"])
+def test_orthographic(gpu, world):
+    """An orthographic camera: parallel view rays, march depth -d; with a map, the mirror
+    fallback's direction from the parallel view ray."""
+    import dataclasses
+    from tests.passes.test_environment import smooth_map
     rng = np.random.default_rng(4)
     depth = np.linspace(2.0, 8.0, 48)[:, None] + rng.uniform(0, 0.05, (48, 64))
     f = make_frame(48, 64, cam=ortho_camera(64, 48), depth=depth, roughness=rng.uniform(0, 0.4, (48, 64)),
                    radiance=rng.uniform(0, 1, (48, 64, 3)))
-    cls, a, b = both(gpu, f, SSSRConfig())
-    assert_parity(f, SSSRConfig(), cls, a, b)
+    if world != "colour":
+        f = dataclasses.replace(f, environment_map=smooth_map(32, 64, seed=5) * 2)
+    cfg = SSSRConfig(environment_mirror_fallback=world == "map_mirror_fallback", samples_per_quad=4)
+    cls, a, b = both(gpu, f, cfg)
+    assert_parity(f, cfg, cls, a, b)
+    miss = cls.glossy & (a.confidence == 0)
+    if world != "colour":  # the misses read the map, not one colour
+        assert miss.sum() > 50 and np.ptp(b.radiance[miss], axis=0).max() > 0.05
 
 
 def test_hard_environment_stays_finite(gpu):

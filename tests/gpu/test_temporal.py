@@ -23,11 +23,10 @@ from core.denoiser import spatial
 from core.denoiser import temporal as cpu_temporal
 from core.denoiser.history import TemporalHistory
 from core.gpu import temporal as gpu_temporal
-from core.gpu.chain import GPU_TRACE
 from core.io.camera import look_at_camera
 from core.passes import classify, depth_pyramid, intersect
 
-CFG = SSSRConfig(**GPU_TRACE, backend="cpu")
+CFG = SSSRConfig(backend="cpu")
 COUNTS = ("pixels", "hit_reprojected", "surface_reprojected", "rejected", "offscreen")
 
 
@@ -213,7 +212,7 @@ def test_denormal_depth(gpu):
     assert band > 100 and a[3]["rejected"] >= band
 
 
-GPU = SSSRConfig(**GPU_TRACE, backend="gpu", gpu_allow_cpu_adapter=True)
+GPU = SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True)
 
 
 def test_history_stays_on_the_gpu_in_the_chain(gpu):
@@ -249,7 +248,7 @@ def test_switching_backends_mid_sequence(gpu):
     from tests.gpu.test_chain import sequence
     w, h = 96, 64
     frames = sequence(w, h, 3)
-    cpu = SSSRConfig(**GPU_TRACE, backend="cpu")
+    cpu = SSSRConfig(backend="cpu")
     ref, s_cpu, s_gpu = None, SequenceState(), SequenceState()
     for f in frames[:2]:
         s_cpu = run_frame(f, cpu, s_cpu).state
@@ -300,7 +299,7 @@ def test_camera_cut_in_the_chain(gpu):
     turned = look_at_camera((6.0, 3.0, 2.0), (-4.0, 8.0, 0.5), width=w, height=h, fov_x_deg=55.0,
                             clip_start=0.1, clip_end=100.0)
     frames.append(A.render(A.demo_scene(), turned, frame_number=3))
-    cpu = SSSRConfig(**GPU_TRACE, backend="cpu")
+    cpu = SSSRConfig(backend="cpu")
     sc, sg = SequenceState(), SequenceState()
     for f in frames:
         a, b = run_frame(f, cpu, sc), run_frame(f, GPU, sg)

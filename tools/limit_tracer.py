@@ -46,6 +46,7 @@ import sys
 import time
 
 import numpy as np
+from numba import njit
 
 from core.config import MIRROR_ALPHA
 
@@ -85,6 +86,10 @@ class Facets:
             raise ValueError(f"slab must be 'view' or 'normal', not {slab!r}")
         self.radiance = frame.radiance.astype(np.float64)
         self.proj = cam.projection
+        self.valid = np.ascontiguousarray(self.valid, np.bool_)
+        self.N = np.ascontiguousarray(self.N, np.float64)
+        self.C = np.ascontiguousarray(self.C, np.float64)
+        self.slab_scale = np.ascontiguousarray(self.slab_scale, np.float64)
 
     def project(self, p):
         """View points (M, 3) -> (px, py, clip w); w <= 0 gives NaN px, py."""
@@ -184,9 +189,99 @@ def _march_chunk(fac, o, r, own, thickness):
     return any_hit, p_hit, texel
 
 
-def march(fac, o, r, own, thickness):
+@njit(cache=True)
+def _march_rays(x0, y0, dx, dy, w0, w1, t_far, u_exit, o, r, own, valid, N, C, slab, thickness,
+                hit, p_hit, texel):
+    """_march_chunk's walk, one ray at a time (the same crossings, segments, slab test and root):
+    texel boundaries of the screen line x0 + u dx, y0 + u dy taken in increasing u, each segment's
+    texel tested as in _march_chunk, the first hit kept."""
+    h, w = valid.shape
+    for i in range(len(x0)):
+        hit[i] = False
+        ue = u_exit[i]
+        if not ue > 0.0:
+            continue
+        # next boundary line of each axis (as _crossings: the line through x0 itself is not crossed)
+        kx = 0
+        ky = 0
+        bx = np.floor(x0[i]) + 1.0 if dx[i] > 0 else np.ceil(x0[i]) - 1.0
+        by = np.floor(y0[i]) + 1.0 if dy[i] > 0 else np.ceil(y0[i]) - 1.0
+        sx = 1.0 if dx[i] > 0 else -1.0
+        sy = 1.0 if dy[i] > 0 else -1.0
+        ua = 0.0
+        while ua < ue:
+            ux = np.inf
+            while dx[i] != 0.0:
+                ux = ((bx + sx * kx) - x0[i]) / dx[i]
+                if ux > 0.0:
+                    break
+                kx += 1
+            uy = np.inf
+            while dy[i] != 0.0:
+                uy = ((by + sy * ky) - y0[i]) / dy[i]
+                if uy > 0.0:
+                    break
+                ky += 1
+            ub = min(ux, uy, ue)
+            if ux == ub:
+                kx += 1
+            if uy == ub:
+                ky += 1
+            if not ub > ua:
+                ua = ub
+                continue
+            um = 0.5 * (ua + ub)
+            col = np.floor(x0[i] + um * dx[i])
+            row = np.floor(y0[i] + um * dy[i])
+            if col >= 0 and col < w and row >= 0 and row < h:
+                ci = int(col)
+                ri = int(row)
+                if valid[ri, ci] and not (ri == own[i, 0] and ci == own[i, 1]):
+                    den_a = (1.0 - ua) * w1[i] + ua * w0[i]
+                    den_b = (1.0 - ub) * w1[i] + ub * w0[i]
+                    ta = ua * t_far[i] * w0[i] / den_a if den_a > 0 else 0.0
+                    tb = ub * t_far[i] * w0[i] / den_b if den_b > 0 else 0.0
+                    base = (N[ri, ci, 0] * (o[i, 0] - C[ri, ci, 0]) + N[ri, ci, 1] * (o[i, 1] - C[ri, ci, 1])
+                            + N[ri, ci, 2] * (o[i, 2] - C[ri, ci, 2]))
+                    slope = N[ri, ci, 0] * r[i, 0] + N[ri, ci, 1] * r[i, 1] + N[ri, ci, 2] * r[i, 2]
+                    fa = base + slope * ta
+                    fb = base + slope * tb
+                    if slope < 0 and fa >= -thickness * slab[ri, ci] and fb <= 0:
+                        den = fa - fb
+                        s = fa / den if (fa > 0 and den > 0) else 0.0
+                        s = min(max(s, 0.0), 1.0)
+                        t_hit = ta + s * (tb - ta)
+                        ok = True
+                        for c in range(3):
+                            p_hit[i, c] = o[i, c] + t_hit * r[i, c]
+                            ok = ok and np.isfinite(p_hit[i, c])
+                        texel[i, 0] = ri
+                        texel[i, 1] = ci
+                        hit[i] = ok
+                        break
+            ua = ub
+
+
+def march(fac, o, r, own, thickness, engine="numba"):
     """The limit march (module doc) of rays o, r (N, 3) view space from origin texels own (N, 2):
-    (hit (N,) bool, hit point (N, 3) view, hit texel (N, 2) int (row, col))."""
+    (hit (N,) bool, hit point (N, 3) view, hit texel (N, 2) int (row, col)). engine="numba" walks
+    one ray at a time (_march_rays); engine="numpy" evaluates every crossing of a chunk of rays at
+    once (_march_chunk, the reading reference; tests/tools check the two agree)."""
+    if engine == "numba":
+        n = len(o)
+        hit = np.zeros(n, np.bool_)
+        p_hit = np.zeros((n, 3))
+        texel = np.zeros((n, 2), np.int64)
+        if n:
+            o = np.ascontiguousarray(o, np.float64)
+            r = np.ascontiguousarray(r, np.float64)
+            ext = _ray_extent(fac, o, r)
+            _march_rays(*(np.ascontiguousarray(e, np.float64) for e in ext), o, r,
+                        np.ascontiguousarray(own, np.int64), fac.valid, fac.N, fac.C, fac.slab_scale,
+                        float(thickness), hit, p_hit, texel)
+        return hit, p_hit, texel
+    if engine != "numpy":
+        raise ValueError(f"engine must be 'numba' or 'numpy', not {engine!r}")
     n = len(o)
     hit = np.zeros(n, bool)
     p_hit = np.zeros((n, 3))
@@ -246,12 +341,12 @@ def _r2(n):
 
 
 def trace_frame(frame, mask=None, samples: int = 64, thickness: float = 0.05, seed: int = 0,
-                radiance_clamp: float = 65504.0, slab: str = "view") -> dict:
+                radiance_clamp: float = 65504.0, slab: str = "view", engine: str = "numba") -> dict:
     """The screen-space limit of the Reflection of `frame` over the pixels of `mask` (default: what
     SSSR traces, reflective pixels with roughness below SSSRConfig().roughness_threshold). Mirrors (alpha = roughness^2 < MIRROR_ALPHA) get the exact mirror ray, other
     pixels `samples` G1-weighted VNDF rays. slab="normal" measures the thickness along the facet's
     normal instead of the view ray (SSSR's validation: it takes rays passing behind a silhouette's
-    grazing facets as hits), for comparison.
+    grazing facets as hits), for comparison. engine: march's ("numba", or "numpy" the reference).
 
     Returns radiance (H, W, 3) float32 (0 outside mask), on_screen_fraction (H, W) float32 (lobe
     share that hit on screen), on_screen (H, W) bool (> 1/2, within mask), mirror (H, W) bool,
@@ -276,7 +371,7 @@ def trace_frame(frame, mask=None, samples: int = 64, thickness: float = 0.05, se
 
     def shoot(sel, l):
         rows, cols = sel
-        hit, p, tex = march(fac, fac.C[rows, cols], l, np.stack([rows, cols], -1), thickness)
+        hit, p, tex = march(fac, fac.C[rows, cols], l, np.stack([rows, cols], -1), thickness, engine)
         rad = np.where(hit[:, None], fetch_radiance(fac, p, tex), env)
         return hit, p, rad
 

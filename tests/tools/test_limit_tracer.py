@@ -139,3 +139,19 @@ def test_ray_passing_behind_a_foreground_object_finds_the_wall():
     assert np.all(res["on_screen"][crosses])
     err = np.abs(res["hit_pixel"] - hp).max(-1)[crosses]
     assert err.max() < 1e-3
+
+
+@pytest.mark.parametrize("name", ["demo_mirror", "demo"])
+def test_numba_march_walks_the_same_texels_as_the_numpy_reference(name):
+    """The per-ray walk (engine="numba", the study's) and the chunked NumPy reading reference give the
+    same hits, hit points and radiance, mirror and glossy pixels, occluders and silhouettes included."""
+    frame = study.analytic_frame(name, 120, 68)
+    mask = study.measured_mask(frame)
+    fast = limit_tracer.trace_frame(frame, mask, samples=3, engine="numba")
+    ref = limit_tracer.trace_frame(frame, mask, samples=3, engine="numpy")
+    assert ref["on_screen"].sum() > 500
+    assert np.array_equal(fast["on_screen_fraction"], ref["on_screen_fraction"])
+    np.testing.assert_allclose(fast["radiance"], ref["radiance"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(fast["hit_pixel"], ref["hit_pixel"], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError):
+        limit_tracer.trace_frame(frame, mask, samples=0, engine="cuda")

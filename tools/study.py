@@ -93,27 +93,30 @@ def _visible(an, scene, camera, hp, hit):
     return vis
 
 
-def _ref_key(scene_name, width, height, samples, seed):
+def _ref_key(scene_name, width, height, samples, seed, camera=None):
     src = hashlib.sha1(Path(analytic.__file__).read_bytes()).hexdigest()[:10]
-    return f"ref_{scene_name}_{width}x{height}_s{samples}_seed{seed}_v{REF_VERSION}_{src}"
+    cam = "" if camera is None else "_cam" + hashlib.sha1(
+        np.ascontiguousarray(camera.world_to_ndc, np.float64).tobytes()).hexdigest()[:10]
+    return f"ref_{scene_name}_{width}x{height}_s{samples}_seed{seed}_v{REF_VERSION}_{src}{cam}"
 
 
 def lobe_reference(scene_name: str, width: int, height: int, samples: int = 256, seed: int = 0,
-                   cache: bool = True, chunk_rays: int = 400_000) -> dict:
-    """Reference Reflection of every measured pixel of an analytic scene (see module doc).
+                   cache: bool = True, chunk_rays: int = 400_000, camera=None) -> dict:
+    """Reference Reflection of every measured pixel of an analytic scene (see module doc), seen by
+    the scene's camera or by `camera` (of size width x height: a pose of a camera move).
 
     Returns radiance (H, W, 3) float32 (0 outside the mask), mask (H, W) the measured pixels,
     offscreen_fraction (H, W) lobe share not visible on screen, offscreen (H, W) bool (> 1/2),
     half_rmse: RMSE between the estimate from the first half of the samples and all of them (the
     reference's own convergence), samples, seconds.
     """
-    key = _ref_key(scene_name, width, height, samples, seed)
+    key = _ref_key(scene_name, width, height, samples, seed, camera)
     path = CACHE / f"{key}.npz"
     if cache and path.exists():
         with np.load(path) as z:
             return {k: (z[k] if z[k].ndim else z[k].item()) for k in z.files}
     with np.errstate(invalid="ignore", divide="ignore"):   # inf * 0 for rays that miss everything
-        res = _compute_lobe_reference(scene_name, width, height, samples, seed, chunk_rays)
+        res = _compute_lobe_reference(scene_name, width, height, samples, seed, chunk_rays, camera)
     if cache:
         CACHE.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".tmp.npz")
@@ -122,11 +125,12 @@ def lobe_reference(scene_name: str, width: int, height: int, samples: int = 256,
     return res
 
 
-def _compute_lobe_reference(scene_name, width, height, samples, seed, chunk_rays):
+def _compute_lobe_reference(scene_name, width, height, samples, seed, chunk_rays, camera=None):
     from core.passes.vndf import sample_reflection_np, smith_g1
     an = analytic
     t0 = time.perf_counter()
-    scene, camera = scene_and_camera(scene_name, width, height)
+    scene, own_camera = scene_and_camera(scene_name, width, height)
+    camera = own_camera if camera is None else camera
     frame = an.render(scene, camera)
     mask = measured_mask(frame)
     mirror_gt = an.mirror_ground_truth(scene, camera)

@@ -45,8 +45,14 @@ CACHE = Path(os.environ.get("SSSR_LIMIT_CACHE", Path.home() / ".cache" / "blende
 ANALYTIC = ("mirror_wall", "demo_mirror", "demo")
 STATIC_FRAMES = 8
 MARK_BEGIN, MARK_END = "<!-- LIMIT_BEGIN -->", "<!-- LIMIT_END -->"
-FULL = {"resolution": (480, 270), "limit_samples": 16, "ref_samples": 256}
-QUICK = {"resolution": (96, 54), "limit_samples": 4, "ref_samples": 16}
+MOVING = ("demo_mirror", "demo")        # analytic scenes with glossy pixels, for the camera move
+# limit_samples: the glossy limit's K (the issue's target is against K = 256); hd_resolution: the
+# mirror rows again at 1920x1080 (analytic scenes: exact mirror references); moving_step: the camera
+# move's step per frame (metres, sideways, the target moving with it)
+FULL = {"resolution": (480, 270), "limit_samples": 256, "ref_samples": 256, "hd_resolution": (1920, 1080),
+        "moving_step": 0.06}
+QUICK = {"resolution": (96, 54), "limit_samples": 4, "ref_samples": 16, "hd_resolution": (192, 108),
+         "moving_step": 0.06}
 
 
 def _frame_hash(frame) -> str:
@@ -130,6 +136,70 @@ def analytic_scene(name, p, log=print) -> dict:
     return evaluate(name, frame, ref, p, log=log)
 
 
+def mirror_hd_scene(name, p, log=print) -> dict:
+    """The mirror rows of an analytic scene at p["hd_resolution"]: SSSR's first frame (denoiser off)
+    and the exact-ray limit against the exact mirror reflection, over the measured mirror pixels."""
+    from tools import analytic
+    w, h = p["hd_resolution"]
+    frame = study.analytic_frame(name, w, h)
+    scene, cam = study.scene_and_camera(name, w, h)
+    mirror = (frame.roughness.astype(np.float64) ** 2) < MIRROR_ALPHA
+    mask = study.measured_mask(frame) & mirror
+    ref = analytic.mirror_ground_truth(scene, cam)["radiance"].astype(np.float32)
+    t0 = time.perf_counter()
+    lim = cached_limit(frame, mask, 0, SSSRConfig().depth_thickness)
+    log(f"  {name} {w}x{h}: mirror limit in {time.perf_counter() - t0:.1f} s")
+    on = lim["on_screen"] & mask
+    sssr = sssr_reflection(frame, 1, denoise=False)
+    rows = [{"method": "SSSR, first frame, no denoiser", **_errors(sssr, ref, mask, on, mirror)},
+            {"method": "limit (mirror ray)", **_errors(lim["radiance"], ref, mask, on, mirror)}]
+    return {"scene": name, "width": w, "height": h, "rows": rows,
+            "onscreen_share": float(on.sum() / max(1, mask.sum()))}
+
+
+def move_cameras(name, w, h, frames, step):
+    """The camera move: the scene's camera slid sideways `step` metres a frame, its target with it."""
+    from core.io.camera import look_at_camera
+    _, cam = study.scene_and_camera(name, w, h)
+    if name not in ("demo", "demo_mirror"):
+        raise ValueError(f"no camera move for '{name}'")
+    return [look_at_camera((0.3 + step * k, -6.5, 2.3), (0.0 + step * k, 2.5, 0.9), width=w, height=h,
+                           fov_x_deg=55.0, clip_start=cam.clip_start, clip_end=cam.clip_end) for k in range(frames)]
+
+
+def moving_scene(name, p, log=print) -> dict:
+    """STATIC_FRAMES frames of a camera move (motion vectors to the previous pose), SSSR with the
+    defaults: the last frame against its own lobe reference and limit, beside SSSR after
+    STATIC_FRAMES static frames at that same last pose (the static figure the move is held to)."""
+    from tools import analytic
+    w, h = p["resolution"]
+    scene, _ = study.scene_and_camera(name, w, h)
+    cams = move_cameras(name, w, h, STATIC_FRAMES, p["moving_step"])
+    frames = [analytic.render(scene, c, prev_camera=cams[k - 1] if k else None, frame_number=k)
+              for k, c in enumerate(cams)]
+    last = analytic.render(scene, cams[-1])
+    ref = study.lobe_reference(name, w, h, samples=p["ref_samples"], camera=cams[-1])["radiance"]
+    mask = study.measured_mask(last)
+    mirror = (last.roughness.astype(np.float64) ** 2) < MIRROR_ALPHA
+    lim = cached_limit(last, mask, p["limit_samples"], SSSRConfig().depth_thickness)
+    on = lim["on_screen"] & mask
+    from core.pipeline import SequenceState, run_frame
+    state = SequenceState()
+    for f in frames:
+        res = run_frame(f, SSSRConfig(), state)
+        state = res.state
+    moving = res.layers["Reflection"]
+    static = sssr_reflection(last, STATIC_FRAMES, denoise=True)
+    shift = float(np.median(np.hypot(*frames[-1].motion[mask].T))) if mask.any() else 0.0
+    log(f"  {name}: camera move, {shift:.2f} px a frame (median over the measured pixels)")
+    rows = [{"method": f"SSSR, {STATIC_FRAMES} frames of a camera move", **_errors(moving, ref, mask, on, mirror)},
+            {"method": f"SSSR, {STATIC_FRAMES} static frames at the last pose",
+             **_errors(static, ref, mask, on, mirror)},
+            {"method": f"limit (K = {p['limit_samples']})", **_errors(lim["radiance"], ref, mask, on, mirror)}]
+    return {"scene": name, "width": w, "height": h, "rows": rows, "pixels_per_frame": shift,
+            "onscreen_share": float(on.sum() / max(1, mask.sum()))}
+
+
 def cycles_scenes(p, quick, log=print) -> list[dict]:
     """Render (or reuse) the Cycles scenes in a subprocess (bpy stays out of this process)."""
     from core.io.frame import read_frame
@@ -196,13 +266,60 @@ def _ratio(a, b):
     return a / b if b > 0 else float("nan")
 
 
+def _row(sc, prefix):
+    return next((r for r in sc["rows"] if r["method"].startswith(prefix)), None)
+
+
+def verdict(result: dict) -> dict:
+    """Per-scene ratios and their medians, one entry per target (on-screen RMSE):
+    mirror / mirror_hd: SSSR's first frame / the limit over mirror pixels (target <= 1.10);
+    glossy: SSSR after STATIC_FRAMES static frames / the limit at K over glossy pixels (<= 1.20);
+    moving: SSSR after STATIC_FRAMES frames of the move / SSSR after STATIC_FRAMES static frames at
+    the last pose, glossy pixels (<= 1.3)."""
+    out = {"mirror": [], "mirror_hd": [], "glossy": [], "moving": []}
+    for key, scenes in (("mirror", result["scenes"]), ("mirror_hd", result.get("hd", []))):
+        for sc in scenes:
+            first, lim = sc["rows"][0], _row(sc, "limit")
+            if first["mirror_onscreen_pixels"]:
+                out[key].append((sc["scene"], _ratio(first["mirror_rmse_onscreen"], lim["mirror_rmse_onscreen"])))
+    for sc in result["scenes"]:
+        s8, lim = _row(sc, f"SSSR, {STATIC_FRAMES} static"), _row(sc, "limit")
+        if s8 is not None and s8["glossy_onscreen_pixels"]:
+            out["glossy"].append((sc["scene"], _ratio(s8["glossy_rmse_onscreen"], lim["glossy_rmse_onscreen"])))
+    for sc in result.get("moving", []):
+        mv, st = _row(sc, f"SSSR, {STATIC_FRAMES} frames of a camera move"), _row(sc, f"SSSR, {STATIC_FRAMES} static")
+        if mv["glossy_onscreen_pixels"]:
+            out["moving"].append((sc["scene"], _ratio(mv["glossy_rmse_onscreen"], st["glossy_rmse_onscreen"])))
+    return {k: {"scenes": v, "median": float(np.median([x for _, x in v])) if v else float("nan")}
+            for k, v in out.items()}
+
+
+_TARGETS = {"mirror": 1.10, "mirror_hd": 1.10, "glossy": 1.20, "moving": 1.3}
+
+
+def _table(scenes, hdr, cols):
+    body = []
+    for sc in scenes:
+        for r in sc["rows"]:
+            body.append([sc["scene"], r["method"]] + [
+                (_f(r[f"{part}_rmse{suffix}"]) if r[f"{part}_pixels"] else "-") for part, suffix in cols])
+    return study._md_table(hdr, body)
+
+
 def markdown(result: dict) -> str:
+    ps = result.get("part_seconds", {})
+    hw, hh = result.get("hd_resolution", (0, 0))
+    w, h = result["resolution"]
+    timing = "; ".join(f"{label} {ps[k] / 60:.1f} min" for k, label in (
+        ("analytic", f"analytic scenes {w}x{h}"), ("cycles", f"Cycles scenes {w}x{h} (renders cached)"),
+        ("hd", f"mirror rows {hw}x{hh}"), ("moving", "camera move")) if k in ps)
     L = [MARK_BEGIN, "## SSSR against the screen-space limit and Cycles", "",
          f"Regenerate with `python -m tools.study_limit` (or `make study-limit`; renders cached in "
-         f"`~/.cache/blender-sssr/limit/`); this run took {result['seconds'] / 60:.1f} minutes on "
-         f"{result['machine']}.", "",
+         f"`~/.cache/blender-sssr/limit/`, lobe references in `~/.cache/blender-sssr/study/`, limits in the "
+         f"first); this run took {result['seconds'] / 60:.1f} minutes ({timing}) on {result['machine']}.", "",
          "- **The limit** (`tools/limit_tracer.py`): per pixel the exact mirror ray, or K VNDF rays "
-         "weighted by Smith G1, walked texel by texel through the depth buffer seen as per-texel planar "
+         f"(K = {result['limit_samples']}) weighted by Smith G1, walked texel by texel through the depth buffer "
+         "seen as per-texel planar "
          "facets with a slab of `depth_thickness` behind each, the hit solved exactly in its texel, "
          "radiance bilinear at the sub-pixel hit with no weight across a depth discontinuity, misses to "
          "the world colour: what a screen-space method can reach from these passes. `limit, slab along the "
@@ -220,29 +337,40 @@ def markdown(result: dict) -> str:
          "(lamp-free; world and emitters visible to glossy rays); Cycles rows are that split at N spp.", ""]
     hdr = ["scene", "method", "mirror RMSE on-screen", "mirror RMSE all", "glossy RMSE on-screen",
            "glossy RMSE all", "RMSE on-screen", "RMSE all"]
-    body, verdict = [], []
-    for sc in result["scenes"]:
-        for r in sc["rows"]:
-            body.append([sc["scene"], r["method"], _f(r["mirror_rmse_onscreen"]) if r["mirror_pixels"] else "-",
-                         _f(r["mirror_rmse"]) if r["mirror_pixels"] else "-",
-                         _f(r["glossy_rmse_onscreen"]) if r["glossy_pixels"] else "-",
-                         _f(r["glossy_rmse"]) if r["glossy_pixels"] else "-",
-                         _f(r["all_rmse_onscreen"]), _f(r["all_rmse"])])
-        lim = next(r for r in sc["rows"] if r["method"].startswith("limit"))
-        first = sc["rows"][0]
-        if first["mirror_onscreen_pixels"]:
-            verdict.append((sc["scene"], "mirror", _ratio(first["mirror_rmse_onscreen"], lim["mirror_rmse_onscreen"])))
-        s8 = next((r for r in sc["rows"] if "static" in r["method"]), None)
-        if s8 is not None and s8["glossy_onscreen_pixels"]:
-            verdict.append((sc["scene"], "glossy", _ratio(s8["glossy_rmse_onscreen"], lim["glossy_rmse_onscreen"])))
-    L += [study._md_table(hdr, body), ""]
-    mir = [v for _, k, v in verdict if k == "mirror" and np.isfinite(v)]
-    glo = [v for _, k, v in verdict if k == "glossy" and np.isfinite(v)]
-    L += ["**Targets** (on-screen RMSE, SSSR / limit): "
-          + "; ".join(f"{s} {k} {v:.3f}" for s, k, v in verdict) + "."
-          + (f" Mirrors, first frame: median {np.median(mir):.3f} (target <= 1.10)." if mir else "")
-          + (f" Glossy, {STATIC_FRAMES} frames: median {np.median(glo):.3f} (target <= 1.20; the limit here has "
-             f"K = {result['limit_samples']} rays a pixel, so it carries its own noise)." if glo else ""), ""]
+    cols = [("mirror", "_onscreen"), ("mirror", ""), ("glossy", "_onscreen"), ("glossy", ""), ("all", "_onscreen"),
+            ("all", "")]
+    L += [f"### {w}x{h}", "", _table(result["scenes"], hdr, cols), ""]
+    if result.get("hd"):
+        L += [f"### Mirrors at {hw}x{hh}", "",
+              "Analytic scenes, measured mirror pixels only, against the exact mirror reflection. The Cycles "
+              f"scenes are not rendered at {hw}x{hh}: their 256-spp references take 10 to 16 minutes each at "
+              f"{w}x{h} on this machine, about 16 times that at {hw}x{hh}.", "",
+              _table(result["hd"], ["scene", "method", "mirror RMSE on-screen", "mirror RMSE all"],
+                     [("mirror", "_onscreen"), ("mirror", "")]), ""]
+    if result.get("moving"):
+        mv = result["moving"]
+        L += ["### A camera move", "",
+              f"{STATIC_FRAMES} frames, the camera and its target sliding sideways together "
+              f"(about {np.median([m['pixels_per_frame'] for m in mv]):.1f} px a frame at {w}x{h}), SSSR with "
+              "the defaults and the motion vectors; the last frame against its own lobe reference and limit, "
+              f"beside SSSR after {STATIC_FRAMES} static frames at that last pose.", "",
+              _table(mv, ["scene", "method", "glossy RMSE on-screen", "glossy RMSE all", "RMSE on-screen"],
+                     [("glossy", "_onscreen"), ("glossy", ""), ("all", "_onscreen")]), ""]
+    v = verdict(result)
+    what = {"mirror": f"Mirrors, first frame, {w}x{h} (SSSR / limit)",
+            "mirror_hd": f"Mirrors, first frame, {hw}x{hh} (SSSR / limit)",
+            "glossy": f"Glossy, {STATIC_FRAMES} static frames (SSSR / limit at K = {result['limit_samples']})",
+            "moving": f"Camera move, {STATIC_FRAMES} frames (moving / static at the last pose, glossy)"}
+    L.append("**Targets** (medians of on-screen RMSE ratios over the scenes):")
+    L.append("")
+    for k, label in what.items():
+        if not v[k]["scenes"]:
+            continue
+        med, tgt = v[k]["median"], _TARGETS[k]
+        state = "met" if med <= tgt else f"not met, by {100 * (med / tgt - 1):.1f} %"
+        L.append(f"- {label}: median {med:.3f}, target <= {tgt:.2f}: **{state}** ("
+                 + ", ".join(f"{s} {x:.3f}" for s, x in v[k]["scenes"]) + ").")
+    L.append("")
     for sc in result["scenes"]:
         L += [f"![{sc['scene']}](accuracy_limit_{sc['scene']}.png)", ""]
     L.append(MARK_END)
@@ -267,19 +395,38 @@ def run(quick=False, cycles=True, out_dir: Path | None = None, log=print) -> dic
     p = QUICK if quick else FULL
     out_dir = Path(out_dir or (ROOT / ("out/study-limit-quick" if quick else "docs")))
     out_dir.mkdir(parents=True, exist_ok=True)
-    scenes = []
+    scenes, parts = [], {}
+    tp = time.perf_counter()
     for name in ANALYTIC:
         log(f"analytic: {name}")
         scenes.append(analytic_scene(name, p, log))
+    parts["analytic"] = time.perf_counter() - tp
     if cycles:
+        tp = time.perf_counter()
         scenes += cycles_scenes(p, quick, log)
+        parts["cycles"] = time.perf_counter() - tp
+    tp = time.perf_counter()
+    hd = []
+    for name in ANALYTIC:
+        log(f"mirrors {p['hd_resolution'][0]}x{p['hd_resolution'][1]}: {name}")
+        hd.append(mirror_hd_scene(name, p, log))
+    parts["hd"] = time.perf_counter() - tp
+    tp = time.perf_counter()
+    moving = []
+    for name in MOVING:
+        log(f"camera move: {name}")
+        moving.append(moving_scene(name, p, log))
+    parts["moving"] = time.perf_counter() - tp
     m = study.machine_info()
     result = {"limit_samples": p["limit_samples"], "resolution": list(p["resolution"]),
+              "hd_resolution": list(p["hd_resolution"]),
               "machine": f"{m['cpu']}, {m['cores']} cores, Python {m['python']}, Numba {m['numba']}",
-              "scenes": scenes, "seconds": time.perf_counter() - t0}
+              "scenes": scenes, "hd": hd, "moving": moving, "part_seconds": parts,
+              "seconds": time.perf_counter() - t0}
     for sc in scenes:
         picture(sc, out_dir / f"accuracy_limit_{sc['scene']}.png")
     splice(out_dir / "accuracy.md", markdown(result))
+    result["verdict"] = verdict(result)
     write_json(out_dir / "accuracy_limit.json",
                {**result, "scenes": [{k: v for k, v in s.items() if k not in ("images", "mask")} for s in scenes]},
                indent=1)

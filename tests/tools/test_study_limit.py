@@ -25,6 +25,13 @@ def test_quick_limit_study_writes_its_section(tmp_path):
             assert np.isfinite(r["all_rmse"]) and r["all_rmse"] >= 0
         assert (tmp_path / f"accuracy_limit_{sc['scene']}.png").stat().st_size > 5000
         assert f"accuracy_limit_{sc['scene']}.png" in text
+    assert [s["scene"] for s in res["hd"]] == list(study_limit.ANALYTIC)
+    assert all(s["width"] == study_limit.QUICK["hd_resolution"][0] for s in res["hd"])
+    assert [s["scene"] for s in res["moving"]] == list(study_limit.MOVING)
+    assert all(s["pixels_per_frame"] > 0.5 for s in res["moving"])
+    for key in ("mirror", "mirror_hd", "glossy", "moving"):
+        assert res["verdict"][key]["scenes"] and np.isfinite(res["verdict"][key]["median"]), key
+    assert text.count("target <=") == 4
     data = json.loads((tmp_path / "accuracy_limit.json").read_text())
     assert [s["scene"] for s in data["scenes"]] == names
     study_limit.run(quick=True, cycles=False, out_dir=tmp_path, log=lambda *a: None)

@@ -64,6 +64,13 @@ class SSSRConfig:
         "before it gives up; where it comes out in front the Hi-Z march resumes (twice at most). "
         "FFX stops at the first texel the ray passes behind, so rays passing just behind a "
         "silhouette miss. 0 = FFX.")
+    silhouette_glossy_steps: int = _f(
+        128, 0, 4096,
+        "Mip-0 texels a glossy ray may walk behind an occluder, as silhouette_steps for mirror rays: "
+        "a glossy lobe aimed past a sphere or a box then finds what lies beyond the silhouette on "
+        "screen instead of the environment. An occluder wider than this many pixels still hides what "
+        "is behind it. Costs up to that many texel loads on each glossy ray that stops behind an "
+        "occluder. 0 = glossy rays stop there (FFX).")
     screen_edge_fade: float = _f(
         0.0, 0.0, 0.5,
         "Width of FFX's screen-edge fade of the hit confidence, as a share of the frame height on "

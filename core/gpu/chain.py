@@ -57,9 +57,9 @@ def half_readback_allowed(frame, cfg: SSSRConfig) -> bool:
     return cfg.radiance_clamp <= F16_MAX
 
 
-# The trace settings the GPU intersect implements (intersect.wgsl): the mirror rays' silhouette walk
-# and sub-pixel refinement with bilinear fetch are the CPU pass's alone so far.
-GPU_TRACE = {"silhouette_steps": 0, "hit_refinement": False}
+# The trace settings the GPU intersect implements (intersect.wgsl): the silhouette walk (mirror and
+# glossy rays) and sub-pixel refinement with bilinear fetch are the CPU pass's alone so far.
+GPU_TRACE = {"silhouette_steps": 0, "silhouette_glossy_steps": 0, "hit_refinement": False}
 
 
 def unported_trace(cfg: SSSRConfig) -> str | None:

@@ -6,7 +6,8 @@ the SDK's one pass split where the work changes shape (a GPU backend keeps the o
   64-ray struct-of-arrays chunks so the arithmetic vectorises;
 - _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
   (tests/reference/hiz.py is the readable one-ray form, tested identical ray by ray);
-- _pass_behind_kernel: mirror rays that stopped behind an occluder walk on and resume the march;
+- _pass_behind_kernel: rays that stopped behind an occluder walk on and resume the march (mirror
+  rays cfg.silhouette_steps texels, glossy rays cfg.silhouette_glossy_steps);
 - _validate_kernel: hit validation, sub-pixel hit and bilinear radiance, environment blend, ray
   length and quad copies.
 
@@ -40,8 +41,9 @@ Deviations from the SDK, each for robustness on arbitrary frames:
 - Screen-edge fade (FFX's vignette): cfg.screen_edge_fade, 0 by default (the march stops at the
   border, it never clamps onto it, so a hit near the edge is as valid as any other).
 - Silhouettes: the Hi-Z march takes every texel as infinitely thick, so a ray passing behind an
-  occluder stops at its first texel and the thickness test makes it a miss. Mirror rays that stop
-  further behind than the thickness walk on through mip-0 texels (cfg.silhouette_steps at most)
+  occluder stops at its first texel and the thickness test makes it a miss. Rays that stop
+  further behind than the thickness walk on through mip-0 texels (cfg.silhouette_steps at most for
+  mirror rays, cfg.silhouette_glossy_steps for glossy ones)
   and resume the march where they come out in front (_pass_behind_kernel, SILHOUETTE_ROUNDS).
 - Hit refinement (cfg.hit_refinement, mirror rays): the ray is cut with the hit texel's tangent
   plane (exact on planes) and the radiance is fetched bilinearly there (FFX's SampleLevel on the
@@ -959,9 +961,11 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     hits = Hits(np.empty((n, 3), np.float64), np.empty(n, np.int32), np.empty(n, np.bool_))
     parallel_for(_traverse_kernel, starts.shape[0] - 1, rs, starts, hiz, par, view, hits)
     resumed = 0
-    if par.behind_steps > 0:  # mirrors only: a glossy lobe's rays are many and the denoiser blends them
-        mirror_rays = np.nonzero(classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA)[0]
-        resumed = _pass_behind(mirror_rays, rs, hits, hiz, frame.normal, view, par)
+    is_mirror = classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA
+    for walkers, steps in ((is_mirror, par.behind_steps), (~is_mirror, int(cfg.silhouette_glossy_steps))):
+        if steps > 0:   # mirror rays walk silhouette_steps texels, glossy rays silhouette_glossy_steps
+            resumed += _pass_behind(np.nonzero(walkers)[0], rs, hits, hiz, frame.normal, view,
+                                    par._replace(behind_steps=steps))
     t_valid = time.perf_counter()
     out = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(n, np.int32), np.empty((n, 3), np.float32))
     slot = np.empty(n, np.int64)

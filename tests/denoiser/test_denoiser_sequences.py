@@ -53,7 +53,10 @@ def _synthetic_errors():
     from core.denoiser.temporal import resolve_temporal
     f = analytic.render(_soft_demo_scene(), analytic.demo_camera(W, H))
     cls = classify_tiles(f, CFG)
-    truth = reference_mean(f, CFG, 12)
+    # the synthetic truth is the trace's image with glossy rays stopping at silhouettes (FFX), the
+    # image the convergence target was measured on; the glossy silhouette walk (test_intersect)
+    # finds more of the wall behind the box and sphere, a busier image for the same noise model
+    truth = reference_mean(f, CFG.with_overrides(silhouette_glossy_steps=0), 12)
     rng = np.random.default_rng(3)
     sigma = (0.1 + 1.5 * f.roughness)[..., None]
     hist, errs, raw_errs = None, [], []

@@ -116,7 +116,8 @@ def test_command_line_backend_gpu(gpu, tmp_path, capsys):
     write_blender_like_exr(p, blender_like_passes(24, 40, moving=False))
     out = tmp_path / "out"
     assert main(["run", str(p), "--out", str(out), "--backend", "gpu", "--set", "gpu_allow_cpu_adapter=true",
-                 "--set", "silhouette_steps=0", "--set", "hit_refinement=false"]) == 0
+                 "--set", "silhouette_steps=0", "--set", "silhouette_glossy_steps=0", "--set",
+                 "hit_refinement=false"]) == 0
     first = capsys.readouterr().out.splitlines()[0]
     assert first.startswith("backend=gpu: GPU adapter") and "on the CPU (not yet ported): temporal" in first
     rep = json.loads((out / "f_0001.sssr.json").read_text())

@@ -83,8 +83,8 @@ def hiz_outcome(res, zm0, sky_test, max_iter):
 @pytest.mark.parametrize("width,height,spq", [(240, 135, 4), (161, 97, 2)])
 def test_hiz_agrees_with_linear_march(width, height, spq):
     frame = A.render(A.demo_scene(), A.demo_camera(width, height))
-    # the Hi-Z march alone (silhouette_steps walks on behind occluders: tested below)
-    cfg = SSSRConfig(samples_per_quad=spq, roughness_threshold=0.7, silhouette_steps=0)
+    # the Hi-Z march alone (silhouette_steps, silhouette_glossy_steps walk on behind occluders: tested below)
+    cfg = SSSRConfig(samples_per_quad=spq, roughness_threshold=0.7, silhouette_steps=0, silhouette_glossy_steps=0)
     pyr, cls, res = trace(frame, cfg, frame_index=3, debug=True)
     assert cls.ray_count > 5000
     zm0 = pyr.mip(0)
@@ -333,7 +333,8 @@ def test_lane_traversal_is_identical_to_the_scalar_loop(width, height, spq, iter
         f = A.render(A.demo_scene(), cam)
     else:
         f = A.demo_frame(width, height)
-    cfg = SSSRConfig().with_overrides(samples_per_quad=spq, max_traversal_iterations=iters, silhouette_steps=0)
+    cfg = SSSRConfig().with_overrides(samples_per_quad=spq, max_traversal_iterations=iters, silhouette_steps=0,
+                                      silhouette_glossy_steps=0)
     pyr, cls, res = trace(f, cfg, 2, debug=True)
     assert cls.ray_count > 0
     ref = _scalar_reference_trace(pyr, cls, cfg, res)
@@ -467,3 +468,33 @@ def test_rays_passing_behind_a_silhouette_go_on_to_the_wall():
     assert np.median(np.abs(res.hit_pixel - hp).max(-1)[crosses]) < 0.1
     _, _, ffx = trace(frame, SSSRConfig(silhouette_steps=0))
     assert np.mean(ffx.confidence[crosses] > 0.9) < 0.5
+
+
+def test_glossy_rays_passing_behind_a_silhouette_go_on_to_the_wall():
+    """The floating panel of the test above over a glossy floor (roughness 0.2): the lobe's rays
+    pass under the panel too, and walk on behind it (silhouette_glossy_steps) to the wall as the
+    screen-space limit's do (tools/limit_tracer.py: the same passes, exact rays); with the walk off
+    (0, FFX) they stop at the panel and fall back to the environment."""
+    from tools import limit_tracer
+    base = A.mirror_wall_scene()
+    floor = base.objects[0]
+    floor = dataclasses.replace(floor, material=dataclasses.replace(floor.material, roughness=0.2))
+    panel = A.Object(A.Plane(0.6, 0.25), A.Material((1.0, 1.0, 1.0), roughness=1.0),
+                     A.frame_transform((0.0, 2.0, 1.0), (0, -1, 0), (1, 0, 0)), "panel")
+    scene = dataclasses.replace(base, objects=[floor] + base.objects[1:] + [panel])
+    frame, gt, cam = _mirror_wall(scene=scene)
+    px, py, _ = cam.world_to_pixel(np.array([[0.0, 2.0, 1.0]]))
+    cx, cy = cam.pixel_centres()
+    hp = gt["hit_pixel"]     # the mirror direction: the lobe's centre
+    crosses = ((frame.roughness == 0.2) & gt["on_screen"] & (np.abs(cx - px[0]) < 6) & (cy > py[0] + 40)
+               & (hp[..., 1] < py[0] - 25) & (hp[..., 1] > 0.1 * cam.height))
+    assert crosses.sum() > 50
+    lim = limit_tracer.trace_frame(frame, crosses, samples=32)["on_screen_fraction"][crosses].mean()
+    assert lim > 0.75
+
+    def hit_share(cfg):   # every pixel its own ray (4 per quad), over 4 frames of the noise
+        return np.mean([trace(frame, cfg, k)[2].confidence[crosses] for k in range(4)])
+    walk = hit_share(SSSRConfig(samples_per_quad=4, silhouette_glossy_steps=64))   # the panel: ~25 texels
+    ffx = hit_share(SSSRConfig(samples_per_quad=4, silhouette_glossy_steps=0))
+    assert walk > lim - 0.1, (walk, lim)
+    assert ffx < lim - 0.3, (ffx, lim)

@@ -55,6 +55,19 @@ QUICK = {"resolution": (96, 54), "limit_samples": 4, "ref_samples": 16, "hd_reso
          "moving_step": 0.06}
 
 
+# what a run took from the caches and what it computed (the run time depends on it)
+CACHE_USE = {"limit traces computed": 0, "limit traces from the cache": 0, "lobe references computed": 0,
+             "lobe references from the cache": 0}
+BEFORE_JSON = "accuracy_limit_before.json"   # in the output folder: a run of the code before the fixes
+
+
+def _lobe_reference(name, w, h, samples, camera=None):
+    """study.lobe_reference, counted in CACHE_USE."""
+    hit = (study.CACHE / f"{study._ref_key(name, w, h, samples, 0, camera)}.npz").exists()
+    CACHE_USE[f"lobe references {'from the cache' if hit else 'computed'}"] += 1
+    return study.lobe_reference(name, w, h, samples=samples, camera=camera)
+
+
 def _frame_hash(frame) -> str:
     h = hashlib.sha1()
     for a in (frame.depth, frame.normal, frame.roughness, frame.radiance, frame.environment,
@@ -70,8 +83,10 @@ def cached_limit(frame, mask, samples, thickness, slab="view") -> dict:
            f"_{slab}")
     path = CACHE / f"{key}.npz"
     if path.exists():
+        CACHE_USE["limit traces from the cache"] += 1
         with np.load(path) as z:
             return {k: (z[k] if z[k].ndim else z[k].item()) for k in z.files}
+    CACHE_USE["limit traces computed"] += 1
     res = limit_tracer.trace_frame(frame, mask, samples=samples, thickness=thickness, slab=slab)
     CACHE.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
@@ -132,7 +147,7 @@ def evaluate(name, frame, ref, p, cycles_curve=(), log=print) -> dict:
 def analytic_scene(name, p, log=print) -> dict:
     w, h = p["resolution"]
     frame = study.analytic_frame(name, w, h)
-    ref = study.lobe_reference(name, w, h, samples=p["ref_samples"])["radiance"]
+    ref = _lobe_reference(name, w, h, p["ref_samples"])["radiance"]
     return evaluate(name, frame, ref, p, log=log)
 
 
@@ -178,7 +193,7 @@ def moving_scene(name, p, log=print) -> dict:
     frames = [analytic.render(scene, c, prev_camera=cams[k - 1] if k else None, frame_number=k)
               for k, c in enumerate(cams)]
     last = analytic.render(scene, cams[-1])
-    ref = study.lobe_reference(name, w, h, samples=p["ref_samples"], camera=cams[-1])["radiance"]
+    ref = _lobe_reference(name, w, h, p["ref_samples"], camera=cams[-1])["radiance"]
     mask = study.measured_mask(last)
     mirror = (last.roughness.astype(np.float64) ** 2) < MIRROR_ALPHA
     lim = cached_limit(last, mask, p["limit_samples"], SSSRConfig().depth_thickness)
@@ -316,7 +331,9 @@ def markdown(result: dict) -> str:
     L = [MARK_BEGIN, "## SSSR against the screen-space limit and Cycles", "",
          f"Regenerate with `python -m tools.study_limit` (or `make study-limit`; renders cached in "
          f"`~/.cache/blender-sssr/limit/`, lobe references in `~/.cache/blender-sssr/study/`, limits in the "
-         f"first); this run took {result['seconds'] / 60:.1f} minutes ({timing}) on {result['machine']}.", "",
+         f"first); this run took {result['seconds'] / 60:.1f} minutes ({timing}; "
+         + ", ".join(f"{v} {k}" for k, v in result.get("cache_use", {}).items())
+         + f") on {result['machine']}.", "",
          "- **The limit** (`tools/limit_tracer.py`): per pixel the exact mirror ray, or K VNDF rays "
          f"(K = {result['limit_samples']}) weighted by Smith G1, walked texel by texel through the depth buffer "
          "seen as per-texel planar "
@@ -368,9 +385,45 @@ def markdown(result: dict) -> str:
             continue
         med, tgt = v[k]["median"], _TARGETS[k]
         state = "met" if med <= tgt else f"not met, by {100 * (med / tgt - 1):.1f} %"
+        over = [f"{s} {x:.3f}" for s, x in v[k]["scenes"] if x > tgt]
         L.append(f"- {label}: median {med:.3f}, target <= {tgt:.2f}: **{state}** ("
-                 + ", ".join(f"{s} {x:.3f}" for s, x in v[k]["scenes"]) + ").")
+                 + ", ".join(f"{s} {x:.3f}" for s, x in v[k]["scenes"]) + ")"
+                 + (f"; above the target on its own: {', '.join(over)}" if over else "") + ".")
     L.append("")
+    if result.get("before", {}).get("verdict"):
+        b = result["before"]["verdict"]
+        body = []
+        for k, label in what.items():
+            prev = dict(b.get(k, {}).get("scenes", []))
+            for s_name, x in v[k]["scenes"]:
+                body.append([label.split(" (")[0], s_name, _f(prev.get(s_name), 3), _f(x, 3)])
+            if v[k]["scenes"]:
+                body.append([label.split(" (")[0], "**median**", _f(b.get(k, {}).get("median"), 3),
+                             _f(v[k]["median"], 3)])
+        L += ["Before / after the fixes of this round (the same ratios; before: `" + BEFORE_JSON + "`, a run of "
+              "this study on the code before them):", "",
+              study._md_table(["target", "scene", "before", "after"], body), ""]
+    L += ["What bounds the ratios that stay above 1:", "",
+          f"- **Glossy pixels against K = {result['limit_samples']}.** The limit averages "
+          f"{result['limit_samples']} exact rays a pixel; SSSR after "
+          f"{STATIC_FRAMES} static frames at 1 ray per quad has about 2 rays a pixel plus the spatial "
+          "resolve's neighbours, which the roughness scaling (spatial_full_roughness) keeps few on shiny "
+          "lobes. On demo_mirror the glossy pixels are the rough metal box and sphere (roughness 0.35 and "
+          "0.2), reflecting the small bright lamp sphere: their error is sampling error that 8 frames do "
+          "not average out. The blue noise's golden-ratio shift (FFX) moves both sample coordinates of "
+          "a pixel by the same amount each frame, so one pixel's rays over time lie on one line of the "
+          "lobe's sample square and the per-pixel average does not converge to the lobe integral; "
+          "the spatial resolve is what mixes lines.",
+          "- **Silhouettes.** Rays passing behind an occluder walk on at most silhouette_steps (mirror) "
+          "or silhouette_glossy_steps (glossy) texels; an occluder wider than that on screen (the metal "
+          "sphere is about 90 pixels tall at 480x270, 350 at 1920x1080) still hides what lies behind it. "
+          "A ray passing behind a curved silhouette within depth_thickness of the grazing texel's tangent "
+          "plane does not walk: the validation takes it as a weak hit (confidence below 1) and blends "
+          "the environment in, where the limit (thickness along the view ray) passes on; on demo_mirror's "
+          f"mirror floor at {hw}x{hh} that is most of the gap below the sphere.",
+          f"- **Camera move.** The move's last frame holds history reprojected through {STATIC_FRAMES - 1} "
+          "moves, and the pixels the move uncovers start again; ghost trails are the ghosting tests' "
+          "(tests/denoiser/test_denoiser_sequences.py), not this table's.", ""]
     for sc in result["scenes"]:
         L += [f"![{sc['scene']}](accuracy_limit_{sc['scene']}.png)", ""]
     L.append(MARK_END)
@@ -392,6 +445,8 @@ def splice(md_path: Path, section: str) -> None:
 
 def run(quick=False, cycles=True, out_dir: Path | None = None, log=print) -> dict:
     t0 = time.perf_counter()
+    for k in CACHE_USE:
+        CACHE_USE[k] = 0
     p = QUICK if quick else FULL
     out_dir = Path(out_dir or (ROOT / ("out/study-limit-quick" if quick else "docs")))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -421,14 +476,18 @@ def run(quick=False, cycles=True, out_dir: Path | None = None, log=print) -> dic
     result = {"limit_samples": p["limit_samples"], "resolution": list(p["resolution"]),
               "hd_resolution": list(p["hd_resolution"]),
               "machine": f"{m['cpu']}, {m['cores']} cores, Python {m['python']}, Numba {m['numba']}",
-              "scenes": scenes, "hd": hd, "moving": moving, "part_seconds": parts,
+              "scenes": scenes, "hd": hd, "moving": moving, "part_seconds": parts, "cache_use": dict(CACHE_USE),
               "seconds": time.perf_counter() - t0}
+    before = out_dir / BEFORE_JSON
+    if before.exists():
+        result["before"] = json.loads(before.read_text())
     for sc in scenes:
         picture(sc, out_dir / f"accuracy_limit_{sc['scene']}.png")
     splice(out_dir / "accuracy.md", markdown(result))
     result["verdict"] = verdict(result)
     write_json(out_dir / "accuracy_limit.json",
-               {**result, "scenes": [{k: v for k, v in s.items() if k not in ("images", "mask")} for s in scenes]},
+               {**{k: v for k, v in result.items() if k != "before"},
+                "scenes": [{k: v for k, v in s.items() if k not in ("images", "mask")} for s in scenes]},
                indent=1)
     return result
 

@@ -34,6 +34,10 @@ def test_quick_limit_study_writes_its_section(tmp_path):
     assert text.count("target <=") == 4
     data = json.loads((tmp_path / "accuracy_limit.json").read_text())
     assert [s["scene"] for s in data["scenes"]] == names
+    assert "Before / after" not in text
+    (tmp_path / study_limit.BEFORE_JSON).write_text((tmp_path / "accuracy_limit.json").read_text())
     study_limit.run(quick=True, cycles=False, out_dir=tmp_path, log=lambda *a: None)
     again = md.read_text()
     assert again.count(study_limit.MARK_BEGIN) == 1 and "kept text" in again
+    assert "Before / after" in again and "| **median** |" in again
+    assert "0 limit traces computed" in again    # the second run takes every limit from the cache

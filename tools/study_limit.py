@@ -238,7 +238,9 @@ def cycles_scenes(p, quick, log=print) -> list[dict]:
                 curve.append({"samples": c["samples"], "seconds": c["seconds"], "glossy": z["glossy"]})
         r = evaluate(name, frame, ref, p, curve, log)
         r.update(reference_samples=manifest["reference_samples"], pass_samples=e["pass_samples"],
-                 blender=manifest["blender"])
+                 blender=manifest["blender"], reference_seconds=float(e["reference_seconds"]),
+                 render_seconds=float(e["passes"]["seconds"] + e["reference_seconds"]
+                                      + sum(c["seconds"] for c in e["curve"])))
         out.append(r)
     return out
 
@@ -328,6 +330,10 @@ def markdown(result: dict) -> str:
     timing = "; ".join(f"{label} {ps[k] / 60:.1f} min" for k, label in (
         ("analytic", f"analytic scenes {w}x{h}"), ("cycles", f"Cycles scenes {w}x{h} (renders cached)"),
         ("hd", f"mirror rows {hw}x{hh}"), ("moving", "camera move")) if k in ps)
+    renders = [sc["render_seconds"] for sc in result["scenes"] if "render_seconds" in sc]
+    if renders and "cycles" in ps:
+        timing = timing.replace("(renders cached)", f"(renders cached; rendering them takes "
+                                f"{sum(renders) / 60:.0f} min, as recorded in the cache)")
     L = [MARK_BEGIN, "## SSSR against the screen-space limit and Cycles", "",
          f"Regenerate with `python -m tools.study_limit` (or `make study-limit`; renders cached in "
          f"`~/.cache/blender-sssr/limit/`, lobe references in `~/.cache/blender-sssr/study/`, limits in the "
@@ -358,10 +364,13 @@ def markdown(result: dict) -> str:
             ("all", "")]
     L += [f"### {w}x{h}", "", _table(result["scenes"], hdr, cols), ""]
     if result.get("hd"):
+        refs = [sc["reference_seconds"] for sc in result["scenes"] if "reference_seconds" in sc]
+        why = (f" The Cycles scenes are not rendered at {hw}x{hh}: their references took "
+               f"{min(refs) / 60:.0f} to {max(refs) / 60:.0f} minutes each at {w}x{h} on this machine, "
+               f"{hw * hh / (w * h):.0f} times the pixels would take about {hw * hh / (w * h) * max(refs) / 3600:.1f} "
+               "hours each." if refs else "")
         L += [f"### Mirrors at {hw}x{hh}", "",
-              "Analytic scenes, measured mirror pixels only, against the exact mirror reflection. The Cycles "
-              f"scenes are not rendered at {hw}x{hh}: their 256-spp references take 10 to 16 minutes each at "
-              f"{w}x{h} on this machine, about 16 times that at {hw}x{hh}.", "",
+              "Analytic scenes, measured mirror pixels only, against the exact mirror reflection." + why, "",
               _table(result["hd"], ["scene", "method", "mirror RMSE on-screen", "mirror RMSE all"],
                      [("mirror", "_onscreen"), ("mirror", "")]), ""]
     if result.get("moving"):

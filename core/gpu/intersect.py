@@ -112,14 +112,14 @@ def _params(ctx, frame, gp: GpuPyramid, cfg: SSSRConfig, flag_words: int, genv: 
             .f32(cfg.screen_edge_fade).f32(fp0).f32(fp1)
             .u32(cfg.silhouette_steps).u32(0 if genv is None else genv.levels)
             .f32(cfg.environment_intensity).f32(cfg.radiance_clamp).f32(cfg.environment_ray_prefilter)
-            .u32(cfg.environment_mirror_fallback)
+            .u32(cfg.environment_mirror_fallback).u32(cfg.silhouette_glossy_steps)
             .buffer(ctx, "intersect"))
 
 
 def shader_variant(cfg: SSSRConfig, genv: GpuEnvironment | None) -> dict:
     """intersect.wgsl's defines for cfg: the silhouette walk, the hit refinement, the captured map."""
     out = {}
-    if cfg.silhouette_steps > 0:
+    if cfg.silhouette_steps > 0 or cfg.silhouette_glossy_steps > 0:
         out["SILHOUETTE_WALK"] = 1
     if cfg.hit_refinement:
         out["HIT_REFINEMENT"] = 1
@@ -141,7 +141,7 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
                    zeros(ctx, 4 * h * w, "confidence"), zeros(ctx, 8 * h * w, "hit pixel"),
                    zeros(ctx, 16 * max(n_cap, 1), "ray ends"), zeros(ctx, 16, "trace stats"), h, w)
     par = _params(ctx, frame, gp, cfg, gc.flag_words, genv)
-    walk = cfg.silhouette_steps > 0
+    walk = cfg.silhouette_steps > 0 or cfg.silhouette_glossy_steps > 0
     pipe = pipeline(ctx, "intersect.wgsl", "intersect", shader_variant(cfg, genv))
     with rec.stage("intersect") as p:
         p.set_pipeline(pipe)

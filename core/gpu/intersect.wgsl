@@ -7,16 +7,17 @@
 //   ray_sample: the world colour, or the prefiltered captured map with its seam and pole rules);
 // - Hi-Z traversal (tests/reference/hiz.py, the one-ray form of the CPU lanes): FFX's march over
 //   the stacked pyramid, the march stopping as soon as it leaves the screen;
-// - the silhouette walk of mirror rays (_pass_behind / _pass_behind_kernel): a ray that stopped
-//   behind a texel by more than the thickness walks on through mip-0 texels and, where it comes out
-//   in front, the march resumes (SILHOUETTE_ROUNDS times at most), inline in the ray's invocation;
+// - the silhouette walk (_pass_behind / _pass_behind_kernel): a ray that stopped behind a texel by
+//   more than the thickness walks on through mip-0 texels (mirror rays silhouette_steps at most,
+//   glossy rays silhouette_glossy_steps) and, where it comes out in front, the march resumes
+//   (SILHOUETTE_ROUNDS times at most), inline in the ray's invocation;
 // - validation (_validate_kernel): self-hit (within 2 pixels, on the origin's plane), sky texel on
 //   mip 1, back face, thickness along the hit texel's normal from its tangent plane, the
 //   screen-edge fade of cfg.screen_edge_fade; for mirror rays with hit_refinement the sub-pixel hit
 //   (_refine_hit) and the depth-aware bilinear radiance there (_bilinear_radiance, _hit_colour);
 //   radiance lerp(environment, hit, confidence), ray length with the depth clamped to the clip
 //   end, and the quad copies.
-// Three variants (runtime.py's //#if): SILHOUETTE_WALK (silhouette_steps > 0), HIT_REFINEMENT
+// Three variants (runtime.py's //#if): SILHOUETTE_WALK (either walk's steps > 0), HIT_REFINEMENT
 // (hit_refinement) and WORLD_MAP (a captured map; else the world colour env), so a switched-off
 // piece costs nothing: behind a uniform branch it still costs its time on lavapipe (measured at
 // 640x360 with FFX's settings: the three behind uniform branches took 1.6x the time of the shader
@@ -55,6 +56,7 @@ struct Params {
     env_clamp: f32,      // radiance_clamp
     env_ray_prefilter: f32,  // environment_ray_prefilter
     env_mirror: u32,     // environment_mirror_fallback
+    glossy_behind_steps: u32,  // silhouette_glossy_steps (glossy rays' walk; the variant SILHOUETTE_WALK where > 0)
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -540,7 +542,7 @@ struct Behind {
 // 1e-4 of a pixel along the major axis, as the CPU; in float32 that nudge can be below the
 // rounding of a pixel position on the minor axis, so the crossed coordinate is then set just
 // past the boundary (the CPU's float64 step always crosses it).
-fn pass_behind(o: vec3<f32>, d: vec3<f32>, h: March) -> Behind {
+fn pass_behind(o: vec3<f32>, d: vec3<f32>, h: March, steps: u32) -> Behind {
     if (!h.on) { return Behind(h, false); }
     var q = h.end;
     var col = u32(q.x);
@@ -556,7 +558,7 @@ fn pass_behind(o: vec3<f32>, d: vec3<f32>, h: March) -> Behind {
     let fox = select(0.0, 1.0, d.x >= 0.0);
     let foy = select(0.0, 1.0, d.y >= 0.0);
     let span = 1.0 / max(abs(d.x), abs(d.y));  // d-parameter of one pixel along the major axis
-    for (var i = 0u; i < p.behind_steps; i++) {
+    for (var i = 0u; i < steps; i++) {
         let tx = (f32(col) + fox - q.x) * ix;
         let ty = (f32(row) + foy - q.y) * iy;
         q = q + (min(tx, ty) + 1e-4 * span) * d;
@@ -628,8 +630,10 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
 //#else
     let env = p.env.xyz;
 //#endif
-    // The march, and for mirror rays up to SILHOUETTE_ROUNDS resumed marches after the walk
-    // (mirrors only, as the CPU pass: the denoiser blends glossy rays); one call site of the march.
+    // The march, and up to SILHOUETTE_ROUNDS resumed marches after the walk (mirror rays walk
+    // silhouette_steps texels, glossy rays silhouette_glossy_steps); one call site of the march.
+    // The CPU pass validates first and walks only the rays given confidence 0; a ray the walk
+    // takes on has confidence 0 there, so walking before the one validation here is the same.
     var h = March(o, 0u, true);
 //#if SILHOUETTE_WALK
     var resumed = 0u;
@@ -638,8 +642,9 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
         let m = traverse(h.end, d, md);
         h = March(m.end, h.iters + m.iters, m.on);
 //#if SILHOUETTE_WALK
-        if (!mirror || r == SILHOUETTE_ROUNDS) { break; }
-        let b = pass_behind(o, d, h);
+        let steps = select(p.glossy_behind_steps, p.behind_steps, mirror);
+        if (steps == 0u || r == SILHOUETTE_ROUNDS) { break; }
+        let b = pass_behind(o, d, h, steps);
         h = b.h;
         if (!b.resume) { break; }
         resumed += 1u;

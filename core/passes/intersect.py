@@ -6,7 +6,8 @@ the SDK's one pass split where the work changes shape (a GPU backend keeps the o
   64-ray struct-of-arrays chunks so the arithmetic vectorises;
 - _traverse_kernel: the Hi-Z march, 32 rays per thread stepping together as SIMD lanes
   (tests/reference/hiz.py is the readable one-ray form, tested identical ray by ray);
-- _pass_behind_kernel: mirror rays that stopped behind an occluder walk on and resume the march;
+- _pass_behind_kernel: rays that stopped behind an occluder walk on and resume the march (mirror
+  rays cfg.silhouette_steps texels, glossy rays cfg.silhouette_glossy_steps);
 - _validate_kernel: hit validation, sub-pixel hit and bilinear radiance, environment blend, ray
   length and quad copies.
 
@@ -40,8 +41,9 @@ Deviations from the SDK, each for robustness on arbitrary frames:
 - Screen-edge fade (FFX's vignette): cfg.screen_edge_fade, 0 by default (the march stops at the
   border, it never clamps onto it, so a hit near the edge is as valid as any other).
 - Silhouettes: the Hi-Z march takes every texel as infinitely thick, so a ray passing behind an
-  occluder stops at its first texel and the thickness test makes it a miss. Mirror rays that stop
-  further behind than the thickness walk on through mip-0 texels (cfg.silhouette_steps at most)
+  occluder stops at its first texel and the thickness test makes it a miss. Rays that stop
+  further behind than the thickness walk on through mip-0 texels (cfg.silhouette_steps at most for
+  mirror rays, cfg.silhouette_glossy_steps for glossy ones)
   and resume the march where they come out in front (_pass_behind_kernel, SILHOUETTE_ROUNDS).
 - Hit refinement (cfg.hit_refinement, mirror rays): the ray is cut with the hit texel's tangent
   plane (exact on planes) and the radiance is fetched bilinearly there (FFX's SampleLevel on the
@@ -985,13 +987,22 @@ def intersect(frame, pyramid: DepthPyramid, classification, cfg: SSSRConfig, fra
     confident = _validate_kernel(rays_in, slot, rs, hits, hiz, surf, view, par, out)
     resumed = 0
     t_behind = time.perf_counter()
-    if par.behind_steps > 0:  # mirrors only: a glossy lobe's rays are many and the denoiser blends them
+    glossy_steps = int(cfg.silhouette_glossy_steps)
+    if par.behind_steps > 0 or glossy_steps > 0:
         # A ray the walk takes on ends further behind its texel than the thickness along that
-        # texel's normal, so the validation gave it confidence 0: only those are walked, then
-        # validated again (each pixel has one writer, so the second write replaces the first).
-        missed = np.nonzero((out_conf[rays[:, 0], rays[:, 1]] == 0.0)
-                            & (classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA) & hits.on_screen)[0]
-        walked, resumed = _pass_behind(missed, rs, hits, hiz, frame.normal, view, par)
+        # texel's normal, so the validation gave it confidence 0: only those are walked (mirror
+        # rays silhouette_steps texels, glossy rays silhouette_glossy_steps), then validated again
+        # (each pixel has one writer, so the second write replaces the first).
+        missed = (out_conf[rays[:, 0], rays[:, 1]] == 0.0) & hits.on_screen
+        is_mirror = classification.alpha[rays[:, 0], rays[:, 1]] < MIRROR_ALPHA
+        walked = []
+        for walkers, steps in ((missed & is_mirror, par.behind_steps), (missed & ~is_mirror, glossy_steps)):
+            if steps > 0:
+                moved, n_resumed = _pass_behind(np.nonzero(walkers)[0], rs, hits, hiz, frame.normal, view,
+                                                par._replace(behind_steps=steps))
+                walked.append(moved)
+                resumed += n_resumed
+        walked = np.sort(np.concatenate(walked))
         if walked.size:
             again = order[walked]  # ray-list positions of the walked rays (slot[order[k]] = k)
             sub = TraceOut(out_rad, out_len, out_conf, out_hit, np.empty(walked.size, np.int32),

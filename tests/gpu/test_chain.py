@@ -59,9 +59,10 @@ def test_sequence_matches_cpu(gpu):
 
 
 def test_the_ffx_trace_runs_on_the_gpu(gpu):
-    """silhouette_steps=0 and hit_refinement=false (FFX's trace) trace on the GPU too."""
+    """silhouette_steps=0, silhouette_glossy_steps=0 and hit_refinement=false (FFX's trace) trace on
+    the GPU too."""
     f = sequence(64, 36, 1)[0]
-    ffx = {"silhouette_steps": 0, "hit_refinement": False}
+    ffx = {"silhouette_steps": 0, "silhouette_glossy_steps": 0, "hit_refinement": False}
     res, ref = run_frame(f, GPU.with_overrides(**ffx)), run_frame(f, CPU.with_overrides(**ffx))
     assert res.report["backend"]["name"] == "gpu" and res.report["stages"]["intersect"]["device"] == "gpu"
     assert res.report["trace"]["resumed_behind_silhouettes"] == 0

@@ -19,7 +19,7 @@ from core.passes.vndf import disk_table
 from tests.support.hard_guarantees import check_trace, env_of, floor_arrays, make_frame, ortho_camera
 
 
-FFX = {"silhouette_steps": 0, "hit_refinement": False}  # the SDK's trace: no walk, the hit texel's radiance
+FFX = {"silhouette_steps": 0, "silhouette_glossy_steps": 0, "hit_refinement": False}  # the SDK's trace: no walk, the hit texel's radiance
 
 
 @pytest.fixture(autouse=True)
@@ -143,7 +143,10 @@ def test_silhouette_walk_resumes_rays_on_the_gpu(gpu):
     cls, a, b = both(gpu, f, SSSRConfig())
     assert a.stats["resumed_behind_silhouettes"] > 20
     assert b.stats["resumed_behind_silhouettes"] == a.stats["resumed_behind_silhouettes"]
-    _, a0, b0 = both(gpu, f, SSSRConfig(silhouette_steps=0))
+    _, ag, bg = both(gpu, f, SSSRConfig(silhouette_steps=0))  # the glossy rays' walk alone
+    assert ag.stats["resumed_behind_silhouettes"] > 0
+    assert bg.stats["resumed_behind_silhouettes"] == ag.stats["resumed_behind_silhouettes"]
+    _, a0, b0 = both(gpu, f, SSSRConfig(silhouette_steps=0, silhouette_glossy_steps=0))
     assert a0.stats["resumed_behind_silhouettes"] == b0.stats["resumed_behind_silhouettes"] == 0
     moved = np.abs(b.ray_hit[:, :2] - b0.ray_hit[:, :2]).max(-1) > 1.0
     assert moved.sum() >= a.stats["resumed_behind_silhouettes"] // 2  # the walk moved the GPU's ray ends
@@ -155,12 +158,19 @@ def test_silhouette_walk_crosses_texels_in_float32(gpu):
     """At 1280x720 a walk step's nudge past a texel boundary along the minor axis is below the
     float32 rounding of a pixel position; the shader then sets the crossed coordinate past the
     boundary, so the walk resumes the same rays as the CPU's float64 walk (without it about 15 %
-    fewer)."""
+    fewer). The glossy rays' walk (up to 128 texels, so float32 positions drift further from the
+    CPU's along it) resumes the same rays within 0.5 % (1594 against 1593 measured), and the trace
+    meets the parity bounds."""
     f = demo(1280, 720)
-    cfg = SSSRConfig()
+    cfg = SSSRConfig(silhouette_glossy_steps=0)   # the mirror rays' walk
     cls, a, b = both(gpu, f, cfg)
     assert a.stats["resumed_behind_silhouettes"] > 500
     assert b.stats["resumed_behind_silhouettes"] == a.stats["resumed_behind_silhouettes"]
+    assert_parity(f, cfg, cls, a, b)
+    cfg = SSSRConfig()   # both walks
+    cls, a, b = both(gpu, f, cfg)
+    n_cpu, n_gpu = a.stats["resumed_behind_silhouettes"], b.stats["resumed_behind_silhouettes"]
+    assert n_cpu > 1000 and abs(n_gpu - n_cpu) <= 0.005 * n_cpu
     assert_parity(f, cfg, cls, a, b)
 
 

@@ -159,9 +159,9 @@ def check_trace(f: Frame, cfg, cls, tr, env):
     assert np.array_equal(ok, tr.confidence > 0)
     assert np.all((hp[ok, 0] >= 0) & (hp[ok, 0] < w) & (hp[ok, 1] >= 0) & (hp[ok, 1] < h))
     assert tr.iterations.shape == (cls.ray_count,)
-    # a mirror ray resumed after the silhouette walk adds its resumed marches' steps
+    # a ray resumed after the silhouette walk adds its resumed marches' steps
     # (core/passes/intersect.py _pass_behind): up to 1 + SILHOUETTE_ROUNDS marches of the cap
-    marches = 1 + (SILHOUETTE_ROUNDS if cfg.silhouette_steps > 0 else 0)
+    marches = 1 + (SILHOUETTE_ROUNDS if cfg.silhouette_steps > 0 or cfg.silhouette_glossy_steps > 0 else 0)
     assert np.all((tr.iterations >= 0) & (tr.iterations <= marches * cfg.max_traversal_iterations))
     finite("ray_hit", tr.ray_hit)  # raw traversal end: a NaN here would mean NaN arithmetic
     for k, v in tr.stats.items():

@@ -5,7 +5,8 @@ Stages build/extension/ with:
   __init__.py, operators.py, ... the add-on (sssr_addon/*.py) at the extension root
   scene/                         its scene subpackage (sssr_addon/scene/, recursively)
   core/                          a vendored copy of the core (imported relatively by core_bridge)
-  wheels/*.whl                   numba, llvmlite, OpenEXR for Blender's Python 3.11, every platform
+  wheels/*.whl                   numba, llvmlite, OpenEXR, pyoidn (+ cffi, pycparser), wgpu (+ rendercanvas,
+                                 rubicon-objc) for Blender's Python 3.11, every platform
 then runs Blender's own ``blender_ext.py validate`` and ``build --split-platforms`` (found inside
 the bpy wheel) to write one zip per platform, dist/sssr-<version>-<platform>.zip, each holding only
 its platform's wheels.
@@ -26,7 +27,8 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-WHEEL_PACKAGES = ("numba", "llvmlite", "OpenEXR", "pyoidn", "cffi", "pycparser")
+WHEEL_PACKAGES = ("numba", "llvmlite", "OpenEXR", "pyoidn", "cffi", "pycparser", "wgpu", "rendercanvas",
+                  "rubicon-objc")
 # The pip platform tags of each Blender platform in the manifest. Blender 5.0 for Linux is built
 # against glibc 2.28: manylinux_2_28 wheels fit, and so do older ones, which pip takes only when
 # named (pyoidn's and cffi's are manylinux2014); Numba's and pyoidn's macOS arm64 wheels are tagged
@@ -86,7 +88,8 @@ def fetch_wheels(manifest: dict) -> list[Path]:
             raise BuildError(f"pip could not download the {platform} wheels ({last}).")
     for spec in specs:
         name, version = spec.split("==")
-        if not any(w.lower().startswith(f"{name.lower()}-{version}-") for w in wanted):  # every platform below
+        wheel_name = name.lower().replace("-", "_")  # a wheel's file name spells rubicon-objc rubicon_objc
+        if not any(w.lower().startswith(f"{wheel_name}-{version}-") for w in wanted):  # every platform below
             raise BuildError(f"blender_manifest.toml 'wheels' has no {name} {version} wheel "
                              "(requirements.lock and the manifest disagree).")
     still = [w for w in wanted if not (CACHE / w).is_file()]

@@ -159,6 +159,10 @@ res["last_rays"] = sc.sssr.last_rays
 res["oidn_installed"] = sorted(p for p in sys.path if ".local" in p and os.path.isdir(os.path.join(p, "pyoidn"))
                                and p.startswith(os.path.dirname(os.path.dirname(os.path.dirname(res["extension_dir"] or "/")))))
 res["oidn_loads"] = sys.modules[res["core_package"] + ".passes.light_denoise"].oidn_module() is not None
+# so did wgpu, the GPU backend's (the backend setting then has a GPU to look for)
+import importlib
+res["wgpu_installed"] = sorted(p for p in res["oidn_installed"] if os.path.isdir(os.path.join(p, "wgpu")))
+res["wgpu_loads"] = importlib.import_module(res["core_package"] + ".gpu.device")._wgpu()[0] is not None
 res["kernel_cache_env"] = os.environ.get("SSSR_KERNEL_CACHE")
 rna = sc.sssr.bl_rna.properties
 res["props"] = {n: {"description": rna[n].description,
@@ -273,7 +277,7 @@ def built_zip(built_zips) -> Path:
 def test_extension_builds_and_validates(built_zips):
     """One zip per platform Blender 5.0 ships on (that Numba has wheels for), each valid, each with
     exactly its platform's wheels for CPython 3.11 (cp311 builds, or py3-none builds for the
-    platform: pyoidn), the pure-Python ones, and a manifest naming that platform only."""
+    platform: pyoidn, wgpu), the pure-Python ones, and a manifest naming that platform only."""
     import tomllib
     import zipfile
     script = next((Path(sys.prefix) / "lib").glob(
@@ -290,8 +294,8 @@ def test_extension_builds_and_validates(built_zips):
         pure = [w for w in wheels if w.endswith("-py3-none-any.whl")]
         native = [w for w in wheels if w not in pure]
         packages = sorted(Path(w).name.split("-")[0].lower() for w in native)
-        assert packages == ["cffi", "llvmlite", "numba", "openexr", "pyoidn"], (platform, wheels)
-        assert [Path(w).name.split("-")[0] for w in pure] == ["pycparser"], (platform, wheels)
+        assert packages == ["cffi", "llvmlite", "numba", "openexr", "pyoidn", "wgpu"], (platform, wheels)
+        assert [Path(w).name.split("-")[0] for w in pure] == ["pycparser", "rendercanvas", "rubicon_objc"], (platform, wheels)
         for w in native:
             assert ("-cp311-cp311-" in w or "-py3-none-" in w) and head in w and w.endswith(tail), (platform, w)
         assert not any("__pycache__" in n for n in names)
@@ -336,6 +340,7 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert "rays traced" in last
     assert Path(res["last_output"]).is_file() and Path(res["last_output"]).parent == out_dir
     assert res["oidn_installed"] and res["oidn_loads"], res["oidn_installed"]
+    assert res["wgpu_installed"] and res["wgpu_loads"], res["wgpu_installed"]
     assert res["image"]["size"] == [64, 36]
     assert res["image"]["finite"] and 0.0 < res["image"]["mean"] < 100.0
     # The add-on's settings say what the core says: one source for ranges, choices and descriptions.

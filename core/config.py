@@ -250,6 +250,12 @@ def describe() -> list[dict]:
     return out
 
 
+# FidelityFX's own trace: the settings that switch off the trace's deviations from the SDK that the
+# screen-space limit study measured (the silhouette walks, the mirror hit refinement; docs/accuracy.md).
+# `make bench` times it beside the defaults; the tests trace with it on both backends.
+FFX_TRACE: dict[str, Any] = {"silhouette_steps": 0, "silhouette_glossy_steps": 0, "hit_refinement": False}
+
+
 # Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 480x270,
 # candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261213-1428
 # (docs/accuracy.md; `python -m tools.study` re-derives them and writes their error band and time to

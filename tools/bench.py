@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 
-from core.config import SSSRConfig
+from core.config import FFX_TRACE, SSSRConfig
 from core.io.files import write_json
 
 
@@ -163,12 +163,11 @@ def main(args) -> int:
               f"({t['traversal_ns_per_step']:.2f} ns per Hi-Z step, all threads), validation {kt['validate']:.1f} ms")
     # the trace without the fixes measured against the screen-space limit (docs/accuracy.md): what
     # they cost, each a setting
-    ffx = SSSRConfig(silhouette_steps=0, silhouette_glossy_steps=0, hit_refinement=False)
-    t = bench_trace(w, h, samples_per_quad=1, repeats=n, cfg=ffx)
+    t = bench_trace(w, h, samples_per_quad=1, repeats=n, cfg=SSSRConfig(**FFX_TRACE))
     out["trace_ffx"] = t
     ci = t["classify_ms"] + t["intersect_ms"]
     d1 = out["trace"][1]["classify_ms"] + out["trace"][1]["intersect_ms"]
-    print(f"trace 1 spq, FFX's trace (silhouette_steps=0 silhouette_glossy_steps=0 hit_refinement=false): "
+    print(f"trace 1 spq, FFX's trace ({' '.join(f'{k}={str(v).lower()}' for k, v in FFX_TRACE.items())}): "
           f"classify+intersect {ci:.1f} ms (bar 120); the defaults' walks and refinement cost {d1 - ci:+.1f} ms")
     d = bench_denoise(w, h, repeats=n)
     out["denoise"] = d

@@ -7,7 +7,7 @@ import pytest
 
 import tools.analytic as A
 from core.__main__ import main
-from core.config import SSSRConfig
+from core.config import FFX_TRACE, SSSRConfig
 from core.io.camera import look_at_camera
 from core.io.frame import Frame
 from core.pipeline import SequenceState, run_frame
@@ -59,11 +59,10 @@ def test_sequence_matches_cpu(gpu):
 
 
 def test_the_ffx_trace_runs_on_the_gpu(gpu):
-    """silhouette_steps=0, silhouette_glossy_steps=0 and hit_refinement=false (FFX's trace) trace on
-    the GPU too."""
+    """FFX's trace (core/config.py FFX_TRACE: no silhouette walks, no hit refinement) traces on the
+    GPU too."""
     f = sequence(64, 36, 1)[0]
-    ffx = {"silhouette_steps": 0, "silhouette_glossy_steps": 0, "hit_refinement": False}
-    res, ref = run_frame(f, GPU.with_overrides(**ffx)), run_frame(f, CPU.with_overrides(**ffx))
+    res, ref = run_frame(f, GPU.with_overrides(**FFX_TRACE)), run_frame(f, CPU.with_overrides(**FFX_TRACE))
     assert res.report["backend"]["name"] == "gpu" and res.report["stages"]["intersect"]["device"] == "gpu"
     assert res.report["trace"]["resumed_behind_silhouettes"] == 0
     err = np.abs(res.layers["Reflection"] - ref.layers["Reflection"]) / (1.0 + np.abs(ref.layers["Reflection"]))

@@ -1,14 +1,14 @@
 """GPU blue noise and Intersect against the CPU pass, ray by ray (the same ray list uploaded): the
 march ends within a texel, the hit confidence and radiance agree; float32 against the CPU's
 float64 moves a few rays grazing a cell boundary, so the agreement is asserted per ray and as a
-share. The default settings (the mirror rays' silhouette walk and hit refinement) and FFX's
-(both off), a flat world and a captured world map. The hard-case guarantees of the trace (finite,
+share. The default settings (the silhouette walks and the mirror hit refinement) and FFX's
+(core/config.py FFX_TRACE), a flat world and a captured world map. The hard-case guarantees of the trace (finite,
 bounded, confidence in [0, 1]) hold."""
 import numpy as np
 import pytest
 
 import tools.analytic as A
-from core.config import MIRROR_ALPHA, SSSRConfig
+from core.config import FFX_TRACE, MIRROR_ALPHA, SSSRConfig
 from core.gpu import intersect as gpu_intersect
 from core.gpu.runtime import Recorder, read
 from core.io.camera import look_at_camera
@@ -17,9 +17,6 @@ from core.passes import classify, depth_pyramid, intersect
 from core.passes.blue_noise import blue_noise_for_frame
 from core.passes.vndf import disk_table
 from tests.support.hard_guarantees import check_trace, env_of, floor_arrays, make_frame, ortho_camera
-
-
-FFX = {"silhouette_steps": 0, "silhouette_glossy_steps": 0, "hit_refinement": False}  # the SDK's trace: no walk, the hit texel's radiance
 
 
 @pytest.fixture(autouse=True)
@@ -91,7 +88,7 @@ def test_blue_noise_equals_cpu_disk_table(gpu):
 @pytest.mark.parametrize("trace", ["default", "ffx"])
 def test_demo_scene(gpu, spq, trace):
     f = demo(160, 90)
-    cfg = SSSRConfig(samples_per_quad=spq, **(FFX if trace == "ffx" else {}))
+    cfg = SSSRConfig(samples_per_quad=spq, **(FFX_TRACE if trace == "ffx" else {}))
     cls, a, b = both(gpu, f, cfg)
     assert_parity(f, cfg, cls, a, b)
     assert np.mean(b.iterations == a.iterations) >= 0.99
@@ -102,7 +99,7 @@ def test_demo_scene(gpu, spq, trace):
 def test_floor_and_settings(gpu):
     f = Frame.from_arrays(**floor_arrays(64, 48))
     for cfg in (SSSRConfig(), SSSRConfig(most_detailed_mip=2, max_traversal_iterations=7, depth_thickness=0.0),
-                SSSRConfig(seed=12345, environment_intensity=1000.0), SSSRConfig(**FFX)):
+                SSSRConfig(seed=12345, environment_intensity=1000.0), SSSRConfig(**FFX_TRACE)):
         cls, a, b = both(gpu, f, cfg, frame_index=5)
         assert_parity(f, cfg, cls, a, b)
 
@@ -258,7 +255,7 @@ def test_world_map_at_the_pole_and_across_the_seam(gpu):
 def test_world_map_goes_up_once(gpu):
     """The prefiltered levels are uploaded the first time a map is seen and kept by content hash."""
     from core.passes import environment
-    gpu.pipelines.pop("intersect.environment", None)  # the session's device has seen this map already
+    gpu.pipelines.pop("intersect.environment", None)  # start empty: earlier tests on this device uploaded maps
     f = demo(32, 18, env_map=_world_map())
     g1, n1 = gpu_intersect.environment_on_device(gpu, f)
     g2, n2 = gpu_intersect.environment_on_device(gpu, f)

@@ -77,7 +77,7 @@ def _gpu_passes(ctx, frame, cfg, state, repeats):
         cls = gc.encode_classify(rec, bufs["depth"], bufs["normal"], bufs["roughness"], h, w, cfg, variance)
         pyr = gp.encode_depth_pyramid(rec, bufs["depth"], h, w, frame.camera.is_orthographic)
         tr = gi.encode_intersect(rec, frame, pyr, cls, bufs["normal"], bufs["radiance"], cfg,
-                                 frame.frame_number + 2 * cfg.seed)
+                                 frame.frame_number + cfg.seed)  # as run_frame: frame + seed
         halves = gi.encode_halves(rec, tr) if half_readback_allowed(frame, cfg) else None
         sp = gs.encode_spatial(rec, frame, tr.rad, bufs, cls.flags, cls.flag_words, cfg, history)
         new, _ = gt.encode_temporal(rec, frame, cfg, sp, tr.length, bufs, cls.flags, cls.flag_words, cls.alpha, history)

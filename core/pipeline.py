@@ -111,6 +111,11 @@ class _CpuPasses:
         self.intersect = intersect.intersect
         self.reflection_and_composite = compositing.reflection_and_composite
 
+    @staticmethod
+    def trace_images(trace):
+        """The trace's radiance and ray length as the denoiser takes them."""
+        return trace.radiance, trace.ray_length
+
     def describe(self, stages: dict) -> dict:
         return {"name": "cpu", "reason": self.reason}
 
@@ -162,7 +167,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
         frame_index = frame.frame_number  # the intersect adds cfg.seed (its noise frame)
         trace = timer.run("intersect", passes.intersect, frame, pyramid, cls, cfg, frame_index,
                           pixels=cls.ray_count)
-        radiance, ray_length = trace.radiance, trace.ray_length
+        radiance, ray_length = passes.trace_images(trace)
         if n_denoise == 0:
             for s in ("spatial", "temporal", "blur"):
                 timer.skip(s, "only mirrors are glossy: their single exact ray needs no denoiser")

@@ -8,7 +8,8 @@ Per size (default 1920x1080 and 3840x2160):
   queries where the adapter has them (else only the wall time around the submitted frame); medians
   of --repeats submits;
 - the upload of the frame's passes and the readback of what run_frame still reads (the
-  classification and the trace, for the report and the debug layers), measured;
+  classification's flags and the trace's ray length and confidence, for the report and the debug
+  layers), measured;
 - the chain as run_frame runs it with backend=gpu (the GPU passes with their transfers) and with
   backend=cpu (Numba), medians, per stage.
 Targets (issue 22): the whole chain <= 2 ms at 1920x1080 and <= 8 ms at 3840x2160 on an H100 or
@@ -100,6 +101,7 @@ def _gpu_passes(ctx, frame, cfg, state, repeats):
     t0 = time.perf_counter()
     c = gc.to_cpu(ctx, cls, reader=reader)
     trace = gi.to_cpu(ctx, tr, c.ray_count, reader=reader, halves=halves)
+    trace.confidence  # what the debug layers read (with the ray length); the rest stays deferred
     readback_ms = (time.perf_counter() - t0) * 1e3
     rb_bytes = sum(a.nbytes for a in got)
     med = {k: (None if any(x is None for x in v) else float(np.median(v))) for k, v in per.items()}

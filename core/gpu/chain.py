@@ -38,9 +38,9 @@ CPU_STAGES = ()
 
 
 class GpuImage:
-    """An (H, W, 3) float32 image left on the GPU by a pass (spatial, temporal, blur) for the next:
-    run_frame hands these only to the next GpuPasses stage, so they never come back to the CPU.
-    `numpy()` reads it back."""
+    """An (H, W, 3) or (H, W) float32 image left on the GPU by a pass (the trace's radiance and ray
+    length, spatial, temporal, blur) for the next: run_frame hands these only to the next GpuPasses
+    stage, so they never come back to the CPU. `numpy()` reads it back."""
 
     def __init__(self, ctx, buffer, shape):
         self.ctx, self.buffer, self.shape = ctx, buffer, tuple(shape)
@@ -144,12 +144,9 @@ class GpuPasses:
         return gintersect.upload_classification(self.ctx, classification, frame.height, frame.width)
 
     def _image(self, radiance, name, stage):
-        """The buffer of an (H, W, 3) image: a GpuImage's, the trace's where it is the trace's
-        radiance (still on the GPU, float32), else uploaded."""
+        """The buffer of an image: a GpuImage's (still on the GPU), else uploaded."""
         if isinstance(radiance, GpuImage):
             return radiance.buffer
-        if self.trace is not None and radiance is self.trace.radiance:
-            return self.gt.rad
         return self._upload(name, radiance, stage)
 
     def _submit(self, rec: Recorder):
@@ -199,6 +196,14 @@ class GpuPasses:
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._reader("intersect"), halves=halves)
         return self.trace
 
+    def trace_images(self, trace):
+        """The trace's radiance and ray length as GpuImage where `trace` is this frame's GPU trace
+        (the denoiser reads them where the intersect left them, float32); else its arrays."""
+        if trace is self.trace and self.gt is not None:
+            h, w = self.gt.height, self.gt.width
+            return GpuImage(self.ctx, self.gt.rad, (h, w, 3)), GpuImage(self.ctx, self.gt.length, (h, w))
+        return trace.radiance, trace.ray_length
+
     def resolve_spatial(self, radiance, ray_length, frame, classification, cfg: SSSRConfig, history=None):
         """The spatial resolve; its result stays on the GPU (GpuImage) for the temporal resolve."""
         bufs = self._frame_buffers(frame)
@@ -219,10 +224,7 @@ class GpuPasses:
         h, w = frame.height, frame.width
         gc = self._classification(classification, frame)
         rad_buf = self._image(radiance, "temporal input", "temporal")
-        if self.trace is not None and ray_length is self.trace.ray_length:
-            len_buf = self.gt.length  # the trace's, still on the GPU (float32)
-        else:
-            len_buf = self._upload("ray length", np.zeros((h, w)) if ray_length is None else ray_length, "temporal")
+        len_buf = self._image(np.zeros((h, w)) if ray_length is None else ray_length, "ray length", "temporal")
         why_not = gtemporal.history_usable(history, h, w)
         prev = self._history(history, "temporal") if why_not is None else None
         rec = Recorder(self.ctx, self.timing)

@@ -11,7 +11,7 @@ from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SKY_DEPTH_TEST, SSSRConfig
 from ..passes.classify import _f16_floor_bits
 from .device import GpuContext
-from .runtime import Params, Recorder, bind_group, pipeline, read_many, upload, zeros
+from .runtime import Deferred, Params, Recorder, bind_group, pipeline, read_many, upload, zeros
 
 # flag bits of a pixel's byte (classify.wgsl)
 GLOSSY, MIRROR, NEEDS_RAY, NEEDS_DEN, COPY_H, COPY_V, COPY_D = (1 << k for k in range(7))
@@ -84,21 +84,41 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
     return out
 
 
+class DeferredClassification(Classification):
+    """core/buffers.py's Classification of the GPU pass: the flags (a byte a pixel: the masks the
+    report, the debug layers and the composite's rough fill read) and the tiles now; the GGX alpha
+    (4 B/px) and the ray list (4 B/ray), which the GPU passes read where classify left them, when
+    first read (runtime.Deferred)."""
+    alpha = Deferred("alpha")
+    ray_list = Deferred("rays")
+
+    def __init__(self, fetch=None, ray_count: int | None = None, **fields):
+        # fetch None: every field given (dataclasses.replace builds the copy this way)
+        self.__dict__["_read_group"] = fetch
+        self.__dict__["_ray_count"] = ray_count
+        for k, v in fields.items():
+            setattr(self, k, v)
+
+    @property
+    def ray_count(self) -> int:
+        return int(self.ray_list.shape[0]) if self._ray_count is None else int(self._ray_count)
+
+    def _fetch(self, group: str) -> dict:
+        return self._read_group(group)
+
+
 def to_cpu(ctx: GpuContext, gc: GpuClassification, reader=None) -> Classification:
-    """Read back as core/buffers.py's Classification (stats as the CPU pass reports them): the ray
-    count first, then flags (a byte a pixel), alpha, tiles and the ray list in one batch.
-    reader(items) -> arrays, items (buffer, dtype, shape): how to read (default runtime.read_many)."""
+    """The classification as core/buffers.py's Classification (a DeferredClassification; stats as
+    the CPU pass reports them): the counters first, then flags and tiles in one batch; the alpha
+    and the ray list when first read. reader(items) -> arrays, items (buffer, dtype, shape): how to
+    read (default runtime.read_many)."""
     read_ = reader or (lambda items: read_many(ctx, items))
     h, w = gc.height, gc.width
     th, tw = -(-h // TILE), -(-w // TILE)
     counts, = read_([(gc.counters, np.uint32, (4,))])
     n = int(counts[0])
-    words, alpha, tiles, packed = read_([(gc.flags, np.uint32, (h, gc.flag_words)), (gc.alpha, np.float32, (h, w)),
-                                         (gc.tiles, np.uint32, (th, tw)), (gc.rays, np.uint32, (n,))])
+    words, tiles = read_([(gc.flags, np.uint32, (h, gc.flag_words)), (gc.tiles, np.uint32, (th, tw))])
     f = words.view(np.uint8).reshape(h, 4 * gc.flag_words)[:, :w]
-    ray_list = np.empty((n, 2), np.int32)
-    ray_list[:, 0] = packed >> 16
-    ray_list[:, 1] = packed & 0xFFFF
     bits = {name: (f & b) != 0 for name, b in (("glossy", GLOSSY), ("mirror", MIRROR), ("needs_ray", NEEDS_RAY),
                                                 ("needs_denoiser", NEEDS_DEN), ("copy_h", COPY_H),
                                                 ("copy_v", COPY_V), ("copy_d", COPY_D))}
@@ -108,8 +128,16 @@ def to_cpu(ctx: GpuContext, gc: GpuClassification, reader=None) -> Classificatio
              "denoised_pixels": int(bits["needs_denoiser"].sum()), "rays": n, "variance_rays": int(counts[1]),
              "copies": copies, "samples_per_quad": gc.spq, "tiles_total": th * tw,
              "tiles_need_denoiser": int(tiles.sum())}
-    return Classification(ray_list=ray_list, tile_needs_denoiser=tiles, alpha=alpha, variance_rays=int(counts[1]),
-                          stats=stats, **bits)
+
+    def fetch(group):
+        if group == "alpha":
+            return {"alpha": read_([(gc.alpha, np.float32, (h, w))])[0]}
+        packed, = read_([(gc.rays, np.uint32, (n,))])
+        ray_list = np.empty((n, 2), np.int32)
+        ray_list[:, 0] = packed >> 16
+        ray_list[:, 1] = packed & 0xFFFF
+        return {"ray_list": ray_list}
+    return DeferredClassification(fetch, n, tile_needs_denoiser=tiles, variance_rays=int(counts[1]), stats=stats, **bits)
 
 
 def frame_buffers(ctx: GpuContext, frame) -> tuple:

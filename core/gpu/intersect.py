@@ -22,11 +22,12 @@ from ..passes.intersect import _footprint, _matrices
 from . import classify as gclassify
 from .depth_pyramid import GpuPyramid
 from .device import GpuContext
-from .runtime import Params, Recorder, bind_group, pack_half, pipeline, read_many, upload, zeros
+from .runtime import Deferred, Params, Recorder, bind_group, pack_half, pipeline, read_many, upload, zeros
 
 MAX_LEVELS = 16  # mip offsets the intersect's parameter block holds (frames up to 32768 wide)
 MAX_ENV_LEVELS = 8  # prefiltered levels of a captured map the parameter block holds (environment.LEVELS: 6)
 ENV_ON_DEVICE = 2   # captured maps kept on the device (a sequence has one; a switch keeps the last)
+STATS = 8  # u32 counters of intersect.wgsl's out_stats
 
 
 @dataclass
@@ -36,7 +37,7 @@ class GpuTrace:
     conf: object    # (H, W) float32
     hit: object     # (H, W, 2) float32 (col, row) where conf > 0
     ray: object     # (N, 4) float32 raw traversal end px, py, zm and the iteration count
-    stats: object   # (4,) u32: [0] marches resumed after the silhouette walk
+    stats: object   # (STATS,) u32: intersect.wgsl's out_stats (the report's counters)
     height: int
     width: int
 
@@ -139,15 +140,14 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
     n_cap = h * w if ray_capacity is None else int(ray_capacity)
     out = GpuTrace(zeros(ctx, 12 * h * w, "trace radiance"), zeros(ctx, 4 * h * w, "ray length"),
                    zeros(ctx, 4 * h * w, "confidence"), zeros(ctx, 8 * h * w, "hit pixel"),
-                   zeros(ctx, 16 * max(n_cap, 1), "ray ends"), zeros(ctx, 16, "trace stats"), h, w)
+                   zeros(ctx, 16 * max(n_cap, 1), "ray ends"), zeros(ctx, 4 * STATS, "trace stats"), h, w)
     par = _params(ctx, frame, gp, cfg, gc.flag_words, genv)
-    walk = cfg.silhouette_steps > 0 or cfg.silhouette_glossy_steps > 0
     pipe = pipeline(ctx, "intersect.wgsl", "intersect", shader_variant(cfg, genv))
     with rec.stage("intersect") as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind_group(ctx, pipe, [par, gp.buffer, gc.rays, gc.counters, normal_buf, gc.alpha, radiance_buf,
                                               gc.flags, disk, out.rad, out.length, out.conf, out.hit, out.ray,
-                                              None if genv is None else genv.buffer, out.stats if walk else None]))
+                                              None if genv is None else genv.buffer, out.stats]))
         p.dispatch_workgroups_indirect(gc.args, 0)
     return out
 
@@ -160,37 +160,71 @@ def encode_halves(rec: Recorder, gt: GpuTrace) -> dict:
             "conf": pack_half(rec, gt.conf, h * w, "pack_half")}
 
 
+class DeferredTrace(TraceResult):
+    """core/buffers.py's TraceResult of a GPU trace, its arrays read back when first read
+    (runtime.Deferred): the ray length and confidence together (the Confidence and HitDistance
+    debug layers: 4 B/px as float16), the radiance (6 B/px; the denoiser and the composite read it
+    on the GPU), the hit pixels (8 B/px, NaN where the confidence is 0) and the per-ray ends and
+    iterations (16 B/ray). The stats (the report's counters) come with it, summed on the GPU."""
+    radiance = Deferred("radiance")
+    ray_length = Deferred("layers")
+    confidence = Deferred("layers")
+    hit_pixel = Deferred("hit")
+    iterations = Deferred("rays")
+    ray_hit = Deferred("rays")
+
+    def __init__(self, fetch=None, stats: dict | None = None, **fields):
+        # fetch None: every field given (dataclasses.replace builds the copy this way)
+        self.__dict__["_read_group"] = fetch
+        self.stats = {} if stats is None else stats
+        for k, v in fields.items():
+            setattr(self, k, v)
+
+    def _fetch(self, group: str) -> dict:
+        return self._read_group(self, group)
+
+
 def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict | None = None) -> TraceResult:
-    """Read back as core/buffers.py's TraceResult (hit NaN where the confidence is 0), in one batch;
-    radiance, ray length and confidence from the float16 copies where `halves` (encode_halves)
-    holds them. reader(items) -> arrays, items (buffer, dtype, shape) (default runtime.read_many)."""
+    """The trace as core/buffers.py's TraceResult (a DeferredTrace): the counters now (32 B), each
+    array when first read; radiance, ray length and confidence from the float16 copies where
+    `halves` (encode_halves) holds them, a plane beyond float16's range (pack_half's flag) from
+    its float32 buffer. reader(items) -> arrays, items (buffer, dtype, shape): how to read
+    (default runtime.read_many)."""
     read_ = reader or (lambda items: read_many(ctx, items))
     h, w = gt.height, gt.width
+    counts, = read_([(gt.stats, np.uint32, (STATS,))])
+    steps = int(counts[2]) + (int(counts[3]) << 32)
+    stats = {"rays": int(n_rays), "mean_iterations": steps / n_rays if n_rays else 0.0,
+             "max_iterations_hit": int(counts[4]), "confident_hits": int(counts[1]),
+             "resumed_behind_silhouettes": int(counts[0]), "readback": "float16" if halves else "float32"}
     full = {"rad": (gt.rad, np.float32, (h, w, 3)), "length": (gt.length, np.float32, (h, w)),
             "conf": (gt.conf, np.float32, (h, w))}
-    names = ("rad", "length", "conf")
-    if halves:
-        items = [(halves[k][0], np.float16, full[k][2]) for k in names] + [(halves[k][1], np.uint32, (1,)) for k in names]
-    else:
-        items = [full[k] for k in names]
-    got = read_(items + [(gt.hit, np.float32, (h, w, 2)), (gt.ray, np.float32, (n_rays, 4)),
-                         (gt.stats, np.uint32, (4,))])
-    hit, ray, counts = got[-3:]
-    vals = dict(zip(names, got[:3]))
-    used_half = bool(halves)
-    if halves:
-        over = [k for k, flag in zip(names, got[3:6]) if flag[0]]
-        for k, a in zip(over, read_([full[k] for k in over]) if over else []):
-            vals[k] = a  # a value beyond float16's range: the float32 buffer
-        used_half = len(over) < len(names)
-    rad, length, conf = (np.asarray(vals[k], np.float32) for k in names)
-    hit[~(conf > 0)] = np.nan
-    iters = ray[:, 3].astype(np.int32)
-    stats = {"rays": int(n_rays), "mean_iterations": float(iters.mean()) if n_rays else 0.0,
-             "confident_hits": int(np.count_nonzero(conf > 0)), "resumed_behind_silhouettes": int(counts[0]),
-             "readback": "float16" if used_half else "float32"}
-    return TraceResult(radiance=rad, ray_length=length, confidence=conf, hit_pixel=hit, iterations=iters, stats=stats,
-                       ray_hit=np.ascontiguousarray(ray[:, :3]))
+
+    def planes(names):
+        if not halves:
+            return dict(zip(names, read_([full[k] for k in names])))
+        got = read_([(halves[k][0], np.float16, full[k][2]) for k in names] +
+                    [(halves[k][1], np.uint32, (1,)) for k in names])
+        vals = {k: a.astype(np.float32) for k, a in zip(names, got)}
+        over = [k for k, flag in zip(names, got[len(names):]) if flag[0]]
+        if over:  # a value beyond float16's range: the float32 buffer
+            vals.update(zip(over, read_([full[k] for k in over])))
+            stats.setdefault("read_as_float32", []).extend(over)
+        return vals
+
+    def fetch(trace, group):
+        if group == "layers":
+            v = planes(("length", "conf"))
+            return {"ray_length": v["length"], "confidence": v["conf"]}
+        if group == "radiance":
+            return {"radiance": planes(("rad",))["rad"]}
+        if group == "hit":
+            hit, = read_([(gt.hit, np.float32, (h, w, 2))])
+            hit[~(trace.confidence > 0)] = np.nan
+            return {"hit_pixel": hit}
+        ray, = read_([(gt.ray, np.float32, (n_rays, 4))])
+        return {"iterations": ray[:, 3].astype(np.int32), "ray_hit": np.ascontiguousarray(ray[:, :3])}
+    return DeferredTrace(fetch, stats)
 
 
 def upload_classification(ctx: GpuContext, cls, h: int, w: int) -> gclassify.GpuClassification:

@@ -74,7 +74,7 @@ struct Params {
 @group(0) @binding(12) var<storage, read_write> out_hit: array<f32>;  // (H, W, 2) (col, row)
 @group(0) @binding(13) var<storage, read_write> out_ray: array<f32>;  // (N, 4) end px, py, zm; iterations
 @group(0) @binding(14) var<storage, read> env_tex: array<f32>;   // the prefiltered levels, RGB texels
-@group(0) @binding(15) var<storage, read_write> out_stats: array<atomic<u32>>;  // [0]: resumed marches
+@group(0) @binding(15) var<storage, read_write> out_stats: array<atomic<u32>>;  // (8,) [0] resumed marches, [1] confident rays, [2..3] Hi-Z steps (64-bit), [4] rays out of iterations
 
 const BIG: f32 = 1e30;
 const SELF_HIT_PX: f32 = 2.0;
@@ -599,11 +599,10 @@ fn write_pixel(row: u32, col: u32, c: vec3<f32>, len: f32, conf: f32, hit: vec2<
     out_hit[2u * i + 1u] = hit.y;
 }
 
-@compute @workgroup_size(64)
-fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
-             @builtin(local_invocation_index) li: u32) {
-    let k = (wg.y * nwg.x + wg.x) * 64u + li;
-    if (k >= counters[0]) { return; }
+// The ray k of the list, traced, validated and written with its quad copies; returns its share of
+// the report's counters: (marches resumed after the walk, 1 if confident, Hi-Z steps, 1 if the
+// march ran out of iterations).
+fn trace_ray(k: u32) -> vec4<u32> {
     let packed = rays[k];
     let row = packed >> 16u;
     let col = packed & 0xFFFFu;
@@ -635,9 +634,7 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     // The CPU pass validates first and walks only the rays given confidence 0; a ray the walk
     // takes on has confidence 0 there, so walking before the one validation here is the same.
     var h = March(o, 0u, true);
-//#if SILHOUETTE_WALK
     var resumed = 0u;
-//#endif
     for (var r = 0u; r <= SILHOUETTE_ROUNDS; r++) {
         let m = traverse(h.end, d, md);
         h = March(m.end, h.iters + m.iters, m.on);
@@ -652,9 +649,6 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
         break;
 //#endif
     }
-//#if SILHOUETTE_WALK
-    if (resumed > 0u) { atomicAdd(&out_stats[0], resumed); }
-//#endif
     out_ray[4u * k] = h.end.x;
     out_ray[4u * k + 1u] = h.end.y;
     out_ray[4u * k + 2u] = h.end.z;
@@ -687,4 +681,34 @@ fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg:
     if ((f & COPY_H) != 0u) { write_pixel(row, col ^ 1u, c, len, conf, hit); }
     if ((f & COPY_V) != 0u) { write_pixel(row ^ 1u, col, c, len, conf, hit); }
     if ((f & COPY_D) != 0u) { write_pixel(row ^ 1u, col ^ 1u, c, len, conf, hit); }
+    return vec4<u32>(resumed, select(0u, 1u, conf > 0.0), h.iters, select(0u, 1u, h.iters >= p.max_iter));
+}
+
+// The report's counters summed in the workgroup first, so each reaches memory once per 64 rays
+// (one global atomic per ray on one address serialises millions of rays).
+var<workgroup> wg_counts: array<atomic<u32>, 4>;
+
+@compute @workgroup_size(64)
+fn intersect(@builtin(workgroup_id) wg: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>,
+             @builtin(local_invocation_index) li: u32) {
+    if (li < 4u) { atomicStore(&wg_counts[li], 0u); }
+    workgroupBarrier();
+    let k = (wg.y * nwg.x + wg.x) * 64u + li;
+    if (k < counters[0]) {
+        let c = trace_ray(k);
+        if (c.x > 0u) { atomicAdd(&wg_counts[0], c.x); }
+        if (c.y > 0u) { atomicAdd(&wg_counts[1], c.y); }
+        atomicAdd(&wg_counts[2], c.z);
+        if (c.w > 0u) { atomicAdd(&wg_counts[3], c.w); }
+    }
+    workgroupBarrier();
+    if (li < 4u) {
+        let v = atomicLoad(&wg_counts[li]);
+        if (v == 0u) { return; }
+        if (li < 2u) { atomicAdd(&out_stats[li], v); return; }
+        if (li == 3u) { atomicAdd(&out_stats[4], v); return; }
+        // the Hi-Z steps as a 64-bit sum (low word [2], carry into [3]): 8 M rays of up to 1024 steps
+        let before = atomicAdd(&out_stats[2], v);
+        if (before + v < before) { atomicAdd(&out_stats[3], 1u); }
+    }
 }

@@ -121,6 +121,30 @@ def read_many(ctx: GpuContext, items) -> list:
     return out
 
 
+class Deferred:
+    """An attribute read back from the GPU the first time something reads it (readback sized to
+    what is needed: run_frame's report needs counts, the debug layers two float16 planes, a test
+    may want every array). The owner's `_fetch(group) -> {name: array}` reads a group's buffers in
+    one batch; the values are kept, so each crosses at most once. Assigning sets the value."""
+
+    def __init__(self, group: str):
+        self.group = group
+
+    def __set_name__(self, owner, name):
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        got = obj.__dict__.setdefault("_fetched", {})
+        if self.name not in got:
+            got.update(obj._fetch(self.group))
+        return got[self.name]
+
+    def __set__(self, obj, value):
+        obj.__dict__.setdefault("_fetched", {})[self.name] = value
+
+
 def pack_half(rec: "Recorder", src, count: int, stage: str):
     """Record float32 -> float16 of the first `count` floats of src (pack_half.wgsl) into stage;
     returns (packed buffer, overflow flag buffer): read the first as (count,) float16 unless the

@@ -60,6 +60,17 @@ def assert_parity(f, cfg, cls, a, b, share=0.995):
     assert np.mean(rel <= 2e-3) >= share
     assert np.all(b.radiance[~g] == 0) and np.all(b.ray_length[~g] == 0)
     check_trace(f, cfg, cls, b, env_bound(f, cfg))
+    assert_counters(cls, cfg, b)
+    assert abs(a.stats["confident_hits"] - b.stats["confident_hits"]) <= (1.0 - share) * n
+
+
+def assert_counters(cls, cfg, b):
+    """The report's counters, summed on the GPU, equal what the per-ray arrays read back give: a
+    ray writes its own pixel, so the confidence there is the ray's."""
+    rows, cols = cls.ray_list[:, 0], cls.ray_list[:, 1]
+    assert b.stats["confident_hits"] == np.count_nonzero(b.confidence[rows, cols] > 0)
+    assert b.stats["mean_iterations"] == pytest.approx(b.iterations.mean() if cls.ray_count else 0.0, rel=1e-12)
+    assert b.stats["max_iterations_hit"] == np.count_nonzero(b.iterations >= cfg.max_traversal_iterations)
 
 
 def env_bound(f, cfg):

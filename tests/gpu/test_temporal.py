@@ -217,9 +217,12 @@ GPU = SSSRConfig(backend="gpu", gpu_allow_cpu_adapter=True)
 
 def test_history_stays_on_the_gpu_in_the_chain(gpu):
     """run_frame with backend=gpu: the history and the variance stay on the GPU from frame to
-    frame; per frame only the frame's passes go up (64 B/px with the motion) and only the
-    classification, the trace, the layers and the variance's float16 codes (2 B/px, the Variance
-    layer) come back: no history, spatial or temporal result crosses."""
+    frame; per frame only the frame's passes go up (64 B/px with the motion) and only what the
+    report and the layers need comes back: the classification's flags (1 B/px), tiles and
+    counters, the trace's counters and its ray length and confidence as float16 (4 B/px, the
+    HitDistance and Confidence layers), the layers and the variance's float16 codes (2 B/px, the
+    Variance layer). No ray list, alpha, trace radiance, hit, history, spatial or temporal result
+    crosses."""
     from core.pipeline import SequenceState, run_frame
     from tests.gpu.test_chain import sequence
     w, h = 96, 64
@@ -234,6 +237,9 @@ def test_history_stays_on_the_gpu_in_the_chain(gpu):
         assert up == {"frame": (64 if k else 56) * w * h}, up
         assert set(down) == {"classify", "intersect", "layers", "variance layer"}, down
         assert down["variance layer"] == 2 * w * h and down["layers"] == 24 * w * h
+        tiles = -(-w // 8) * -(-h // 8)
+        assert down["classify"] == 16 + w * h + 4 * tiles, down  # counters, flags, tiles
+        assert down["intersect"] == 32 + 4 * w * h + 2 * 4, down  # counters, two float16 planes and their flags
         assert be["readback_bytes"] == sum(down.values()) and be["upload_bytes"] == sum(up.values())
         assert res.report["stages"]["temporal"]["device"] == "gpu" and res.report["stages"]["temporal"]["ran"]
         assert np.isfinite(res.layers["Variance"]).all()

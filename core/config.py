@@ -257,23 +257,24 @@ FFX_TRACE: dict[str, Any] = {"silhouette_steps": 0, "silhouette_glossy_steps": 0
 
 
 # Named presets: points on the Pareto front (time vs on-screen RMSE, analytic demo scene 480x270,
-# candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261213-1428
+# candidates with at least 128 traversal iterations) chosen by the accuracy study run 20261221-1629
 # (docs/accuracy.md; `python -m tools.study` re-derives them and writes their error band and time to
-# core/data/preset_expectations.json).
+# core/data/preset_expectations.json). The front had no point more accurate than high's, so
+# reference is the same point.
 PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {"spatial_enabled": False},
-    "balanced": {"blur_enabled": False},  # with the noise-guided stops the blur buys little here
-    "high": {"samples_per_quad": 2, "max_traversal_iterations": 256},
-    "reference": {"samples_per_quad": 4},
+    "fast": {},
+    "balanced": {"samples_per_quad": 2},
+    "high": {"samples_per_quad": 4, "max_traversal_iterations": 256},
+    "reference": {"samples_per_quad": 4, "max_traversal_iterations": 256},
 }
 
 
 # What each preset does, one line each (the add-on's preset tooltips and `python -m core settings`).
 PRESET_DOCS: dict[str, str] = {
-    "fast": "No spatial resolve (temporal accumulation and the blur only): the least time per frame",
-    "balanced": "FidelityFX's defaults without the final blur, which the noise-guided stops make nearly idle",
-    "high": "Two rays per quad and 256 Hi-Z steps: less noise, fewer misses on long reflections",
-    "reference": "A ray per pixel: for comparisons, the slowest",
+    "fast": "The defaults: FidelityFX's chain, one ray per quad, spatial, temporal and blur: the least time per frame",
+    "balanced": "Two rays per quad: a little less noise for about a tenth more time",
+    "high": "A ray per pixel and 256 Hi-Z steps: the least noise, fewer misses on long reflections",
+    "reference": "A ray per pixel and 256 Hi-Z steps, as high (the study found nothing more accurate): for comparisons",
 }
 
 

@@ -4,7 +4,9 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 
 from . import core_bridge
 
-_DEFAULTS = core_bridge.default_config()
+_DEFAULT_PRESET = "balanced"  # as the command line's --preset
+# The fields start at the default preset's values, so the panel shows what a run with it uses.
+_DEFAULTS = {**core_bridge.default_config(), **core_bridge.presets().get(_DEFAULT_PRESET, {})}
 # Defaults, ranges, choices and descriptions come from core.config (one source for both)
 _ROUGHNESS = core_bridge.setting("roughness_threshold")
 _SPQ = core_bridge.setting("samples_per_quad")
@@ -26,8 +28,8 @@ DEBUG_LAYERS = [
 
 
 def _apply_preset(self, context):
-    values = core_bridge.presets().get(self.preset, {})
-    self.samples_per_quad = str(values.get("samples_per_quad", _DEFAULTS.get("samples_per_quad", 1)))
+    values = {**core_bridge.default_config(), **core_bridge.presets().get(self.preset, {})}
+    self.samples_per_quad = str(values.get("samples_per_quad", 1))
 
 
 def _show_debug_view(self, context):
@@ -41,7 +43,7 @@ def _show_debug_view(self, context):
 
 
 class SSSRSceneSettings(bpy.types.PropertyGroup):
-    preset: EnumProperty(name="Preset", items=core_bridge.preset_items(), default="balanced", update=_apply_preset,
+    preset: EnumProperty(name="Preset", items=core_bridge.preset_items(), default=_DEFAULT_PRESET, update=_apply_preset,
                          description="Named set of SSSR and denoiser settings (the fields below override it)")
     samples_per_quad: EnumProperty(
         name="Samples per Quad", default=str(_DEFAULTS.get("samples_per_quad", 1)),

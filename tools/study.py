@@ -325,12 +325,20 @@ FRONT_METRIC = "rmse_onscreen"
 FRONT_TIME = "total_ms_min"
 
 
+# A slower point joins the front only if it lowers the error by more than this share: settings that
+# trace the same rays (128 or 256 Hi-Z steps where no ray needs more; variance guiding at 4 rays
+# per quad) differ by float noise in the error and by the machine's 20-40 % drift in time, and
+# would otherwise make a preset of whichever ran faster.
+FRONT_TIE = 0.002
+
+
 def pareto_front(rows, x=FRONT_TIME, y=FRONT_METRIC) -> list[int]:
-    """Indices of rows no other row beats in both time and error (ties kept once)."""
+    """Indices of rows no other row beats in both time and error (ties kept once: the cheaper; an
+    error within FRONT_TIE of the best so far is a tie)."""
     order = sorted(range(len(rows)), key=lambda i: (rows[i][x], rows[i][y]))
     front, best = [], float("inf")
     for i in order:
-        if rows[i][y] < best - 1e-12:
+        if rows[i][y] < best * (1.0 - FRONT_TIE) - 1e-12:
             front.append(i)
             best = rows[i][y]
     return front

@@ -169,6 +169,7 @@ res["props"] = {n: {"description": rna[n].description,
                     "range": [rna[n].hard_min, rna[n].hard_max] if rna[n].type == "FLOAT" else None,
                     "items": [[i.identifier, i.description] for i in rna[n].enum_items] if rna[n].type == "ENUM" else None}
                 for n in ("preset", "samples_per_quad", "roughness_threshold", "temporal")}
+res["default_fields"] = [sc.sssr.preset, sc.sssr.samples_per_quad]
 res["extension_user_dir"] = bpy.utils.extension_path_user("bl_ext.user_default.sssr")
 # the user's F12 after Render SSSR: unchanged
 res["f12_same_after_render"] = same(f12_before, f12("after"))
@@ -344,7 +345,7 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert res["image"]["size"] == [64, 36]
     assert res["image"]["finite"] and 0.0 < res["image"]["mean"] < 100.0
     # The add-on's settings say what the core says: one source for ranges, choices and descriptions.
-    from core.config import PRESET_DOCS, describe
+    from core.config import PRESET_DOCS, PRESETS, SSSRConfig, describe
     core_rows = {r["name"]: r for r in describe()}
     props = res["props"]
     assert props["roughness_threshold"]["description"] == core_rows["roughness_threshold"]["doc"]
@@ -352,6 +353,9 @@ def test_install_enable_operator_and_errors(built_zip, scene_blend, tmp_path):
     assert props["temporal"]["description"] == core_rows["temporal_enabled"]["doc"]
     assert [int(i) for i, _ in props["samples_per_quad"]["items"]] == core_rows["samples_per_quad"]["choices"]
     assert dict(props["preset"]["items"]) == PRESET_DOCS
+    # a new scene's fields show the default preset's values (what a run with it traces)
+    preset_name, spq = res["default_fields"]
+    assert int(spq) == {**SSSRConfig().to_dict(), **PRESETS[preset_name]}["samples_per_quad"], res["default_fields"]
     assert res["op_props"] == {"result": ["FINISHED"], "files": ["frame_0001.sssr.json", "frame_0003.sssr.json"],
                                "preset": "fast"}, res["op_props"]
     assert "_render_menu" in res["render_menu"] and res["panel_for_eevee"]

@@ -98,6 +98,17 @@ def test_pareto_front_and_preset_rule():
     assert times == sorted(times)
 
 
+def test_front_takes_the_cheaper_of_two_equally_accurate_points():
+    """Two settings tracing the same rays differ only by float noise in the error: the slower one
+    does not join the front, so no preset names it."""
+    e = 0.1342
+    rows = [{study.FRONT_TIME: t, "rmse_onscreen": v} for t, v in
+            [(1, 0.2), (2, e), (3, e * (1 - 1e-5)), (4, e * (1 - 5 * study.FRONT_TIE))]]
+    front = study.pareto_front(rows)
+    assert front == [0, 1, 3]
+    assert 2 not in study.choose_presets(rows, front).values()
+
+
 def test_presets_name_distinct_points_when_the_front_has_them():
     rows = [{study.FRONT_TIME: t, "rmse_onscreen": e} for t, e in
             [(1, 1.0), (2, 0.12), (3, 0.11), (4, 0.105), (5, 0.1)]]

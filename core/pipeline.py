@@ -110,6 +110,7 @@ class _CpuPasses:
         self.build_depth_pyramid = depth_pyramid.build_depth_pyramid
         self.intersect = intersect.intersect
         self.reflection_and_composite = compositing.reflection_and_composite
+        self.rough_fill = environment.rough_fill
 
     @staticmethod
     def trace_images(trace):
@@ -200,7 +201,7 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
 
     t0 = time.perf_counter()
     # the rough reflective pixels' share of the world (the sky the glossy split hides from them)
-    env = environment.rough_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
+    env = passes.rough_fill(frame, environment.for_frame(frame, cfg), frame.reflective & ~cls.glossy)
     reflection, comp, why = passes.reflection_and_composite(frame, radiance, cls, env)
     timer.stages["composite"] = {"ran": comp is not None, "reason": why,
                                  "ms": round((time.perf_counter() - t0) * 1e3, 3)}
@@ -245,8 +246,9 @@ def _denoise_light(timer, frame, cfg, comp, reflection, cls, env):
         timer.skip("light_denoise", why)
         return comp
     quality = frame.denoise_quality if frame.denoise_quality in light_denoise.QUALITIES else "high"
-    out, stats = timer.run("light_denoise", light_denoise.denoise_composite, frame, reflection, cls, env, quality,
-                           pixels=frame.width * frame.height)
+    out, stats = timer.run("light_denoise", light_denoise.denoise_composite, frame, reflection, cls,
+                           _on_cpu(env),  # the GPU's rough fill read back (12 B/px), where it made one
+                           quality, pixels=frame.width * frame.height)
     if out is None:
         timer.stages["light_denoise"].update(ran=False, reason=stats["reason"])
         return comp

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..buffers import TraceResult
 from ..config import SSSRConfig
+from ..passes import environment
 from . import classify as gclassify
 from . import blur as gblur
 from . import spatial as gspatial
@@ -186,8 +187,7 @@ class GpuPasses:
         t0 = time.perf_counter()
         genv, env_bytes = gintersect.environment_on_device(self.ctx, frame)  # a captured map: once per map
         if env_bytes:
-            self.transfer["upload_ms"] += (time.perf_counter() - t0) * 1e3
-            self.transfer["upload_bytes"] += env_bytes
+            self._count("upload", "world map", env_bytes, t0)
         # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
                                               int(frame_index) + int(cfg.seed), ray_capacity=n, genv=genv)
@@ -249,6 +249,18 @@ class GpuPasses:
         self._submit(rec)
         return GpuImage(self.ctx, out, (h, w, 3)), {"pixels": int(np.count_nonzero(classification.needs_denoiser))}
 
+    def rough_fill(self, frame, env, mask):
+        """The rough pixels' world light: a flat world's colour as the CPU gives it; for a captured
+        map a GpuRoughFill, which the composite looks up on the GPU from the levels the intersect
+        left there (mask: reflective and not glossy, as the composite's flags have it)."""
+        if env.constant:
+            return environment.rough_fill(frame, env, mask)
+        t0 = time.perf_counter()
+        genv, nbytes = gintersect.environment_on_device(self.ctx, frame)  # uploaded already where a ray traced
+        if nbytes:
+            self._count("upload", "world map", nbytes, t0)
+        return gcomposite.GpuRoughFill(self.ctx, genv, env, frame.camera, reader=self._reader("rough fill"))
+
     def reflection_and_composite(self, frame, traced, classification, environment):
         bufs = self._frame_buffers(frame)
         h, w = frame.height, frame.width
@@ -256,8 +268,8 @@ class GpuPasses:
         t_buf = None if traced is None else self._image(traced, "traced", "composite")
         has_comp = frame.glossy_color is not None and frame.glossy_indirect is not None
         env_buf = None
-        if np.asarray(environment).size > 3:  # a captured map's rough fill (environment.rough_fill): 12 B/px
-            env_buf = self._upload("rough fill", environment)
+        if not isinstance(environment, gcomposite.GpuRoughFill) and np.asarray(environment).size > 3:
+            env_buf = self._upload("rough fill", environment)  # a fill made on the CPU: 12 B/px
         rec = Recorder(self.ctx, self.timing)
         refl_buf, comp_buf = gcomposite.encode_composite(rec, h, w, bufs, gc.flags, t_buf, environment, has_comp,
                                                          frame.glossy_indirect is not None, env_buf=env_buf)

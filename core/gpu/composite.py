@@ -1,39 +1,81 @@
 """Reflection and Composite on the GPU (composite.wgsl), the interface of
-core.passes.composite.reflection_and_composite."""
+core.passes.composite.reflection_and_composite. With a captured world map the rough pixels' fill
+(environment.rough_fill) is looked up in the same pass from the levels the intersect uploaded
+(GpuRoughFill), instead of computed on the CPU and uploaded (12 B/px)."""
 from __future__ import annotations
 
 import numpy as np
 
 from ..config import SKY_DEPTH_TEST
 from ..passes import composite as cpu_composite
+from ..passes.intersect import _matrices
 from .device import GpuContext
-from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read, upload, zeros
+from .runtime import Params, Recorder, bind_group, dispatch_1d, pipeline, read, read_many, upload, zeros
+
+
+class GpuRoughFill:
+    """The rough reflective pixels' share of a captured world map (environment.py mirror_fill: the
+    prefiltered map along each pixel's mirror direction at its roughness), to be looked up by
+    encode_composite on the GPU (composite.wgsl WORLD_MAP) from genv, the map's levels on the
+    device (intersect.py GpuEnvironment); `env` is the EnvironmentMap it stands for (its scale and
+    clamp). encode_composite sets `buffer`; numpy() then reads the fill back ((H, W, 3) float32,
+    12 B/px), for the CPU's light denoiser."""
+
+    def __init__(self, ctx: GpuContext, genv, env, camera, reader=None):
+        self.ctx, self.genv, self.env, self.camera, self.reader = ctx, genv, env, camera, reader
+        self.shape = (camera.height, camera.width, 3)
+        self.buffer = None
+
+    def numpy(self) -> np.ndarray:
+        if self.buffer is None:
+            raise RuntimeError("the rough fill is written by the composite: encode it first")
+        read_ = self.reader or (lambda items: read_many(self.ctx, items))
+        return read_([(self.buffer, np.float32, self.shape)])[0]
+
+
+def _world_map_params(par: Params, fill: GpuRoughFill | None) -> Params:
+    """composite.wgsl's camera and map rows (zero for a flat world or an uploaded fill)."""
+    if fill is None:
+        return par.vec4(*np.zeros((4 + 3, 4), np.float32)).uvec4(*np.zeros((8, 4), np.uint32)).vec4(
+            *np.zeros((16, 4), np.float32))
+    proj, _, c2w = _matrices(fill.camera)
+    return par.vec4(*proj).vec4(*c2w).uvec4(*fill.genv.table).vec4(*fill.genv.poles)
 
 
 def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, traced_buf, environment,
                      has_comp: bool, has_gind: bool, env_buf=None):
     """Record the composite (stage "composite"). bufs: the frame's "depth", "normal", "radiance",
-    "glossy_color", "glossy_indirect" buffers (stand-ins where absent); traced_buf None: no trace.
-    environment: the rough pixels' world light (environment.rough_fill): one colour ((3,) or
-    (1, 1, 3)), or (H, W, 3) per pixel (a captured map), then uploaded unless env_buf holds it.
+    "glossy_color", "glossy_indirect" buffers (stand-ins where absent) and, for a GpuRoughFill,
+    "roughness"; traced_buf None: no trace. environment: the rough pixels' world light: one colour
+    ((3,) or (1, 1, 3)); (H, W, 3) per pixel (environment.rough_fill of a captured map), then
+    uploaded unless env_buf holds it; or a GpuRoughFill, looked up here (its buffer set to the fill).
     Returns (Reflection buffer, Composite buffer or None), (H, W, 3) float32 each."""
     ctx = rec.ctx
     dummy = zeros(ctx, 16, "absent")
     refl = zeros(ctx, 12 * h * w, "reflection")
     comp = zeros(ctx, 12 * h * w, "composite") if has_comp else zeros(ctx, 16, "no composite")
-    env = np.asarray(environment, np.float32)
-    per_pixel = env.size > 3
-    if per_pixel and env_buf is None:
-        env_buf = upload(ctx, np.ascontiguousarray(env.reshape(h, w, 3)), "rough fill")
-    colour = np.zeros(3, np.float32) if per_pixel else env.reshape(3)
-    par = (Params().vec4(colour).u32(w).u32(h).u32(traced_buf is not None).u32(has_gind).u32(has_comp)
-           .f32(SKY_DEPTH_TEST).u32(per_pixel).buffer(ctx, "composite"))
-    pipe = pipeline(ctx, "composite.wgsl", "composite")
+    fill = environment if isinstance(environment, GpuRoughFill) else None
+    if fill is not None:
+        mode, colour = 2, np.zeros(3, np.float32)
+        fill.buffer = zeros(ctx, 12 * h * w, "rough fill")
+    else:
+        env = np.asarray(environment, np.float32)
+        mode = 1 if env.size > 3 else 0
+        if mode and env_buf is None:
+            env_buf = upload(ctx, np.ascontiguousarray(env.reshape(h, w, 3)), "rough fill")
+        colour = np.zeros(3, np.float32) if mode else env.reshape(3)
+    par = _world_map_params(Params().vec4(colour), fill)
+    par = (par.u32(w).u32(h).u32(traced_buf is not None).u32(has_gind).u32(has_comp).f32(SKY_DEPTH_TEST).u32(mode)
+           .u32(0 if fill is None else fill.camera.is_orthographic).u32(0 if fill is None else fill.genv.levels)
+           .f32(0.0 if fill is None else fill.env.scale).f32(0.0 if fill is None else fill.env.clamp)
+           .buffer(ctx, "composite"))
+    pipe = pipeline(ctx, "composite.wgsl", "composite", {} if fill is None else {"WORLD_MAP": 1})
     with rec.stage("composite") as p:
         p.set_pipeline(pipe)
-        p.set_bind_group(0, bind_group(ctx, pipe, [par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"],
-                                              bufs.get("glossy_color") or dummy, bufs.get("glossy_indirect") or dummy,
-                                              traced_buf or dummy, refl, comp, env_buf if per_pixel else dummy]))
+        p.set_bind_group(0, bind_group(ctx, pipe, [
+            par, bufs["depth"], bufs["normal"], flags_buf, bufs["radiance"], bufs.get("glossy_color") or dummy,
+            bufs.get("glossy_indirect") or dummy, traced_buf or dummy, refl, comp, env_buf if mode == 1 else dummy,
+            *((None, None, None) if fill is None else (bufs["roughness"], fill.genv.buffer, fill.buffer))]))
         dispatch_1d(p, h * w)
     return refl, (comp if has_comp else None)
 

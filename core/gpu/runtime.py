@@ -1,9 +1,11 @@
 """The small layer between the pass drivers and wgpu: shader modules, buffers, parameter blocks,
 command recording with per-stage timestamps.
 
-Shaders live beside their drivers as <pass>.wgsl. Two directives select variants at load time
-(WGSL has no preprocessor): a block between `//#if NAME` and `//#endif` (optionally `//#else`) is
-kept when NAME is defined, and `{{NAME}}` is replaced by a defined value. The subgroup variant of
+Shaders live beside their drivers as <pass>.wgsl. Three directives select variants and share code
+at load time (WGSL has no preprocessor): a block between `//#if NAME` and `//#endif` (optionally
+`//#else`) is kept when NAME is defined, `{{NAME}}` is replaced by a defined value, and
+`//#include FILE.wgsl` inserts that file of SHADER_DIR (preprocessed with the same defines; the
+included file's header says which names the including shader must declare). The subgroup variant of
 a shader is the module with SUBGROUPS defined (Naga takes the subgroup built-ins once the device
 has the `subgroup` feature; it rejects WGSL's `enable subgroups;` directive, so none is written).
 """
@@ -22,11 +24,18 @@ from .device import GpuContext
 SHADER_DIR = Path(__file__).resolve().parent
 
 
-def preprocess(source: str, defines: dict) -> str:
-    """The `//#if` / `//#else` / `//#endif` and `{{NAME}}` directives of the module doc."""
+def preprocess(source: str, defines: dict, _including: tuple = ()) -> str:
+    """The `//#if` / `//#else` / `//#endif`, `//#include` and `{{NAME}}` directives of the module doc."""
     out, stack = [], []
     for line in source.splitlines():
         s = line.strip()
+        if s.startswith("//#include "):
+            if all(stack):
+                name = s[11:].strip()
+                if name in _including:
+                    raise ValueError(f"{name} includes itself")
+                out.append(preprocess((SHADER_DIR / name).read_text(), defines, _including + (name,)))
+            continue
         if s.startswith("//#if "):
             stack.append(s[6:].strip() in defines)
             continue

@@ -452,7 +452,9 @@ def test_batch_kill_resume_identical(scene_blend, tmp_path):
     # A third run skips everything; other settings are refused without --force.
     r = _batch(scene_blend, run)
     assert r.returncode == 0 and "skipped: 1-3" in r.stdout, r.stdout
-    r = _batch(scene_blend, run, "--set", "samples_per_quad=2")
+    from core.config import PRESETS, SSSRConfig
+    spq = {**SSSRConfig().to_dict(), **PRESETS["balanced"]}["samples_per_quad"]  # the runs' preset
+    r = _batch(scene_blend, run, "--set", f"samples_per_quad={4 if spq != 4 else 1}")
     assert r.returncode == 1 and "--force" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 

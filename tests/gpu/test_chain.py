@@ -93,6 +93,20 @@ def test_a_frame_with_a_world_map_runs_on_the_gpu(gpu):
         assert np.isfinite(b.layers[k]).all() and np.mean(err <= 2e-3) >= 0.995, k
     again = run_frame(f, GPU, b.state)
     assert again.report["backend"]["upload_bytes"] < be["upload_bytes"]  # the map stayed on the device
+    # the rough fill is looked up on the GPU: only the frame's passes and, once, the map go up
+    h, w = f.depth.shape
+    assert be["upload_bytes_by_stage"]["frame"] == 56 * h * w and be["upload_bytes_by_stage"]["world map"] > 0
+    assert set(again.report["backend"]["upload_bytes_by_stage"]) == {"frame"}
+    assert "rough fill" not in be["readback_bytes_by_stage"]  # no light denoiser here: it stays there
+    from core.passes.light_denoise import oidn_module
+    if oidn_module() is None:
+        pytest.skip("pyoidn is not installed: the light denoiser's read of the fill is not tested")
+    # the light denoiser reads it on the CPU: it comes back once (12 B/px), and the Composite matches
+    lit, lit_cpu = run_frame(f, GPU.with_overrides(light_denoiser="oidn")), run_frame(f, CPU.with_overrides(
+        light_denoiser="oidn"))
+    assert lit.report["backend"]["readback_bytes_by_stage"]["rough fill"] == 12 * h * w
+    err = np.abs(lit.layers["Composite"] - lit_cpu.layers["Composite"]) / (1.0 + np.abs(lit_cpu.layers["Composite"]))
+    assert np.mean(err <= 2e-3) >= 0.99
     flat = run_frame(floor_frame(roughness=0.0)[0], GPU)
     assert not np.allclose(flat.layers["Reflection"], b.layers["Reflection"], atol=1e-2)
 

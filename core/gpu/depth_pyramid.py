@@ -31,37 +31,47 @@ class GpuPyramid:
         return int(self.offsets.shape[0])
 
 
-def _mip_params(ctx: GpuContext, h: int, w: int, ortho: bool):
-    """One uniform block per mip (cached per frame size and projection kind)."""
+MAX_LEVELS = 16  # mips the parameter block holds (frames up to 32768 wide)
+TILE = 32        # depth_pyramid.wgsl `tiles`: mip-0 texels a workgroup takes each way
+
+
+def _params(ctx: GpuContext, h: int, w: int, ortho: bool):
+    """The uniform block of depth_pyramid.wgsl and the layout (cached per frame size and
+    projection kind)."""
     key = ("depth_pyramid.params", h, w, ortho)
     if key not in ctx.pipelines:
         widths, heights, offsets, total_rows, stack_rows = stack_layout(h, w)
+        if len(widths) > MAX_LEVELS:
+            raise ValueError(f"{w}x{h} needs {len(widths)} mips; the GPU pyramid holds {MAX_LEVELS}")
+        mips = np.zeros((MAX_LEVELS, 4), np.uint32)
+        mips[:len(widths), 0] = offsets
+        mips[:len(widths), 1] = widths
+        mips[:len(widths), 2] = heights
         sky, _ = sky_levels(ortho)
-        blocks = []
-        for m in range(len(widths)):
-            src = max(m - 1, 0)
-            blocks.append(Params().u32(w).u32(ortho).u32(offsets[src]).u32(widths[src]).u32(heights[src])
-                          .u32(offsets[m]).u32(widths[m]).u32(heights[m]).f32(sky).f32(SKY_DEPTH_TEST)
-                          .buffer(ctx, f"pyramid mip {m}"))
-        ctx.pipelines[key] = (blocks, (widths, heights, offsets, total_rows, stack_rows))
+        block = (Params().uvec4(*mips).u32(w).u32(ortho).u32(len(widths)).f32(sky).f32(SKY_DEPTH_TEST)
+                 .buffer(ctx, "depth pyramid"))
+        ctx.pipelines[key] = (block, (widths, heights, offsets, total_rows, stack_rows))
     return ctx.pipelines[key]
 
 
 def encode_depth_pyramid(rec: Recorder, depth_buf, h: int, w: int, orthographic: bool) -> GpuPyramid:
     """Record the pyramid of the (H, W) float32 view depth in depth_buf into rec (stage
-    "depth_pyramid"); returns the GPU buffer with its layout."""
+    "depth_pyramid": mips 0-5 by 32x32 tiles, then the rest in one workgroup); returns the GPU
+    buffer with its layout."""
     ctx = rec.ctx
     ortho = bool(orthographic)
-    blocks, (widths, heights, offsets, total_rows, stack_rows) = _mip_params(ctx, h, w, ortho)
+    block, (widths, heights, offsets, total_rows, stack_rows) = _params(ctx, h, w, ortho)
     buf = zeros(ctx, total_rows * w * 4, "depth pyramid")  # padding stays 0, as the CPU pass writes it
-    march = pipeline(ctx, "depth_pyramid.wgsl", "march")
-    reduce = pipeline(ctx, "depth_pyramid.wgsl", "reduce")
+    tiles = pipeline(ctx, "depth_pyramid.wgsl", "tiles")
+    rest = pipeline(ctx, "depth_pyramid.wgsl", "rest")
     with rec.stage("depth_pyramid") as p:
-        for m in range(len(widths)):
-            pipe = march if m == 0 else reduce
-            p.set_pipeline(pipe)
-            p.set_bind_group(0, bind_group(ctx, pipe, [blocks[m], buf] + ([depth_buf] if m == 0 else [])))
-            p.dispatch_workgroups(groups(widths[m], 16), groups(heights[m], 16))
+        p.set_pipeline(tiles)
+        p.set_bind_group(0, bind_group(ctx, tiles, [block, buf, depth_buf]))
+        p.dispatch_workgroups(groups(w, TILE), groups(h, TILE))
+        if len(widths) > 6:  # mips beyond the tiles' 0-5
+            p.set_pipeline(rest)
+            p.set_bind_group(0, bind_group(ctx, rest, [block, buf]))
+            p.dispatch_workgroups(1)
     sky, sky_test = sky_levels(ortho)
     return GpuPyramid(buf, np.asarray(offsets, np.int64), np.array(widths, np.int64), np.array(heights, np.int64),
                       ortho, float(sky), float(sky_test), int(w), int(stack_rows), int(total_rows * w))

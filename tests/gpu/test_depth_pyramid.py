@@ -9,7 +9,7 @@ from core.passes import depth_pyramid as cpu_pyramid
 from tests.support.hard_guarantees import floor_arrays, make_frame, ortho_camera
 
 
-@pytest.mark.parametrize("w,h", [(64, 48), (160, 90), (13, 7)])
+@pytest.mark.parametrize("w,h", [(64, 48), (160, 90), (13, 7), (257, 129), (1921, 1081), (2, 1)])
 def test_pyramid_equals_cpu(gpu, w, h):
     f = Frame.from_arrays(**floor_arrays(w, h))
     a = cpu_pyramid.build_depth_pyramid(f)

@@ -116,9 +116,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        done = "nothing was written (a run is all or nothing)" if args.cmd == "run" else "stopped"
-        print(f"interrupted: {done}", file=sys.stderr)
-        return 130
+        return _interrupted(args)
     except MemoryError:
         print("error: out of memory: use smaller frames or free memory (nothing was written)", file=sys.stderr)
         return 3
@@ -127,6 +125,8 @@ def main(argv=None) -> int:
         print(f"error: {os_error_sentence(e, e.filename or 'a file', 'use')}", file=sys.stderr)
         return 3
     except Exception as e:  # a bug, not the user's: one sentence, the traceback on request
+        if _swallowed:  # what the swallowed interrupt broke (a kernel's compile cut short): the interrupt's
+            return _interrupted(args)
         if os.environ.get("SSSR_DEBUG"):
             traceback.print_exc()
         print(f"error: internal error {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "
@@ -185,6 +185,12 @@ def cmd_settings(args) -> int:
     return 0
 
 
+def _interrupted(args) -> int:
+    done = "nothing was written (a run is all or nothing)" if args.cmd == "run" else "stopped"
+    print(f"interrupted: {done}", file=sys.stderr)
+    return 130
+
+
 def ignore_late_signals() -> None:
     """For a command line that has finished its work: SIGINT and SIGTERM are ignored from here on.
     The interpreter's shutdown puts the default action back for signals with a Python handler
@@ -194,7 +200,22 @@ def ignore_late_signals() -> None:
         signal.signal(s, signal.SIG_IGN)
 
 
-if __name__ == "__main__":
-    status = main()
+def leave(status: int) -> None:
+    """Exit with status. An interrupted run (130) leaves without the interpreter's shutdown: the
+    interrupt can land inside an import or a native call (Numba, wgpu) and leave state that the
+    shutdown's destructors then trip over (a double free, a KeyboardInterrupt during teardown: the
+    process dies of a signal instead of exiting 130). Nothing is lost: the run wrote nothing and
+    removed its staging folder before main returned."""
     ignore_late_signals()
+    if status == 130:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except Exception:  # a closed pipe: nothing more to say
+                pass
+        os._exit(130)
     sys.exit(status)
+
+
+if __name__ == "__main__":
+    leave(main())

@@ -259,6 +259,38 @@ def test_bad_setting_value_reads_as_english(tmp_path, capsys):
     assert rc == 2 and "needs an integer, got 'many'" in msg
 
 
+def test_what_a_swallowed_interrupt_breaks_reads_as_the_interrupt(tmp_path, monkeypatch, capsys):
+    """Numba's compile cut short inside its LLVM callback fails later in the same compile ("no
+    compiled object yet"), before any checkpoint: after a swallowed interrupt that error is the
+    interrupt's, exit 130 with nothing written, not an internal error."""
+    import core.__main__ as cli_module
+    inputs = _frames(tmp_path / "in", 2)
+
+    def broken_compile(*a, **k):
+        cli_module._swallowed = True  # as _note_swallowed notes it
+        raise RuntimeError("no compiled object yet for <Library '_pyramid_blocks'>")
+    monkeypatch.setattr(cli_module, "_swallowed", False)
+    monkeypatch.setattr(runner, "run_into", broken_compile)
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o")
+    assert rc == 130 and "nothing was written" in msg and "internal error" not in msg, msg
+    monkeypatch.setattr(cli_module, "_swallowed", False)  # without an interrupt it stays a bug, exit 1
+    monkeypatch.setattr(runner, "run_into", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("a bug")))
+    rc, msg = _main(capsys, *inputs, "--out", tmp_path / "o2")
+    assert rc == 1 and "internal error RuntimeError: a bug" in msg, msg
+
+
+def test_an_interrupted_run_leaves_without_the_interpreters_shutdown():
+    """leave(130) ends the process at once (the shutdown's destructors can trip over state an
+    interrupt cut short: a double free, a signal death); any other status exits normally."""
+    code = ("import atexit; from core.__main__ import leave; "
+            "atexit.register(lambda: print('shutdown ran', flush=True)); print('done', flush=True); leave({})")
+    for status, shutdown in ((130, False), (0, True), (2, True)):
+        r = subprocess.run([sys.executable, "-c", code.format(status)], capture_output=True, text=True, cwd=ROOT,
+                           timeout=60)
+        assert r.returncode == status and r.stdout.startswith("done"), (r.returncode, r.stdout, r.stderr)
+        assert ("shutdown ran" in r.stdout) == shutdown, r.stdout
+
+
 def test_an_interrupt_swallowed_by_native_code_stops_the_run_at_its_next_checkpoint(tmp_path, monkeypatch, capsys):
     """A KeyboardInterrupt raised inside a callback from native code (where Numba's LLVM calls
     Python while it compiles) cannot leave the callback: Python would print "Exception ignored"

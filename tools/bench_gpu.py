@@ -79,7 +79,7 @@ def _gpu_passes(ctx, frame, cfg, state, repeats):
         pyr = gp.encode_depth_pyramid(rec, bufs["depth"], h, w, frame.camera.is_orthographic)
         tr = gi.encode_intersect(rec, frame, pyr, cls, bufs["normal"], bufs["radiance"], cfg,
                                  frame.frame_number + cfg.seed)  # as run_frame: frame + seed
-        halves = gi.encode_halves(rec, tr) if half_readback_allowed(frame, cfg) else None
+        halves = gi.encode_halves(rec, tr, gi.LAYER_PLANES) if half_readback_allowed(frame, cfg) else None
         sp = gs.encode_spatial(rec, frame, tr.rad, bufs, cls.flags, cls.flag_words, cfg, history)
         new, _ = gt.encode_temporal(rec, frame, cfg, sp, tr.length, bufs, cls.flags, cls.flag_words, cls.alpha, history)
         planes = gb.history_planes(ctx, new, h, w)  # the blur's luminance stop: the new history's

@@ -54,10 +54,10 @@ F16_MAX = 65504.0
 
 
 def half_readback_allowed(frame, cfg: SSSRConfig) -> bool:
-    """The trace's radiance, ray length and confidence come back as float16 (FFX keeps them in
-    RGBA16F) when the radiance is bounded by it (radiance_clamp <= 65504; the environment is
-    clamped to it too); a ray length beyond it is caught by pack_half.wgsl's overflow flag and read
-    as float32."""
+    """The trace's planes that come back (intersect.py LAYER_PLANES: ray length and confidence)
+    come back as float16 (FFX keeps the trace in RGBA16F) when the radiance is bounded by it
+    (radiance_clamp <= 65504; the environment is clamped to it too); a ray length beyond it is
+    caught by pack_half.wgsl's overflow flag and read as float32."""
     return cfg.radiance_clamp <= F16_MAX
 
 
@@ -191,7 +191,8 @@ class GpuPasses:
         # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
                                               int(frame_index) + int(cfg.seed), ray_capacity=n, genv=genv)
-        halves = gintersect.encode_halves(rec, self.gt) if half_readback_allowed(frame, cfg) else None
+        halves = (gintersect.encode_halves(rec, self.gt, gintersect.LAYER_PLANES)
+                  if half_readback_allowed(frame, cfg) else None)
         self._submit(rec)
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._reader("intersect"), halves=halves)
         return self.trace

@@ -152,12 +152,17 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: gclassify.GpuClas
     return out
 
 
-def encode_halves(rec: Recorder, gt: GpuTrace) -> dict:
-    """Record the float16 copies of radiance, ray length and confidence for readback (stage
-    "pack_half"; only where every value lies within float16's range: the caller checks)."""
+LAYER_PLANES = ("length", "conf")  # what run_frame's debug layers read of the trace (HitDistance, Confidence)
+
+
+def encode_halves(rec: Recorder, gt: GpuTrace, names=("rad", "length", "conf")) -> dict:
+    """Record the float16 copies of the trace's planes `names` (of radiance, ray length and
+    confidence) for readback (stage "pack_half"; only where every value lies within float16's
+    range: the caller checks). The chain packs LAYER_PLANES alone: the radiance stays on the GPU
+    for the denoiser, and comes back as float32 if something reads it."""
     h, w = gt.height, gt.width
-    return {"rad": pack_half(rec, gt.rad, 3 * h * w, "pack_half"), "length": pack_half(rec, gt.length, h * w, "pack_half"),
-            "conf": pack_half(rec, gt.conf, h * w, "pack_half")}
+    planes = {"rad": (gt.rad, 3 * h * w), "length": (gt.length, h * w), "conf": (gt.conf, h * w)}
+    return {k: pack_half(rec, planes[k][0], planes[k][1], "pack_half") for k in names}
 
 
 class DeferredTrace(TraceResult):
@@ -187,8 +192,8 @@ class DeferredTrace(TraceResult):
 def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict | None = None) -> TraceResult:
     """The trace as core/buffers.py's TraceResult (a DeferredTrace): the counters now (32 B), each
     array when first read; radiance, ray length and confidence from the float16 copies where
-    `halves` (encode_halves) holds them, a plane beyond float16's range (pack_half's flag) from
-    its float32 buffer. reader(items) -> arrays, items (buffer, dtype, shape): how to read
+    `halves` (encode_halves) holds them, else (or for a plane beyond float16's range: pack_half's
+    flag) from the float32 buffer. reader(items) -> arrays, items (buffer, dtype, shape): how to read
     (default runtime.read_many)."""
     read_ = reader or (lambda items: read_many(ctx, items))
     h, w = gt.height, gt.width
@@ -196,12 +201,13 @@ def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict
     steps = int(counts[2]) + (int(counts[3]) << 32)
     stats = {"rays": int(n_rays), "mean_iterations": steps / n_rays if n_rays else 0.0,
              "max_iterations_hit": int(counts[4]), "confident_hits": int(counts[1]),
-             "resumed_behind_silhouettes": int(counts[0]), "readback": "float16" if halves else "float32"}
+             "resumed_behind_silhouettes": int(counts[0]),
+             "readback": "float16" if halves else "float32"}  # of the planes packed (the debug layers')
     full = {"rad": (gt.rad, np.float32, (h, w, 3)), "length": (gt.length, np.float32, (h, w)),
             "conf": (gt.conf, np.float32, (h, w))}
 
     def planes(names):
-        if not halves:
+        if not halves or not all(k in halves for k in names):
             return dict(zip(names, read_([full[k] for k in names])))
         got = read_([(halves[k][0], np.float16, full[k][2]) for k in names] +
                     [(halves[k][1], np.uint32, (1,)) for k in names])

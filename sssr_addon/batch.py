@@ -520,6 +520,9 @@ def _main(args, guard) -> int:
         print(f"error: {core_module('io.files').os_error_sentence(e, e.filename or args.out, 'use')}", file=sys.stderr)
         return EXIT_FAILED
     except Exception as e:  # a bug, not the user's fault: still one sentence (traceback on request)
+        if guard.signum is not None:  # what the interrupt broke where it was swallowed (a callback from
+            print(INTERRUPTED_MESSAGE, file=sys.stderr)  # native code: Numba's compile cut short)
+            return EXIT_INTERRUPTED
         if os.environ.get("SSSR_DEBUG"):
             traceback.print_exc()
         print(f"error: internal error {type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''} "

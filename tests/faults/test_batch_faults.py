@@ -182,3 +182,22 @@ def test_environment_errors_are_one_sentence_not_internal_errors(monkeypatch, ca
     rc = batchmod._main(args, InterruptGuard("interrupted"))
     msg = _one_sentence(capsys.readouterr().err)
     assert rc == 1 and words in msg and "internal error" not in msg, msg
+
+
+def test_an_error_after_an_interrupt_reads_as_the_interrupt(tmp_path, monkeypatch, capsys):
+    """An interrupt raised inside a callback from native code (Numba's compile) is swallowed there
+    and breaks what follows ("no compiled object yet"): that error is the interrupt's, exit 130
+    with the interrupted message, not an internal error. Without a signal it stays a bug (exit 1)."""
+    import signal as signal_module
+
+    def broken(args, guard):
+        guard.signum = signal_module.SIGINT  # as the guard's handler records it
+        raise RuntimeError("no compiled object yet for <Library '_pyramid_blocks'>")
+    monkeypatch.setattr(batchmod, "run", broken)
+    argv = ["scene.blend", "--out", str(tmp_path / "o")]
+    assert batchmod.main(argv) == 130
+    err = capsys.readouterr().err
+    assert batchmod.INTERRUPTED_MESSAGE in err and "internal error" not in err, err
+    monkeypatch.setattr(batchmod, "run", lambda args, guard: (_ for _ in ()).throw(RuntimeError("a bug")))
+    assert batchmod.main(argv) == 1
+    assert "internal error RuntimeError: a bug" in capsys.readouterr().err

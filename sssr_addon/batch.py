@@ -74,7 +74,8 @@ resume
   the files of an uninterrupted run. Every file appears by an atomic rename, so an interrupted
   frame leaves no partial file; stale hidden temporaries are removed at the next start. If DIR
   was made with other settings (preset, --set, resolution, samples, a changed .blend) the run
-  stops with a message; --force redoes everything.
+  stops with a message; --force redoes everything. With --demo (the demo's own folder) such a
+  folder is redone, with a line saying which settings differ.
 
 limits (checked before anything is rendered)
   --frames: at most --max-frames frames (default 10000), each within Blender's -1048574..1048574.
@@ -328,7 +329,7 @@ def run(args, guard) -> int:
                                   resolution=resolution, samples=samples, force=args.force,
                                   blend_path=blend_path, preroll=args.preroll, scene_start=scene.frame_start,
                                   scene_output=args.scene_output,
-                                  world_resolution=world_map)
+                                  world_resolution=world_map, redo_changed=args.demo)
     job = jobmod.Job(scene, settings, log=log)
     for folder in (job.out, job.passes):
         guard.watch_folder(folder)

@@ -21,7 +21,8 @@ pass EXRs, into a hidden work folder; only the outputs of incomplete frames are 
 rename each, .exr then .json), the replayed ones are discarded. Result: a resumed run writes exactly
 what an uninterrupted run writes. Every file appears under its final name by an atomic rename, so an
 interrupted frame leaves no partial file under a final name; stale hidden temporaries are removed at
-the next start. A folder made with other settings is refused unless ``force`` (which redoes all).
+the next start. A folder made with other settings is refused unless ``force`` (which redoes all)
+or ``redo_changed`` (the demo's own folder: redone, with a line saying why).
 
 Chunks (farms): a job of frames k..m whose range starts after the scene's first frame first runs
 ``preroll`` earlier frames (rendered into passes/ like any other, their results discarded), so the
@@ -92,6 +93,7 @@ class JobSettings:
     scene_start: Optional[int] = None  # the first frame a pre-roll may reach back to (the scene's)
     scene_output: bool = False       # also save each finished frame where the scene's Output says
     world_resolution: tuple = (1024, 512)  # equirect size of the world capture (scene/world.py)
+    redo_changed: bool = False       # a folder made with other settings is redone, not refused (--demo)
 
 
 @dataclass
@@ -133,6 +135,7 @@ class Job:
         self.plan = None
         self.to_render: list[int] = []
         self.core_frames: list[int] = []
+        self.redo_all = False  # the folder's results were made with other settings (redo_changed)
         self.outputs: list[Path] = []
         self.started = time.perf_counter()
         self.notes: list[str] = []
@@ -203,7 +206,7 @@ class Job:
         with files.folder_mutex(self.out):
             self._check_signature()
 
-        if self.s.force:
+        if self.s.force or self.redo_all:
             incomplete = list(self.frames)
         else:
             incomplete = [f for f in self.frames if not self.complete(f)]
@@ -217,7 +220,7 @@ class Job:
             for f in self.preroll_frames:
                 self.records.setdefault(f, FrameRecord(f, status="preroll", note="pre-roll (not written)"))
             self.core_frames = self.preroll_frames + self.frames[:last + 1]
-        need_pass = self.core_frames if self.s.force else [f for f in self.core_frames
+        need_pass = self.core_frames if self.s.force or self.redo_all else [f for f in self.core_frames
                                                             if not self.pass_path(f).is_file()]
         self.to_render = list(need_pass)
 
@@ -262,6 +265,12 @@ class Job:
                 old = None
             if old != json.loads(json.dumps(sig)):
                 diff = sorted(k for k in sig if old is None or json.dumps(old.get(k)) != json.dumps(sig[k]))
+                if self.s.redo_changed:
+                    self.log(f"{self.out} holds results made with other settings ({', '.join(diff) or 'unknown'} "
+                             "differ): redoing every frame")
+                    self.redo_all = True
+                    core_bridge.core_module("io.files").write_json(path, sig)
+                    return
                 raise JobError(f"{self.out} holds results made with other settings ({', '.join(diff) or 'unknown'} "
                                "differ): pass --force (or pick another output folder) to redo them.")
         core_bridge.core_module("io.files").write_json(path, sig)

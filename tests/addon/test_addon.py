@@ -458,6 +458,23 @@ def test_batch_kill_resume_identical(scene_blend, tmp_path):
     assert r.returncode == 1 and "--force" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_demo_redoes_its_folder_when_the_settings_change(scene_blend, tmp_path):
+    """--demo writes the previews and REPORT.md; its folder made with other settings (an update that
+    changed a preset, say) is redone with a line saying so, where a plain run refuses it."""
+    out = tmp_path / "demo"
+    args = ["--demo", "--frames", "1", "--resolution", "64x36", "--samples", "4"]
+    r = _batch(scene_blend, out, args=args)
+    assert r.returncode == 0, r.stderr
+    assert (out / "REPORT.md").is_file() and list((out / "previews").glob("*.png"))
+    r = _batch(scene_blend, out, "--set", "samples_per_quad=4", args=args)
+    assert r.returncode == 0, r.stderr
+    assert "holds results made with other settings (config differ): redoing every frame" in r.stdout + r.stderr
+    report = json.loads((out / "batch-report.json").read_text())
+    assert report["ran"] == [1] and not report["skipped"], report
+    r = _batch(scene_blend, out, "--set", "samples_per_quad=2", args=args[1:])  # without --demo: refused
+    assert r.returncode == 1 and "--force" in r.stderr, r.stderr
+
+
 def test_batch_help_and_failures(tmp_path):
     r = subprocess.run([PY, "-m", "sssr_addon.batch", "--help"], cwd=str(ROOT), capture_output=True, text=True,
                        env=_env())

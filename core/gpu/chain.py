@@ -8,8 +8,11 @@ left them, the denoiser's stages hand their results on as GpuImage, and the comp
 whichever buffer the last stage left. The temporal history stays on the GPU between frames
 (core/gpu/temporal.py GpuTemporalHistory, which SequenceState carries), and so does the variance
 the next frame's classification reads (GpuVariance). What comes back to the CPU is what the CPU
-still needs: the classification and the trace (the report, the debug layers), the variance's
-float16 codes for the Variance layer, the layers for the EXR.
+still needs: the counters and flags of the classification and the trace (the report, the debug
+layers' masks) and the trace's ray length and confidence as float16 (the HitDistance and
+Confidence layers), the variance's float16 codes for the Variance layer, a captured map's rough
+fill where the light denoiser runs, the layers for the EXR; the rest of the classification and
+the trace comes back only if something reads it (runtime.Deferred).
 
 `describe(stages)` is the report's "backend" entry: the adapter, which stage ran where, the GPU
 time of each pass (timestamp queries, where the adapter has them) and the upload and readback

@@ -11,7 +11,7 @@ from ..buffers import TILE, Classification
 from ..config import MIRROR_ALPHA, SKY_DEPTH_TEST, SSSRConfig
 from ..passes.classify import _f16_floor_bits
 from .device import GpuContext
-from .runtime import Deferred, Params, Recorder, bind_group, pipeline, read_many, upload, zeros
+from .runtime import Deferred, DeferredFields, Params, Recorder, bind_group, pipeline, read_many, upload, zeros
 
 # flag bits of a pixel's byte (classify.wgsl)
 GLOSSY, MIRROR, NEEDS_RAY, NEEDS_DEN, COPY_H, COPY_V, COPY_D = (1 << k for k in range(7))
@@ -84,27 +84,21 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
     return out
 
 
-class DeferredClassification(Classification):
+class DeferredClassification(DeferredFields, Classification):
     """core/buffers.py's Classification of the GPU pass: the flags (a byte a pixel: the masks the
     report, the debug layers and the composite's rough fill read) and the tiles now; the GGX alpha
     (4 B/px) and the ray list (4 B/ray), which the GPU passes read where classify left them, when
-    first read (runtime.Deferred)."""
+    first read (runtime.Deferred). ray_count: the list's length, known without reading it."""
     alpha = Deferred("alpha")
     ray_list = Deferred("rays")
 
     def __init__(self, fetch=None, ray_count: int | None = None, **fields):
-        # fetch None: every field given (dataclasses.replace builds the copy this way)
-        self.__dict__["_read_group"] = fetch
+        super().__init__(fetch, **fields)
         self.__dict__["_ray_count"] = ray_count
-        for k, v in fields.items():
-            setattr(self, k, v)
 
     @property
     def ray_count(self) -> int:
         return int(self.ray_list.shape[0]) if self._ray_count is None else int(self._ray_count)
-
-    def _fetch(self, group: str) -> dict:
-        return self._read_group(group)
 
 
 def to_cpu(ctx: GpuContext, gc: GpuClassification, reader=None) -> Classification:
@@ -129,7 +123,7 @@ def to_cpu(ctx: GpuContext, gc: GpuClassification, reader=None) -> Classificatio
              "copies": copies, "samples_per_quad": gc.spq, "tiles_total": th * tw,
              "tiles_need_denoiser": int(tiles.sum())}
 
-    def fetch(group):
+    def fetch(_, group):
         if group == "alpha":
             return {"alpha": read_([(gc.alpha, np.float32, (h, w))])[0]}
         packed, = read_([(gc.rays, np.uint32, (n,))])

@@ -22,7 +22,7 @@ from ..passes.intersect import _footprint, _matrices
 from . import classify as gclassify
 from .depth_pyramid import GpuPyramid
 from .device import GpuContext
-from .runtime import Deferred, Params, Recorder, bind_group, pack_half, pipeline, read_many, upload, zeros
+from .runtime import Deferred, DeferredFields, Params, Recorder, bind_group, pack_half, pipeline, read_many, upload, zeros
 
 MAX_LEVELS = 16  # mip offsets the intersect's parameter block holds (frames up to 32768 wide)
 MAX_ENV_LEVELS = 8  # prefiltered levels of a captured map the parameter block holds (environment.LEVELS: 6)
@@ -165,7 +165,7 @@ def encode_halves(rec: Recorder, gt: GpuTrace, names=("rad", "length", "conf")) 
     return {k: pack_half(rec, planes[k][0], planes[k][1], "pack_half") for k in names}
 
 
-class DeferredTrace(TraceResult):
+class DeferredTrace(DeferredFields, TraceResult):
     """core/buffers.py's TraceResult of a GPU trace, its arrays read back when first read
     (runtime.Deferred): the ray length and confidence together (the Confidence and HitDistance
     debug layers: 4 B/px as float16), the radiance (6 B/px; the denoiser and the composite read it
@@ -177,16 +177,6 @@ class DeferredTrace(TraceResult):
     hit_pixel = Deferred("hit")
     iterations = Deferred("rays")
     ray_hit = Deferred("rays")
-
-    def __init__(self, fetch=None, stats: dict | None = None, **fields):
-        # fetch None: every field given (dataclasses.replace builds the copy this way)
-        self.__dict__["_read_group"] = fetch
-        self.stats = {} if stats is None else stats
-        for k, v in fields.items():
-            setattr(self, k, v)
-
-    def _fetch(self, group: str) -> dict:
-        return self._read_group(self, group)
 
 
 def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict | None = None) -> TraceResult:
@@ -230,7 +220,7 @@ def to_cpu(ctx: GpuContext, gt: GpuTrace, n_rays: int, reader=None, halves: dict
             return {"hit_pixel": hit}
         ray, = read_([(gt.ray, np.float32, (n_rays, 4))])
         return {"iterations": ray[:, 3].astype(np.int32), "ray_hit": np.ascontiguousarray(ray[:, :3])}
-    return DeferredTrace(fetch, stats)
+    return DeferredTrace(fetch, stats=stats)
 
 
 def upload_classification(ctx: GpuContext, cls, h: int, w: int) -> gclassify.GpuClassification:

@@ -133,8 +133,8 @@ def read_many(ctx: GpuContext, items) -> list:
 class Deferred:
     """An attribute read back from the GPU the first time something reads it (readback sized to
     what is needed: run_frame's report needs counts, the debug layers two float16 planes, a test
-    may want every array). The owner's `_fetch(group) -> {name: array}` reads a group's buffers in
-    one batch; the values are kept, so each crosses at most once. Assigning sets the value."""
+    may want every array). The owner (a DeferredFields) reads a group's buffers in one batch; the
+    values are kept, so each crosses at most once. Assigning sets the value."""
 
     def __init__(self, group: str):
         self.group = group
@@ -147,11 +147,23 @@ class Deferred:
             return self
         got = obj.__dict__.setdefault("_fetched", {})
         if self.name not in got:
-            got.update(obj._fetch(self.group))
+            got.update(obj._fetch_group(obj, self.group))
         return got[self.name]
 
     def __set__(self, obj, value):
         obj.__dict__.setdefault("_fetched", {})[self.name] = value
+
+
+class DeferredFields:
+    """Base of a GPU pass's result in a CPU result dataclass's shape (mixed in before it), whose
+    Deferred attributes come back when first read: fetch(obj, group) -> {name: array}; the other
+    fields are given as keywords. fetch None: every field is given (dataclasses.replace builds a
+    copy this way)."""
+
+    def __init__(self, fetch=None, **fields):
+        self.__dict__["_fetch_group"] = fetch
+        for k, v in fields.items():
+            setattr(self, k, v)
 
 
 def pack_half(rec: "Recorder", src, count: int, stage: str):

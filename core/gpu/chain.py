@@ -90,6 +90,7 @@ class GpuPasses:
         self.transfer = {"upload_ms": 0.0, "upload_bytes": 0, "readback_ms": 0.0, "readback_bytes": 0}
         self.by_stage = {"upload_bytes_by_stage": {}, "readback_bytes_by_stage": {}}
         self.hist_up = None  # (a CPU TemporalHistory, its GPU copy)
+        self.genv = False  # the frame's captured map on the device (_environment); False: not looked up
 
     # ---- transfers ---------------------------------------------------------------------------
     def _count(self, kind, stage, nbytes, t0):
@@ -136,11 +137,24 @@ class GpuPasses:
     def _frame_buffers(self, frame):
         if self.frame is not frame:
             self.frame, self.bufs, self.gc, self.cls, self.gt, self.trace = frame, {}, None, None, None, None
+            self.genv = False  # not looked up yet (_environment)
             for name in ("depth", "normal", "roughness", "radiance", "glossy_color", "glossy_indirect", "motion"):
                 a = getattr(frame, name)
                 if a is not None:  # the motion (8 B/px) for the spatial guide and the temporal resolve
                     self._upload(name, a)
         return self.bufs
+
+    def _environment(self, frame):
+        """The frame's captured map on the device (intersect.py environment_on_device: uploaded once
+        per map, counted under "world map"), looked up once a frame for the intersect and the
+        rough fill; None for a flat world."""
+        self._frame_buffers(frame)
+        if self.genv is False:
+            t0 = time.perf_counter()
+            self.genv, nbytes = gintersect.environment_on_device(self.ctx, frame)
+            if nbytes:
+                self._count("upload", "world map", nbytes, t0)
+        return self.genv
 
     def _classification(self, classification, frame):
         if classification is self.cls:
@@ -187,10 +201,7 @@ class GpuPasses:
             self.ctx, classification, frame.height, frame.width)
         rec = Recorder(self.ctx, self.timing)
         n = classification.ray_count
-        t0 = time.perf_counter()
-        genv, env_bytes = gintersect.environment_on_device(self.ctx, frame)  # a captured map: once per map
-        if env_bytes:
-            self._count("upload", "world map", env_bytes, t0)
+        genv = self._environment(frame)
         # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
                                               int(frame_index) + int(cfg.seed), ray_capacity=n, genv=genv)
@@ -259,11 +270,8 @@ class GpuPasses:
         left there (mask: reflective and not glossy, as the composite's flags have it)."""
         if env.constant:
             return environment.rough_fill(frame, env, mask)
-        t0 = time.perf_counter()
-        genv, nbytes = gintersect.environment_on_device(self.ctx, frame)  # uploaded already where a ray traced
-        if nbytes:
-            self._count("upload", "world map", nbytes, t0)
-        return gcomposite.GpuRoughFill(self.ctx, genv, env, frame.camera, reader=self._reader("rough fill"))
+        return gcomposite.GpuRoughFill(self.ctx, self._environment(frame), env, frame.camera,
+                                       reader=self._reader("rough fill"))
 
     def reflection_and_composite(self, frame, traced, classification, environment):
         bufs = self._frame_buffers(frame)

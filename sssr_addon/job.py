@@ -265,14 +265,11 @@ class Job:
                 old = None
             if old != json.loads(json.dumps(sig)):
                 diff = sorted(k for k in sig if old is None or json.dumps(old.get(k)) != json.dumps(sig[k]))
-                if self.s.redo_changed:
-                    self.log(f"{self.out} holds results made with other settings ({', '.join(diff) or 'unknown'} "
-                             "differ): redoing every frame")
-                    self.redo_all = True
-                    core_bridge.core_module("io.files").write_json(path, sig)
-                    return
-                raise JobError(f"{self.out} holds results made with other settings ({', '.join(diff) or 'unknown'} "
-                               "differ): pass --force (or pick another output folder) to redo them.")
+                held = f"{self.out} holds results made with other settings ({', '.join(diff) or 'unknown'} differ)"
+                if not self.s.redo_changed:
+                    raise JobError(f"{held}: pass --force (or pick another output folder) to redo them.")
+                self.log(f"{held}: redoing every frame")
+                self.redo_all = True
         core_bridge.core_module("io.files").write_json(path, sig)
 
     def render_frame(self, frame: int) -> float:

@@ -64,10 +64,10 @@ def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, trace
         if mode and env_buf is None:
             env_buf = upload(ctx, np.ascontiguousarray(env.reshape(h, w, 3)), "rough fill")
         colour = np.zeros(3, np.float32) if mode else env.reshape(3)
-    par = _world_map_params(Params().vec4(colour), fill)
-    par = (par.u32(w).u32(h).u32(traced_buf is not None).u32(has_gind).u32(has_comp).f32(SKY_DEPTH_TEST).u32(mode)
-           .u32(0 if fill is None else fill.camera.is_orthographic).u32(0 if fill is None else fill.genv.levels)
-           .f32(0.0 if fill is None else fill.env.scale).f32(0.0 if fill is None else fill.env.clamp)
+    ortho, levels, scale, clamp = ((0, 0, 0.0, 0.0) if fill is None else
+                                   (fill.camera.is_orthographic, fill.genv.levels, fill.env.scale, fill.env.clamp))
+    par = (_world_map_params(Params().vec4(colour), fill).u32(w).u32(h).u32(traced_buf is not None).u32(has_gind)
+           .u32(has_comp).f32(SKY_DEPTH_TEST).u32(mode).u32(ortho).u32(levels).f32(scale).f32(clamp)
            .buffer(ctx, "composite"))
     pipe = pipeline(ctx, "composite.wgsl", "composite", {} if fill is None else {"WORLD_MAP": 1})
     with rec.stage("composite") as p:

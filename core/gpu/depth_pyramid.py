@@ -32,7 +32,8 @@ class GpuPyramid:
 
 
 MAX_LEVELS = 16  # mips the parameter block holds (frames up to 32768 wide)
-TILE = 32        # depth_pyramid.wgsl `tiles`: mip-0 texels a workgroup takes each way
+TILE_MIPS = 5    # depth_pyramid.wgsl TILE_MIPS: the mips below mip 0 that `tiles` writes
+TILE = 1 << TILE_MIPS  # depth_pyramid.wgsl `tiles`: mip-0 texels a workgroup takes each way
 
 
 def _params(ctx: GpuContext, h: int, w: int, ortho: bool):
@@ -68,7 +69,7 @@ def encode_depth_pyramid(rec: Recorder, depth_buf, h: int, w: int, orthographic:
         p.set_pipeline(tiles)
         p.set_bind_group(0, bind_group(ctx, tiles, [block, buf, depth_buf]))
         p.dispatch_workgroups(groups(w, TILE), groups(h, TILE))
-        if len(widths) > 6:  # mips beyond the tiles' 0-5
+        if len(widths) > TILE_MIPS + 1:  # mips beyond the tiles' 0 .. TILE_MIPS
             p.set_pipeline(rest)
             p.set_bind_group(0, bind_group(ctx, rest, [block, buf]))
             p.dispatch_workgroups(1)

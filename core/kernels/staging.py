@@ -6,11 +6,19 @@ mapped memory from every thread.
 `pack_f16(bits, out)`: float32 values given as their uint32 bit patterns -> IEEE float16 bit
 patterns, rounded to nearest even as NumPy's astype(np.float16) (subnormals, overflow to Inf, NaN
 kept a quiet NaN with its sign), so a float16-exact value passes unchanged; it says whether every
-value fits float16's finite range.
+value fits float16's finite range. Where the CPU converts in hardware (x86-64 with F16C, every x86
+CPU since 2012-13; arm64) the conversion is LLVM's `fptrunc` to half, which compiles to
+vcvtps2ph / fcvt on vectors (about 7x the software form's rate on one core here, and bit for bit
+the same); elsewhere, or with NUMBA_CPU_NAME set to a CPU that may lack it, the branch-free
+integer form `f16_of_f32_bits` (also the test's second oracle).
 `copy_words(src, dst)`: dst[:] = src of equal-length uint32 arrays."""
 from __future__ import annotations
 
+import platform
+
 import numpy as np
+from numba import types
+from numba.extending import intrinsic
 
 from .float_codecs import f32_bits, f32_from_bits
 from .jit import inlined, kernel
@@ -44,27 +52,82 @@ def f16_of_f32_bits(b):
     return sign | (big if a >= _F16_MAX_BITS else h)
 
 
+@intrinsic
+def f16_of_f32_hw(typingctx, v):
+    """The float16 pattern nearest (ties to even) the float32 v, as a uint16: LLVM's fptrunc to half
+    (vcvtps2ph on x86 with F16C, fcvt on arm64; IEEE rounding as NumPy's cast). Only for CPUs that
+    have the instruction (HARDWARE_HALF): elsewhere LLVM calls a runtime function Numba may lack."""
+    if not isinstance(v, types.Float) or v.bitwidth != 32:
+        return None
+
+    def codegen(context, builder, signature, args):
+        from llvmlite import ir
+        return builder.bitcast(builder.fptrunc(args[0], ir.HalfType()), ir.IntType(16))
+    return types.uint16(types.float32), codegen
+
+
+def _hardware_half() -> bool:
+    """Whether the host CPU Numba compiles for converts float32 -> float16 in hardware."""
+    import numba
+    if numba.config.CPU_NAME not in (None, "host") or numba.config.CPU_FEATURES:
+        return False  # a portable target: the instruction may be missing where the code runs
+    machine = platform.machine().lower()
+    if machine in ("arm64", "aarch64"):
+        return True
+    if machine in ("x86_64", "amd64"):
+        try:
+            from llvmlite import binding
+            return "+f16c" in binding.get_host_cpu_features().flatten().split(",")
+        except Exception:  # noqa: BLE001 - no feature list: the software form is always right
+            return False
+    return False
+
+
+HARDWARE_HALF = _hardware_half()
+
+
 @kernel()
-def _pack_f16_block(i0, i1, bits, out):
+def _pack_f16_block_soft(i0, i1, bits, out):
     """Returns how many values float16 cannot hold (not finite, or beyond +-65504)."""
+    src, dst = bits[i0:i1], out[i0:i1]  # see _copy_block
     far = 0
-    for i in range(i0, i1):
-        h = f16_of_f32_bits(bits[i])
+    for i in range(src.shape[0]):
+        h = f16_of_f32_bits(src[i])
         far += (h & _H_INF) == _H_INF
-        out[i] = np.uint16(h)
+        dst[i] = np.uint16(h)
+    return far
+
+
+@kernel()
+def _pack_f16_block_hw(i0, i1, values, out):
+    """_pack_f16_block_soft on the float32 values (the same bits), converted by the CPU."""
+    src, dst = values[i0:i1], out[i0:i1]  # see _copy_block
+    far = 0
+    for i in range(src.shape[0]):
+        h = f16_of_f32_hw(src[i])
+        far += (h & _H_INF) == _H_INF
+        dst[i] = h
     return far
 
 
 @kernel()
 def _copy_block(i0, i1, src, dst):
-    for i in range(i0, i1):
-        dst[i] = src[i]
+    """dst[i0:i1] = src[i0:i1]. The block kernels of flat arrays loop over slices from 0: indexed
+    from i0, an index Numba cannot prove non-negative gets its wraparound test on every access,
+    which keeps LLVM from vectorising the loop (a copy of 124 MB on one core: 64 ms that way,
+    12 ms this way; the float16 packing 72 against 10 ms)."""
+    s, d = src[i0:i1], dst[i0:i1]
+    for i in range(s.shape[0]):
+        d[i] = s[i]
 
 
-def pack_f16(bits: np.ndarray, out: np.ndarray) -> bool:
+def pack_f16(bits: np.ndarray, out: np.ndarray, hardware: bool | None = None) -> bool:
     """out[i] = float16 pattern of the float32 pattern bits[i] (flat uint32 -> flat uint16); True
-    when every value fits (finite, within +-65504 after rounding), else the caller sends float32."""
-    return sum(parallel_for(_pack_f16_block, bits.shape[0], bits, out)) == 0
+    when every value fits (finite, within +-65504 after rounding), else the caller sends float32.
+    hardware: the CPU's conversion (default: where HARDWARE_HALF) or the integer form."""
+    if HARDWARE_HALF if hardware is None else hardware:
+        return sum(parallel_for(_pack_f16_block_hw, bits.shape[0], bits.view(np.float32), out)) == 0
+    return sum(parallel_for(_pack_f16_block_soft, bits.shape[0], bits, out)) == 0
 
 
 def copy_words(src: np.ndarray, dst: np.ndarray) -> None:
@@ -78,12 +141,15 @@ def _flag_rows(y0, y1, flags, masks):
     counts = np.zeros(masks.shape[0], np.int64)
     w = masks.shape[2]
     for y in range(y0, y1):
-        for x in range(w):
-            v = flags[y, x]
-            for k in range(masks.shape[0]):
-                b = (v >> k) & 1
-                masks[k, y, x] = b != 0
-                counts[k] += b
+        row = flags[y]
+        for k in range(masks.shape[0]):  # one mask at a time along the row: the loop vectorises
+            mask = masks[k, y]
+            c = 0
+            for x in range(w):
+                b = (row[x] >> k) & 1
+                mask[x] = b != 0
+                c += b
+            counts[k] += c
     return counts
 
 

@@ -2,15 +2,20 @@
 buffers of core/gpu/transfer.py on the device: a frame's planes go up and come back unchanged,
 through the same buffers frame after frame."""
 import numpy as np
+import pytest
 
 from core.gpu.runtime import Recorder
 from core.gpu.transfer import Readback, Uploader
-from core.kernels.staging import copy_words, pack_f16
+from core.kernels.staging import HARDWARE_HALF, copy_words, pack_f16
+
+FORMS = [False] + ([True] if HARDWARE_HALF else [])  # the integer form; the CPU's conversion where it has one
 
 
-def test_pack_f16_rounds_as_numpy():
+@pytest.mark.parametrize("hardware", FORMS, ids=lambda h: "hardware" if h else "integer")
+def test_pack_f16_rounds_as_numpy(hardware):
     """Every class of float32 (normal, float16 subnormal and underflow, ties, overflow, Inf, NaN,
-    both signs): the float16 pattern of NumPy's astype(np.float16); NaN stays NaN with its sign."""
+    both signs): the float16 pattern of NumPy's astype(np.float16); NaN stays NaN with its sign.
+    Both forms of the conversion: the CPU's instruction and the integer one."""
     rng = np.random.default_rng(7)
     bits = rng.integers(0, 2**32, 200_000, dtype=np.uint64).astype(np.uint32)
     special = np.array([0.0, -0.0, 1.0, 65504.0, 65519.99, 65520.0, 1e-8, 2.0**-24, 2.0**-25, 3 * 2.0**-26,
@@ -18,7 +23,7 @@ def test_pack_f16_rounds_as_numpy():
                        np.float32)
     bits = np.concatenate([bits, special.view(np.uint32), (special.view(np.uint32) | 0x80000000).astype(np.uint32)])
     out = np.empty(bits.size, np.uint16)
-    fits = pack_f16(bits, out)
+    fits = pack_f16(bits, out, hardware)
     with np.errstate(over="ignore"):
         ref = bits.view(np.float32).astype(np.float16)
     nan = np.isnan(ref)
@@ -27,8 +32,24 @@ def test_pack_f16_rounds_as_numpy():
     assert np.isnan(got[nan]).all() and np.array_equal(np.signbit(got[nan]), np.signbit(ref[nan]))
     assert not fits  # the random patterns hold Inf, NaN and values beyond 65504
     small = np.array([1.0, -65504.0, 0.5, 1e-7], np.float32)
-    assert pack_f16(small.view(np.uint32), np.empty(4, np.uint16))
-    assert not pack_f16(np.array([65520.0], np.float32).view(np.uint32), np.empty(1, np.uint16))
+    assert pack_f16(small.view(np.uint32), np.empty(4, np.uint16), hardware)
+    assert not pack_f16(np.array([65520.0], np.float32).view(np.uint32), np.empty(1, np.uint16), hardware)
+
+
+def test_pack_f16_forms_agree_bit_for_bit():
+    """The CPU's conversion and the integer form give the same patterns on every float32 exponent,
+    but for a NaN's payload (the instruction keeps its top bits, the integer form drops them): both
+    give a quiet NaN with the sign."""
+    if not HARDWARE_HALF:
+        pytest.skip("this CPU has no float16 conversion instruction (or Numba targets a portable CPU)")
+    rng = np.random.default_rng(11)
+    bits = rng.integers(0, 2**32, 1_000_003, dtype=np.uint64).astype(np.uint32)
+    a, b = np.empty(bits.size, np.uint16), np.empty(bits.size, np.uint16)
+    assert pack_f16(bits, a, True) == pack_f16(bits, b, False)
+    nan = np.isnan(bits.view(np.float32))
+    assert np.array_equal(a[~nan], b[~nan])
+    assert np.all((a[nan] & 0x7E00) == 0x7E00) and np.all((b[nan] & 0x7E00) == 0x7E00)
+    assert np.array_equal(a[nan] >> 15, b[nan] >> 15)
 
 
 def test_copy_words():

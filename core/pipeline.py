@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
+from numba import prange
 
 from .backend import on_cpu as _on_cpu, select_passes
 from .passes import environment
@@ -23,8 +24,7 @@ from .passes import glossy_indirect
 from .buffers import Classification
 from .config import SSSRConfig
 from .kernels.float_codecs import f16_to_f32
-from .kernels.jit import kernel
-from .kernels.schedule import parallel_for
+from .kernels.jit import streaming
 from .errors import SSSRInputError
 from .io.frame import Frame
 
@@ -89,14 +89,16 @@ def camera_cut(frame: Frame, state: SequenceState) -> Optional[str]:
     cosang = float(np.clip(np.dot(f0, f1) / max(np.linalg.norm(f0) * np.linalg.norm(f1), 1e-20), -1, 1))
     if np.degrees(np.arccos(cosang)) > CUT_ANGLE_DEG:
         return f"camera cut: the view turned {np.degrees(np.arccos(cosang)):.0f} degrees"
-    # median depth of a strided sample (every 4th pixel each way): a scale for the heuristic, for
-    # a sixteenth of the cost (a full-frame median costs 8 ms a frame at 1920x1080)
-    sub = frame.depth[::4, ::4]
-    surf = sub[~frame.sky[::4, ::4]]
-    if surf.size:
-        scale = float(np.median(surf))
-        move = float(np.linalg.norm(cam.position - prev.position))
-        if move > CUT_MOVE_FRACTION * scale:
+    # The scale is the (lower) median depth of a strided sample (every 4th pixel each way), for a
+    # sixteenth of a full-frame median's cost. The test needs no sort: the move is beyond the
+    # fraction of that median exactly when more than half the sampled surface, (n - 1) // 2 + 1
+    # of n samples, lies nearer than move / fraction (a count, about a tenth of np.median's time).
+    move = float(np.linalg.norm(cam.position - prev.position))
+    if move > 0.0:
+        surface = ~frame.sky[::4, ::4]
+        n = int(np.count_nonzero(surface))
+        nearer = int(np.count_nonzero(surface & (frame.depth[::4, ::4] < move / CUT_MOVE_FRACTION)))
+        if n and nearer > (n - 1) // 2:
             return f"camera cut: the camera moved {move:.2f} m, more than {CUT_MOVE_FRACTION:.0%} of the median depth"
     return None
 
@@ -400,16 +402,18 @@ def _denoise_light(timer, frame, cfg, comp, reflection, cls, env):
     return out
 
 
-@kernel()
-def _class_and_rays_rows(y0, y1, reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
-    """TileClass and RaysPerPixel of rows y0 .. y1 - 1 in one pass (from three boolean masks and
-    one, not five passes)."""
+@streaming()
+def _class_and_rays(reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
+    """TileClass and RaysPerPixel in one pass (from three boolean masks and one, not five passes),
+    a row per prange iteration."""
     w = reflective.shape[1]
-    for y in range(y0, y1):
+    for y in prange(reflective.shape[0]):
+        refl, den, mir, ray = reflective[y], needs_denoiser[y], mirror[y], needs_ray[y]
+        tc, rp = tile_class[y], rays_per_pixel[y]
         for x in range(w):
             # mirror and needs_denoiser are disjoint parts of reflective
-            tile_class[y, x] = np.float32(reflective[y, x] + needs_denoiser[y, x] + 2 * mirror[y, x])
-            rays_per_pixel[y, x] = np.float32(needs_ray[y, x])
+            tc[x] = np.float32(refl[x] + den[x] + 2 * mir[x])
+            rp[x] = np.float32(ray[x])
 
 
 def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
@@ -417,8 +421,8 @@ def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
     # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror
     tile_class = np.empty((h, w), np.float32)
     rays = np.empty((h, w), np.float32)
-    parallel_for(_class_and_rays_rows, h, np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
-                 np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
+    _class_and_rays(np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
+                    np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
     out = {"TileClass": tile_class, "RaysPerPixel": rays}
     if trace is not None:  # float32 already: no copy (nothing writes to them afterwards)
         out["Confidence"] = np.asarray(trace.confidence, np.float32)

@@ -29,7 +29,7 @@ def encode_blur(rec: Recorder, h: int, w: int, rad_buf, rough_buf, flags_buf, fl
                 nu_samp_buf=None):
     """Record the blur (stage "blur") of the (H, W, 3) float32 rad_buf; returns the output buffer."""
     ctx = rec.ctx
-    out = zeros(ctx, 12 * h * w, "blurred")
+    out = zeros(ctx, 12 * h * w, "blurred", rec=rec)
     par = uniform(ctx, "blur.wgsl", dict(
         width=w, height=h, use_lum=nu_samp_buf is not None, flag_words=flag_words, s_min=cfg.blur_roughness_sigma_min,
         s_max=cfg.blur_roughness_sigma_max, r_full=cfg.spatial_full_roughness, k_lum=BLUR_LUMINANCE_K))
@@ -37,7 +37,7 @@ def encode_blur(rec: Recorder, h: int, w: int, rad_buf, rough_buf, flags_buf, fl
     with rec.stage("blur") as p:
         p.set_pipeline(pipe)
         p.set_bind_group(0, bind(ctx, pipe, p=par, rad=rad_buf, rough=rough_buf, flags=flags_buf,
-                                 nu_samp=nu_samp_buf or zeros(ctx, 4, "no history"), out=out))
+                                 nu_samp=nu_samp_buf or zeros(ctx, 4, "no history", rec=rec), out=out))
         dispatch_1d(p, h * w)
     return out
 

@@ -137,7 +137,7 @@ class GpuVariance:
         buffer of the (H, W) float16 codes."""
         ctx, h, w = self.ctx, self.height, self.width
         n = h * w
-        codes = zeros(ctx, 2 * n + 2, "variance codes")
+        codes = zeros(ctx, 2 * n + 2, "variance codes", rec=rec)
         names = [f[0] for f in struct_fields("temporal.wgsl")]  # only the size is read here
         par = uniform(ctx, "temporal.wgsl", {**dict.fromkeys(names, 0), "width": w, "height": h}, "variance codes")
         pipe = pipeline(ctx, "temporal.wgsl", "variance_codes", {"CODES": 1})

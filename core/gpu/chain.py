@@ -49,6 +49,7 @@ GPU_STAGES = ("classify", "depth_pyramid", "intersect", "spatial", "temporal", "
               "composite")  # blue noise in intersect; gather: the intersect again (GpuPasses.regather)
 CPU_STAGES = ()
 INPUTS = ("depth", "normal", "roughness", "radiance", "glossy_color", "glossy_indirect", "motion")
+CLASSIFY_INPUTS = ("depth", "normal", "roughness")  # go up first; the rest is packed while classify runs
 
 
 
@@ -80,7 +81,8 @@ class GpuPasses:
         self.choice = choice
         self.ctx = choice.context
         self.timing = timing
-        self.uploader = Uploader(self.ctx)
+        self.uploader = Uploader(self.ctx)       # the classification's inputs
+        self.uploader_rest = Uploader(self.ctx)  # the frame's other passes (_upload_rest)
         self.readback = Readback(self.ctx)
         self.start_frame(None)
 
@@ -90,10 +92,12 @@ class GpuPasses:
         where no composite ran) is submitted first, in order."""
         if getattr(self, "rec", None) is not None:
             self.rec.submit(block=False)
+        self.ctx.pool.trim()  # buffers of a size no longer made go (runtime.BufferPool)
         self.frame = frame
         self.views: dict = {}   # id -> (a view of the frame, its buffers): _frame_buffers
         self.traces: dict = {}  # id -> (a trace of this frame, its GpuTrace): trace_images
         self.bufs: dict = {}
+        self.rest: dict = {}  # the frame's passes not yet packed: name -> array (_upload_rest)
         self.half = True
         self.gc = None
         self.cls = None
@@ -160,7 +164,11 @@ class GpuPasses:
         ts = rec.timestamp_item()
         places = self.readback.record(rec, list(items) + ([ts] if ts else []))
         rec.submit(block=not places)
+        t_rest = time.perf_counter()
+        self._upload_rest()  # on the CPU while the GPU runs what was just submitted
+        t_rest = time.perf_counter() - t_rest
         arrays, waited = self.readback.finish(places) if places else ([], 0.0)
+        t0 += t_rest  # the packing counts as upload time, not readback
         self.transfer["wait_ms"] += waited  # the submitted passes and copies running
         self.transfer["readback_ms"] += (time.perf_counter() - t0) * 1e3 - waited  # the rest: copying out
         times = rec.times_ms(arrays.pop() if ts else None)
@@ -205,19 +213,39 @@ class GpuPasses:
         if not self.bufs:
             if cfg is not None:
                 self.half = bool(cfg.gpu_half_inputs)
-            planes = {k: getattr(frame, k) for k in INPUTS if getattr(frame, k) is not None}
-            t0 = time.perf_counter()
             # the motion (8 B/px) goes up for the spatial guide and the temporal resolve
-            self.bufs, sent = self.uploader.upload(self._recorder(), planes, self.half)
+            planes = {k: getattr(frame, k) for k in INPUTS if getattr(frame, k) is not None}
+            first = {k: a for k, a in planes.items() if k in CLASSIFY_INPUTS}
+            t0 = time.perf_counter()
+            self.bufs, sent = self.uploader.upload(self._recorder(), first, self.half)
             self._count("upload", "frame", sent, t0)
             self.inputs_as = dict(self.uploader.last)
+            self.rest = {k: a for k, a in planes.items() if k not in first}
+        elif cfg is None and self.rest:
+            self._upload_rest()  # a stage before any wait (none reads the classification first)
         return self.bufs
+
+    def _upload_rest(self) -> None:
+        """The frame's passes that classify does not read (radiance, Glossy Color and Indirect,
+        motion: 11 of the 15 float16 planes) packed into the second staging buffer and their copies
+        recorded into the next command buffer: `_flush` calls it just after submitting the upload of
+        depth, normal and roughness with the classification, so the packing runs while the GPU
+        classifies, instead of before."""
+        if not self.rest:
+            return
+        rest, self.rest = self.rest, {}
+        t0 = time.perf_counter()
+        bufs, sent = self.uploader_rest.upload(self._recorder(), rest, self.half)
+        self.bufs.update(bufs)
+        self._count("upload", "frame", sent, t0)
+        self.inputs_as.update(self.uploader_rest.last)
 
     def _view_buffers(self, frame):
         """The buffers of a view of this frame (_frame_buffers): the started frame's, with each
         plane the view replaces uploaded (float32, counted under "view")."""
         if not self.bufs:
             self._frame_buffers(self.frame)
+        self._upload_rest()
         if id(frame) not in self.views:
             bufs = dict(self.bufs)
             for k in INPUTS:

@@ -42,14 +42,14 @@ def encode_classify(rec: Recorder, depth_buf, normal_buf, rough_buf, h: int, w: 
         var = np.nan_to_num(var.astype(np.float32), nan=0.0, posinf=np.finfo(np.float32).max, neginf=0.0)
         var_buf = upload(ctx, var, "variance")
     else:
-        var_buf = zeros(ctx, 4, "no variance")
+        var_buf = zeros(ctx, 4, "no variance", rec=rec)
     par = uniform(ctx, "classify.wgsl", dict(
         width=w, height=h, spq=cfg.samples_per_quad, use_var=use_var, tiles_x=tw, flag_words=words,
         threshold=cfg.roughness_threshold, mirror_alpha=MIRROR_ALPHA, var_threshold=var_thr,
         sky_depth_test=SKY_DEPTH_TEST))
-    out = GpuClassification(zeros(ctx, 4 * words * h, "flags"), zeros(ctx, 4 * h * w, "alpha"),
-                            zeros(ctx, 4 * th * tw, "tiles"), zeros(ctx, 4 * h * w, "rays"),
-                            zeros(ctx, 16, "counters"), zeros(ctx, 16, "indirect args", indirect=True),
+    out = GpuClassification(zeros(ctx, 4 * words * h, "flags", rec=rec), zeros(ctx, 4 * h * w, "alpha", rec=rec),
+                            zeros(ctx, 4 * th * tw, "tiles", rec=rec), zeros(ctx, 4 * h * w, "rays", rec=rec),
+                            zeros(ctx, 16, "counters", rec=rec), zeros(ctx, 16, "indirect args", indirect=True, rec=rec),
                             h, w, words, int(cfg.samples_per_quad))
     defines = {} if subgroups is None or subgroups else {"SUBGROUPS": False}
     if packed:

@@ -31,13 +31,13 @@ def encode_composite(rec: Recorder, h: int, w: int, bufs: dict, flags_buf, trace
     uploaded unless env_buf holds it; or a GpuRoughFill, looked up here (its buffer set to the fill).
     Returns (Reflection buffer, Composite buffer or None), (H, W, 3) float32 each."""
     ctx = rec.ctx
-    dummy = zeros(ctx, 16, "absent")
-    refl = zeros(ctx, 12 * h * w, "reflection")
-    comp = zeros(ctx, 12 * h * w, "composite") if has_comp else zeros(ctx, 16, "no composite")
+    dummy = zeros(ctx, 16, "absent", rec=rec)
+    refl = zeros(ctx, 12 * h * w, "reflection", rec=rec)
+    comp = zeros(ctx, 12 * h * w, "composite", rec=rec) if has_comp else zeros(ctx, 16, "no composite", rec=rec)
     fill = environment if isinstance(environment, GpuRoughFill) else None
     if fill is not None:
         mode, colour = 2, np.zeros(3, np.float32)
-        fill.buffer = zeros(ctx, 12 * h * w, "rough fill")
+        fill.buffer = zeros(ctx, 12 * h * w, "rough fill", rec=rec)
     else:
         env = np.asarray(environment, np.float32)
         mode = 1 if env.size > 3 else 0

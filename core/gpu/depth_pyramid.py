@@ -42,7 +42,7 @@ def encode_depth_pyramid(rec: Recorder, depth_buf, h: int, w: int, orthographic:
     ctx = rec.ctx
     ortho = bool(orthographic)
     block, (widths, heights, offsets, total_rows, stack_rows) = _params(ctx, h, w, ortho)
-    buf = zeros(ctx, total_rows * w * 4, "depth pyramid")  # padding stays 0, as the CPU pass writes it
+    buf = zeros(ctx, total_rows * w * 4, "depth pyramid", rec=rec)  # padding stays 0, as the CPU pass writes it
     tiles = pipeline(ctx, "depth_pyramid.wgsl", "tiles")
     rest = pipeline(ctx, "depth_pyramid.wgsl", "rest")
     with rec.stage("depth_pyramid") as p:

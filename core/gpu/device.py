@@ -34,6 +34,13 @@ class GpuContext:
     timestamps: bool              # timestamp queries are enabled
     features: tuple = ()
     pipelines: dict = field(default_factory=dict)  # (shader file, entry, defines) -> pipeline
+    pool: object = None           # runtime.BufferPool: the chain's buffers, reused frame after frame
+    uniforms: dict = field(default_factory=dict)  # runtime.uniform's blocks by contents, least recent first
+
+    def __post_init__(self):
+        if self.pool is None:
+            from .runtime import BufferPool
+            self.pool = BufferPool()
 
     def describe(self) -> dict:
         return {"adapter": self.adapter_name, "adapter_type": self.adapter_type,

@@ -33,7 +33,7 @@ def encode_blue_noise(rec: Recorder, frame_index: int):
     ctx = rec.ctx
     if "blue_noise.tile" not in ctx.pipelines:
         ctx.pipelines["blue_noise.tile"] = upload(ctx, blue_noise_tile().astype(np.float32), "blue noise tile")
-    disk = zeros(ctx, 128 * 128 * 2 * 4, "disk table")
+    disk = zeros(ctx, 128 * 128 * 2 * 4, "disk table", rec=rec)
     par = uniform(ctx, "blue_noise.wgsl", {"shift": frame_shift(frame_index)})
     pipe = pipeline(ctx, "blue_noise.wgsl", "prepare")
     with rec.stage("blue_noise") as p:
@@ -106,9 +106,9 @@ def encode_intersect(rec: Recorder, frame, gp: GpuPyramid, gc: GpuClassification
     h, w = frame.height, frame.width
     disk = encode_blue_noise(rec, int(frame_index))
     n_cap = h * w if ray_capacity is None else int(ray_capacity)
-    out = GpuTrace(zeros(ctx, 12 * h * w, "trace radiance"), zeros(ctx, 4 * h * w, "ray length"),
-                   zeros(ctx, 4 * h * w, "confidence"), zeros(ctx, 8 * h * w, "hit pixel"),
-                   zeros(ctx, 16 * max(n_cap, 1), "ray ends"), zeros(ctx, 4 * STATS, "trace stats"), h, w)
+    out = GpuTrace(zeros(ctx, 12 * h * w, "trace radiance", rec=rec), zeros(ctx, 4 * h * w, "ray length", rec=rec),
+                   zeros(ctx, 4 * h * w, "confidence", rec=rec), zeros(ctx, 8 * h * w, "hit pixel", rec=rec),
+                   zeros(ctx, 16 * max(n_cap, 1), "ray ends", rec=rec), zeros(ctx, 4 * STATS, "trace stats", rec=rec), h, w)
     par = _params(ctx, frame, gp, cfg, gc.flag_words, genv)
     pipe = pipeline(ctx, "intersect.wgsl", "intersect", shader_variant(cfg, genv))
     with rec.stage("intersect") as p:

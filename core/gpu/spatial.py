@@ -35,14 +35,14 @@ def encode_spatial(rec: Recorder, frame, rad_buf, bufs: dict, flags_buf, flag_wo
         width=w, height=h, use_guide=use_guide, has_motion=has_motion, flag_words=flag_words,
         nsig=cfg.spatial_normal_sigma, inv_dsig=1.0 / cfg.spatial_depth_sigma, r_full=cfg.spatial_full_roughness,
         k_guide=SPATIAL_GUIDE_K))
-    out = zeros(ctx, 12 * h * w, "spatial")
-    g_lum = zeros(ctx, 4 * h * w if use_guide else 4, "guide luminance")
-    g_isg = zeros(ctx, 4 * h * w if use_guide else 4, "guide stop")
+    out = zeros(ctx, 12 * h * w, "spatial", rec=rec)
+    g_lum = zeros(ctx, 4 * h * w if use_guide else 4, "guide luminance", rec=rec)
+    g_isg = zeros(ctx, 4 * h * w if use_guide else 4, "guide stop", rec=rec)
     spatial = pipeline(ctx, "spatial.wgsl", "spatial")
     with rec.stage("spatial") as p:
         if use_guide:
             guide = pipeline(ctx, "spatial.wgsl", "guide", {"GUIDE": 1})
-            motion = zeros(ctx, 4)
+            motion = zeros(ctx, 4, rec=rec)
             if has_motion:
                 motion = bufs.get("motion") or upload(ctx, np.ascontiguousarray(frame.motion, np.float32), "motion")
             h_rad = (history.rad if isinstance(history, GpuTemporalHistory) else

@@ -70,11 +70,11 @@ def encode_temporal(rec: Recorder, frame, cfg: SSSRConfig, rad_buf, len_buf, buf
         count=count, hit_rough=cfg.hit_reprojection_roughness, clip_scale=cfg.clip_box_scale,
         stability=cfg.temporal_stability, max_samples=cfg.max_history_samples,
         lum_floor=cfg.temporal_variance_luminance_floor))
-    new = GpuTemporalHistory(ctx, zeros(ctx, 12 * h * w, "history radiance"), zeros(ctx, 8 * h * w, "history geo"),
-                             zeros(ctx, 4 * h * w, "history noise and samples"), h, w, frame.camera,
+    new = GpuTemporalHistory(ctx, zeros(ctx, 12 * h * w, "history radiance", rec=rec), zeros(ctx, 8 * h * w, "history geo", rec=rec),
+                             zeros(ctx, 4 * h * w, "history noise and samples", rec=rec), h, w, frame.camera,
                              int(frame.frame_number))
-    counters = zeros(ctx, 32, "temporal counters")
-    one = zeros(ctx, 4, "unused")
+    counters = zeros(ctx, 32, "temporal counters", rec=rec)
+    one = zeros(ctx, 4, "unused", rec=rec)
     hist = (history.rad, history.geo, history.ns) if use else (one, one, one)
     motion = bufs["motion"] if has_motion else one
     pipe = pipeline(ctx, "temporal.wgsl", "temporal")

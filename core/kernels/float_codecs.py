@@ -10,11 +10,10 @@ computed, one selected), so lane loops that call it vectorise.
 from __future__ import annotations
 
 import numpy as np
-from numba import types
+from numba import prange, types
 from numba.extending import intrinsic
 
-from .jit import inlined, kernel
-from .schedule import parallel_for
+from .jit import inlined, streaming
 
 _F32_F16_SUB = np.float32(2.0 ** -24)  # float16's subnormal step
 
@@ -117,21 +116,22 @@ def decode_bf16(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.uint32) << 16).view(np.float32)
 
 
-@kernel()
-def _f16_to_f32_rows(y0, y1, bits, out):
-    """Rows y0 .. y1 - 1 of f16_to_f32."""
+@streaming()
+def _f16_to_f32_rows(bits, out):
+    """f16_to_f32's pass, a row per prange iteration."""
     w = bits.shape[1]
-    for y in range(y0, y1):
+    for y in prange(bits.shape[0]):
+        src, dst = bits[y], out[y]
         for x in range(w):
-            b = int(bits[y, x])
+            b = int(src[x])
             if (b & 0x7C00) == 0x7C00:  # exponent all ones: Inf or NaN
                 v = np.inf if (b & 0x3FF) == 0 else np.nan
             else:
                 v = f16_value(b & 0x7FFF)  # the magnitude; f16_value decodes finite patterns
-            out[y, x] = np.float32(-v if b & 0x8000 else v)
+            dst[x] = np.float32(-v if b & 0x8000 else v)
 
 
 def f16_to_f32(bits: np.ndarray, out: np.ndarray) -> None:
     """out[...] = the float16 values of `bits` ((H, W) uint16 patterns, any: signs, subnormals, Inf,
     NaN) as float32, in parallel; NumPy's float16 -> float32 cast is single-threaded and slower."""
-    parallel_for(_f16_to_f32_rows, bits.shape[0], bits, out)
+    _f16_to_f32_rows(bits, out)

@@ -7,6 +7,12 @@
 - `@helper()`: a function only other compiled functions call. Without the Python and C wrappers
   Numba generates for every function it compiles, a cold compile of the whole chain takes about a
   sixth less time (tools/compile_times.py).
+- `@streaming()`: a memory-bound pass over whole arrays that a frame calls several times (the GPU
+  transfers' packing and copies, unpacking masks, widening float16): compiled with Numba's
+  parallel=True, its prange loop over fixed chunks runs on Numba's own thread pool, which starts a
+  call in about 4 us, where parallel_for's Python hand-off costs about 20-40 us per thread (on 16
+  threads, a few hundred microseconds a call; 25 such calls a frame added ~10 ms at 1080p). The
+  loops are a few lines, so the parfor's second compile costs about a second once (cached).
 - `@inlined()`: a small helper LLVM must inline into its caller (forceinline): a lane loop
   vectorises only with its callees inlined, and stack scratch (kernels/lanes.py) stays unaliased
   only in the function that allocated it. LLVM does the inlining; Numba's own IR-level inlining
@@ -37,6 +43,11 @@ _OPTIONS = dict(cache=True, error_model="numpy", no_cpython_wrapper=True, no_cfu
 def kernel(**options):
     """Decorator: a block kernel for parallel_for (see the module doc)."""
     return njit(cache=True, error_model="numpy", nogil=True, noalias=True, **options)
+
+
+def streaming(**options):
+    """Decorator: a parallel=True pass over whole arrays, prange over chunks (see the module doc)."""
+    return njit(cache=True, error_model="numpy", nogil=True, parallel=True, **options)
 
 
 def helper(**options):

@@ -17,12 +17,11 @@ from __future__ import annotations
 import platform
 
 import numpy as np
-from numba import types
+from numba import prange, types
 from numba.extending import intrinsic
 
 from .float_codecs import f32_bits, f32_from_bits
-from .jit import inlined, kernel
-from .schedule import parallel_for
+from .jit import inlined, streaming
 
 
 _U = np.uint32
@@ -86,39 +85,53 @@ def _hardware_half() -> bool:
 HARDWARE_HALF = _hardware_half()
 
 
-@kernel()
-def _pack_f16_block_soft(i0, i1, bits, out):
-    """Returns how many values float16 cannot hold (not finite, or beyond +-65504)."""
-    src, dst = bits[i0:i1], out[i0:i1]  # see _copy_block
+CHUNK = 1 << 16  # values per prange iteration: 256 KiB of float32, a few hundred chunks a frame
+
+
+@streaming()
+def _pack_f16_soft(bits, out):
+    """out = float16 patterns of the float32 patterns `bits` (the integer form); returns how many
+    values float16 cannot hold (not finite, or beyond +-65504)."""
+    n = bits.shape[0]
     far = 0
-    for i in range(src.shape[0]):
-        h = f16_of_f32_bits(src[i])
-        far += (h & _H_INF) == _H_INF
-        dst[i] = np.uint16(h)
+    for c in prange((n + CHUNK - 1) // CHUNK):
+        src, dst = bits[c * CHUNK:min(n, (c + 1) * CHUNK)], out[c * CHUNK:min(n, (c + 1) * CHUNK)]
+        k = 0
+        for i in range(src.shape[0]):  # a loop from 0 over a slice: see _copy_words
+            h = f16_of_f32_bits(src[i])
+            k += (h & _H_INF) == _H_INF
+            dst[i] = np.uint16(h)
+        far += k
     return far
 
 
-@kernel()
-def _pack_f16_block_hw(i0, i1, values, out):
-    """_pack_f16_block_soft on the float32 values (the same bits), converted by the CPU."""
-    src, dst = values[i0:i1], out[i0:i1]  # see _copy_block
+@streaming()
+def _pack_f16_hw(values, out):
+    """_pack_f16_soft on the float32 values (the same bits), converted by the CPU."""
+    n = values.shape[0]
     far = 0
-    for i in range(src.shape[0]):
-        h = f16_of_f32_hw(src[i])
-        far += (h & _H_INF) == _H_INF
-        dst[i] = h
+    for c in prange((n + CHUNK - 1) // CHUNK):
+        src, dst = values[c * CHUNK:min(n, (c + 1) * CHUNK)], out[c * CHUNK:min(n, (c + 1) * CHUNK)]
+        k = 0
+        for i in range(src.shape[0]):
+            h = f16_of_f32_hw(src[i])
+            k += (h & _H_INF) == _H_INF
+            dst[i] = h
+        far += k
     return far
 
 
-@kernel()
-def _copy_block(i0, i1, src, dst):
-    """dst[i0:i1] = src[i0:i1]. The block kernels of flat arrays loop over slices from 0: indexed
-    from i0, an index Numba cannot prove non-negative gets its wraparound test on every access,
-    which keeps LLVM from vectorising the loop (a copy of 124 MB on one core: 64 ms that way,
-    12 ms this way; the float16 packing 72 against 10 ms)."""
-    s, d = src[i0:i1], dst[i0:i1]
-    for i in range(s.shape[0]):
-        d[i] = s[i]
+@streaming()
+def _copy_words(src, dst):
+    """dst[:] = src. Each chunk's loop runs over a slice from 0: indexed from the chunk's start, an
+    index Numba cannot prove non-negative gets its wraparound test on every access, which keeps
+    LLVM from vectorising the loop (a copy of 124 MB on one core: 64 ms that way, 12 ms this way;
+    the float16 packing 72 against 10 ms)."""
+    n = src.shape[0]
+    for c in prange((n + CHUNK - 1) // CHUNK):
+        s, d = src[c * CHUNK:min(n, (c + 1) * CHUNK)], dst[c * CHUNK:min(n, (c + 1) * CHUNK)]
+        for i in range(s.shape[0]):
+            d[i] = s[i]
 
 
 def pack_f16(bits: np.ndarray, out: np.ndarray, hardware: bool | None = None) -> bool:
@@ -126,31 +139,31 @@ def pack_f16(bits: np.ndarray, out: np.ndarray, hardware: bool | None = None) ->
     when every value fits (finite, within +-65504 after rounding), else the caller sends float32.
     hardware: the CPU's conversion (default: where HARDWARE_HALF) or the integer form."""
     if HARDWARE_HALF if hardware is None else hardware:
-        return sum(parallel_for(_pack_f16_block_hw, bits.shape[0], bits.view(np.float32), out)) == 0
-    return sum(parallel_for(_pack_f16_block_soft, bits.shape[0], bits, out)) == 0
+        return _pack_f16_hw(bits.view(np.float32), out) == 0
+    return _pack_f16_soft(bits, out) == 0
 
 
 def copy_words(src: np.ndarray, dst: np.ndarray) -> None:
     """dst[:] = src, flat uint32 arrays of one length, in parallel."""
-    parallel_for(_copy_block, src.shape[0], src, dst)
+    _copy_words(src, dst)
 
 
-@kernel()
-def _flag_rows(y0, y1, flags, masks):
-    """Rows y0 .. y1 - 1: masks[k, y, x] = bit k of flags[y, x]; returns the count of each bit."""
-    counts = np.zeros(masks.shape[0], np.int64)
-    w = masks.shape[2]
-    for y in range(y0, y1):
+@streaming()
+def _unpack_flags(flags, masks):
+    """masks[k, y, x] = bit k of flags[y, x]; returns the count of each bit."""
+    h, w, bits = masks.shape[1], masks.shape[2], masks.shape[0]
+    counts = np.zeros((h, bits), np.int64)
+    for y in prange(h):
         row = flags[y]
-        for k in range(masks.shape[0]):  # one mask at a time along the row: the loop vectorises
+        for k in range(bits):  # one mask at a time along the row: the loop vectorises
             mask = masks[k, y]
             c = 0
             for x in range(w):
                 b = (row[x] >> k) & 1
                 mask[x] = b != 0
                 c += b
-            counts[k] += c
-    return counts
+            counts[y, k] = c
+    return counts.sum(axis=0)
 
 
 def unpack_flags(flags: np.ndarray, width: int, bits: int) -> tuple[np.ndarray, np.ndarray]:
@@ -158,5 +171,5 @@ def unpack_flags(flags: np.ndarray, width: int, bits: int) -> tuple[np.ndarray, 
     (bits, H, width) and their counts, in one parallel pass (NumPy takes a pass per mask and per
     count)."""
     masks = np.empty((bits, flags.shape[0], width), np.bool_)
-    counts = parallel_for(_flag_rows, flags.shape[0], flags, masks)
-    return masks, np.sum(counts, axis=0)
+    counts = _unpack_flags(flags, masks)
+    return masks, counts

@@ -77,6 +77,26 @@ def test_first_frame_then_history_then_camera_cut():
     assert r3.report["camera_cut"] and "camera cut" in stages(r3)["temporal"]["reason"]
 
 
+def test_camera_cut_move_test_is_the_lower_median_of_the_sample():
+    """camera_cut's count test equals `move > fraction x the lower median` of the every-4th-pixel
+    sample, computed here by sorting, for random depths and sky, moves on both sides of it."""
+    from core.pipeline import CUT_MOVE_FRACTION, SequenceState, camera_cut
+    rng = np.random.default_rng(5)
+    f = floor_frame(w=61, h=37)
+    for trial in range(40):
+        depth = rng.uniform(0.5, 50.0, f.depth.shape).astype(np.float32)
+        sky = rng.random(f.depth.shape) < rng.uniform(0.0, 0.9)
+        frame = Frame.from_arrays(depth=np.where(sky, 1e10, depth), normal=np.where(sky[..., None], 0.0, f.normal),
+                                  roughness=f.roughness, radiance=f.radiance, camera=f.camera)
+        sample = np.sort(frame.depth[::4, ::4][~frame.sky[::4, ::4]])
+        lower_median = sample[(sample.size - 1) // 2]
+        for move in (CUT_MOVE_FRACTION * lower_median * k for k in (0.5, 0.999, 1.001, 2.0)):
+            prev = look_at_camera((-move, -6, 2.0), (-move, 0, 0), width=61, height=37, fov_x_deg=60)
+            cut = camera_cut(frame, SequenceState(camera=prev))
+            assert (cut is not None) == (move > CUT_MOVE_FRACTION * lower_median), (trial, move)
+            assert cut is None or "moved" in cut
+
+
 def test_switched_off_stages_are_reported():
     cfg = SSSRConfig(spatial_enabled=False, temporal_enabled=False, blur_enabled=False)
     res = run_frame(floor_frame(), cfg)

@@ -9,12 +9,14 @@ One run at a time per output folder (core.io.locks.FolderLock).
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import os
 import shutil
 import signal
 import tempfile
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -41,6 +43,15 @@ OUTPUT_BYTES_PER_PIXEL = 56
 # chain's buffers 131); the estimate adds the EXR reader's decoded channels and allocator slack.
 PEAK_BYTES_PER_PIXEL = 420
 STAGING_PREFIX = ".sssr-staging."
+# The frame loop's overlap (run_into): the next input is read while this frame runs, and results are
+# compressed and written by writer threads while later frames run (the OpenEXR binding releases the
+# GIL while it reads, compresses and writes; ZIP compression is most of a frame's time where the
+# chain runs on the GPU: about 1.4 s of a 1920x1080 frame's 1.6 s on one core). Each costs memory:
+# a frame read ahead about READ_AHEAD_BYTES_PER_PIXEL (the EXR's decoded channels and the frame's
+# planes), a result waiting for its writer OUTPUT_BYTES_PER_PIXEL and its pass-through layers; the
+# overlap takes only what the memory beyond the chain's own peak allows.
+READ_AHEAD_BYTES_PER_PIXEL = 180
+MAX_WRITERS = 4  # writer threads at most: a quarter of the cores, at least one
 
 
 def output_paths(out_dir, src) -> tuple[Path, Path]:
@@ -110,6 +121,21 @@ def check_memory(width: int, height: int, what: str = "frames", view_layers: int
         raise SSSRResourceError(
             f"{what} of {width}x{height}{layers} need about {need / 2**30:.1f} GiB of memory for the SSSR chain but "
             f"{have / 2**30:.1f} GiB are available: use a smaller resolution or free memory.")
+
+
+def overlap_plan(width: int, height: int, view_layers: int = 1) -> tuple[bool, int]:
+    """(read ahead, writer threads) for run_into: both where the memory beyond the chain's peak
+    holds a frame read ahead and a result per writer (module constants), writers a quarter of the
+    cores (1 to MAX_WRITERS); (False, 0), the plain loop, where it does not."""
+    px = int(width) * int(height) * max(1, int(view_layers))
+    have = available_memory()
+    writers = max(1, min(MAX_WRITERS, (os.cpu_count() or 1) // 4))
+    if have is None:
+        return True, writers
+    spare = have - PEAK_BYTES_PER_PIXEL * px - READ_AHEAD_BYTES_PER_PIXEL * px
+    if spare < OUTPUT_BYTES_PER_PIXEL * px:
+        return False, 0
+    return True, int(min(writers, spare // (OUTPUT_BYTES_PER_PIXEL * px)))
 
 
 def view_layer_count(path) -> int:
@@ -223,11 +249,17 @@ def _signals_held(restore: bool = True):
 def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
              progress: Optional[Callable[[int, int, dict], None]] = None,
              state: SequenceState = SequenceState(), log: Optional[Callable[[str], None]] = None,
-             final_dir=None, name_view_layers: bool = False) -> dict[str, SequenceState]:
+             final_dir=None, name_view_layers: bool = False, overlap: bool = True) -> dict[str, SequenceState]:
     """Run every frame in order, writing each one's results into `folder` (under output_paths'
-    names) before `progress(i, n, report)` is called; no checks, no staging (run_files does those,
-    the add-on's job publishes frame by frame). `final_dir`: where the results will end up, for
-    the reports' "output" field (default `folder`).
+    names) before `progress(i, n, report)` is called, in frame order; no checks, no staging
+    (run_files does those, the add-on's job publishes frame by frame). `final_dir`: where the
+    results will end up, for the reports' "output" field (default `folder`).
+
+    With `overlap` (and the memory for it: overlap_plan), the next input is read while a frame runs
+    and results are written by writer threads while later frames run; progress still comes in frame
+    order, after each frame's files are complete, and a failure (a bad input, a full disk, an
+    exception from `progress`) is raised once every write already started has ended, so no file is
+    being written after the return. The results are the same either way.
 
     A file with several SSSR view layers (a scene that renders several) runs each as its own
     sequence, history included; its results are written as '<view layer>.<layer>' (one layer: the
@@ -244,37 +276,107 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
     warm_s = warm_up(cfg, None if log is None else (lambda k, name: log(f"  compiling kernel {k}: {name}")))
     if log is not None:
         log(f"kernels ready in {warm_s:.1f} s")
-    states: dict[str, SequenceState] = {}
-    for i, p in enumerate(paths):
-        frames = read_layers(p, radiance_clamp=cfg.radiance_clamp)
-        layers, channel_names, reports = {}, {}, {}
-        for frame in frames:  # each view layer is its own sequence, with its own history
-            res = run_frame(frame, cfg, states.get(frame.view_layer, state))
-            states[frame.view_layer] = res.state
-            rep = dict(res.report)
-            out, names = pass_through(res.layers, frame, rep)
-            prefix = f"{frame.view_layer}." if len(frames) > 1 or (name_view_layers and frame.view_layer) else ""
-            layers.update({prefix + k: v for k, v in out.items()})
-            channel_names.update({prefix + k: v for k, v in names.items()})
-            reports[frame.view_layer] = rep
-        frame = frames[0]
-        exr_path, json_path = output_paths(folder, p)
-        header = frame.camera.to_header()
-        header["sssrFrame"] = int(frame.frame_number)
-        report = dict(reports[frame.view_layer]) if len(frames) == 1 else _layers_report(reports)
-        report["preset"] = preset_name
-        report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
-        report["kernel_warmup_s"] = round(warm_s, 3) if i == 0 else 0.0
-        report["config"] = cfg.to_dict()
-        report["output"] = str(final_dir / exr_path.name)
-        try:
-            write_layers(exr_path, layers, header, channel_names)
-            write_json(json_path, report)
-        except OSError as e:
-            raise SSSROutputError(os_error_sentence(e, final_dir, "write the results into")) from None
+    read_ahead, writers = False, 0
+    if overlap and len(paths) > 1:
+        _, _, w, h = header_meta(paths[0])
+        read_ahead, writers = overlap_plan(w, h, view_layer_count(paths[0]))
+    reads = ThreadPoolExecutor(1, thread_name_prefix="sssr-read") if read_ahead else None
+    writes = ThreadPoolExecutor(writers, thread_name_prefix="sssr-write") if writers else None
+    pending: collections.deque = collections.deque()  # (frame index, write future, report), in order
+    failed = threading.Event()  # a write failed: the writes queued after it do not start
+
+    def read(p):
+        return read_layers(p, radiance_clamp=cfg.radiance_clamp)
+
+    def finish(i, future, report):
+        future.result()  # the write's SSSROutputError, if any
         if progress is not None:
             progress(i, len(paths), report)
+
+    states: dict[str, SequenceState] = {}
+    try:
+        ahead = reads.submit(read, paths[0]) if reads else None
+        for i, p in enumerate(paths):
+            try:
+                frames = ahead.result() if ahead is not None else read(p)
+                ahead = reads.submit(read, paths[i + 1]) if reads and i + 1 < len(paths) else None
+                layers, channel_names, report, exr_path, json_path, header = _run_file(
+                    p, frames, cfg, states, state, folder, final_dir, preset_name, name_view_layers,
+                    warm_s if i == 0 else 0.0)
+            except Exception:
+                # a bad input or a failed frame: the frames before it end as in the plain loop
+                # (written and reported; a failure there is the earlier one, raised instead)
+                while pending:
+                    finish(*pending.popleft())
+                raise
+            args = (exr_path, json_path, layers, header, channel_names, report, final_dir, failed)
+            if writes is None:
+                _write_results(*args)
+                finish(i, _DONE, report)
+                continue
+            pending.append((i, writes.submit(_write_results, *args), report))
+            while pending and (len(pending) > writers or pending[0][1].done()):
+                finish(*pending.popleft())
+        while pending:
+            finish(*pending.popleft())
+    finally:
+        # nothing is left writing (or reading) when this returns or raises: a write already started
+        # ends; its error, if the run failed first, is not the one reported
+        for pool in (reads, writes):
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
     return states
+
+
+class _Done:
+    """A finished future (the plain loop's write, done in place)."""
+    @staticmethod
+    def result():
+        return None
+
+
+_DONE = _Done()
+
+
+def _run_file(p, frames, cfg, states, state, folder, final_dir, preset_name, name_view_layers, warm_s):
+    """One input file's frames (its view layers) through run_frame: (layers, channel names, report,
+    the EXR and JSON paths, the EXR header); `states` (view layer -> state) is updated."""
+    layers, channel_names, reports = {}, {}, {}
+    for frame in frames:  # each view layer is its own sequence, with its own history
+        res = run_frame(frame, cfg, states.get(frame.view_layer, state))
+        states[frame.view_layer] = res.state
+        rep = dict(res.report)
+        out, names = pass_through(res.layers, frame, rep)
+        prefix = f"{frame.view_layer}." if len(frames) > 1 or (name_view_layers and frame.view_layer) else ""
+        layers.update({prefix + k: v for k, v in out.items()})
+        channel_names.update({prefix + k: v for k, v in names.items()})
+        reports[frame.view_layer] = rep
+    frame = frames[0]
+    exr_path, json_path = output_paths(folder, p)
+    header = frame.camera.to_header()
+    header["sssrFrame"] = int(frame.frame_number)
+    report = dict(reports[frame.view_layer]) if len(frames) == 1 else _layers_report(reports)
+    report["preset"] = preset_name
+    report["expected_from_study"] = expected_summary(preset_name, frame.width, frame.height)
+    report["kernel_warmup_s"] = round(warm_s, 3)
+    report["config"] = cfg.to_dict()
+    report["output"] = str(final_dir / exr_path.name)
+    return layers, channel_names, report, exr_path, json_path, header
+
+
+def _write_results(exr_path, json_path, layers, header, channel_names, report, final_dir, failed) -> None:
+    """One frame's EXR and JSON (on a writer thread, or in place); once a write has failed, a later
+    one does not start (the run is failing: run_into reports the first error)."""
+    if failed.is_set():
+        raise SSSROutputError("not written: an earlier frame's results could not be written")
+    try:
+        write_layers(exr_path, layers, header, channel_names)
+        write_json(json_path, report)
+    except BaseException as e:
+        failed.set()
+        if isinstance(e, OSError):
+            raise SSSROutputError(os_error_sentence(e, final_dir, "write the results into")) from None
+        raise
 
 
 def _layers_report(reports: dict) -> dict:

@@ -100,7 +100,10 @@ def test_disk_full_midway_writes_nothing(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(runner, "write_layers", fill_up)
     rc, msg = _main(capsys, *inputs, "--out", out)
     assert rc == 1 and "disk is full" in msg and str(out) in msg
-    assert len(calls) == 2
+    # the run stops at the failure: no write starts after it, but writer threads (run_into's
+    # overlap) may already be writing the frames after it, at most one each
+    _, writers = runner.overlap_plan(20, 12)
+    assert 2 <= len(calls) <= 1 + max(1, writers) and calls[1].name.startswith("frame_0002")
     assert _listing(out) is None  # frame 1's results were staged, never published; the folder it made went
 
 

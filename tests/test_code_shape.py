@@ -33,7 +33,7 @@ def _functions():
 
 def _is_kernel(node) -> bool:
     """Compiled by Numba: @njit, core/kernels/jit.py's @kernel / @helper / @inlined, or an @intrinsic."""
-    names = ("njit", "kernel", "helper", "inlined", "intrinsic")
+    names = ("njit", "kernel", "helper", "inlined", "intrinsic", "streaming")
     return any(ast.unparse(d).split("(")[0] in names for d in node.decorator_list)
 
 
@@ -100,11 +100,20 @@ def _prange_loops():
                 yield path, fn, loop
 
 
+def _is_streaming(fn) -> bool:
+    return any(ast.unparse(d).split("(")[0] == "streaming" for d in fn.decorator_list)
+
+
 def test_parallel_loops_go_through_parallel_for():
     """Kernels run their blocks on kernels/schedule.parallel_for's threads (nogil): a prange loop
-    has Numba compile its body a second time; only the listed kernel keeps one."""
-    found = {fn.name for _, fn, _ in _prange_loops()}
+    has Numba compile its body a second time; only the listed kernel keeps one, and the
+    `@streaming` kernels (jit.py), whose loops are a few lines; those keep no other loop shape."""
+    found = {fn.name for _, fn, _ in _prange_loops() if not _is_streaming(fn)}
     assert found == PRANGE_KERNELS, found
+    for path, fn in _functions():
+        if _is_streaming(fn):
+            loops = [n for n in ast.walk(fn) if isinstance(n, ast.For)]
+            assert loops and getattr(loops[0].iter.func, "id", "") == "prange", f"{path}:{fn.name}"
 
 
 def test_no_prange_body_stores_through_a_tuple_field():

@@ -93,6 +93,7 @@ class GpuPasses:
         if getattr(self, "rec", None) is not None:
             self.rec.submit(block=False)
         self.ctx.pool.trim()  # buffers of a size no longer made go (runtime.BufferPool)
+        self.ctx.bind_groups.purge()  # and the bind groups of buffers that died
         self.frame = frame
         self.views: dict = {}   # id -> (a view of the frame, its buffers): _frame_buffers
         self.traces: dict = {}  # id -> (a trace of this frame, its GpuTrace): trace_images
@@ -221,6 +222,8 @@ class GpuPasses:
             self._count("upload", "frame", sent, t0)
             self.inputs_as = dict(self.uploader.last)
             self.rest = {k: a for k, a in planes.items() if k not in first}
+            if self.rest:
+                self.uploader_rest.prepare(self.rest)  # mapped now: a map after the submit would wait for it
         elif cfg is None and self.rest:
             self._upload_rest()  # a stage before any wait (none reads the classification first)
         return self.bufs

@@ -36,11 +36,14 @@ class GpuContext:
     pipelines: dict = field(default_factory=dict)  # (shader file, entry, defines) -> pipeline
     pool: object = None           # runtime.BufferPool: the chain's buffers, reused frame after frame
     uniforms: dict = field(default_factory=dict)  # runtime.uniform's blocks by contents, least recent first
+    bind_groups: object = None    # runtime.BindGroupCache
 
     def __post_init__(self):
+        from .runtime import BindGroupCache, BufferPool
         if self.pool is None:
-            from .runtime import BufferPool
             self.pool = BufferPool()
+        if self.bind_groups is None:
+            self.bind_groups = BindGroupCache()
 
     def describe(self) -> dict:
         return {"adapter": self.adapter_name, "adapter_type": self.adapter_type,

@@ -87,8 +87,49 @@ def bind(ctx: GpuContext, pipe, **buffers):
     unknown = sorted(k for k in buffers if k not in slots)
     if unknown:
         raise ValueError(f"{pipe.sssr_shader} declares no binding {unknown} (it has {sorted(slots)})")
-    return ctx.device.create_bind_group(layout=pipe.get_bind_group_layout(0), entries=[
-        {"binding": slots[k], "resource": {"buffer": b}} for k, b in buffers.items() if b is not None])
+    used = [(slots[k], b) for k, b in buffers.items() if b is not None]
+    group = ctx.bind_groups.get(pipe, used)
+    if group is None:
+        if not hasattr(pipe, "sssr_layout"):
+            pipe.sssr_layout = pipe.get_bind_group_layout(0)
+        group = ctx.device.create_bind_group(layout=pipe.sssr_layout, entries=[
+            {"binding": n, "resource": {"buffer": b}} for n, b in used])
+        ctx.bind_groups.put(pipe, used, group)
+    return group
+
+
+class BindGroupCache:
+    """Bind groups by pipeline and the buffers at their slots, reused while those buffers live (with
+    the BufferPool the chain binds the same buffers frame after frame; making a group costs about
+    130 us on the H100's driver, 300 us on lavapipe, 14 a frame). An entry holds weak references to
+    its buffers: one whose buffer has died (its id may be another buffer's now) is a miss, and
+    `purge()` (once a frame) drops those, since a group keeps its buffers' GPU memory alive."""
+
+    KEPT = 256
+
+    def __init__(self):
+        self.groups: dict = {}  # (id(pipe), ((slot, id(buffer)), ...)) -> (group, weak references)
+
+    @staticmethod
+    def _key(pipe, used) -> tuple:
+        return id(pipe), tuple((n, id(b)) for n, b in used)
+
+    def get(self, pipe, used):
+        key = self._key(pipe, used)
+        hit = self.groups.get(key)
+        if hit is None or any(r() is None for r in hit[1]):
+            return None
+        self.groups[key] = self.groups.pop(key)  # most recently used last
+        return hit[0]
+
+    def put(self, pipe, used, group) -> None:
+        import weakref
+        self.groups[self._key(pipe, used)] = (group, [weakref.ref(pipe)] + [weakref.ref(b) for _, b in used])
+        while len(self.groups) > self.KEPT:
+            self.groups.pop(next(iter(self.groups)))
+
+    def purge(self) -> None:
+        self.groups = {k: v for k, v in self.groups.items() if all(r() is not None for r in v[1])}
 
 
 def _usage():

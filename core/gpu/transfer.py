@@ -43,6 +43,7 @@ class Uploader:
         self.ctx = ctx
         self.size = 0
         self.staging = None
+        self.mapped = False  # the staging buffer is mapped for writing (made so, or by prepare)
         self.packed = None   # the float16 planes on the device, before unpack_half widens them
         self.planes: dict = {}  # (name, floats) -> float32 storage buffer, reused frame after frame
         self.params: dict = {}
@@ -52,13 +53,31 @@ class Uploader:
         import wgpu
         if total > self.size:
             dev = self.ctx.device
+            if self.mapped:
+                self.staging.unmap()
             self.staging = dev.create_buffer(size=total, usage=wgpu.BufferUsage.MAP_WRITE | wgpu.BufferUsage.COPY_SRC,
                                              mapped_at_creation=True, label="upload staging")
             self.packed = dev.create_buffer(size=total, usage=wgpu.BufferUsage.STORAGE | wgpu.BufferUsage.COPY_DST,
                                             label="upload float16")
             self.size = total
-            return
-        self.staging.map_sync(wgpu.MapMode.WRITE)
+        elif not self.mapped:
+            self.staging.map_sync(wgpu.MapMode.WRITE)
+        self.mapped = True
+
+    @staticmethod
+    def _layout(planes: dict) -> tuple[dict, dict, int]:
+        arrays = {k: np.ascontiguousarray(a, np.float32).reshape(-1) for k, a in planes.items()}
+        offsets, total = {}, 0
+        for k, a in arrays.items():
+            offsets[k] = total
+            total += _round_up(4 * a.size)
+        return arrays, offsets, max(total, ALIGN)
+
+    def prepare(self, planes: dict) -> None:
+        """Map the staging buffer for planes now, while the GPU is idle: a map waits for all the
+        work submitted so far (wgpu polls the device until it is done), so an upload packed while
+        the GPU runs (chain.py _upload_rest) maps its buffer before that work is submitted."""
+        self._ensure(self._layout(planes)[2])
 
     def _plane(self, name: str, floats: int):
         import wgpu
@@ -73,13 +92,9 @@ class Uploader:
         """Record the upload of planes (name -> float32 array) into rec (the copies, then stage
         "upload": the float16 planes widened); returns ({name: float32 storage buffer}, bytes that
         cross the bus)."""
-        arrays = {k: np.ascontiguousarray(a, np.float32).reshape(-1) for k, a in planes.items()}
-        offsets, total = {}, 0
-        for k, a in arrays.items():
-            offsets[k] = total
-            total += _round_up(4 * a.size)
-        self._ensure(max(total, ALIGN))
-        mem = _mapped(self.staging, max(total, ALIGN))
+        arrays, offsets, total = self._layout(planes)
+        self._ensure(total)
+        mem = _mapped(self.staging, total)
         kinds = {}
         try:
             for k, a in arrays.items():
@@ -93,6 +108,7 @@ class Uploader:
         finally:
             del mem
             self.staging.unmap()
+            self.mapped = False
         out, sent, halves = {}, 0, []
         for k, a in arrays.items():
             buf = self._plane(k, a.size)

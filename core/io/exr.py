@@ -20,6 +20,13 @@ from ..errors import SSSRInputError
 from .files import atomic_output, disk_full, full_disk_error
 
 EXR_MAGIC = b"\x76\x2f\x31\x01"
+# OpenEXR (de)compresses a file's blocks of scanlines on its own thread pool, which the binding
+# leaves at 0 threads (everything on the calling thread). A 1920x1080 result EXR (ZIP) took about
+# 1.4 s to write on one core; with the pool the blocks compress in parallel. Set once, unless the
+# process has set a pool of its own.
+EXR_THREADS = min(32, os.cpu_count() or 1)
+if OpenEXR.global_thread_count() == 0 and EXR_THREADS > 1:
+    OpenEXR.set_global_thread_count(EXR_THREADS)
 
 
 def read_channels(path) -> tuple[dict[str, np.ndarray], dict]:

@@ -26,9 +26,10 @@ from .camera import Camera
 from ..config import SKY_DEPTH, SKY_DEPTH_TEST
 from ..errors import SSSRInputError
 from .exr import read_channels
+from . import sanitize
 from .header import check_header, frame_number
 
-MOTION_INVALID = 1e9
+MOTION_INVALID = sanitize.MOTION_INVALID
 
 # pass key -> (names Blender has used for it, channels, how to get it)
 PASSES = {
@@ -165,58 +166,15 @@ def _shaped(a, shape, channels, name):
     return a
 
 
-def _count(report, key, nonfinite, replaced):
-    if nonfinite or replaced:
-        report[key] = {"nonfinite": int(nonfinite), "replaced": int(replaced)}
-
-
-def _sanitize_depth(depth, report):
-    with np.errstate(over="ignore", invalid="ignore"):  # beyond float32 -> +-Inf: sky
-        d = np.asarray(depth, np.float32)
-    finite = np.isfinite(d)
-    bad = ~finite | ~(d >= np.finfo(np.float32).tiny)  # 0, negative and denormal depths
-    sky = bad | (d >= SKY_DEPTH_TEST)
-    _count(report, "depth", np.count_nonzero(~finite), np.count_nonzero(bad))
-    return np.where(sky, np.float32(SKY_DEPTH), d).astype(np.float32), sky
-
-
-def _sanitize_normal(n, report):
-    finite = np.all(np.isfinite(n), axis=-1)
-    n64 = np.where(finite[..., None], n, 0.0).astype(np.float64)
-    length = np.sqrt(np.sum(n64 * n64, axis=-1))
-    ok = finite & (length > 1e-6)
-    out = np.where(ok[..., None], n64 / np.where(ok, length, 1.0)[..., None], 0.0).astype(np.float32)
-    _count(report, "normal", np.count_nonzero(~finite), np.count_nonzero(~ok & finite) + np.count_nonzero(~finite))
-    return out
-
-
-def _sanitize_roughness(r, report):
-    nan = np.isnan(r)
-    out = np.clip(np.where(nan, 1.0, r), 0.0, 1.0).astype(np.float32)
-    _count(report, "roughness", np.count_nonzero(~np.isfinite(r)), np.count_nonzero(nan | (r < 0) | (r > 1)))
-    return out
-
-
-def _sanitize_radiance(c, clamp, report, key):
-    finite = np.isfinite(c)
-    bad = ~finite | (c < 0) | (c > clamp)
-    out = np.clip(np.nan_to_num(c, nan=0.0, posinf=clamp, neginf=0.0), 0.0, clamp).astype(np.float32)
-    _count(report, key, np.count_nonzero(~finite), np.count_nonzero(bad))
-    return out
-
-
-def _sanitize_guide(g, lo, report, key):
-    finite = np.isfinite(g)
-    out = np.clip(np.where(finite, g, 0.0), lo, 1.0).astype(np.float32)
-    _count(report, key, np.count_nonzero(~finite), np.count_nonzero(~finite | (g < lo) | (g > 1.0)))
-    return out
-
-
-def _sanitize_motion(m, report):
-    finite = np.isfinite(m)
-    out = np.clip(np.where(finite, m, MOTION_INVALID), -MOTION_INVALID, MOTION_INVALID).astype(np.float32)
-    _count(report, "motion", np.count_nonzero(~finite), np.count_nonzero(~finite))
-    return out
+# the sanitising rule, one fused pass per plane (sanitize.py; tests/reference/sanitize.py is its
+# NumPy form)
+_count = sanitize.count
+_sanitize_depth = sanitize.sanitize_depth
+_sanitize_normal = sanitize.sanitize_normal
+_sanitize_roughness = sanitize.sanitize_roughness
+_sanitize_radiance = sanitize.sanitize_radiance
+_sanitize_guide = sanitize.sanitize_guide
+_sanitize_motion = sanitize.sanitize_motion
 
 
 # ---- reading the add-on's EXR ----------------------------------------------------------------
@@ -287,7 +245,7 @@ def pass_through_layers(channels: dict, layer: str, header: dict, path: str) -> 
                                  "with the SSSR add-on.")
         order = "RGBAXYZW"
         sel.sort(key=lambda lc: (order.index(lc[0]) if lc[0] in order else len(order), lc[0]))
-        out[name] = (tuple(c for c, _ in sel), np.stack([channels[f] for _, f in sel], -1).astype(np.float32))
+        out[name] = (tuple(c for c, _ in sel), np.stack([channels[f] for _, f in sel], -1).astype(np.float32, copy=False))
     return out
 
 
@@ -325,7 +283,7 @@ def frame_from_channels(channels, header, path, *, radiance_clamp, require_motio
     def stack(key):
         if key not in found:
             return None
-        return np.stack([channels[found[key][c]] for c in PASSES[key][1]], axis=-1).astype(np.float32)
+        return np.stack([channels[found[key][c]] for c in PASSES[key][1]], axis=-1).astype(np.float32, copy=False)  # np.stack made a new array
 
     camera = Camera.from_header(header, path)
     motion = None

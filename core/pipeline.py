@@ -16,7 +16,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import numpy as np
-from numba import prange
 
 from .backend import on_cpu as _on_cpu, select_passes
 from .passes import environment
@@ -24,7 +23,8 @@ from .passes import glossy_indirect
 from .buffers import Classification
 from .config import SSSRConfig
 from .kernels.float_codecs import f16_to_f32
-from .kernels.jit import streaming
+from .kernels.jit import kernel
+from .kernels.schedule import parallel_for
 from .errors import SSSRInputError
 from .io.frame import Frame
 
@@ -402,12 +402,12 @@ def _denoise_light(timer, frame, cfg, comp, reflection, cls, env):
     return out
 
 
-@streaming()
-def _class_and_rays(reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
-    """TileClass and RaysPerPixel in one pass (from three boolean masks and one, not five passes),
-    a row per prange iteration."""
+@kernel()
+def _class_and_rays_rows(y0, y1, reflective, needs_denoiser, mirror, needs_ray, tile_class, rays_per_pixel):
+    """TileClass and RaysPerPixel of rows y0 .. y1 - 1 in one pass (from three boolean masks and
+    one, not five passes); each row's loop runs over row slices from 0, so it vectorises."""
     w = reflective.shape[1]
-    for y in prange(reflective.shape[0]):
+    for y in range(y0, y1):
         refl, den, mir, ray = reflective[y], needs_denoiser[y], mirror[y], needs_ray[y]
         tc, rp = tile_class[y], rays_per_pixel[y]
         for x in range(w):
@@ -421,8 +421,8 @@ def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
     # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror
     tile_class = np.empty((h, w), np.float32)
     rays = np.empty((h, w), np.float32)
-    _class_and_rays(np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
-                    np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
+    parallel_for(_class_and_rays_rows, h, np.ascontiguousarray(frame.reflective), np.ascontiguousarray(cls.needs_denoiser),
+                 np.ascontiguousarray(cls.mirror), np.ascontiguousarray(cls.needs_ray), tile_class, rays)
     out = {"TileClass": tile_class, "RaysPerPixel": rays}
     if trace is not None:  # float32 already: no copy (nothing writes to them afterwards)
         out["Confidence"] = np.asarray(trace.confidence, np.float32)
@@ -484,11 +484,13 @@ def _warm_up(cfg: SSSRConfig) -> float:
     depth = np.where(t < 1e9, -cam.world_to_view(cam.position + d * np.minimum(t, 1e3)[..., None])[..., 2], 1e10)
     normal = np.where((t < 1e9)[..., None], np.array([0.0, 0.0, 1.0]), 0.0)
     rough = np.tile(np.linspace(0.0, 0.4, w), (h, 1))  # mirrors and glossy pixels
+    # float32, as the EXR reader hands passes over: the reader's kernels compile for what runs
+    depth, normal, rough = (a.astype(np.float32) for a in (depth, normal, rough))
     state = SequenceState()
     for k in range(2):
-        f = Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.full((h, w, 3), 0.5),
-                              camera=cam, glossy_color=np.full((h, w, 3), 0.5),
-                              glossy_indirect=np.zeros((h, w, 3)), motion=np.zeros((h, w, 2)),
+        f = Frame.from_arrays(depth=depth, normal=normal, roughness=rough, radiance=np.full((h, w, 3), 0.5, np.float32),
+                              camera=cam, glossy_color=np.full((h, w, 3), 0.5, np.float32),
+                              glossy_indirect=np.zeros((h, w, 3), np.float32), motion=np.zeros((h, w, 2), np.float32),
                               environment=(0.2, 0.3, 0.5), frame_number=k + 1,
                               # the second frame with a world map: the prefilter and its lookups compile too
                               environment_map=np.full((4, 8, 3), 0.4) if k else None)

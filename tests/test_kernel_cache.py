@@ -20,7 +20,7 @@ assert core.__file__.startswith(sys.argv[1]), core.__file__
 bits = np.array([[0x3C00, 0x7C00]], np.uint16)
 out = np.empty(bits.shape, np.float32)
 float_codecs.f16_to_f32(bits, out)
-kernel = float_codecs._f16_to_f32_rows  # the compiled kernel behind it
+kernel = float_codecs._f16_to_f32_rows  # the compiled block kernel behind it
 assert out[0, 0] == 1.0 and np.isinf(out[0, 1])
 print(json.dumps({"dir": str(kernel_cache.version_dir()), "hits": sum(kernel.stats.cache_hits.values()),
                   "misses": sum(kernel.stats.cache_misses.values())}))

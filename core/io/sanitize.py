@@ -4,8 +4,9 @@ Each function takes a pass as read (float16, float32 or float64; (H, W) or (H, W
 the float32 plane with the rule applied, with the counts the frame's `sanitized` report holds
 (non-finite values, values replaced). NumPy would take six to ten full passes per plane (finite
 tests, selects, clips, counts, the float32 cast), single-threaded: 0.37 s of reading a 1920x1080
-frame on one core. Here each is one `@streaming` kernel (kernels/jit.py), a row per prange
-iteration, comparing in the input's own precision as NumPy does (a threshold is cast to the
+frame on one core. Here each is one block kernel over rows (kernels/schedule.py parallel_for: a
+frame makes a few such calls, so the plain kernels' shorter compile wins over @streaming's quicker
+thread start), each row's loop over a slice from 0 so it vectorises, comparing in the input's own precision as NumPy does (a threshold is cast to the
 input's dtype first), so the planes and counts are NumPy's bit for bit
 (tests/reference/sanitize.py holds the NumPy form; tests/io/test_sanitize.py compares them).
 float16 input is widened to float32 first (exact; Numba has no float16 on the CPU) and the rule
@@ -17,13 +18,17 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import prange
-
 from ..config import SKY_DEPTH, SKY_DEPTH_TEST
-from ..kernels.jit import streaming
+from ..kernels.jit import kernel
+from ..kernels.schedule import parallel_for
 
 MOTION_INVALID = 1e9
 _TINY32 = float(np.finfo(np.float32).tiny)
+
+
+def _sums(blocks) -> tuple[int, int]:
+    """The blocks' (non-finite, replaced) counts added up."""
+    return sum(int(b[0]) for b in blocks), sum(int(b[1]) for b in blocks)
 
 
 def _rows(a: np.ndarray, channels: int) -> np.ndarray:
@@ -34,14 +39,14 @@ def _rows(a: np.ndarray, channels: int) -> np.ndarray:
     return a.reshape(a.shape[0], -1)
 
 
-@streaming()
-def _depth_rows(d, tiny, sky_test, sky_depth, out, sky):
+@kernel()
+def _depth_rows(y0, y1, d, tiny, sky_test, sky_depth, out, sky):
     """out = sky_depth where the depth is not finite, below float32's smallest normal (0, negative,
     denormal) or at least sky_test (sky = those), else d; returns (non-finite, replaced)."""
-    h, w = d.shape
+    w = d.shape[1]
     nonfinite = 0
     bad = 0
-    for y in prange(h):
+    for y in range(y0, y1):
         src, dst, s = d[y], out[y], sky[y]
         nf = 0
         b = 0
@@ -64,19 +69,20 @@ def sanitize_depth(depth, report: dict) -> tuple[np.ndarray, np.ndarray]:
         d = np.ascontiguousarray(np.asarray(depth, np.float32))
     out = np.empty(d.shape, np.float32)
     sky = np.empty(d.shape, np.bool_)
-    nf, bad = _depth_rows(d, np.float32(_TINY32), np.float32(SKY_DEPTH_TEST), np.float32(SKY_DEPTH), out, sky)
+    nf, bad = _sums(parallel_for(_depth_rows, d.shape[0], d, np.float32(_TINY32), np.float32(SKY_DEPTH_TEST),
+                                 np.float32(SKY_DEPTH), out, sky))
     count(report, "depth", nf, bad)
     return out, sky
 
 
-@streaming()
-def _normal_rows(n, out):
+@kernel()
+def _normal_rows(y0, y1, n, out):
     """(H, W * 3): each pixel's normal / its length (in float64), 0 where a component is not finite
     or the length is at most 1e-6; returns (pixels with a non-finite component, pixels replaced)."""
-    h, w3 = n.shape
+    w3 = n.shape[1]
     nonfinite = 0
     replaced = 0
-    for y in prange(h):
+    for y in range(y0, y1):
         src, dst = n[y], out[y]
         nf = 0
         rp = 0
@@ -105,20 +111,20 @@ def _normal_rows(n, out):
 def sanitize_normal(n, report: dict) -> np.ndarray:
     rows = _rows(n, 3)
     out = np.empty(rows.shape, np.float32)
-    nf, rp = _normal_rows(rows, out)
+    nf, rp = _sums(parallel_for(_normal_rows, rows.shape[0], rows, out))
     count(report, "normal", nf, rp)
     return out.reshape(n.shape)
 
 
-@streaming()
-def _clip_rows(c, lo, hi, nan_to, posinf_to, neginf_to, out):
+@kernel()
+def _clip_rows(y0, y1, c, lo, hi, nan_to, posinf_to, neginf_to, out):
     """out = clip(v, lo, hi) with NaN -> nan_to, +Inf -> posinf_to, -Inf -> neginf_to first (all
     in v's precision); returns (non-finite, replaced: not finite or outside [lo, hi]). As NumPy's
     clip, the bound is kept where v equals it (-0 becomes +0 at lo = 0)."""
-    h, w = c.shape
+    w = c.shape[1]
     nonfinite = 0
     replaced = 0
-    for y in prange(h):
+    for y in range(y0, y1):
         src, dst = c[y], out[y]
         nf = 0
         rp = 0
@@ -142,7 +148,8 @@ def _clipped(a, channels, lo, hi, nan_to, posinf_to, neginf_to):
     rows = _rows(a, channels)
     t = rows.dtype.type  # thresholds in the input's precision, as NumPy compares
     out = np.empty(rows.shape, np.float32)
-    nf, rp = _clip_rows(rows, t(lo), t(hi), t(nan_to), t(posinf_to), t(neginf_to), out)
+    nf, rp = _sums(parallel_for(_clip_rows, rows.shape[0], rows, t(lo), t(hi), t(nan_to), t(posinf_to),
+                                t(neginf_to), out))
     return out.reshape(a.shape), nf, rp
 
 

@@ -10,10 +10,11 @@ computed, one selected), so lane loops that call it vectorise.
 from __future__ import annotations
 
 import numpy as np
-from numba import prange, types
+from numba import types
 from numba.extending import intrinsic
 
-from .jit import inlined, streaming
+from .jit import inlined, kernel
+from .schedule import parallel_for
 
 _F32_F16_SUB = np.float32(2.0 ** -24)  # float16's subnormal step
 
@@ -116,11 +117,11 @@ def decode_bf16(bits: np.ndarray) -> np.ndarray:
     return (bits.astype(np.uint32) << 16).view(np.float32)
 
 
-@streaming()
-def _f16_to_f32_rows(bits, out):
-    """f16_to_f32's pass, a row per prange iteration."""
+@kernel()
+def _f16_to_f32_rows(y0, y1, bits, out):
+    """Rows y0 .. y1 - 1 of f16_to_f32 (each row's loop over row slices from 0)."""
     w = bits.shape[1]
-    for y in prange(bits.shape[0]):
+    for y in range(y0, y1):
         src, dst = bits[y], out[y]
         for x in range(w):
             b = int(src[x])
@@ -134,4 +135,4 @@ def _f16_to_f32_rows(bits, out):
 def f16_to_f32(bits: np.ndarray, out: np.ndarray) -> None:
     """out[...] = the float16 values of `bits` ((H, W) uint16 patterns, any: signs, subnormals, Inf,
     NaN) as float32, in parallel; NumPy's float16 -> float32 cast is single-threaded and slower."""
-    _f16_to_f32_rows(bits, out)
+    parallel_for(_f16_to_f32_rows, bits.shape[0], bits, out)

@@ -8,7 +8,7 @@
   Numba generates for every function it compiles, a cold compile of the whole chain takes about a
   sixth less time (tools/compile_times.py).
 - `@streaming()`: a memory-bound pass over whole arrays that a frame calls several times (the GPU
-  transfers' packing and copies, unpacking masks, widening float16): compiled with Numba's
+  transfers' packing and copies, unpacking the flags): compiled with Numba's
   parallel=True, its prange loop over fixed chunks runs on Numba's own thread pool, which starts a
   call in about 4 us, where parallel_for's Python hand-off costs about 20-40 us per thread (on 16
   threads, a few hundred microseconds a call; 25 such calls a frame added ~10 ms at 1080p). The

@@ -48,19 +48,15 @@ def _depth_rows(y0, y1, d, tiny, sky_test, sky_depth, out, sky):
     bad = 0
     for y in range(y0, y1):
         src, dst, s = d[y], out[y], sky[y]
-        nf = 0
-        b = 0
         for x in range(w):
             v = src[x]
             fin = math.isfinite(v)
-            nf += not fin
+            nonfinite += not fin
             inval = (not fin) or not (v >= tiny)
-            b += inval
+            bad += inval
             is_sky = inval or v >= sky_test
             s[x] = is_sky
             dst[x] = sky_depth if is_sky else np.float32(v)
-        nonfinite += nf
-        bad += b
     return nonfinite, bad
 
 
@@ -84,8 +80,6 @@ def _normal_rows(y0, y1, n, out):
     replaced = 0
     for y in range(y0, y1):
         src, dst = n[y], out[y]
-        nf = 0
-        rp = 0
         for x in range(w3 // 3):
             a = np.float64(src[3 * x])
             b = np.float64(src[3 * x + 1])
@@ -97,14 +91,12 @@ def _normal_rows(y0, y1, n, out):
                 c = 0.0
             length = math.sqrt(a * a + b * b + c * c)
             ok = fin and length > 1e-6
-            nf += not fin
-            rp += not ok
+            nonfinite += not fin
+            replaced += not ok
             inv = length if ok else 1.0
             dst[3 * x] = np.float32(a / inv) if ok else np.float32(0.0)
             dst[3 * x + 1] = np.float32(b / inv) if ok else np.float32(0.0)
             dst[3 * x + 2] = np.float32(c / inv) if ok else np.float32(0.0)
-        nonfinite += nf
-        replaced += rp
     return nonfinite, replaced
 
 
@@ -126,20 +118,16 @@ def _clip_rows(y0, y1, c, lo, hi, nan_to, posinf_to, neginf_to, out):
     replaced = 0
     for y in range(y0, y1):
         src, dst = c[y], out[y]
-        nf = 0
-        rp = 0
         for x in range(w):
             v = src[x]
             fin = math.isfinite(v)
-            nf += not fin
-            rp += (not fin) or v < lo or v > hi
+            nonfinite += not fin
+            replaced += (not fin) or v < lo or v > hi
             if not fin:
                 v = nan_to if math.isnan(v) else (posinf_to if v > 0 else neginf_to)
             v = v if v > lo else lo
             v = v if v < hi else hi
             dst[x] = np.float32(v)
-        nonfinite += nf
-        replaced += rp
     return nonfinite, replaced
 
 

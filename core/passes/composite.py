@@ -40,7 +40,7 @@ def reflection_layer(frame: Frame, traced: np.ndarray | None, classification: Cl
     # float64 sum, kept within float32 (both terms may sit at a radiance_clamp near the float32 limit)
     env = np.broadcast_to(np.asarray(environment, np.float64), (h, w, 3))[rough]
     rough_light = np.broadcast_to(gi, (h, w, 3))[rough].astype(np.float64) + env
-    refl[rough] = np.minimum(rough_light, float(np.finfo(np.float32).max)).astype(np.float32)
+    refl[rough] = np.minimum(rough_light, F32_MAX).astype(np.float32)
     if traced is not None and classification is not None:
         g = classification.glossy
         refl[g] = traced[g]
@@ -60,14 +60,14 @@ def composite(frame: Frame, reflection: np.ndarray) -> tuple[np.ndarray | None, 
     return light_f32(out), "ran"
 
 
-_F32_MAX = float(np.finfo(np.float32).max)
+F32_MAX = float(np.finfo(np.float32).max)  # where float32 light saturates (composite, light_denoise)
 
 
 def light_f32(a) -> np.ndarray:
     """A light image summed in float64 stored as float32 light: NaN -> 0; noise in Cycles' glossy
     passes can make a subtraction dip just below zero (-> 0); a sum beyond float32 is stored as the
     largest float32, not as Inf."""
-    return np.clip(np.nan_to_num(a, nan=0.0), 0.0, _F32_MAX).astype(np.float32)
+    return np.clip(np.nan_to_num(a, nan=0.0), 0.0, F32_MAX).astype(np.float32)
 
 
 class CompositeInputs(NamedTuple):
@@ -103,7 +103,7 @@ def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
                 if g:
                     r = inp.traced[y, x, c] if flags.has_traced else 0.0
                 elif refl_px:
-                    r = min(float(gi) + float(env[ey, ex, c]), _F32_MAX)  # float64 sum kept within float32
+                    r = min(float(gi) + float(env[ey, ex, c]), F32_MAX)  # float64 sum kept within float32
                 else:
                     r = 0.0
                 refl_out[y, x, c] = r
@@ -113,7 +113,7 @@ def _composite_kernel(y0, y1, inp, flags, env, refl_out, comp_out):
                         out += float(inp.gcol[y, x, c]) * (float(refl_out[y, x, c]) - gi)
                     if not out >= 0.0:  # also NaN
                         out = 0.0
-                    comp_out[y, x, c] = min(out, _F32_MAX)
+                    comp_out[y, x, c] = min(out, F32_MAX)
 
 
 def reflection_and_composite(frame: Frame, traced: np.ndarray | None, classification: Classification,

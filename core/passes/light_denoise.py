@@ -33,9 +33,9 @@ import numpy as np
 
 from ..buffers import Classification
 from ..io.frame import Frame
+from .composite import F32_MAX
 
 QUALITIES = ("high", "balanced", "fast")
-_F32_MAX = float(np.finfo(np.float32).max)
 
 
 def oidn_module():
@@ -67,8 +67,8 @@ def split_sssr_light(frame: Frame, reflection: np.ndarray, cls: Classification,
     env = env.reshape(1, 1, 3) if env.size == 3 else env
     sssr = np.where(glossy, gcol * reflection, np.where(rough, gcol * env, 0.0))
     base = frame.radiance - np.where(glossy, gcol * frame.glossy_indirect, 0.0)
-    return (np.clip(base, 0.0, _F32_MAX).astype(np.float32),
-            np.clip(sssr, 0.0, _F32_MAX).astype(np.float32))
+    return (np.clip(base, 0.0, F32_MAX).astype(np.float32),
+            np.clip(sssr, 0.0, F32_MAX).astype(np.float32))
 
 
 def _guides(frame: Frame):
@@ -209,7 +209,7 @@ def denoise_composite(frame: Frame, reflection: np.ndarray, cls: Classification,
     done, stats = denoise_images(frame, {"base": base}, quality)
     if done is None:
         return None, stats
-    comp = np.minimum(done["base"].astype(np.float64) + sssr, _F32_MAX).astype(np.float32)
+    comp = np.minimum(done["base"].astype(np.float64) + sssr, F32_MAX).astype(np.float32)
     stats.pop("images")
     stats.pop("guide_set")
     return comp, stats

@@ -289,7 +289,8 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
         return read_layers(p, radiance_clamp=cfg.radiance_clamp)
 
     def finish(i, future, report):
-        future.result()  # the write's SSSROutputError, if any
+        if future is not None:
+            future.result()  # the write's SSSROutputError, if any
         if progress is not None:
             progress(i, len(paths), report)
 
@@ -312,7 +313,7 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
             args = (exr_path, json_path, layers, header, channel_names, report, final_dir, failed)
             if writes is None:
                 _write_results(*args)
-                finish(i, _DONE, report)
+                finish(i, None, report)
                 continue
             pending.append((i, writes.submit(_write_results, *args), report))
             while pending and (len(pending) > writers or pending[0][1].done()):
@@ -326,16 +327,6 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
     return states
-
-
-class _Done:
-    """A finished future (the plain loop's write, done in place)."""
-    @staticmethod
-    def result():
-        return None
-
-
-_DONE = _Done()
 
 
 def _run_file(p, frames, cfg, states, state, folder, final_dir, preset_name, name_view_layers, warm_s):

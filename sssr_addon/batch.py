@@ -52,8 +52,8 @@ what it renders
   reflect off lit surfaces wherever it sees them on screen (Cycles' own elsewhere). Where the scene
   renders with Cycles' denoiser, the pass render keeps it: Combined is your own denoised frame, and
   the Composite is that frame averaged with SSSR's where the two agree (Noisy Image and the
-  Denoising Albedo/Normal come with it). The scene and the .blend on disk are left unchanged. If the scene's engine is not Cycles it is switched to
-  Cycles for the render and back.
+  Denoising Albedo/Normal come with it). The scene and the .blend on disk are left unchanged. If
+  the scene's engine is not Cycles it is switched to Cycles for the render and back.
 
 where outputs go (DIR = --out)
   DIR/passes/frame_NNNN.exr     rendered passes (kept, so a resume does not render them again)

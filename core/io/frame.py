@@ -23,13 +23,12 @@ from typing import Optional
 import numpy as np
 
 from .camera import Camera
-from ..config import SKY_DEPTH, SKY_DEPTH_TEST
 from ..errors import SSSRInputError
 from .exr import read_channels
-from . import sanitize
 from .header import check_header, frame_number
+from .sanitize import (count, sanitize_depth, sanitize_guide, sanitize_motion, sanitize_normal,
+                       sanitize_radiance, sanitize_roughness)
 
-MOTION_INVALID = sanitize.MOTION_INVALID
 
 # pass key -> (names Blender has used for it, channels, how to get it)
 PASSES = {
@@ -119,18 +118,18 @@ class Frame:
         if depth.ndim != 2 or depth.shape[0] < 1 or depth.shape[1] < 1:
             raise SSSRInputError(f"{kw.get('path', 'frame')}: depth must be a non-empty (H, W) image, got shape {depth.shape}.")
         shape = depth.shape
-        d, sky = _sanitize_depth(depth, report)
-        n = _sanitize_normal(_shaped(normal, shape, 3, "normal"), report)
-        r = _sanitize_roughness(_shaped(roughness, shape, None, "roughness"), report)
-        rad = _sanitize_radiance(_shaped(radiance, shape, 3, "combined"), radiance_clamp, report, "combined")
+        d, sky = sanitize_depth(depth, report)
+        n = sanitize_normal(_shaped(normal, shape, 3, "normal"), report)
+        r = sanitize_roughness(_shaped(roughness, shape, None, "roughness"), report)
+        rad = sanitize_radiance(_shaped(radiance, shape, 3, "combined"), radiance_clamp, report, "combined")
         for key in ("glossy_color", "glossy_direct", "glossy_indirect", "emission", "own_frame"):
             if kw.get(key) is not None:
-                kw[key] = _sanitize_radiance(_shaped(kw[key], shape, 3, key), radiance_clamp, report, key)
+                kw[key] = sanitize_radiance(_shaped(kw[key], shape, 3, key), radiance_clamp, report, key)
         if kw.get("motion") is not None:
-            kw["motion"] = _sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
+            kw["motion"] = sanitize_motion(_shaped(kw["motion"], shape, 2, "motion"), report)
         for key, lo in (("denoise_albedo", 0.0), ("denoise_normal", -1.0)):
             if kw.get(key) is not None:
-                kw[key] = _sanitize_guide(_shaped(kw[key], shape, 3, key), lo, report, key)
+                kw[key] = sanitize_guide(_shaped(kw[key], shape, 3, key), lo, report, key)
         if kw.get("alpha") is not None:  # NaN -> opaque, clipped to [0, 1]
             a = _shaped(kw["alpha"], shape, None, "alpha")
             bad = ~np.isfinite(a)
@@ -143,7 +142,7 @@ class Frame:
                 kw["environment_map"], bad = sanitize_map(kw["environment_map"])
             except ValueError as e:
                 raise SSSRInputError(f"{kw.get('path') or 'frame'}: {e}.") from None
-            _count(report, "environment_map", bad, bad)
+            count(report, "environment_map", bad, bad)
         env = np.asarray(kw.pop("environment", np.zeros(3)), np.float64).reshape(-1)[:3]
         env = np.clip(np.nan_to_num(env, nan=0.0, posinf=radiance_clamp, neginf=0.0), 0.0, radiance_clamp)
         camera.check(kw.get('path') or 'frame')
@@ -164,17 +163,6 @@ def _shaped(a, shape, channels, name):
             return np.ascontiguousarray(a[..., :channels])
         raise SSSRInputError(f"pass '{name}' has shape {a.shape}, expected {want}.")
     return a
-
-
-# the sanitising rule, one fused pass per plane (sanitize.py; tests/reference/sanitize.py is its
-# NumPy form)
-_count = sanitize.count
-_sanitize_depth = sanitize.sanitize_depth
-_sanitize_normal = sanitize.sanitize_normal
-_sanitize_roughness = sanitize.sanitize_roughness
-_sanitize_radiance = sanitize.sanitize_radiance
-_sanitize_guide = sanitize.sanitize_guide
-_sanitize_motion = sanitize.sanitize_motion
 
 
 # ---- reading the add-on's EXR ----------------------------------------------------------------

@@ -6,9 +6,10 @@ the float32 plane with the rule applied, with the counts the frame's `sanitized`
 tests, selects, clips, counts, the float32 cast), single-threaded: 0.37 s of reading a 1920x1080
 frame on one core. Here each is one block kernel over rows (kernels/schedule.py parallel_for: a
 frame makes a few such calls, so the plain kernels' shorter compile wins over @streaming's quicker
-thread start), each row's loop over a slice from 0 so it vectorises, comparing in the input's own precision as NumPy does (a threshold is cast to the
-input's dtype first), so the planes and counts are NumPy's bit for bit
-(tests/reference/sanitize.py holds the NumPy form; tests/io/test_sanitize.py compares them).
+thread start), each row's loop over a slice from 0 so it vectorises. Comparisons are made in the
+input's own precision as NumPy makes them (a threshold is cast to the input's dtype first), so the
+planes and counts are NumPy's bit for bit (tests/reference/sanitize.py holds the NumPy form;
+tests/io/test_sanitize.py compares them).
 float16 input is widened to float32 first (exact; Numba has no float16 on the CPU) and the rule
 applied in float32, as the EXR reader always did; NumPy's own float16 clip would round a bound
 such as 100.3 to float16 (100.3125).
@@ -18,6 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
 from ..config import SKY_DEPTH, SKY_DEPTH_TEST
 from ..kernels.jit import kernel
 from ..kernels.schedule import parallel_for

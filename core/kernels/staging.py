@@ -8,8 +8,8 @@ patterns, rounded to nearest even as NumPy's astype(np.float16) (subnormals, ove
 kept a quiet NaN with its sign), so a float16-exact value passes unchanged; it says whether every
 value fits float16's finite range. Where the CPU converts in hardware (x86-64 with F16C, every x86
 CPU since 2012-13; arm64) the conversion is LLVM's `fptrunc` to half, which compiles to
-vcvtps2ph / fcvt on vectors (about 7x the software form's rate on one core here, and bit for bit
-the same); elsewhere, or with NUMBA_CPU_NAME set to a CPU that may lack it, the branch-free
+vcvtps2ph / fcvt on vectors (about 7x the software form's rate on one core here; the same
+patterns but a NaN's payload, which the instruction keeps and the integer form drops); elsewhere, or with NUMBA_CPU_NAME set to a CPU that may lack it, the branch-free
 integer form `f16_of_f32_bits` (also the test's second oracle).
 `copy_words(src, dst)`: dst[:] = src of equal-length uint32 arrays."""
 from __future__ import annotations
@@ -88,6 +88,12 @@ HARDWARE_HALF = _hardware_half()
 CHUNK = 1 << 16  # values per prange iteration: 256 KiB of float32, a few hundred chunks a frame
 
 
+@inlined()
+def _chunk(c, n):
+    """[lo, hi) of chunk c of n values."""
+    return c * CHUNK, min(n, (c + 1) * CHUNK)
+
+
 @streaming()
 def _pack_f16_soft(bits, out):
     """out = float16 patterns of the float32 patterns `bits` (the integer form); returns how many
@@ -95,7 +101,8 @@ def _pack_f16_soft(bits, out):
     n = bits.shape[0]
     far = 0
     for c in prange((n + CHUNK - 1) // CHUNK):
-        src, dst = bits[c * CHUNK:min(n, (c + 1) * CHUNK)], out[c * CHUNK:min(n, (c + 1) * CHUNK)]
+        lo, hi = _chunk(c, n)
+        src, dst = bits[lo:hi], out[lo:hi]
         k = 0
         for i in range(src.shape[0]):  # a loop from 0 over a slice: see _copy_words
             h = f16_of_f32_bits(src[i])
@@ -111,7 +118,8 @@ def _pack_f16_hw(values, out):
     n = values.shape[0]
     far = 0
     for c in prange((n + CHUNK - 1) // CHUNK):
-        src, dst = values[c * CHUNK:min(n, (c + 1) * CHUNK)], out[c * CHUNK:min(n, (c + 1) * CHUNK)]
+        lo, hi = _chunk(c, n)
+        src, dst = values[lo:hi], out[lo:hi]
         k = 0
         for i in range(src.shape[0]):
             h = f16_of_f32_hw(src[i])
@@ -129,7 +137,8 @@ def _copy_words(src, dst):
     the float16 packing 72 against 10 ms)."""
     n = src.shape[0]
     for c in prange((n + CHUNK - 1) // CHUNK):
-        s, d = src[c * CHUNK:min(n, (c + 1) * CHUNK)], dst[c * CHUNK:min(n, (c + 1) * CHUNK)]
+        lo, hi = _chunk(c, n)
+        s, d = src[lo:hi], dst[lo:hi]
         for i in range(s.shape[0]):
             d[i] = s[i]
 

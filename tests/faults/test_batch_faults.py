@@ -206,21 +206,49 @@ def test_an_error_after_an_interrupt_reads_as_the_interrupt(tmp_path, monkeypatc
     assert "internal error RuntimeError: a bug" in capsys.readouterr().err
 
 
-@pytest.mark.blender
-@pytest.mark.parametrize("delay", [0.3, 0.5, 0.7])
-def test_an_interrupt_while_the_batch_starts_ends_it_at_once(tmp_path, delay):
-    """SIGINT within the batch's first ~0.7 s (argument parsing, the bpy import): exit 130 with
-    the interrupted message, nothing rendered, and no traceback from the interpreter's shutdown
-    ("Exception ignored in ObjectRef.__del__"): an interrupted batch leaves with os._exit."""
-    out = tmp_path / "o"
+def _early_interrupt(out, delay):
+    """Start the tiny batch into `out`, SIGINT it after `delay` s: (seconds to stop, stderr, whether
+    it had claimed frames when the signal went)."""
     proc = batch(DEMO, out, args=["--frames", "1-6", "--resolution", "64x36", "--samples", "4"], wait=False)
     time.sleep(delay)
+    claimed = _claimed(out)
     seconds, err = _signal_and_time(proc, signal.SIGINT)
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "Exception ignored" not in err, err
     assert err.strip().splitlines()[-1] == batchmod.INTERRUPTED_MESSAGE, err
-    assert seconds < GRACE_S + 3.0
-    assert not out.exists() or not any(out.rglob("frame_*.exr"))
+    assert seconds < GRACE_S + 3.0, f"took {seconds:.1f} s to stop"
+    return claimed
+
+
+@pytest.mark.blender
+def test_an_interrupt_while_the_batch_starts_ends_it_at_once(tmp_path):
+    """SIGINT while the batch starts (argument parsing, the bpy import, the scene's load, before it
+    claims frames): exit 130 with the interrupted message, nothing rendered, and no traceback from
+    the interpreter's shutdown ("Exception ignored in ObjectRef.__del__"): an interrupted batch
+    leaves with os._exit. The moments are fractions of this machine's start-up time, measured by a
+    first run interrupted as it claims; a signal that drift lets land after the claim is held to
+    what every phase keeps: finished frames complete, no temporaries."""
+    first = tmp_path / "first"
+    proc = batch(DEMO, first, args=["--frames", "1-6", "--resolution", "64x36", "--samples", "4"], wait=False)
+    t0 = time.perf_counter()
+    _wait_for(proc, lambda: _claimed(first), "the batch claiming its frames")
+    start_up = time.perf_counter() - t0
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=HANG_GUARD_S)
+    assert proc.returncode in (0, 130)
+    early = 0
+    for k, fraction in enumerate((0.15, 0.4, 0.7)):
+        out = tmp_path / f"o{k}"
+        claimed = _early_interrupt(out, fraction * start_up)
+        hidden = [p.name for p in out.rglob("*") if p.name.startswith(".")] if out.exists() else []
+        assert hidden == [], f"temporaries or lock left: {hidden}"
+        rendered = sorted(out.rglob("frame_*.exr")) if out.exists() else []
+        if not claimed:
+            early += 1
+            assert rendered == [], f"interrupted before its claim at {fraction:.0%} of start-up, yet rendered {rendered}"
+        for p in rendered:
+            assert read_exr(p), p
+    assert early >= 1, f"no signal landed inside the start-up ({start_up:.2f} s)"
 
 
 @pytest.mark.blender

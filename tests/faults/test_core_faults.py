@@ -217,7 +217,9 @@ def test_interrupt_at_random_moments_is_all_or_nothing(tmp_path):
     traceback. The interrupted folder then gets exactly the results of an uninterrupted run."""
     inputs = _frames(tmp_path / "in", 16, size=(320, 180))  # a run of about 2 s: room for a signal
     ref = tmp_path / "ref"
+    t0 = time.perf_counter()
     assert _run(*inputs, "--out", ref).returncode == 0
+    run_s = time.perf_counter() - t0  # the moments below are fractions of it, on any machine's speed
     rng = random.Random(20261220)
     outcomes = []
     for k in range(6):
@@ -225,7 +227,7 @@ def test_interrupt_at_random_moments_is_all_or_nothing(tmp_path):
         proc = _run(*inputs, "--out", out, wait=False)
         # from 0.4 s on: in the interpreter's own first milliseconds, before any Python runs, a
         # signal takes its default action (the process ends; nothing has been written yet)
-        time.sleep(rng.uniform(0.4, 2.5))
+        time.sleep(max(0.4, rng.uniform(0.2, 1.1) * run_s))
         proc.send_signal(rng.choice([signal.SIGTERM, signal.SIGINT]))
         _, err = proc.communicate(timeout=HANG_GUARD_S)
         outcomes.append(proc.returncode)

@@ -74,7 +74,8 @@ exit status: 0 done, 1 failed (unusable input, output folder, disk, memory, an i
   2 bad command line or setting, 130 interrupted (the add-on's batch uses the same).
 output per frame: DIR/<stem>.sssr.exr with layers Reflection, Composite (RGBA where Combined has
   alpha: film transparent stays transparent), TileClass,
-  RaysPerPixel, Confidence, HitDistance (and Variance with the temporal denoiser), plus
+  RaysPerPixel, Confidence, HitDistance (and Variance with the temporal denoiser; these five
+  diagnostics are left out with --set debug_layers=false), plus
   DIR/<stem>.sssr.json, the report (stage times, what ran or was skipped and why, rays).
 Numba compiles its kernels on first use (tens of seconds); the cache lives in
   $NUMBA_CACHE_DIR/core-<version> (default ~/.cache/blender-sssr/numba), so later runs start in about

@@ -174,6 +174,12 @@ class SSSRConfig:
         "scene's own render does (Cycles' denoiser on or off, its quality), 'oidn' always, 'off' "
         "never. Needs the pyoidn package; the Reflection layer never changes.",
         choices=("scene", "oidn", "off"))
+    # ---- output ----------------------------------------------------------------------------
+    debug_layers: bool = _f(
+        True, False, True, "Write the diagnostic layers beside Reflection and Composite: TileClass, "
+        "RaysPerPixel, Confidence, HitDistance and Variance (the add-on's Show menu views them). "
+        "Off, a frame writes only what the finished frame needs: its EXR is about a quarter smaller "
+        "and faster to write, and the GPU backend neither builds nor reads back the diagnostics.")
     # ---- backend ---------------------------------------------------------------------------
     backend: str = _f(
         "auto", None, None, "Where the chain runs: 'cpu' (Numba), 'gpu' (WGSL compute shaders through "

@@ -158,7 +158,8 @@ def run_frame(frame: Frame, cfg: SSSRConfig, state: SequenceState = SequenceStat
     if comp is not None:
         # the finished frame keeps Combined's alpha (film transparent: sky and background at 0)
         layers["Composite"] = comp if frame.alpha is None else np.concatenate([comp, frame.alpha[..., None]], -1)
-    layers.update(debug_layers(frame, cls, trace, variance))
+    if cfg.debug_layers:  # diagnostics only where asked for (settings: debug_layers)
+        layers.update(debug_layers(frame, cls, trace, variance))
     if user_render:
         layers["Share"] = share
 

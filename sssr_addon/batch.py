@@ -58,7 +58,8 @@ what it renders
 where outputs go (DIR = --out)
   DIR/passes/frame_NNNN.exr     rendered passes (kept, so a resume does not render them again)
   DIR/frame_NNNN.sssr.exr       result layers Reflection, Composite, Share, TileClass,
-                                RaysPerPixel, Confidence, HitDistance (+ Variance)
+                                RaysPerPixel, Confidence, HitDistance (+ Variance); the five
+                                diagnostics left out with --set debug_layers=false
   DIR/frame_NNNN.sssr.json      per-frame report: stage times, what ran or was skipped, rays
   DIR/sssr-run.json             the settings the folder was made with
   DIR/batch-report.json         this run's summary (per-frame times, rays, rendered/ran/skipped)

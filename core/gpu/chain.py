@@ -100,6 +100,7 @@ class GpuPasses:
         self.bufs: dict = {}
         self.rest: dict = {}  # the frame's passes not yet packed: name -> array (_upload_rest)
         self.half = True
+        self.debug = True  # cfg.debug_layers: the diagnostics' planes come back
         self.gc = None
         self.cls = None
         self.gt = None
@@ -292,6 +293,7 @@ class GpuPasses:
     # ---- the passes ----------------------------------------------------------------------------
     def classify_tiles(self, frame, cfg: SSSRConfig, variance_history=None):
         bufs = self._frame_buffers(frame, cfg)
+        self.debug = bool(cfg.debug_layers)
         rec = self._recorder()
         if variance_history is not None and not isinstance(variance_history, GpuVariance):
             self._count("upload", "classify", 4 * frame.height * frame.width)  # a CPU variance goes up
@@ -314,8 +316,8 @@ class GpuPasses:
         # the noise frame as core/passes/intersect.py takes it: frame_index + cfg.seed
         self.gt = gintersect.encode_intersect(rec, frame, pyramid, gc, bufs["normal"], bufs["radiance"], cfg,
                                               int(frame_index) + int(cfg.seed), ray_capacity=n, genv=genv)
-        self.halves = (gintersect.encode_halves(rec, self.gt, gintersect.LAYER_PLANES)
-                       if half_readback_allowed(frame, cfg) else None)
+        self.halves = (gintersect.encode_halves(rec, self.gt, gintersect.LAYER_PLANES)  # for the debug layers
+                       if cfg.debug_layers and half_readback_allowed(frame, cfg) else None)
         self.trace = gintersect.to_cpu(self.ctx, self.gt, n, reader=self._reader("intersect"), halves=self.halves)
         self.traces[id(self.trace)] = (self.trace, self.gt)
         return self.trace
@@ -388,8 +390,8 @@ class GpuPasses:
 
     def reflection_and_composite(self, frame, traced, classification, environment):
         """The composite, then the frame's one wait: the layers come back with what the report and
-        the debug layers read next (the trace's counters and its two layer planes, the variance's
-        codes), so those reads find their arrays here."""
+        the debug layers read next (the trace's counters; with cfg.debug_layers its two layer planes
+        and the variance's codes), so those reads find their arrays here."""
         bufs = self._frame_buffers(frame)
         h, w = frame.height, frame.width
         gc = self._classification(classification, frame)
@@ -401,13 +403,15 @@ class GpuPasses:
         rec = self._recorder()
         refl_buf, comp_buf = gcomposite.encode_composite(rec, h, w, bufs, gc.flags, t_buf, environment, has_comp,
                                                          frame.glossy_indirect is not None, env_buf=env_buf)
-        codes = None
-        if self.variance is not None and self.variance.codes is None:
+        codes = None  # the Variance layer's float16 codes
+        if self.debug and self.variance is not None and self.variance.codes is None:
             codes = self.variance.encode_codes(rec)
         layers = [(refl_buf, np.float32, (h, w, 3))] + ([(comp_buf, np.float32, (h, w, 3))] if comp_buf else [])
         groups = {"layers": layers}
         if self.gt is not None:
-            groups["intersect"] = gintersect.stats_items(self.gt) + gintersect.layer_items(self.gt, self.halves)
+            groups["intersect"] = gintersect.stats_items(self.gt)  # the report's counters
+            if self.debug:  # the HitDistance and Confidence layers' planes
+                groups["intersect"] += gintersect.layer_items(self.gt, self.halves)
         if codes is not None:
             groups["variance layer"] = [(codes, np.uint16, (h, w))]
         self._read_ahead(groups)

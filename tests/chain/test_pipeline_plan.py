@@ -6,7 +6,7 @@ from core.io.camera import look_at_camera
 from core.config import SSSRConfig
 from core.errors import SSSRInputError
 from core.io.frame import Frame
-from core.pipeline import check_sequence, run_frame
+from core.pipeline import SequenceState, check_sequence, run_frame
 
 
 def floor_frame(w=48, h=32, roughness=0.2, sky_above=True, frame_number=1, eye=(0, -6, 2.0), motion=False):
@@ -131,3 +131,34 @@ def test_the_chain_draws_the_noise_of_its_frame_number_plus_the_seed(monkeypatch
     monkeypatch.setattr(intersect_pass, "blue_noise_for_frame", lambda k: drawn.append(k) or real(k))
     run_frame(floor_frame(frame_number=7), SSSRConfig(backend="cpu", seed=3))
     assert drawn == [10]
+
+
+DEBUG = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
+
+
+def run_both_ways(frames, cfg):
+    """Frames in sequence with debug_layers on and off: [(layers on, layers off, report on, report
+    off)] per frame, each way carrying its own history."""
+    out, states = [], {True: None, False: None}
+    for f in frames:
+        row = {}
+        for on in (True, False):
+            res = run_frame(f, cfg.with_overrides(debug_layers=on), states[on] or SequenceState())
+            states[on] = res.state
+            row[on] = ({n: np.array(v) for n, v in res.layers.items()}, res.report)
+        out.append((row[True][0], row[False][0], row[True][1], row[False][1]))
+    return out
+
+
+def test_debug_layers_off_writes_only_the_finished_layers_and_changes_nothing_else():
+    """debug_layers=false: the diagnostics are not made; the finished layers, the reports' counts
+    and the history (frames 2 and 3 run on it) are the same bit for bit."""
+    from tools.bench_gpu import _frames
+    for k, (on, off, rep_on, rep_off) in enumerate(run_both_ways(_frames(64, 40), SSSRConfig(backend="cpu"))):
+        assert set(DEBUG) <= set(on) and not set(DEBUG) & set(off), (k, sorted(on), sorted(off))
+        assert set(off) == set(on) - set(DEBUG)
+        for n in off:
+            assert np.array_equal(on[n], off[n], equal_nan=True), (k, n)
+        for key in ("rays_traced", "glossy_pixels", "denoised_pixels", "mirror_pixels", "camera_cut"):
+            assert rep_on[key] == rep_off[key], (k, key)
+        assert rep_on["stages"]["temporal"]["ran"] and (k == 0 or not rep_on["camera_cut"])

@@ -228,3 +228,30 @@ def test_user_render_matches_cpu(gpu):
         assert np.isfinite(y).all()
         err = np.abs(x - y) / (1.0 + np.abs(x))
         assert np.mean(err <= 2e-3) >= 0.995, f"{k}: {np.mean(err > 2e-3):.2%} of pixels off"
+
+
+def test_debug_layers_off_reads_back_only_the_finished_layers(gpu):
+    """debug_layers=false on the GPU: the same finished layers bit for bit (frames 2 and 3 on the
+    history each way made), no diagnostics; what comes back per frame is smaller by exactly the
+    diagnostics' planes: the trace's ray length and confidence (float16, 2 B/px each, with their
+    4-byte overflow flags) and the variance's codes (2 B/px), and the rest by stage is unchanged."""
+    half = HALF.with_overrides(radiance_clamp=1000.0)  # the trace's planes come back as float16
+    states = {True: SequenceState(), False: SequenceState()}
+    for k, f in enumerate(sequence(96, 54)):
+        res = {}
+        for on in (True, False):
+            res[on] = run_frame(f, half.with_overrides(debug_layers=on), states[on])
+            states[on] = res[on].state
+        on, off = res[True].layers, res[False].layers
+        assert {"TileClass", "Confidence", "HitDistance", "Variance"} <= set(on)
+        assert set(off) == {"Reflection", "Composite"}
+        for n in off:
+            assert np.array_equal(np.asarray(on[n]), np.asarray(off[n]), equal_nan=True), (k, n)
+        b_on, b_off = (res[x].report["backend"] for x in (True, False))
+        px = f.width * f.height
+        trace_planes = 2 * (2 * px + 4)
+        assert b_on["readback_bytes"] - b_off["readback_bytes"] == trace_planes + 2 * px
+        by_on, by_off = b_on["readback_bytes_by_stage"], b_off["readback_bytes_by_stage"]
+        assert by_on.pop("variance layer") == 2 * px
+        assert by_on.pop("intersect") - by_off.pop("intersect") == trace_planes
+        assert by_on == by_off

@@ -215,6 +215,28 @@ def test_cli_run_writes_results_and_reports(tmp_path):
     assert r.returncode == 1 and "increasing order" in r.stderr and "Traceback" not in r.stderr
 
 
+def test_cli_run_without_debug_layers_writes_the_finished_layers_alone(tmp_path):
+    """--set debug_layers=false: each result EXR holds Reflection and Composite only, the same
+    values as a default run's (frame 2 on its own history), and is smaller."""
+    cam = look_at_camera((0, -10, 2), (0, 0, 1), width=20, height=12)
+    paths = [str(write_blender_like_exr(tmp_path / f"frame_{i:04d}.exr", blender_like_passes(12, 20, seed=i), cam,
+                                        frame=i)) for i in (1, 2)]
+    full, lean = tmp_path / "full", tmp_path / "lean"
+    assert _cli("run", *paths, "--out", str(full)).returncode == 0
+    r = _cli("run", *paths, "--out", str(lean), "--set", "debug_layers=false")
+    assert r.returncode == 0, r.stderr
+    for i in (1, 2):
+        name = f"frame_{i:04d}.sssr.exr"
+        a, _ = exr.read_channels(full / name)
+        b, _ = exr.read_channels(lean / name)
+        assert {c.split(".")[0] for c in b} == {"Reflection", "Composite"}
+        assert {"TileClass", "Confidence", "HitDistance"} <= {c.split(".")[0] for c in a}
+        for c in b:
+            np.testing.assert_array_equal(a[c], b[c])
+        assert (lean / name).stat().st_size < (full / name).stat().st_size
+        assert json.loads((lean / f"frame_{i:04d}.sssr.json").read_text())["config"]["debug_layers"] is False
+
+
 def test_pass_through_layers_reach_the_result_unchanged(tmp_path):
     """Layers the header names in sssrPassThrough (the scene's AOVs and light groups) are read from
     the SSSR view layer and written into the result as they are, NaN included (the report counts it)."""

@@ -13,7 +13,7 @@ export PIP_CACHE_DIR ?= $(HOME)/.cache/pip
 help:
 	@echo "make demo   - render demo.blend and run SSSR on it (output in out/demo/)"
 	@echo "make test   - run the test suite"
-	@echo "make test-fast - the inner loop: every test but the Blender and slow ones (about a minute)"
+	@echo "make test-fast - the inner loop: every test but the Blender and slow ones (minutes, not the suite's quarter hour)"
 	@echo "make bench  - per-stage timing benchmark (1920x1080 analytic frame)"
 	@echo "make study  - accuracy-versus-time study (docs/accuracy.md, docs/accuracy.png; 2-9 min)"
 	@echo "make study-limit - SSSR vs the screen-space limit and Cycles (docs/accuracy.md's limit section)"

@@ -149,13 +149,13 @@ def test_job_type_makes_no_video_of_exr_frames_and_refuses_a_job_without_its_sce
     assert out["tasks"] == [] and "required" in out["error"]
 
 
-@pytest.mark.blender
 def _png(path):
     from PIL import Image
     with Image.open(path) as im:
         return np.asarray(im)
 
 
+@pytest.mark.blender  # renders demo.blend with Cycles, as a single run and as the job's tasks
 def test_tasks_run_as_a_worker_runs_them_equal_a_single_run(tmp_path):
     ref, frames_dir = tmp_path / "ref", tmp_path / "frames"
     r = batch(DEMO, ref, args=["--frames", "1-4", "--resolution", "64x36", "--samples", "4",

@@ -211,6 +211,7 @@ def test_stale_temporaries_of_dead_processes_go_live_ones_stay(tmp_path):
     assert alive.exists() and elsewhere.exists() and elsewhere_staging.exists() and all(p.exists() for p in user)
 
 
+@pytest.mark.slow  # seven runs of about 2 s and six resumes
 def test_interrupt_at_random_moments_is_all_or_nothing(tmp_path):
     """SIGTERM or SIGINT at a random moment of a real run (imports, kernel preparation, frames,
     writing): exit 130 with nothing written, or 0 with everything; never a temporary, never a

@@ -275,12 +275,16 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
     for name, a in res.layers.items():
         finite(name, a)
         assert a.shape[:2] == (h, w)
-    assert np.all(res.layers["Confidence"] >= 0) and np.all(res.layers["Confidence"] <= 1)
-    assert np.all(res.layers["HitDistance"] >= 0)
-    assert set(np.unique(res.layers["TileClass"])) <= {0, 1, 2, 3}
-    assert set(np.unique(res.layers["RaysPerPixel"])) <= {0, 1}
-    if "Variance" in res.layers:
-        assert np.all((res.layers["Variance"] >= 0) & (res.layers["Variance"] <= 1))
+    diagnostics = {"TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance"}
+    if not cfg.debug_layers:
+        assert not diagnostics & set(res.layers), f"debug_layers=false, yet {sorted(diagnostics & set(res.layers))}"
+    else:
+        assert np.all(res.layers["Confidence"] >= 0) and np.all(res.layers["Confidence"] <= 1)
+        assert np.all(res.layers["HitDistance"] >= 0)
+        assert set(np.unique(res.layers["TileClass"])) <= {0, 1, 2, 3}
+        assert set(np.unique(res.layers["RaysPerPixel"])) <= {0, 1}
+        if "Variance" in res.layers:
+            assert np.all((res.layers["Variance"] >= 0) & (res.layers["Variance"] <= 1))
     rep = check_report(res.report)
     assert rep["rays_traced"] == cls.ray_count and rep["glossy_pixels"] == int(g.sum())
     assert rep["width"] == w and rep["height"] == h

@@ -15,6 +15,7 @@ Per size (default 1920x1080 and 3840x2160):
 - the chain as run_frame runs it with backend=gpu (the GPU passes with their transfers, EXR
   decoding excluded) and with backend=cpu (Numba), medians, per stage, with the GPU report's
   transfer times (upload: host packing; wait: the submitted work running; readback: copying out);
+  and with backend=gpu and debug_layers=false (the diagnostic layers neither built nor read back);
 - with --sequence N (`python -m tools.bench_gpu`; default 24 at the first size), `core run`'s loop
   (core/runner.py run_into: EXR read, run_frame, EXR and JSON written) over N frames written as
   Blender-like EXRs, frames per second on each backend (the first frame, which compiles the
@@ -189,6 +190,7 @@ def bench_size(ctx, w, h, repeats, gpu_only: bool = False) -> dict:
         return {"size": [w, h], "gpu": passes, "rays": passes["rays"], "gpu_only": True}
     cpu_ms, cpu_rep, _, _ = _chain(frames, SSSRConfig(backend="cpu"), repeats)
     gpu_ms, gpu_rep, state, transfers = _chain(frames, GPU_CFG, repeats)
+    lean_ms, lean_rep, _, _ = _chain(frames, GPU_CFG.with_overrides(debug_layers=False), repeats)
     passes = _gpu_passes(ctx, frames[2], GPU_CFG, state, repeats)
     be = gpu_rep["backend"]
     return {"size": [w, h], "cpu_chain_ms": cpu_ms, "cpu_stages_ms": {k: v["ms"] for k, v in cpu_rep["stages"].items()},
@@ -196,6 +198,7 @@ def bench_size(ctx, w, h, repeats, gpu_only: bool = False) -> dict:
             "gpu_chain_transfers_ms": transfers, "gpu_chain_gpu_ms": be.get("gpu_ms"),
             "gpu_chain_bytes": {"upload": be["upload_bytes"], "readback": be["readback_bytes"],
                                 "readback_by_stage": be["readback_bytes_by_stage"]},
+            "gpu_chain_lean_ms": lean_ms, "gpu_chain_lean_readback_bytes": lean_rep["backend"]["readback_bytes"],
             "gpu": passes, "rays": cpu_rep["rays_traced"]}
 
 
@@ -281,6 +284,9 @@ def report(r: dict, ctx) -> None:
     print(f"  run_frame backend=gpu {r['gpu_chain_ms']:.1f} ms (upload {_fmt(t.get('upload_ms'))} ms, waiting for the "
           f"GPU {_fmt(t.get('wait_ms'))} ms, copying out {_fmt(t.get('readback_ms'))} ms), backend=cpu (Numba) "
           f"{r['cpu_chain_ms']:.1f} ms" + (f"; targets: passes <= {tp} ms, run_frame <= {tf} ms" if tp else ""))
+    print(f"  run_frame backend=gpu with debug_layers=false {r['gpu_chain_lean_ms']:.1f} ms (reads back "
+          f"{r['gpu_chain_lean_readback_bytes'] / 2**20:.1f} MiB, against {r['gpu_chain_bytes']['readback'] / 2**20:.1f} "
+          "with the diagnostics)")
     print("  run_frame backend=gpu stages (host ms): " + ", ".join(
         f"{k} {v:.1f}" for k, v in r["gpu_chain_stages_ms"].items()))
     if gpu_sum:

@@ -24,9 +24,13 @@ def test_bench_gpu_small(gpu, capsys):
     assert g["readback_format"] == "float16" and g["rays"] > 0 and abs(r["rays"] - g["rays"]) <= 0.01 * r["rays"]
     assert r["gpu_chain_stages_ms"]["temporal"] > 0 and r["cpu_chain_ms"] > 0
     assert set(r["gpu_chain_transfers_ms"]) == {"upload_ms", "wait_ms", "readback_ms"}
+    # without the diagnostics: the trace's float16 planes with their flags and the variance codes stay
+    assert r["gpu_chain_bytes"]["readback"] - r["gpu_chain_lean_readback_bytes"] == 2 * (2 * px + 4) + 2 * px
+    assert r["gpu_chain_lean_ms"] > 0
     bench_gpu.report(r, gpu)
     out = capsys.readouterr().out
     assert "GPU passes" in out and "temporal" in out and "run_frame backend=gpu" in out
+    assert "debug_layers=false" in out
 
 
 def test_bench_sequence_small(gpu):

@@ -416,10 +416,17 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
     if job.to_render:
         log(f"rendering passes for {len(job.to_render)} frame(s) (Cycles, "
             f"{samples or scene.cycles.samples} samples) into {job.passes}")
-    for i, frame in enumerate(job.to_render):
-        with guard.native():  # Cycles holds the main thread: the signal waits (interrupts.py)
-            seconds = job.render_frame(frame)
-        log(f"  render frame {frame:4d}  [{i + 1}/{len(job.to_render)}]  {seconds:6.2f} s")
+    from . import warmup
+    # the kernels compile while Cycles renders (warmup.py: one warm-up a process)
+    warming = warmup.start(args.preset) if job.to_render and job.core_frames else None
+    try:
+        for i, frame in enumerate(job.to_render):
+            with guard.native():  # Cycles holds the main thread: the signal waits (interrupts.py)
+                seconds = job.render_frame(frame)
+            log(f"  render frame {frame:4d}  [{i + 1}/{len(job.to_render)}]  {seconds:6.2f} s")
+    finally:
+        if warming is not None and guard.signum is None:  # an interrupted job leaves at once
+            _wait_for_kernels(log)
     if job.core_frames:
         replay = [f for f in job.core_frames if job.records[f].status == "skipped"]
         extra = f" (replaying {len(replay)} complete frame(s) for the temporal history)" if replay else ""
@@ -454,6 +461,17 @@ def _run_job(args, guard, job, scene, frames, size, samples, out, log) -> int:
         f"run, {len(summary['skipped'])} skipped, {summary['rays_traced']:,} rays traced")
     log(f"outputs: {out.resolve()}")
     return EXIT_OK
+
+
+def _wait_for_kernels(log) -> None:
+    """The kernels the warm-up thread prepared during the renders: wait for the rest, say what it did."""
+    from . import warmup
+    if warmup.running():
+        k, name = warmup.status["kernels"], warmup.status["kernel"]
+        log(f"preparing the SSSR kernels (compiling {k}: {name}; first time only)" if k else "preparing the SSSR kernels")
+    warmup.join()
+    if warmup.status["done"] and warmup.status["kernels"]:
+        log(f"SSSR kernels: {warmup.status['kernels']} compiled beside the renders in {warmup.status['seconds']} s")
 
 
 def _demo_outputs(job, summary, log) -> None:

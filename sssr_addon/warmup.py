@@ -5,8 +5,10 @@ compiled, or loaded from the kernel cache, on two tiny frames) and the panel sho
 UI stays live; a run that starts before the warm-up is done waits for the kernels it needs (Numba
 compiles each once, under its lock) and compiles nothing twice.
 
-Not in background mode (``blender -b``, the bpy module, the command line): there the run itself
-prepares the kernels and says so.
+Not at registration in background mode (``blender -b``, the bpy module, the command line): there
+the batch starts it itself once it knows that it will render passes and run the core, so the
+kernels compile while Cycles renders (the render releases the interpreter lock), and waits for it
+before the core runs (batch.py).
 """
 from __future__ import annotations
 
@@ -38,6 +40,16 @@ def start(preset: str = "balanced") -> threading.Thread | None:
         _thread = threading.Thread(target=_run, args=(preset,), name="sssr-warm-up", daemon=True)
         _thread.start()
         return _thread
+
+
+def running() -> bool:
+    return _thread is not None and _thread.is_alive()
+
+
+def join(timeout: float | None = None) -> None:
+    """Wait for the warm-up thread, if one was started."""
+    if _thread is not None:
+        _thread.join(timeout)
 
 
 def _run(preset: str) -> None:

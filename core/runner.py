@@ -272,7 +272,7 @@ def run_into(paths, folder, cfg: SSSRConfig, *, preset_name: str = "custom",
     line = backend_line(cfg)  # backend=gpu without an adapter raises here, before any work
     if log is not None:
         log(line)
-        log("preparing the SSSR kernels (loaded from the cache; the first run compiles them, about half a minute)")
+        log("preparing the SSSR kernels (compiled on a machine's first run, about half a minute, then loaded from the cache)")
     warm_s = warm_up(cfg, None if log is None else (lambda k, name: log(f"  compiling kernel {k}: {name}")))
     if log is not None:
         log(f"kernels ready in {warm_s:.1f} s")

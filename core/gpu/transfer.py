@@ -65,19 +65,19 @@ class Uploader:
         self.mapped = True
 
     @staticmethod
-    def _layout(planes: dict) -> tuple[dict, dict, int]:
-        arrays = {k: np.ascontiguousarray(a, np.float32).reshape(-1) for k, a in planes.items()}
+    def _layout(planes: dict) -> tuple[dict, int]:
+        """Each plane's byte offset in the staging buffer (room for it as float32), and the total."""
         offsets, total = {}, 0
-        for k, a in arrays.items():
+        for k, a in planes.items():
             offsets[k] = total
-            total += _round_up(4 * a.size)
-        return arrays, offsets, max(total, ALIGN)
+            total += _round_up(4 * np.size(a))
+        return offsets, max(total, ALIGN)
 
     def prepare(self, planes: dict) -> None:
         """Map the staging buffer for planes now, while the GPU is idle: a map waits for all the
         work submitted so far (wgpu polls the device until it is done), so an upload packed while
         the GPU runs (chain.py _upload_rest) maps its buffer before that work is submitted."""
-        self._ensure(self._layout(planes)[2])
+        self._ensure(self._layout(planes)[1])
 
     def _plane(self, name: str, floats: int):
         import wgpu
@@ -92,7 +92,8 @@ class Uploader:
         """Record the upload of planes (name -> float32 array) into rec (the copies, then stage
         "upload": the float16 planes widened); returns ({name: float32 storage buffer}, bytes that
         cross the bus)."""
-        arrays, offsets, total = self._layout(planes)
+        arrays = {k: np.ascontiguousarray(a, np.float32).reshape(-1) for k, a in planes.items()}
+        offsets, total = self._layout(arrays)
         self._ensure(total)
         mem = _mapped(self.staging, total)
         kinds = {}

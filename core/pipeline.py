@@ -417,6 +417,9 @@ def _class_and_rays_rows(y0, y1, reflective, needs_denoiser, mirror, needs_ray, 
             rp[x] = np.float32(ray[x])
 
 
+DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")  # cfg.debug_layers
+
+
 def debug_layers(frame: Frame, cls: Classification, trace, variance) -> dict:
     h, w = frame.depth.shape
     # 0 sky/none, 1 rough (Cycles), 2 glossy denoised, 3 mirror

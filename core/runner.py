@@ -33,7 +33,6 @@ from .io.header import check_header, frame_number
 from .io.locks import FolderLock
 from .pipeline import SequenceState, check_sequence, run_frame, warm_up
 
-DEBUG_LAYERS = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
 # Uncompressed size of one frame's result EXR per pixel (Reflection float32 RGB 12, Composite RGBA
 # 16, five float32 debug layers 20, and room for the header), an upper bound for the free-space
 # check: EXR compression only makes it smaller.

@@ -6,7 +6,7 @@ from core.io.camera import look_at_camera
 from core.config import SSSRConfig
 from core.errors import SSSRInputError
 from core.io.frame import Frame
-from core.pipeline import SequenceState, check_sequence, run_frame
+from core.pipeline import DEBUG_LAYERS as DEBUG, SequenceState, check_sequence, run_frame
 
 
 def floor_frame(w=48, h=32, roughness=0.2, sky_above=True, frame_number=1, eye=(0, -6, 2.0), motion=False):
@@ -132,8 +132,6 @@ def test_the_chain_draws_the_noise_of_its_frame_number_plus_the_seed(monkeypatch
     run_frame(floor_frame(frame_number=7), SSSRConfig(backend="cpu", seed=3))
     assert drawn == [10]
 
-
-DEBUG = ("TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance")
 
 
 def run_both_ways(frames, cfg):

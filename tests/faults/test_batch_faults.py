@@ -206,10 +206,13 @@ def test_an_error_after_an_interrupt_reads_as_the_interrupt(tmp_path, monkeypatc
     assert "internal error RuntimeError: a bug" in capsys.readouterr().err
 
 
+EARLY_ARGS = ["--frames", "1-6", "--resolution", "64x36", "--samples", "4"]  # tiny frames: start-up dominates
+
+
 def _early_interrupt(out, delay):
     """Start the tiny batch into `out`, SIGINT it after `delay` s: (seconds to stop, stderr, whether
     it had claimed frames when the signal went)."""
-    proc = batch(DEMO, out, args=["--frames", "1-6", "--resolution", "64x36", "--samples", "4"], wait=False)
+    proc = batch(DEMO, out, args=EARLY_ARGS, wait=False)
     time.sleep(delay)
     claimed = _claimed(out)
     seconds, err = _signal_and_time(proc, signal.SIGINT)
@@ -229,7 +232,7 @@ def test_an_interrupt_while_the_batch_starts_ends_it_at_once(tmp_path):
     first run interrupted as it claims; a signal that drift lets land after the claim is held to
     what every phase keeps: finished frames complete, no temporaries."""
     first = tmp_path / "first"
-    proc = batch(DEMO, first, args=["--frames", "1-6", "--resolution", "64x36", "--samples", "4"], wait=False)
+    proc = batch(DEMO, first, args=EARLY_ARGS, wait=False)
     t0 = time.perf_counter()
     _wait_for(proc, lambda: _claimed(first), "the batch claiming its frames")
     start_up = time.perf_counter() - t0

@@ -29,7 +29,7 @@ from core.config import MIRROR_ALPHA, SKY_DEPTH, SSSRConfig
 from core.passes.depth_pyramid import build_depth_pyramid, march_depth
 from core.io.frame import Frame
 from core.passes.intersect import SILHOUETTE_ROUNDS, intersect
-from core.pipeline import STAGES, SequenceState, camera_cut, run_frame
+from core.pipeline import DEBUG_LAYERS, STAGES, SequenceState, camera_cut, run_frame
 from core.io.files import json_default
 from core.denoiser.spatial import resolve_spatial
 from core.denoiser.temporal import resolve_temporal
@@ -275,7 +275,7 @@ def check_frame(f: Frame, cfg: SSSRConfig = SSSRConfig(), state: SequenceState =
     for name, a in res.layers.items():
         finite(name, a)
         assert a.shape[:2] == (h, w)
-    diagnostics = {"TileClass", "RaysPerPixel", "Confidence", "HitDistance", "Variance"}
+    diagnostics = set(DEBUG_LAYERS)
     if not cfg.debug_layers:
         assert not diagnostics & set(res.layers), f"debug_layers=false, yet {sorted(diagnostics & set(res.layers))}"
     else:
